@@ -1,0 +1,161 @@
+"""Kinematic chains: ``camera_T_target`` as a product of tree edges, with Jacobians.
+
+A chain is the list of edges from a camera up to the common ancestor (inverted) and down
+to a target, ``camera_T_target = M_1 M_2 ... M_n``. Each term is one of
+
+- ``const``: a known 4x4 transform (fixed joints, measured poses, measured joint values
+  whose scale is known), pre-multiplied together where adjacent;
+- ``pose``: a ``Pose3`` variable ``X`` (rigid or casual edge), or its inverse;
+- ``revolute`` / ``prismatic``: a joint of value ``theta = scale * q + offset`` where ``q``
+  and/or ``scale`` are scalar variables.
+
+Tangent convention (GTSAM): a pose ``X`` is perturbed on the right, ``X Exp(xi)`` with
+``xi = [omega, v]`` (rotation first). A joint value perturbation ``d theta`` moves the joint
+by ``G(theta) Exp(g d theta)`` where ``g = [axis, 0]`` (revolute) or ``[0, axis]``
+(prismatic). The Jacobians returned map each variable's tangent to the right tangent
+``tau`` of ``camera_T_target``: ``T(delta) = T Exp(tau)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """GTSAM Pose3 adjoint for tangent order [omega, v]: ``T Exp(xi) T^-1 = Exp(Ad xi)``."""
+    R = T[:3, :3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = skew(T[:3, 3]) @ R
+    return A
+
+
+def inv_T(T: np.ndarray) -> np.ndarray:
+    R = T[:3, :3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ T[:3, 3]
+    return out
+
+
+def rot_axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    k = skew(axis)
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
+@dataclass
+class Term:
+    """One factor of a chain product (see module docstring)."""
+
+    kind: str  # "const" | "pose" | "revolute" | "prismatic"
+    inverse: bool = False
+    const: np.ndarray | None = None  # kind == "const": the 4x4 (inverse already applied)
+    key: int | None = None  # pose key, or the joint value's key (None: value known)
+    value: float = 0.0  # known joint value when key is None
+    scale_key: int | None = None  # None: scale 1
+    axis: np.ndarray | None = None
+    offset: float = 0.0
+
+    def generator(self) -> np.ndarray:
+        g = np.zeros(6)
+        if self.kind == "revolute":
+            g[:3] = self.axis
+        else:
+            g[3:] = self.axis
+        return g
+
+
+def joint_matrix(kind: str, axis: np.ndarray, theta: float) -> np.ndarray:
+    T = np.eye(4)
+    if kind == "revolute":
+        T[:3, :3] = rot_axis_angle(axis, theta)
+    else:
+        T[:3, 3] = theta * axis
+    return T
+
+
+def simplify(terms: list[Term]) -> list[Term]:
+    """Merge adjacent constant terms into one (identity constants are dropped)."""
+    out: list[Term] = []
+    for t in terms:
+        if t.kind == "const":
+            if out and out[-1].kind == "const":
+                out[-1] = Term("const", const=out[-1].const @ t.const)
+                continue
+            if np.allclose(t.const, np.eye(4), atol=0, rtol=0):
+                continue
+        out.append(t)
+    return out
+
+
+def chain_keys(terms: list[Term]) -> list[int]:
+    """Variable keys the chain depends on, in first-appearance order."""
+    keys: list[int] = []
+    for t in terms:
+        for k in (t.key, t.scale_key):
+            if k is not None and k not in keys:
+                keys.append(k)
+    return keys
+
+
+def evaluate_chain(terms: list[Term], vals: dict, want_jac: bool = True):
+    """Evaluate ``camera_T_target`` and its Jacobians.
+
+    Parameters
+    ----------
+    terms : list of Term
+    vals : dict
+        key -> 4x4 ndarray (pose variables) or float (scalar variables).
+    want_jac : bool
+
+    Returns
+    -------
+    T : ndarray (4, 4)
+    jac : dict
+        key -> ndarray (6, d) mapping the key's tangent (d = 6 or 1) to the right tangent of T.
+    """
+    mats = []
+    for t in terms:
+        if t.kind == "const":
+            mats.append(t.const)
+        elif t.kind == "pose":
+            X = vals[t.key]
+            mats.append(inv_T(X) if t.inverse else X)
+        else:
+            q = vals[t.key] if t.key is not None else t.value
+            s = vals[t.scale_key] if t.scale_key is not None else 1.0
+            G = joint_matrix(t.kind, t.axis, s * q + t.offset)
+            mats.append(inv_T(G) if t.inverse else G)
+    n = len(mats)
+    suffix = [np.eye(4)] * (n + 1)
+    for i in range(n - 1, -1, -1):
+        suffix[i] = mats[i] @ suffix[i + 1]
+    T = suffix[0]
+    jac: dict = {}
+    if not want_jac:
+        return T, jac
+    for i, t in enumerate(terms):
+        if t.kind == "const":
+            continue
+        if t.inverse:
+            D = -adjoint(inv_T(suffix[i]))
+        else:
+            D = adjoint(inv_T(suffix[i + 1]))
+        if t.kind == "pose":
+            jac[t.key] = jac.get(t.key, 0) + D
+            continue
+        dg = (D @ t.generator())[:, None]  # d tau / d theta
+        q = vals[t.key] if t.key is not None else t.value
+        s = vals[t.scale_key] if t.scale_key is not None else 1.0
+        if t.key is not None:
+            jac[t.key] = jac.get(t.key, 0) + dg * s
+        if t.scale_key is not None:
+            jac[t.scale_key] = jac.get(t.scale_key, 0) + dg * q
+    return T, jac

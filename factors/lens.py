@@ -1,0 +1,143 @@
+"""Camera lens models: vectorised projection with analytic Jacobians (pure numpy).
+
+Every model maps points in the camera frame (camera looks down +z) to pixels with
+(0, 0) at the centre of the top-left pixel (OpenCV convention).
+
+``Cal3DS2`` matches GTSAM's ``Cal3DS2`` (and OpenCV's k1, k2, p1, p2 model plus skew):
+
+.. math::
+
+    x = X/Z,\\; y = Y/Z,\\; r^2 = x^2 + y^2,\\; g = 1 + k_1 r^2 + k_2 r^4 \\\\
+    x_d = g x + 2 p_1 x y + p_2 (r^2 + 2x^2),\\;
+    y_d = g y + p_1 (r^2 + 2 y^2) + 2 p_2 x y \\\\
+    u = f_x x_d + s y_d + c_x,\\; v = f_y y_d + c_y
+
+Parameter vector: ``[fx, fy, s, cx, cy, k1, k2, p1, p2]`` (GTSAM's order).
+
+``radial6`` is Caliber's lens model: ``g = 1 + k1 r^2 + ... + k6 r^12``, no tangential
+terms; parameter vector ``[fx, fy, s, cx, cy, k1, ..., k6]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class LensModel:
+    """A projection model: ``project(params, pts_in_cam) -> (uv, J_params, J_pts)``."""
+
+    name: str = ""
+    param_names: tuple[str, ...] = ()
+
+    @property
+    def dim(self) -> int:
+        return len(self.param_names)
+
+    def distort(self, params, x, y, want_jac):  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def project(self, params: np.ndarray, pts_in_cam: np.ndarray, want_jac: bool = True):
+        """Project camera-frame points.
+
+        Parameters
+        ----------
+        params : ndarray, shape (P,)
+        pts_in_cam : ndarray, shape (N, 3)
+        want_jac : bool
+
+        Returns
+        -------
+        uv : ndarray, shape (N, 2) [px]
+        J_params : ndarray, shape (N, 2, P) or None
+        J_pts : ndarray, shape (N, 2, 3) or None
+        """
+        X, Y, Z = pts_in_cam[:, 0], pts_in_cam[:, 1], pts_in_cam[:, 2]
+        iz = 1.0 / Z
+        x = X * iz
+        y = Y * iz
+        fx, fy, s, cx, cy = params[:5]
+        xd, yd, jd = self.distort(params, x, y, want_jac)
+        uv = np.empty((len(X), 2))
+        uv[:, 0] = fx * xd + s * yd + cx
+        uv[:, 1] = fy * yd + cy
+        if not want_jac:
+            return uv, None, None
+        dxd_dx, dxd_dy, dyd_dx, dyd_dy, dxd_dk, dyd_dk = jd
+        n = len(X)
+        Jp = np.zeros((n, 2, self.dim))
+        Jp[:, 0, 0] = xd
+        Jp[:, 0, 2] = yd
+        Jp[:, 0, 3] = 1.0
+        Jp[:, 1, 1] = yd
+        Jp[:, 1, 4] = 1.0
+        Jp[:, 0, 5:] = fx * dxd_dk + s * dyd_dk
+        Jp[:, 1, 5:] = fy * dyd_dk
+        # d(u, v)/d(x, y)
+        du_dx = fx * dxd_dx + s * dyd_dx
+        du_dy = fx * dxd_dy + s * dyd_dy
+        dv_dx = fy * dyd_dx
+        dv_dy = fy * dyd_dy
+        # d(x, y)/d(X, Y, Z)
+        Jx = np.zeros((n, 2, 3))
+        Jx[:, 0, 0] = du_dx * iz
+        Jx[:, 0, 1] = du_dy * iz
+        Jx[:, 0, 2] = -(du_dx * x + du_dy * y) * iz
+        Jx[:, 1, 0] = dv_dx * iz
+        Jx[:, 1, 1] = dv_dy * iz
+        Jx[:, 1, 2] = -(dv_dx * x + dv_dy * y) * iz
+        return uv, Jp, Jx
+
+
+class Cal3DS2Model(LensModel):
+    name = "Cal3DS2"
+    param_names = ("fx", "fy", "s", "cx", "cy", "k1", "k2", "p1", "p2")
+
+    def distort(self, params, x, y, want_jac):
+        k1, k2, p1, p2 = params[5:9]
+        xx, yy, xy = x * x, y * y, x * y
+        r2 = xx + yy
+        r4 = r2 * r2
+        g = 1.0 + k1 * r2 + k2 * r4
+        xd = g * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
+        yd = g * y + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
+        if not want_jac:
+            return xd, yd, None
+        dg = 2.0 * k1 + 4.0 * k2 * r2  # dg/dx = dg * x
+        dxd_dx = g + dg * xx + 2.0 * p1 * y + 6.0 * p2 * x
+        dxd_dy = dg * xy + 2.0 * p1 * x + 2.0 * p2 * y
+        dyd_dx = dg * xy + 2.0 * p1 * x + 2.0 * p2 * y
+        dyd_dy = g + dg * yy + 6.0 * p1 * y + 2.0 * p2 * x
+        dxd_dk = np.stack([x * r2, x * r4, 2.0 * xy, r2 + 2.0 * xx], axis=1)
+        dyd_dk = np.stack([y * r2, y * r4, r2 + 2.0 * yy, 2.0 * xy], axis=1)
+        return xd, yd, (dxd_dx, dxd_dy, dyd_dx, dyd_dy, dxd_dk, dyd_dk)
+
+
+class Radial6Model(LensModel):
+    name = "radial6"
+    param_names = ("fx", "fy", "s", "cx", "cy", "k1", "k2", "k3", "k4", "k5", "k6")
+
+    def distort(self, params, x, y, want_jac):
+        k = params[5:11]
+        r2 = x * x + y * y
+        powers = np.stack([r2 ** (i + 1) for i in range(6)], axis=1)  # r^2 .. r^12
+        g = 1.0 + powers @ k
+        xd = g * x
+        yd = g * y
+        if not want_jac:
+            return xd, yd, None
+        # dg/dr2 = sum_i (i+1) k_i r2^i
+        dg_dr2 = sum((i + 1) * k[i] * r2**i for i in range(6))
+        dxd_dx = g + 2.0 * x * x * dg_dr2
+        dxd_dy = 2.0 * x * y * dg_dr2
+        dyd_dx = dxd_dy
+        dyd_dy = g + 2.0 * y * y * dg_dr2
+        dxd_dk = x[:, None] * powers
+        dyd_dk = y[:, None] * powers
+        return xd, yd, (dxd_dx, dxd_dy, dyd_dx, dyd_dy, dxd_dk, dyd_dk)
+
+
+MODELS: dict[str, LensModel] = {m.name: m for m in (Cal3DS2Model(), Radial6Model())}
+
+
+def get_model(name: str) -> LensModel:
+    return MODELS[name]

@@ -1,0 +1,49 @@
+"""slrigid: calibrate camera rigs described as kinematic trees, solved with GTSAM.
+
+Python API::
+
+    import slrigid
+    setup = slrigid.load_setup("data/stereo_pair/setup.yaml")
+    obs = slrigid.load_observations("data/stereo_pair/observations.json", setup)
+    result = slrigid.calibrate(setup, obs)
+    result.to_dict()            # the content of calibration.json
+
+Conventions: docs/conventions.md.
+"""
+
+from .errors import ConfigError, InputError, SlrigidError, SolveError, UndeterminedError
+
+__version__ = "0.1.0"
+
+
+def load_setup(path):
+    """Read a ``setup.yaml`` (format ``slrigid-setup/1``)."""
+    from .readers import load_setup as _f
+
+    return _f(path)
+
+
+def load_observations(path, setup=None):
+    """Read an ``observations.json`` (format ``slrigid-observations/1``), checked against setup."""
+    from .readers import load_observations as _f
+
+    return _f(path, setup)
+
+
+def calibrate(setup, observations, variant=None, **options):
+    """Solve a rig; returns a :class:`slrigid.calibrate.CalibrationResult`."""
+    from .calibrate import calibrate as _f
+
+    return _f(setup, observations, variant=variant, **options)
+
+
+__all__ = [
+    "ConfigError",
+    "InputError",
+    "SlrigidError",
+    "SolveError",
+    "UndeterminedError",
+    "calibrate",
+    "load_observations",
+    "load_setup",
+]

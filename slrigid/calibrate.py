@@ -1,0 +1,453 @@
+"""The core solve: build the factor graph of a rig, fix its gauge, run LM, report.
+
+``calibrate(setup, observations)`` returns a :class:`CalibrationResult` whose
+``to_dict()`` is the content of ``calibration.json`` (format ``slrigid-calibration/1``).
+
+Residual statistics are named by convention (docs/conventions.md): ``*_per_coordinate``
+is over the x and y components taken separately (Caliber's convention); ``*_per_point``
+over per-corner Euclidean distances (OpenCV's); ``rms_px_per_point = sqrt(2) *
+rms_px_per_coordinate``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import SolveError, UndeterminedError
+from .factors.chain import inv_T
+from .factors.priors import make_pin_factor
+from .factors.reprojection import make_reprojection_factor, reprojection_residual
+from .factors.values import read_value
+from .gauge import GaugeReport, add_pins, analyse_gauge
+from .initialize import initial_values, insert_value, scene_size
+from .model import Observations, Setup
+from .problem import Problem
+
+FORMAT = "slrigid-calibration/1"
+
+
+@dataclass(frozen=True, kw_only=True)
+class SolveOptions:
+    """Levenberg-Marquardt settings (GTSAM) and checks."""
+
+    max_iterations: int = 100
+    relative_error_tol: float = 1e-10
+    absolute_error_tol: float = 1e-12
+    diagonal_damping: bool = False
+    pin_sigma: float = 1e-6
+    check_rank: bool = True
+
+
+def residual_stats(e: np.ndarray) -> dict:
+    """Statistics of a stacked residual vector ``[u0, v0, u1, v1, ...]`` [px]."""
+    e = np.asarray(e, dtype=float)
+    n = len(e) // 2
+    if n == 0:
+        return {"n_points": 0}
+    a = np.abs(e)
+    d = np.hypot(e[0::2], e[1::2])
+    return {
+        "n_points": int(n),
+        "rms_px_per_point": float(np.sqrt(np.mean(d**2))),
+        "rms_px_per_coordinate": float(np.sqrt(np.mean(e**2))),
+        "mean_abs_px_per_coordinate": float(np.mean(a)),
+        "median_abs_px_per_coordinate": float(np.median(a)),
+        "max_abs_px_per_coordinate": float(np.max(a)),
+        "mean_px_per_point": float(np.mean(d)),
+        "max_px_per_point": float(np.max(d)),
+    }
+
+
+def pose_dict(T: np.ndarray) -> dict:
+    return {"R": np.asarray(T[:3, :3]).tolist(), "t": np.asarray(T[:3, 3]).tolist()}
+
+
+@dataclass
+class CalibrationResult:
+    """Outcome of a solve; ``to_dict()`` is calibration.json."""
+
+    problem: Problem
+    values: dict  # key -> numpy value at the optimum
+    initial: dict
+    gauge: GaugeReport
+    solver: dict
+    residuals: dict  # "all" and per camera
+    per_observation: list[dict]
+    variant: str | None = None
+    notes: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    graph: object = None  # gtsam.NonlinearFactorGraph (with gauge pins)
+    gtsam_values: object = None
+
+    # -------------------------------------------------------------- accessors
+    @property
+    def setup(self) -> Setup:
+        return self.problem.setup
+
+    def intrinsics(self, camera: str) -> dict[str, float]:
+        cam = self.setup.camera(camera)
+        vec = self.values[self.problem.var("intrinsics", cam.group).key]
+        return {n: float(x) for n, x in zip(cam.param_names, vec, strict=True)}
+
+    def edge(self, frame: str, config: int = 0) -> np.ndarray:
+        """``parent_T_frame`` at the optimum in configuration index ``config``."""
+        p = self.problem
+        j = self.setup.frame(frame).joint
+        if j.type == "rigid":
+            return self.values[p.var("rigid", frame).key]
+        if j.type == "casual":
+            return self.values[p.var("casual", frame, config).key]
+        from .kinematics import scalar_joint_T
+
+        cfg = p.obs.configurations[config]
+        if j.type == "fixed":
+            return np.eye(4) if j.pose is None else np.asarray(j.pose)
+        if j.type == "measured":
+            return np.asarray(cfg.measured[frame])
+        qv, sv = p.var("value", frame, config), p.var("scale", frame)
+        q = self.values[qv.key] if qv else float(cfg.measured[frame])
+        s = self.values[sv.key] if sv else 1.0
+        return scalar_joint_T(j, q, s)
+
+    def world_T(self, frame: str, config: int = 0) -> np.ndarray:
+        T = np.eye(4)
+        for f in self.setup.path_from_world(frame):
+            T = T @ self.edge(f, config)
+        return T
+
+    # -------------------------------------------------------------- output
+    def frames_dict(self) -> dict:
+        p = self.problem
+        cfgs = p.obs.configurations
+        out = {}
+        for f in self.setup.frames:
+            j = f.joint
+            entry: dict = {"parent": f.parent, "joint": j.type}
+            if f.name not in p.used_configs:
+                entry["note"] = "not on the path of any observation: not estimated"
+                out[f.name] = entry
+                continue
+            if j.type == "rigid":
+                entry["pose"] = pose_dict(self.values[p.var("rigid", f.name).key])
+            elif j.type == "casual":
+                entry["poses"] = {
+                    cfgs[v.config].id: pose_dict(self.values[v.key])
+                    for v in p.variables
+                    if v.role == "casual" and v.name == f.name
+                }
+            elif j.is_scalar_joint:
+                unit = "deg" if j.type == "revolute" else "length"
+                conv = np.degrees if j.type == "revolute" else float
+                vals = {
+                    cfgs[v.config].id: float(conv(self.values[v.key]))
+                    for v in p.variables
+                    if v.role == "value" and v.name == f.name
+                }
+                if vals:
+                    entry[f"values_{unit}"] = vals
+                sv = p.var("scale", f.name)
+                if sv is not None:
+                    entry["scale"] = float(self.values[sv.key])
+                if not vals and sv is None:
+                    entry["note"] = "known: nothing estimated"
+            else:
+                entry["note"] = "known: nothing estimated"
+            out[f.name] = entry
+        return out
+
+    def cameras_dict(self) -> dict:
+        out = {}
+        for cam in self.setup.cameras:
+            out[cam.name] = {
+                "model": cam.model,
+                "frame": cam.frame,
+                "image_size": list(cam.image_size),
+                "intrinsics_group": cam.group,
+                "intrinsics": self.intrinsics(cam.name),
+                "fixed": list(cam.fix),
+            }
+        return out
+
+    def to_dict(self) -> dict:
+        p = self.problem
+        return {
+            "format": FORMAT,
+            "setup": p.setup.name,
+            "variant": self.variant or "base",
+            "unit": p.setup.unit,
+            "cameras": self.cameras_dict(),
+            "frames": self.frames_dict(),
+            "residuals": self.residuals,
+            "per_observation": self.per_observation,
+            "solver": self.solver,
+            "gauge": self.gauge.to_dict(),
+            "n_free_parameters": p.n_free_parameters(),
+            "n_residuals": 2 * p.obs.n_points,
+            "notes": list(self.notes),
+            "warnings": list(self.warnings),
+        }
+
+    def summary(self) -> str:
+        """A short text a person can read."""
+        lines = [f"slrigid: {self.setup.name} ({self.variant or 'base'})"]
+        lines.append(f"  {'camera':<16} {'points':>7} {'RMS/coord px':>13} {'RMS/point px':>13}")
+        for name, st in self.residuals.items():
+            lines.append(
+                f"  {name:<16} {st['n_points']:>7} {st['rms_px_per_coordinate']:>13.5f} "
+                f"{st['rms_px_per_point']:>13.5f}"
+            )
+        s = self.solver
+        lines.append(
+            f"  LM: {s['iterations']} iterations, {s['termination']}, error {s['initial_error']:.6g}"
+            f" -> {s['final_error']:.6g}, {s['seconds']:.3f} s"
+        )
+        for ln in self.gauge.lines():
+            lines.append(f"  gauge: {ln}")
+        for n in self.notes:
+            lines.append(f"  note: {n}")
+        for w in self.warnings:
+            lines.append(f"  WARNING: {w}")
+        return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- build
+def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_sigma: float):
+    """The factor graph: reprojection factors, fixed-intrinsics holds, encoder priors, pins."""
+    import gtsam
+
+    graph = gtsam.NonlinearFactorGraph()
+    specs = problem.specs()
+    for spec in specs:
+        graph.add(make_reprojection_factor(spec))
+    # hold fixed intrinsics entries exactly: their Jacobian columns are zero, so a unit
+    # prior at the initial value gives them a zero step and no coupling.
+    for group, cams in problem.setup.groups().items():
+        cam = cams[0]
+        var = problem.var("intrinsics", group)
+        rows = [i for i, n in enumerate(cam.param_names) if n in cam.fix]
+        if rows:
+            graph.add(make_pin_factor(var.key, var.kind, init[var.key], rows, 1.0))
+    # encoder noise: measured joint values with sigma become variables with a prior
+    for v in problem.variables:
+        if v.role != "value":
+            continue
+        j = problem.setup.frame(v.name).joint
+        if j.value == "measured" and j.sigma is not None:
+            q = float(problem.obs.configurations[v.config].measured[v.name])
+            graph.add(make_pin_factor(v.key, "scalar", q, [0], j.sigma))
+    if gauge is not None:
+        add_pins(graph, gauge, init)
+    return graph, specs
+
+
+def to_gtsam_values(problem: Problem, init: dict):
+    import gtsam
+
+    vals = gtsam.Values()
+    for v in problem.variables:
+        insert_value(vals, v.key, v.kind, init[v.key])
+    return vals
+
+
+def from_gtsam_values(problem: Problem, vals) -> dict:
+    return {v.key: read_value(vals, v.key, v.kind) for v in problem.variables}
+
+
+def check_determined(problem: Problem, graph, vals, L: float, max_dense: int = 4000) -> None:
+    """Refuse a problem whose Hessian (gauge pinned) is singular: name the directions."""
+    n = sum(v.dim for v in problem.variables)
+    if n > max_dense:
+        return
+    lin = graph.linearize(vals)
+    H, _ = lin.hessian(_ordering(problem))
+    scale = []
+    for v in problem.variables:
+        if v.kind == "pose":
+            scale += [1, 1, 1, L, L, L]
+        elif v.role == "intrinsics":
+            cam = problem.setup.groups()[v.name][0]
+            x = np.abs(read_value(vals, v.key, v.kind))
+            scale += [max(x[0], 1.0) if i < 5 else 1.0 for i in range(v.dim)]
+            del cam
+        else:
+            scale += [1.0] * v.dim
+    s = np.array(scale, dtype=float)
+    Hs = H * s[:, None] * s[None, :]
+    d = np.sqrt(np.maximum(np.diag(Hs), 1e-300))
+    Hn = Hs / d[:, None] / d[None, :]
+    w, V = np.linalg.eigh(Hn)
+    bad = np.where(w < 1e-10 * max(w.max(), 1.0))[0]
+    if len(bad) == 0:
+        return
+    labels = []
+    for v in problem.variables:
+        labels += [v.label(problem)] * v.dim
+    words = []
+    for b in bad[:6]:
+        vec = V[:, b]
+        top = np.argsort(-np.abs(vec))[:4]
+        names = sorted({labels[i] for i in top if abs(vec[i]) > 0.1})
+        words.append(" + ".join(names))
+    raise UndeterminedError(
+        f"{problem.obs.source}: the data leave {len(bad)} direction(s) undetermined "
+        f"(beyond the gauge freedoms, which are fixed): " + "; ".join(words)
+    )
+
+
+def _ordering(problem: Problem):
+    import gtsam
+
+    o = gtsam.Ordering()
+    for v in problem.variables:
+        o.push_back(v.key)
+    return o
+
+
+# ---------------------------------------------------------------------- solve
+def calibrate(
+    setup: Setup,
+    observations: Observations,
+    variant: str | None = None,
+    *,
+    initial: dict | None = None,
+    options: SolveOptions | None = None,
+) -> CalibrationResult:
+    """Solve every unknown of a rig by Levenberg-Marquardt on the reprojection error.
+
+    Parameters
+    ----------
+    setup, observations
+        As read by ``slrigid.load_setup`` / ``slrigid.load_observations``.
+    variant : str, optional
+        Name of a rigidity variant of the setup (``setup.variants``).
+    initial : dict, optional
+        ``key -> numpy value`` initial values (see ``Problem.variables``); by default they
+        come from the hints in the observations file.
+    options : SolveOptions, optional
+
+    Raises
+    ------
+    InputError
+        Bad or insufficient input (CLI exit 2); ``UndeterminedError`` when the data cannot
+        fix some unknown.
+    SolveError
+        The solve did not converge or produced non-finite values (CLI exit 1).
+    """
+    import gtsam
+
+    from .readers import check_consistency
+
+    opts = options or SolveOptions()
+    s = setup.with_variant(variant)
+    check_consistency(s, observations)
+    t0 = time.perf_counter()
+    problem = Problem.build(s, observations)
+    L = scene_size(problem)
+    if initial is None:
+        init, init_notes = initial_values(problem, L)
+    else:
+        init, init_notes = dict(initial), ["initial values given by the caller"]
+    t_init = time.perf_counter() - t0
+    gauge = analyse_gauge(problem, init, L, opts.pin_sigma)
+    graph, specs = build_graph(problem, init, gauge, opts.pin_sigma)
+    vals = to_gtsam_values(problem, init)
+    if opts.check_rank:
+        check_determined(problem, graph, vals, L)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(opts.max_iterations)
+    params.setRelativeErrorTol(opts.relative_error_tol)
+    params.setAbsoluteErrorTol(opts.absolute_error_tol)
+    params.setDiagonalDamping(opts.diagonal_damping)
+    t1 = time.perf_counter()
+    initial_error = graph.error(vals)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, vals, params)
+    result = optimizer.optimize()
+    t_lm = time.perf_counter() - t1
+    iters = optimizer.iterations()
+    final_error = optimizer.error()
+    lam = optimizer.lambda_()
+    if not np.isfinite(final_error):
+        raise SolveError("the solve produced a non-finite error", {"iterations": iters})
+    if iters >= opts.max_iterations:
+        termination = "max_iterations"
+    elif lam >= params.getlambdaUpperBound():
+        termination = "lambda_upper_bound"
+    else:
+        termination = "converged"
+    values = from_gtsam_values(problem, result)
+    for k, x in values.items():
+        if not np.all(np.isfinite(x)):
+            raise SolveError(f"non-finite value for {problem.var_by_key(k).label(problem)}")
+    solver = {
+        "engine": "gtsam LevenbergMarquardt",
+        "iterations": int(iters),
+        "initial_error": float(initial_error),
+        "final_error": float(final_error),
+        "termination": termination,
+        "lambda": float(lam),
+        "seconds": float(t_init + t_lm + 0.0),
+        "seconds_initialization": float(t_init),
+        "seconds_lm": float(t_lm),
+    }
+    residuals, per_obs = evaluate_residuals(problem, specs, values)
+    res = CalibrationResult(
+        problem=problem,
+        values=values,
+        initial=init,
+        gauge=gauge,
+        solver=solver,
+        residuals=residuals,
+        per_observation=per_obs,
+        variant=variant,
+        notes=problem.notes + init_notes,
+        graph=graph,
+        gtsam_values=result,
+    )
+    if termination != "converged":
+        raise SolveError(
+            f"LM did not converge ({termination} after {iters} iterations, error "
+            f"{initial_error:.6g} -> {final_error:.6g})",
+            {"solver": solver, "residuals": residuals},
+        )
+    return res
+
+
+def evaluate_residuals(problem: Problem, specs, values: dict):
+    """Residual statistics: all, per camera, and per observation."""
+    per_cam: dict[str, list] = {c.name: [] for c in problem.setup.cameras}
+    per_obs = []
+    allr = []
+    for ref, spec in zip(problem.refs, specs, strict=True):
+        vals = {k: values[k] for k in spec.keys}
+        e, _ = reprojection_residual(spec, vals, want_jac=False)
+        per_cam[ref.camera].append(e)
+        allr.append(e)
+        ob = problem.obs.configurations[ref.config].observations[ref.index]
+        st = residual_stats(e)
+        per_obs.append(
+            {
+                "configuration": problem.obs.configurations[ref.config].id,
+                "camera": ref.camera,
+                "target": ref.target,
+                "image": ob.image,
+                "n_points": st["n_points"],
+                "rms_px_per_coordinate": st["rms_px_per_coordinate"],
+                "max_abs_px_per_coordinate": st["max_abs_px_per_coordinate"],
+            }
+        )
+    out = {"all": residual_stats(np.concatenate(allr))}
+    for name, es in per_cam.items():
+        if es:
+            out[name] = residual_stats(np.concatenate(es))
+    return out, per_obs
+
+
+def camera_T_target(result: CalibrationResult, config: int, camera: str, target: str):
+    """Predicted ``camera_T_target`` at the optimum (numpy 4x4)."""
+    s = result.setup
+    return inv_T(result.world_T(s.camera(camera).frame, config)) @ result.world_T(
+        s.target(target).frame, config
+    )

@@ -1,0 +1,62 @@
+"""Forward kinematics of a setup, in plain numpy (4x4 homogeneous matrices).
+
+``parent_T_child`` of each joint type (FORMATS.md):
+
+- fixed: the constant pose; rigid: one pose; casual: one pose per configuration;
+- measured: the pose given in the configuration;
+- revolute: rotation by ``scale * value + offset`` [rad] about the unit ``axis`` through the
+  parent origin;
+- prismatic: translation by ``(scale * value + offset) * axis``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .model import WORLD, Joint, Setup
+
+
+def rot_axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation matrix of ``angle`` [rad] about unit ``axis`` (Rodrigues)."""
+    a = np.asarray(axis, dtype=float)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
+def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def inv_T(T: np.ndarray) -> np.ndarray:
+    R = T[:3, :3]
+    return make_T(R.T, -R.T @ T[:3, 3])
+
+
+def scalar_joint_T(joint: Joint, value: float, scale: float = 1.0) -> np.ndarray:
+    """``parent_T_child`` of a revolute or prismatic joint at ``value`` (rad or length)."""
+    q = scale * value + joint.offset
+    if joint.type == "revolute":
+        return make_T(rot_axis_angle(joint.axis, q), np.zeros(3))
+    if joint.type == "prismatic":
+        return make_T(np.eye(3), q * np.asarray(joint.axis, dtype=float))
+    raise ValueError(f"{joint.type=} is not a scalar joint")
+
+
+def project_rotation(M: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix (Frobenius) to a 3x3 matrix."""
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def world_T_frame(setup: Setup, frame: str, edge_T) -> np.ndarray:
+    """Compose ``world_T_frame`` from a callable ``edge_T(frame_name) -> parent_T_frame``."""
+    T = np.eye(4)
+    if frame == WORLD:
+        return T
+    for name in setup.path_from_world(frame):
+        T = T @ edge_T(name)
+    return T

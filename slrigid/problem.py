@@ -1,0 +1,229 @@
+"""The estimation problem of a rig: its variables, chains, and GTSAM factor graph.
+
+A :class:`Problem` is built from a setup (with any variant applied) and observations. It
+owns the single authority for GTSAM keys (:class:`Variable` records, looked up by role,
+frame and configuration) and turns each observation into a chain of tree edges
+(``factors.chain.Term``) from the camera up to the lowest common ancestor and down to
+the target. Variables exist only for edges that some observation passes through.
+
+Variables
+---------
+- ``Pose3`` per ``rigid`` frame, and per (``casual`` frame, configuration);
+- a scalar per (revolute/prismatic frame, configuration) whose value is ``unknown``, or
+  ``measured`` with encoder noise ``sigma`` (then with a prior at the measured value);
+- a scalar gain per revolute/prismatic frame with ``scale: unknown``;
+- one intrinsics variable per intrinsics group (``Cal3DS2``, or a vector for other models).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .factors.chain import Term, simplify
+from .factors.lens import get_model
+from .factors.reprojection import ReprojectionSpec
+from .factors.values import CAL3DS2, POSE, SCALAR, VECTOR
+
+from .errors import InputError
+from .kinematics import scalar_joint_T
+from .model import WORLD, Observations, Setup
+
+
+@dataclass
+class Variable:
+    """One GTSAM variable.
+
+    ``role`` is ``rigid`` | ``casual`` | ``value`` (joint value) | ``scale`` | ``intrinsics``.
+    ``config`` is the configuration index for per-configuration variables, else ``None``.
+    """
+
+    key: int
+    kind: str
+    role: str
+    name: str  # frame name, or intrinsics group name
+    config: int | None = None
+    dim: int = 6
+
+    def label(self, problem: Problem | None = None) -> str:
+        if self.config is None:
+            return f"{self.role} {self.name}"
+        cid = problem.obs.configurations[self.config].id if problem else str(self.config)
+        return f"{self.role} {self.name}@{cid}"
+
+
+@dataclass
+class ObsRef:
+    """Where an observation sits: configuration index, index in it, and its chain."""
+
+    config: int
+    index: int
+    camera: str
+    target: str
+    cam_path: list[str]  # frames below the common ancestor towards the camera
+    tgt_path: list[str]  # frames below the common ancestor towards the target
+
+
+@dataclass
+class Problem:
+    setup: Setup
+    obs: Observations
+    variables: list[Variable] = field(default_factory=list)
+    refs: list[ObsRef] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # modelling choices said in the output
+    _by: dict = field(default_factory=dict)
+    _next: dict = field(default_factory=dict)
+
+    # ------------------------------------------------------------------ keys
+    def _new_key(self, ch: str) -> int:
+        import gtsam
+
+        i = self._next.get(ch, 0)
+        self._next[ch] = i + 1
+        return gtsam.symbol(ch, i)
+
+    def add_variable(self, kind, role, name, config=None, dim=6) -> Variable:
+        ch = {"rigid": "x", "casual": "c", "value": "q", "scale": "g", "intrinsics": "k"}[role]
+        v = Variable(self._new_key(ch), kind, role, name, config, dim)
+        self.variables.append(v)
+        self._by[(role, name, config)] = v
+        return v
+
+    def var(self, role: str, name: str, config: int | None = None) -> Variable | None:
+        return self._by.get((role, name, config))
+
+    @property
+    def kinds(self) -> dict[int, str]:
+        return {v.key: v.kind for v in self.variables}
+
+    def var_by_key(self, key: int) -> Variable:
+        for v in self.variables:
+            if v.key == key:
+                return v
+        raise KeyError(key)
+
+    # ------------------------------------------------------------------ build
+    @classmethod
+    def build(cls, setup: Setup, obs: Observations) -> Problem:
+        p = cls(setup, obs)
+        cam_frame = {c.name: c.frame for c in setup.cameras}
+        tgt_frame = {t.name: t.frame for t in setup.targets}
+        used: dict[str, list[int]] = {}
+        for ci, oi, _cfg, ob in obs.iter_observations():
+            a = setup.path_from_world(cam_frame[ob.camera])
+            b = setup.path_from_world(tgt_frame[ob.target])
+            n = 0
+            while n < min(len(a), len(b)) and a[n] == b[n]:
+                n += 1
+            ref = ObsRef(ci, oi, ob.camera, ob.target, a[n:], b[n:])
+            p.refs.append(ref)
+            for f in ref.cam_path + ref.tgt_path:
+                cfgs = used.setdefault(f, [])
+                if not cfgs or cfgs[-1] != ci:
+                    cfgs.append(ci)
+        p._used = used
+        for f in setup.frames:
+            if f.name not in used:
+                continue
+            j = f.joint
+            if j.type == "rigid":
+                p.add_variable(POSE, "rigid", f.name)
+            elif j.type == "casual":
+                for ci in used[f.name]:
+                    p.add_variable(POSE, "casual", f.name, ci)
+            elif j.is_scalar_joint:
+                if j.value == "unknown" or j.sigma is not None:
+                    for ci in used[f.name]:
+                        p.add_variable(SCALAR, "value", f.name, ci, dim=1)
+                if j.scale == "unknown":
+                    if j.value == "unknown":
+                        p.notes.append(
+                            f"scale of joint {f.name!r} held at 1: with unknown values the "
+                            "scale is a gauge freedom"
+                        )
+                    else:
+                        p.add_variable(SCALAR, "scale", f.name, dim=1)
+        for group, cams in setup.groups().items():
+            model = cams[0].model
+            kind = CAL3DS2 if model == "Cal3DS2" else VECTOR
+            p.add_variable(kind, "intrinsics", group, dim=get_model(model).dim)
+        return p
+
+    @property
+    def used_configs(self) -> dict[str, list[int]]:
+        return self._used
+
+    # ------------------------------------------------------------------ chains
+    def edge_term(self, frame: str, ci: int, inverse: bool) -> Term:
+        """The chain term of ``parent_T_frame`` in configuration ``ci``."""
+        j = self.setup.frame(frame).joint
+        cfg = self.obs.configurations[ci]
+        if j.type in ("fixed", "measured"):
+            T = j.pose if j.type == "fixed" else cfg.measured[frame]
+            T = np.eye(4) if T is None else np.asarray(T, dtype=float)
+            return Term("const", const=np.linalg.inv(T) if inverse else T)
+        if j.type == "rigid":
+            return Term("pose", inverse=inverse, key=self.var("rigid", frame).key)
+        if j.type == "casual":
+            return Term("pose", inverse=inverse, key=self.var("casual", frame, ci).key)
+        qv = self.var("value", frame, ci)
+        sv = self.var("scale", frame)
+        if qv is None and sv is None:
+            T = scalar_joint_T(j, float(cfg.measured[frame]))
+            return Term("const", const=np.linalg.inv(T) if inverse else T)
+        return Term(
+            j.type,
+            inverse=inverse,
+            key=None if qv is None else qv.key,
+            value=0.0 if qv is not None else float(cfg.measured[frame]),
+            scale_key=None if sv is None else sv.key,
+            axis=np.asarray(j.axis, dtype=float),
+            offset=j.offset,
+        )
+
+    def chain(self, ref: ObsRef) -> list[Term]:
+        """``camera_T_target`` of an observation as a list of terms."""
+        terms = [self.edge_term(f, ref.config, True) for f in reversed(ref.cam_path)]
+        terms += [self.edge_term(f, ref.config, False) for f in ref.tgt_path]
+        return simplify(terms)
+
+    def spec(self, ref: ObsRef) -> ReprojectionSpec:
+        ob = self.obs.configurations[ref.config].observations[ref.index]
+        cam = self.setup.camera(ref.camera)
+        model = get_model(cam.model)
+        free = np.array([n not in cam.fix for n in model.param_names], dtype=float)
+        terms = self.chain(ref)
+        spec = ReprojectionSpec(
+            terms=terms,
+            calib_key=self.var("intrinsics", cam.group).key,
+            model=model,
+            image_points=ob.image_points,
+            target_points=ob.target_points,
+            free_mask=free,
+        )
+        spec.key_kinds = {k: self.kinds[k] for k in spec.keys}
+        return spec
+
+    def specs(self) -> list[ReprojectionSpec]:
+        return [self.spec(r) for r in self.refs]
+
+    def n_free_parameters(self) -> int:
+        """Estimated scalars, fixed intrinsics entries excluded (gauge freedoms included)."""
+        n = 0
+        groups = self.setup.groups()
+        for v in self.variables:
+            if v.role == "intrinsics":
+                cam = groups[v.name][0]
+                n += sum(1 for nm in cam.param_names if nm not in cam.fix)
+            else:
+                n += v.dim
+        return n
+
+
+def require(cond: bool, message: str) -> None:
+    if not cond:
+        raise InputError(message)
+
+
+__all__ = ["Problem", "Variable", "ObsRef", "WORLD"]
