@@ -31,8 +31,8 @@ def load_observations(path, setup=None):
 
 
 def calibrate(setup, observations, variant=None, **options):
-    """Solve a rig; returns a :class:`slrigid.calibrate.CalibrationResult`."""
-    from .calibrate import calibrate as _f
+    """Solve a rig; returns a :class:`slrigid.solve.CalibrationResult`."""
+    from .solve import calibrate as _f
 
     return _f(setup, observations, variant=variant, **options)
 

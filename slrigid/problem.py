@@ -21,12 +21,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import InputError
 from .factors.chain import Term, simplify
 from .factors.lens import get_model
 from .factors.reprojection import ReprojectionSpec
 from .factors.values import CAL3DS2, POSE, SCALAR, VECTOR
-
-from .errors import InputError
 from .kinematics import scalar_joint_T
 from .model import WORLD, Observations, Setup
 

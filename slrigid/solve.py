@@ -214,7 +214,7 @@ class CalibrationResult:
 
 
 # ---------------------------------------------------------------------- build
-def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_sigma: float):
+def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_at: dict | None = None):
     """The factor graph: reprojection factors, fixed-intrinsics holds, encoder priors, pins."""
     import gtsam
 
@@ -239,7 +239,7 @@ def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_sig
             q = float(problem.obs.configurations[v.config].measured[v.name])
             graph.add(make_pin_factor(v.key, "scalar", q, [0], j.sigma))
     if gauge is not None:
-        add_pins(graph, gauge, init)
+        add_pins(graph, gauge, init if pin_at is None else pin_at)
     return graph, specs
 
 
@@ -313,6 +313,7 @@ def calibrate(
     variant: str | None = None,
     *,
     initial: dict | None = None,
+    gauge_at: dict | None = None,
     options: SolveOptions | None = None,
 ) -> CalibrationResult:
     """Solve every unknown of a rig by Levenberg-Marquardt on the reprojection error.
@@ -326,6 +327,9 @@ def calibrate(
     initial : dict, optional
         ``key -> numpy value`` initial values (see ``Problem.variables``); by default they
         come from the hints in the observations file.
+    gauge_at : dict, optional
+        Values at which the gauge pins are centred (default: the initial values). Tests
+        pass the truth so that a noiseless solve must land exactly on it.
     options : SolveOptions, optional
 
     Raises
@@ -352,7 +356,7 @@ def calibrate(
         init, init_notes = dict(initial), ["initial values given by the caller"]
     t_init = time.perf_counter() - t0
     gauge = analyse_gauge(problem, init, L, opts.pin_sigma)
-    graph, specs = build_graph(problem, init, gauge, opts.pin_sigma)
+    graph, specs = build_graph(problem, init, gauge, gauge_at or init)
     vals = to_gtsam_values(problem, init)
     if opts.check_rank:
         check_determined(problem, graph, vals, L)

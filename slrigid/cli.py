@@ -1,0 +1,120 @@
+"""The ``slrigid`` command line.
+
+Exit codes: 0 success; 1 the solve failed (did not converge, diverged, non-finite);
+2 bad input (malformed file, inconsistent setup, undetermined problem, bad option).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+from .errors import InputError, SlrigidError, SolveError
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    """Write JSON to ``path`` via a temporary file in the same folder and a rename."""
+    path = Path(path)
+    text = json.dumps(data, indent=1, allow_nan=False)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def prepare_outdir(outdir: str, files: list[str], force: bool) -> Path:
+    """Create ``outdir``; refuse to overwrite any of ``files`` there unless ``force``."""
+    out = Path(outdir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"-o {outdir}: exists and is not a folder")
+    existing = [f for f in files if (out / f).exists()]
+    if existing and not force:
+        raise InputError(
+            f"-o {outdir}: already holds {', '.join(existing)}; use --force to overwrite"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def cmd_calibrate(args) -> int:
+    from . import calibrate, load_observations, load_setup
+
+    out = prepare_outdir(args.output, ["calibration.json"], args.force)
+    setup = load_setup(args.setup)
+    obs = load_observations(args.observations, setup)
+    result = calibrate(setup, obs, variant=args.variant)
+    write_json_atomic(out / "calibration.json", result.to_dict())
+    print(result.summary())
+    print(f"  wrote {out / 'calibration.json'}")
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from .synth import write_rig
+
+    path = write_rig(
+        args.rig, args.output, seed=args.seed, noise_px=args.noise, overwrite=args.force
+    )
+    print(f"wrote synthetic rig {args.rig!r} (seed {args.seed}, noise {args.noise} px) to {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="slrigid",
+        description="Calibrate camera rigs described as kinematic trees (GTSAM).",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("calibrate", help="solve a rig and write OUTDIR/calibration.json")
+    c.add_argument("setup", help="setup.yaml (format slrigid-setup/1)")
+    c.add_argument("observations", help="observations.json (format slrigid-observations/1)")
+    c.add_argument("-o", "--output", required=True, help="output folder")
+    c.add_argument("--variant", default=None, help="a rigidity variant named in the setup")
+    c.add_argument("--force", action="store_true", help="overwrite an existing calibration.json")
+    c.set_defaults(func=cmd_calibrate)
+
+    s = sub.add_parser("synth", help="write a synthetic version of one of the paper's rigs")
+    s.add_argument("rig", help="stereo_pair, spherical_gantry, stereo_tablet, two_arm_gantry, "
+                   "facing_devices, adhoc_cluster or ladybug")
+    s.add_argument("-o", "--output", required=True, help="output folder")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--noise", type=float, default=0.1, help="corner noise sigma [px]")
+    s.add_argument("--force", action="store_true", help="overwrite existing files")
+    s.set_defaults(func=cmd_synth)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse: 2 on usage errors, 0 on --help
+        return int(e.code or 0)
+    try:
+        return args.func(args)
+    except SolveError as e:
+        print(f"slrigid: solve failed: {e}", file=sys.stderr)
+        return 1
+    except (InputError, SlrigidError) as e:
+        print(f"slrigid: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("slrigid: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
