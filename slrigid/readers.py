@@ -128,7 +128,8 @@ def _describe(v: object) -> str:
     if isinstance(v, _NonFinite):
         return v.text
     if isinstance(v, int | float):
-        return f"number {v!r}"
+        s = repr(v)
+        return f"number {s if len(s) <= 40 else s[:20] + f'... ({len(s)} digits)'}"
     if isinstance(v, str):
         s = v if len(v) <= 40 else v[:37] + "..."
         return f"string {s!r}"
@@ -174,6 +175,12 @@ def _measured_kinds(setup: Setup) -> dict[str, set[str]]:
         if _is_measured_joint(j):
             out.setdefault(name, set()).add(j.type)
     return out
+
+
+def _overridden(setup: Setup) -> set[str]:
+    """Frames whose joint ``Setup.with_variant`` replaced (it stores the variant's Joint object)."""
+    return {f.name for f in setup.frames
+            if any(over.get(f.name) is f.joint for over in setup.variants.values())}
 
 
 class _NonFinite:
@@ -256,7 +263,7 @@ class _Checker:
         try:
             x = float(v)
         except OverflowError:
-            self.fail(path, f"expected a finite number, got an integer too large ({v:.3e})")
+            self.fail(path, f"expected a finite number, got a too large {_describe(v)}")
         if not math.isfinite(x):
             self.fail(path, f"expected a finite number, got {x!r}")
         return x
@@ -462,20 +469,22 @@ _Dumper.add_representer(
 
 
 def _parse_yaml(text: str, file: str) -> Any:
-    loader = _StrictLoader(text, file)
+    loader = None
     try:
+        loader = _StrictLoader(text, file)  # checks for unprintable characters
         return loader.get_single_data()
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        what = e.problem or e.context or "syntax error"
+        what = ", ".join(x for x in (e.context, e.problem) if x) or "syntax error"
         raise ConfigError(file, "", f"invalid YAML{where}: {what}") from None
     except yaml.YAMLError as e:
         raise ConfigError(file, "", f"invalid YAML: {e}") from None
     except RecursionError:
         raise ConfigError(file, "", "invalid YAML: nested too deeply") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 # --------------------------------------------------------------------------- JSON
@@ -852,7 +861,7 @@ def _read_measured(c: _Checker, x: object, path: str, frame: str,
     if isinstance(x, dict):
         T = c.pose(x, path)
         if kinds is not None:
-            k = kinds.get(frame) or c.fail(path, _not_measured(setup, frame))
+            k = kinds.get(frame) or c.fail(path, _not_measured(setup, frame, reading=True))
             if "measured" not in k:
                 c.fail(path, f"frame {frame!r} has a {'/'.join(sorted(k))} joint: expected a "
                              "number (degrees for revolute, length for prismatic), got a pose")
@@ -865,7 +874,7 @@ def _read_measured(c: _Checker, x: object, path: str, frame: str,
         c.fail(path, "a numeric measured value is degrees for a revolute joint and a length "
                      "for a prismatic one, so it needs the setup: use "
                      "load_observations(path, setup)")
-    k = kinds.get(frame) or c.fail(path, _not_measured(setup, frame))
+    k = kinds.get(frame) or c.fail(path, _not_measured(setup, frame, reading=True))
     if "revolute" in k and "prismatic" in k:
         c.fail(path, f"frame {frame!r} is revolute in one variant and prismatic in another, "
                      "so its measured number has no single unit")
@@ -876,11 +885,15 @@ def _read_measured(c: _Checker, x: object, path: str, frame: str,
     c.fail(path, f"frame {frame!r} has a measured joint: expected a pose {{R, t}}, got a number")
 
 
-def _not_measured(setup: Setup, frame: str) -> str:
+def _not_measured(setup: Setup, frame: str, reading: bool = False) -> str:
     try:
         joint = setup.frame(frame).joint
     except KeyError:
         return f"no frame {frame!r} in {setup.source} (frames: {_names(setup.frame_names)})"
+    if reading and frame in _overridden(setup):
+        return (f"frame {frame!r} has a joint set by a variant ({setup.name}), so this value "
+                "cannot be interpreted: read the observations with the base setup, then run "
+                "check_consistency(setup.with_variant(name), observations)")
     return (f"frame {frame!r} has a {_joint_words(joint)} joint, which takes no measured value "
             "(only 'measured' joints and revolute/prismatic joints with angle/position: "
             "measured do)")
@@ -929,6 +942,10 @@ def check_consistency(setup: Setup, observations: Observations) -> None:
     (number or 4x4 pose); every frame with a measured joint on the world -> camera or
     world -> target path of an observation has a value in that configuration.
 
+    For a setup returned by ``Setup.with_variant``, values of frames whose joint the variant
+    replaced by a non-measured one are accepted (they were checked against the base setup
+    when the file was read) and are simply unused.
+
     Raises
     ------
     ConfigError
@@ -957,6 +974,7 @@ def check_consistency(setup: Setup, observations: Observations) -> None:
     _check_pairs(c, observations.configurations)
     now = {f.name: f.joint for f in setup.frames if _is_measured_joint(f.joint)}
     kinds = _measured_kinds(setup)
+    overridden = _overridden(setup)  # their base joint may be measured: values are unused
     paths: dict[str, list[str]] = {}
     used: set[str] = set()
     for i, cfg in enumerate(observations.configurations):
@@ -964,9 +982,13 @@ def check_consistency(setup: Setup, observations: Observations) -> None:
         for fname, val in cfg.measured.items():
             q = _key(f"{p}.measured", fname)
             allowed = {now[fname].type} if fname in now else kinds.get(fname)
+            if not allowed and fname in overridden:
+                continue
             if not allowed:
                 c.fail(q, _not_measured(setup, fname))
             is_pose = isinstance(val, np.ndarray) and val.shape == (4, 4)
+            if (is_pose or _is_number(val)) and not np.all(np.isfinite(val)):
+                c.fail(q, f"expected finite values, got {val!r}")
             if is_pose and "measured" not in allowed:
                 c.fail(q, f"frame {fname!r} has a {'/'.join(sorted(allowed))} joint: expected "
                           "a number, got a pose")

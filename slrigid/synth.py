@@ -27,7 +27,7 @@ import inspect
 import json
 import math
 import os
-import tempfile
+import secrets
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -134,15 +134,18 @@ def _facing_pose(board: _Board, centre, normal, down, rng, tilt=0.0, roll=0.0) -
     return make_T(R, np.asarray(centre, dtype=float) - R @ board.centre)
 
 
-def _board_in_view(rng, board, world_T_cam, intr, size, dist, spread, tilt, roll=25.0) -> Pose:
-    """``world_T_board`` of a board facing a camera: its centre at a random distance in
-    ``dist`` and at a random image offset (fractions ``spread`` of the half image), tilted by
-    a random angle in ``tilt`` [deg] about a random axis and rolled by up to ``roll`` deg."""
+def _board_in_view(rng, board, world_T_cam, intr, size, dist, spread, tilt, roll=25.0,
+                   face=None) -> Pose:
+    """``world_T_board`` of a board in a camera's view: its centre at a random distance in
+    ``dist`` and at a random image offset (fractions ``spread`` of the half image), facing
+    the point ``face`` (default: the camera), tilted from that by a random angle in ``tilt``
+    [deg] about a random axis and rolled by up to ``roll`` deg."""
     du, dv = (rng.uniform(-s, s) for s in spread)
     ray = _unit([du * size[0] / 2 / intr["fx"], dv * size[1] / 2 / intr["fy"], 1.0])
     R, eye = world_T_cam[:3, :3], world_T_cam[:3, 3]
     centre = eye + rng.uniform(*dist) * (R @ ray)
-    return _facing_pose(board, centre, eye - centre, R[:, 1], rng, rng.uniform(*tilt),
+    face = eye if face is None else np.asarray(face, dtype=float)
+    return _facing_pose(board, centre, face - centre, R[:, 1], rng, rng.uniform(*tilt),
                         rng.uniform(-roll, roll))
 
 
@@ -264,7 +267,7 @@ def _render(rig: _Rig, k: int, poses: dict) -> list[np.ndarray] | None:
         uv = _sees(c, rig.intrinsics[c.key], inv_T(poses[cam]) @ poses[tgt], rig.boards[tgt])
         if uv is None:
             return None
-        if any(cam == cam2 and _overlap(uv, uv2) for (cam2, _), uv2 in zip(rig.views[k], out)):
+        if any(cam == cam2 and _overlap(uv, uv2) for (cam2, _), uv2 in zip(rig.views[k], out, strict=False)):
             return None
         out.append(uv)
     return out
@@ -381,15 +384,14 @@ def _stereo_tablet(rng, *, baseline: float = 12.0) -> _Rig:
         return {"camera1": np.eye(4), "camera2": _stereo_mount(rng, baseline, 60.0),
                 "tablet_camera": _jitter(rng, rear, 1.0, 0.05)}
 
-    def config(rng, k, static):
-        board = _board_in_view(rng, monitor, np.eye(4), intr["camera1"], size, (55.0, 70.0),
-                               (0.25, 0.25), (10.0, 30.0))
-        side = rng.choice([-1.0, 1.0]) * rng.uniform(0.45, 0.65)
-        c1 = intr["camera1"]
-        ray = _unit([side * size[0] / 2 / c1["fx"], rng.uniform(-0.3, 0.3) * size[1] / 2 / c1["fy"], 1.0])
-        centre = rng.uniform(20.0, 30.0) * ray
-        tablet = _facing_pose(screen, centre, centre - board[:3, :3] @ monitor.centre - board[:3, 3],
-                              [0, 1, 0], rng, rng.uniform(0.0, 8.0), rng.uniform(-20, 20))
+    def config(rng, k, static):  # the monitor above, the tablet below, where the views overlap
+        mid = np.array([baseline / 2, 0.0, 0.0])
+        m_centre = np.array([rng.uniform(-3, 3), rng.uniform(-6, -3), rng.uniform(55, 70)])
+        board = _facing_pose(monitor, m_centre, mid - m_centre, [0, 1, 0], rng,
+                             rng.uniform(10.0, 30.0), rng.uniform(-20, 20))
+        t_centre = np.array([rng.uniform(1, 6), rng.uniform(2.5, 4.5), rng.uniform(20, 30)])
+        tablet = _facing_pose(screen, t_centre, t_centre - m_centre, [0, 1, 0], rng,
+                              rng.uniform(0.0, 8.0), rng.uniform(-20, 20))
         return {"board": board, "tablet_board": tablet}, {}
 
     frames = [_frame("camera1", "world", "fixed"), _frame("camera2", "world", "rigid"),
@@ -402,15 +404,15 @@ def _stereo_tablet(rng, *, baseline: float = 12.0) -> _Rig:
 
 #: (base, arm, arm2) angles [deg] and the boards seen (m: mobile, f: fixed), 43 gantry poses.
 _TWO_ARM_TABLE = (
-    (10, -60, 35, "m"), (10, -60, 60, "m"), (10, -60, 85, "m"), (10, -45, 20, "m"),
-    (10, -45, 45, "m"), (10, -45, 70, "m"), (10, -30, 5, "mf"), (10, -30, 30, "mf"),
+    (10, -60, 35, "m"), (10, -60, 48, "m"), (10, -60, 85, "m"), (10, -45, 20, "m"),
+    (10, -45, 33, "m"), (10, -45, 70, "m"), (10, -30, 5, "mf"), (10, -30, 18, "mf"),
     (10, -30, 55, "mf"), (10, -15, 0, "mf"), (10, -15, 35, "mf"),
-    (345, 60, -35, "m"), (345, 60, -60, "m"), (345, 60, -85, "m"), (345, 45, -20, "m"),
-    (345, 45, -45, "m"), (345, 45, -70, "m"), (345, 30, -5, "mf"), (345, 30, -30, "mf"),
+    (345, 60, -35, "m"), (345, 60, -48, "m"), (345, 60, -85, "m"), (345, 45, -20, "m"),
+    (345, 45, -33, "m"), (345, 45, -70, "m"), (345, 30, -5, "mf"), (345, 30, -18, "mf"),
     (345, 30, -55, "mf"), (345, 15, 0, "mf"), (345, 15, -35, "mf"),
-    (300, 15, -10, "mf"), (300, 30, -15, "mf"), (300, -15, 10, "mf"), (300, 15, -30, "m"),
+    (300, 15, -25, "mf"), (300, 30, -15, "mf"), (300, -15, 10, "mf"), (300, 15, -30, "m"),
     (300, 15, 15, "m"), (300, 30, -35, "m"), (300, 30, 5, "m"),
-    (55, -15, 10, "mf"), (55, 15, -10, "mf"), (55, -30, 20, "mf"), (55, -40, 25, "m"),
+    (55, -15, 25, "mf"), (55, 15, -10, "mf"), (55, -30, 20, "mf"), (55, -40, 25, "m"),
     (55, -40, 10, "m"), (55, -30, 0, "m"), (55, -30, 40, "m"), (55, -15, -10, "m"),
     (55, -15, 30, "m"), (55, 15, 10, "m"),
     (90, 30, 90, "f"), (90, 15, 90, "f"), (90, -15, 90, "f"), (90, -30, 90, "f"),
@@ -427,7 +429,7 @@ def _two_arm_gantry(rng, *, arm_tilt_deg: float = 1.0, arm_offset: float = 3.0,
     ``"perpendicular"`` makes ``arm`` the identity, ``"perpendicular_both"`` both.
     """
     _check_variant(variant, ("perpendicular", "perpendicular_both"))
-    mobile, fixed, size = _Board(7, 7, 20.0), _Board(7, 7, 20.0), (1300, 1030)
+    mobile, fixed, size = _Board(7, 7, 18.0), _Board(7, 7, 18.0), (1300, 1030)
     intr = {"camera": _lens(rng, size, 1360.0, k2=(0.05, 0.2))}
     views = [[("camera", t) for c, t in (("m", "mobile_board"), ("f", "fixed_board")) if c in row[3]]
              for row in _TWO_ARM_TABLE]
@@ -436,10 +438,10 @@ def _two_arm_gantry(rng, *, arm_tilt_deg: float = 1.0, arm_offset: float = 3.0,
         up = [0, 0, 1]
         return {"arm": _arm_truth(rng, arm_tilt_deg, arm_offset, variant is not None),
                 "camera": _gantry_camera(rng, 800.0),
-                "fixed_board": _facing_pose(fixed, [110.0, 0.0, -40.0] + rng.normal(0, 5.0, 3), up,
+                "fixed_board": _facing_pose(fixed, [130.0, 0.0, -30.0] + rng.normal(0, 5.0, 3), up,
                                             [0, 1, 0], rng, 5.0, rng.uniform(0, 360)),
                 "arm2": _arm_truth(rng, arm2_tilt_deg, arm2_offset, variant == "perpendicular_both"),
-                "mobile_board": _facing_pose(mobile, [-100.0, 0.0, 0.0] + rng.normal(0, 3.0, 3), up,
+                "mobile_board": _facing_pose(mobile, [-120.0, 0.0, 0.0] + rng.normal(0, 3.0, 3), up,
                                              [0, 1, 0], rng, 3.0, rng.uniform(0, 360))}
 
     def config(rng, k, static):
@@ -476,9 +478,10 @@ def _facing_devices(rng) -> _Rig:
         return {"board1": np.eye(4), "camera1": _screen_camera(rng, board1),
                 "camera2": _screen_camera(rng, board2)}
 
-    def config(rng, k, static):
+    def config(rng, k, static):  # phone 2 faces the point its camera must see: board1's centre
+        face = board1.centre + [0.0, board2.centre[1] - static["camera2"][1, 3], 0.0]
         return {"board2": _board_in_view(rng, board2, static["camera1"], intr["camera1"], size,
-                                         (12.0, 22.0), (0.45, 0.4), (5.0, 20.0))}, {}
+                                         (12.0, 22.0), (0.45, 0.4), (5.0, 20.0), face=face)}, {}
 
     frames = [_frame("board1", "world", "fixed"), _frame("camera1", "board1", "rigid"),
               _frame("board2", "world", "casual"), _frame("camera2", "board2", "rigid")]
@@ -658,7 +661,7 @@ def make_rig(name: str, *, seed: int = 0, noise_px: float = 0.0, **options: Any)
     configs, scene = [], 0.0
     for k, (_, measured, poses, pixels) in enumerate(states):
         obs = []
-        for (cam, tgt), uv in zip(rig.views[k], pixels):
+        for (cam, tgt), uv in zip(rig.views[k], pixels, strict=True):
             cam_T_tgt = inv_T(poses[cam]) @ poses[tgt]
             board = rig.boards[tgt]
             scene = max(scene, float(np.linalg.norm(cam_T_tgt[:3, :3] @ board.centre + cam_T_tgt[:3, 3])))
@@ -681,7 +684,7 @@ def make_rig(name: str, *, seed: int = 0, noise_px: float = 0.0, **options: Any)
         kind = _joint_type(f)
         if kind == "casual":
             frames[f["name"]] = {"type": kind, "poses": {i: _pose_dict(s[0][f["name"]])
-                                                         for i, s in zip(ids, states)}}
+                                                         for i, s in zip(ids, states, strict=True)}}
         elif kind in ("fixed", "rigid"):
             frames[f["name"]] = {"type": kind, "pose": _pose_dict(static[f["name"]])}
     truth = {"format": TRUTH_FORMAT, "rig": name, "seed": int(seed), "noise_px": float(noise_px),
@@ -711,8 +714,10 @@ def _json_text(x, indent: int = 0) -> str:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    """Write via a temporary file in the same folder and ``os.replace`` (mode 0666 & ~umask)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
         os.replace(tmp, path)
