@@ -54,7 +54,10 @@ def cmd_calibrate(args) -> int:
     out = prepare_outdir(args.output, ["calibration.json"], args.force)
     setup = load_setup(args.setup)
     obs = load_observations(args.observations, setup)
-    result = calibrate(setup, obs, variant=args.variant)
+    from .solve import SolveOptions
+
+    opts = SolveOptions(max_iterations=args.max_iterations)
+    result = calibrate(setup, obs, variant=args.variant, options=opts)
     write_json_atomic(out / "calibration.json", result.to_dict())
     print(result.summary())
     print(f"  wrote {out / 'calibration.json'}")
@@ -84,6 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", required=True, help="output folder")
     c.add_argument("--variant", default=None, help="a rigidity variant named in the setup")
     c.add_argument("--force", action="store_true", help="overwrite an existing calibration.json")
+    c.add_argument("--max-iterations", type=int, default=100, help="LM iteration cap (default 100)")
     c.set_defaults(func=cmd_calibrate)
 
     s = sub.add_parser("synth", help="write a synthetic version of one of the paper's rigs")

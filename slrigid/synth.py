@@ -1,7 +1,7 @@
 """Synthetic versions of the seven rigs of Caliber (Liu, Marschner, Snavely; IJCV 2016).
 
-Each rig has the tree shape and roughly the counts of the paper's experiment (see
-``/work/shared/CALIBER-NOTES.md`` section 1.5 and the real datasets' SETUP.md files). A rig
+Each rig has the tree shape and roughly the counts of the paper's experiment (the Caliber
+notes, section 1.5, and the real datasets' SETUP.md files). A rig
 is returned as three plain dicts: ``setup`` and ``observations`` in the layout of
 FORMATS.md, and ``truth`` (format ``slrigid-truth/1``) with the intrinsics and every
 fixed, rigid and casual ``parent_T_child`` used to render the image points.
@@ -170,7 +170,8 @@ def _lens(rng, size, f, k1=(-0.3, -0.1), k2=(0.0, 0.1), tangential=0.0) -> dict[
     fx = f * rng.uniform(0.97, 1.03)
     p = rng.normal(0.0, tangential, 2) if tangential else np.zeros(2)
     return {"fx": fx, "fy": fx * rng.uniform(0.995, 1.005), "s": 0.0,
-            "cx": (w - 1) / 2 + rng.normal(0.0, 0.01 * w), "cy": (h - 1) / 2 + rng.normal(0.0, 0.01 * h),
+            "cx": (w - 1) / 2 + rng.normal(0.0, 0.01 * w),
+            "cy": (h - 1) / 2 + rng.normal(0.0, 0.01 * h),
             "k1": rng.uniform(*k1), "k2": rng.uniform(*k2), "p1": float(p[0]), "p2": float(p[1])}
 
 
@@ -267,7 +268,8 @@ def _render(rig: _Rig, k: int, poses: dict) -> list[np.ndarray] | None:
         uv = _sees(c, rig.intrinsics[c.key], inv_T(poses[cam]) @ poses[tgt], rig.boards[tgt])
         if uv is None:
             return None
-        if any(cam == cam2 and _overlap(uv, uv2) for (cam2, _), uv2 in zip(rig.views[k], out, strict=False)):
+        earlier = zip(rig.views[k], out, strict=False)
+        if any(cam == cam2 and _overlap(uv, uv2) for (cam2, _), uv2 in earlier):
             return None
         out.append(uv)
     return out
@@ -291,7 +293,8 @@ def _realise(rig: _Rig, rng: np.random.Generator):
         else:
             if rig.check is None or rig.check(static, states):
                 return static, states
-    raise RuntimeError(f"synth: could not place the targets of rig {rig.name!r} in view")
+    raise InputError(f"synth: could not place every target of rig {rig.name!r} in view "
+                     f"({_RIG_ATTEMPTS} attempts); are the options too far from the defaults?")
 
 
 # ----------------------------------------------------------------------------- rigs
@@ -300,6 +303,12 @@ def _stereo_mount(rng, baseline: float, converge: float) -> Pose:
     ``converge`` ahead of camera1, with a 1 deg / 1 % random misalignment."""
     T = _look_at([baseline, 0.0, 0.0], [0.0, 0.0, converge])
     return _jitter(rng, T, 1.0, 0.01 * baseline)
+
+
+def _ring_pose(yaw_deg: float, radius: float) -> Pose:
+    """Turned by ``yaw_deg`` about y (down) and moved ``radius`` out along the turned z axis."""
+    R = _rot([0, 1, 0], yaw_deg)
+    return make_T(R, R @ [0.0, 0.0, radius])
 
 
 def _stereo_pair(rng, *, baseline: float = 12.0) -> _Rig:
@@ -373,14 +382,15 @@ def _spherical_gantry(rng, *, arm_tilt_deg: float = 1.0, arm_offset: float = 3.0
 def _stereo_tablet(rng, *, baseline: float = 12.0) -> _Rig:
     """A stereo pair (1280x960), a monitor board, and a tablet showing a board on its screen
     whose rear camera (960x720) sees the monitor; 8 placements of monitor and tablet [inch]."""
-    monitor, screen, size, tsize = _Board(8, 8, 0.925984252), _Board(8, 6, 0.8), (1280, 960), (960, 720)
+    monitor, screen = _Board(8, 8, 0.925984252), _Board(8, 6, 0.8)
+    size, tsize = (1280, 960), (960, 720)
     intr = {"camera1": _lens(rng, size, 1600.0), "camera2": _lens(rng, size, 1700.0),
             "tablet_camera": _lens(rng, tsize, 800.0)}
     views = [("camera1", "board"), ("camera2", "board"), ("camera1", "tablet_board"),
              ("camera2", "tablet_board"), ("tablet_camera", "board")]
 
     def static(rng):
-        rear = make_T(np.eye(3), screen.centre + [1.2, -2.6, 0.3])  # near the top, behind the screen
+        rear = make_T(np.eye(3), screen.centre + [1.2, -2.6, 0.3])  # top edge, behind the screen
         return {"camera1": np.eye(4), "camera2": _stereo_mount(rng, baseline, 60.0),
                 "tablet_camera": _jitter(rng, rear, 1.0, 0.05)}
 
@@ -431,22 +441,24 @@ def _two_arm_gantry(rng, *, arm_tilt_deg: float = 1.0, arm_offset: float = 3.0,
     _check_variant(variant, ("perpendicular", "perpendicular_both"))
     mobile, fixed, size = _Board(7, 7, 18.0), _Board(7, 7, 18.0), (1300, 1030)
     intr = {"camera": _lens(rng, size, 1360.0, k2=(0.05, 0.2))}
-    views = [[("camera", t) for c, t in (("m", "mobile_board"), ("f", "fixed_board")) if c in row[3]]
-             for row in _TWO_ARM_TABLE]
+    names = {"m": "mobile_board", "f": "fixed_board"}
+    views = [[("camera", names[c]) for c in row[3]] for row in _TWO_ARM_TABLE]
 
     def static(rng):
-        up = [0, 0, 1]
+        up, y = [0, 0, 1], [0, 1, 0]  # both boards face up; the mobile one is on arm 2's axis
         return {"arm": _arm_truth(rng, arm_tilt_deg, arm_offset, variant is not None),
                 "camera": _gantry_camera(rng, 800.0),
-                "fixed_board": _facing_pose(fixed, [130.0, 0.0, -30.0] + rng.normal(0, 5.0, 3), up,
-                                            [0, 1, 0], rng, 5.0, rng.uniform(0, 360)),
-                "arm2": _arm_truth(rng, arm2_tilt_deg, arm2_offset, variant == "perpendicular_both"),
-                "mobile_board": _facing_pose(mobile, [-120.0, 0.0, 0.0] + rng.normal(0, 3.0, 3), up,
-                                             [0, 1, 0], rng, 3.0, rng.uniform(0, 360))}
+                "fixed_board": _facing_pose(fixed, [130.0, 0, -30.0] + rng.normal(0, 5.0, 3), up,
+                                            y, rng, 5.0, rng.uniform(0, 360)),
+                "arm2": _arm_truth(rng, arm2_tilt_deg, arm2_offset,
+                                   variant == "perpendicular_both"),
+                "mobile_board": _facing_pose(mobile, [-120.0, 0, 0] + rng.normal(0, 3.0, 3), up,
+                                             y, rng, 3.0, rng.uniform(0, 360))}
 
     def config(rng, k, static):
         b, a, a2, _ = _TWO_ARM_TABLE[k]
-        return {}, {"base_rotation": float(b), "arm_rotation": float(a), "arm2_rotation": float(a2)}
+        return {}, {"base_rotation": float(b), "arm_rotation": float(a),
+                    "arm2_rotation": float(a2)}
 
     frames = [_frame("base_rotation", "world", _revolute([0, 0, 1])),
               _frame("arm", "base_rotation", "rigid"),
@@ -508,15 +520,15 @@ def _adhoc_cluster(rng, *, rotation_deg: float = 12.5) -> _Rig:
     axes = np.vstack([np.eye(3), -np.eye(3)])[rng.permutation(6)]
 
     def static(rng):
-        home = {}  # cluster_T_camera and room_T_board, cluster at home = room
+        home = {}  # cluster_T_camera and room_T_board, with the cluster at home (= room)
         for i, c in enumerate(sizes):
-            yaw = _rot([0, 1, 0], 90.0 * i)
-            home[c] = _jitter(rng, make_T(yaw, yaw @ [0.0, 0.0, 60.0]), 4.0, 5.0)
-            home[f"board{i + 1}"] = _board_in_view(rng, boards[f"board{i + 1}"], home[c], intr[c],
-                                                   sizes[c], (1500.0, 2000.0), (0.05, 0.05),
-                                                   (15.0, 25.0))
+            home[c] = _jitter(rng, _ring_pose(90.0 * i, 60.0), 4.0, 5.0)
+            b = f"board{i + 1}"
+            home[b] = _board_in_view(rng, boards[b], home[c], intr[c], sizes[c], (1500.0, 2000.0),
+                                     (0.05, 0.05), (15.0, 25.0))
         board1_T_room = inv_T(home["board1"])
-        out = {"board1": np.eye(4), "_board1_T_room": board1_T_room, "_cluster_T_camera1": home["camera1"]}
+        out = {"board1": np.eye(4), "_board1_T_room": board1_T_room,
+               "_cluster_T_camera1": home["camera1"]}
         for i in (2, 3, 4):
             out[f"board{i}"] = board1_T_room @ home[f"board{i}"]
             out[f"camera{i}"] = inv_T(home["camera1"]) @ home[f"camera{i}"]
@@ -525,7 +537,8 @@ def _adhoc_cluster(rng, *, rotation_deg: float = 12.5) -> _Rig:
     def config(rng, k, static):
         R = _rot(axes[k], rotation_deg) @ _rand_rot(rng, rng.uniform(0.0, 1.0))
         room_T_cluster = make_T(R, rng.normal(0.0, 40.0, 3))
-        return {"camera1": static["_board1_T_room"] @ room_T_cluster @ static["_cluster_T_camera1"]}, {}
+        world_T_camera1 = static["_board1_T_room"] @ room_T_cluster @ static["_cluster_T_camera1"]
+        return {"camera1": world_T_camera1}, {}
 
     def check(static, states):
         return _min_pairwise_rotation_deg([s[2]["camera1"] for s in states]) >= 15.0
@@ -534,8 +547,8 @@ def _adhoc_cluster(rng, *, rotation_deg: float = 12.5) -> _Rig:
     frames += [_frame(f"board{i}", "board1", "rigid") for i in (2, 3, 4)]
     frames += [_frame(f"camera{i}", "camera1", "rigid") for i in (2, 3, 4)]
     views = [[(f"camera{i}", f"board{i}") for i in (1, 2, 3, 4)]] * 6
-    return _Rig("adhoc_cluster", "mm", frames, [_Cam(c, s) for c, s in sizes.items()], boards, intr,
-                views, static, config, retries=100, check=check)
+    return _Rig("adhoc_cluster", "mm", frames, [_Cam(c, s) for c, s in sizes.items()], boards,
+                intr, views, static, config, retries=100, check=check)
 
 
 def _ladybug(rng) -> _Rig:
@@ -543,16 +556,16 @@ def _ladybug(rng) -> _Rig:
     ring of five boards rigid to each other; the board ring is moved 13 times, turned by one
     board (72 deg) for the last 6 [mm]."""
     size, board = (808, 616), _Board(4, 6, 35.0)
-    intr = {"ladybug": _lens(rng, size, 375.0, k1=(-0.28, -0.24), k2=(0.08, 0.12), tangential=3e-4)}
+    intr = {"ladybug": _lens(rng, size, 375.0, (-0.28, -0.24), (0.08, 0.12), tangential=3e-4)}
     names = [f"camera{i}" for i in range(1, 6)]
 
     def static(rng):
-        ring = [_jitter(rng, make_T(_rot([0, 1, 0], 72.0 * i), _rot([0, 1, 0], 72.0 * i) @ [0, 0, 40.0]),
-                        0.5, 0.5) for i in range(5)]  # ring_T_camera
-        rig = [_facing_pose(board, _rot([0, 1, 0], 72.0 * i) @ [0, rng.uniform(-80, 80), 950.0]
-                            + rng.normal(0, 20.0, 3), _rot([0, 1, 0], 72.0 * i) @ [0, 0, -1.0],
-                            [0, 1, 0], rng, rng.uniform(15.0, 30.0), rng.uniform(-90, 90))
-               for i in range(5)]  # ring_T_board at home
+        ring = [_jitter(rng, _ring_pose(72.0 * i, 40.0), 0.5, 0.5) for i in range(5)]
+        rig = []  # ring_T_board with the boards at home: 950 mm out, facing the centre
+        for i in range(5):
+            at = _ring_pose(72.0 * i, 950.0) @ [0, rng.uniform(-80, 80), 0, 1]
+            rig.append(_facing_pose(board, at[:3] + rng.normal(0, 20.0, 3), -at[:3] * [1, 0, 1],
+                                    [0, 1, 0], rng, rng.uniform(15.0, 30.0), rng.uniform(-90, 90)))
         out = {"camera1": np.eye(4), "_camera1_T_ring": inv_T(ring[0]), "_ring_T_board1": rig[0]}
         for i in range(1, 5):
             out[names[i]] = inv_T(ring[0]) @ ring[i]
@@ -587,6 +600,7 @@ _BUILDERS: dict[str, Callable[..., _Rig]] = {
 
 # ----------------------------------------------------------------------------- output
 def _initial_intrinsics(rng, p: dict) -> dict[str, float]:
+    """The hint: truth focal lengths x (1 + N(0, 0.02)), centre + N(0, 5 px), no distortion."""
     return {"fx": p["fx"] * (1 + rng.normal(0, 0.02)), "fy": p["fy"] * (1 + rng.normal(0, 0.02)),
             "cx": p["cx"] + rng.normal(0, 5.0), "cy": p["cy"] + rng.normal(0, 5.0),
             "s": 0.0, "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0}
@@ -625,11 +639,16 @@ def _check_args(name: str, seed, noise_px, options: dict) -> Callable[..., _Rig]
     ):
         raise InputError(f"synth: noise_px must be a finite number >= 0, got {noise_px!r}")
     builder = _BUILDERS[name]
-    allowed = [p for p in inspect.signature(builder).parameters if p != "rng"]
-    bad = sorted(set(options) - set(allowed))
+    params = {k: p.default for k, p in inspect.signature(builder).parameters.items() if k != "rng"}
+    bad = sorted(set(options) - set(params))
     if bad:
         raise InputError(f"synth: rig {name!r} has no option {', '.join(bad)} "
-                         f"(options: {', '.join(allowed) or 'none'})")
+                         f"(options: {', '.join(params) or 'none'})")
+    for k, v in options.items():
+        if isinstance(params[k], float) and (
+            isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+        ):
+            raise InputError(f"synth: option {k} must be a finite number, got {v!r}")
     return builder
 
 
@@ -664,7 +683,8 @@ def make_rig(name: str, *, seed: int = 0, noise_px: float = 0.0, **options: Any)
         for (cam, tgt), uv in zip(rig.views[k], pixels, strict=True):
             cam_T_tgt = inv_T(poses[cam]) @ poses[tgt]
             board = rig.boards[tgt]
-            scene = max(scene, float(np.linalg.norm(cam_T_tgt[:3, :3] @ board.centre + cam_T_tgt[:3, 3])))
+            centre = cam_T_tgt[:3, :3] @ board.centre + cam_T_tgt[:3, 3]
+            scene = max(scene, float(np.linalg.norm(centre)))
             obs.append({"camera": cam, "target": tgt, "image": f"{cam}_{ids[k]}.png",
                         "image_points": uv, "target_points": board.points.tolist(),
                         "initial_pose": _initial_pose(rng, cam_T_tgt)})
@@ -735,6 +755,8 @@ def write_rig(name: str, outdir, *, seed: int = 0, noise_px: float = 0.0, overwr
     of the files exists and ``overwrite`` is false (nothing is written then).
     """
     out = Path(outdir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"synth: {out} exists and is not a folder")
     existing = [f for f in _FILES if (out / f).exists()]
     if existing and not overwrite:
         raise InputError(f"synth: {out}: {', '.join(existing)} already exist(s); "

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import slrigid
-from slrigid.solve import calibrate
 from slrigid.problem import Problem
+from slrigid.solve import calibrate
 from slrigid.synth import RIGS, write_rig
 from slrigid.truth import perturb, values_from_truth
 

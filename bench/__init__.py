@@ -1,0 +1,1 @@
+"""Benchmarks of slrigid (run ``python -m bench``); results go to BENCHMARKS.md."""
