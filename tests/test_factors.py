@@ -9,6 +9,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
+
 from slrigid.factors.chain import Term, evaluate_chain
 from slrigid.factors.lens import MODELS
 from slrigid.factors.pose_residual import pose_residual
