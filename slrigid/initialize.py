@@ -88,6 +88,8 @@ class _Propagator:
         self.p = problem
         self.L = scene_size
         self.est: dict = {}  # instance -> 4x4
+        self._known: dict = {}
+        self._inst: dict = {}
         self.items = []
         for ref in problem.refs:
             ob = problem.obs.configurations[ref.config].observations[ref.index]
@@ -96,6 +98,12 @@ class _Propagator:
 
     # instance of an edge in a configuration, or None if the edge is known
     def instance(self, frame: str, ci: int):
+        key = (frame, ci)
+        if key not in self._inst:
+            self._inst[key] = self._instance(frame, ci)
+        return self._inst[key]
+
+    def _instance(self, frame: str, ci: int):
         j = self.p.setup.frame(frame).joint
         if j.type == "rigid":
             return (frame, None)
@@ -106,6 +114,12 @@ class _Propagator:
         return None
 
     def known(self, frame: str, ci: int) -> np.ndarray:
+        key = (frame, ci)
+        if key not in self._known:
+            self._known[key] = self._known_T(frame, ci)
+        return self._known[key]
+
+    def _known_T(self, frame: str, ci: int) -> np.ndarray:
         j = self.p.setup.frame(frame).joint
         cfg = self.p.obs.configurations[ci]
         if j.type == "fixed":
