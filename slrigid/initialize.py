@@ -47,6 +47,17 @@ def cube_rotations() -> list[np.ndarray]:
     return out
 
 
+def joint_motion(joint, T: np.ndarray) -> float:
+    """The motion of a revolute [rad] or prismatic [length] joint closest to transform ``T``."""
+    a = np.asarray(joint.axis, float)
+    if joint.type == "revolute":
+        R = T[:3, :3]
+        s = a @ np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
+        c = (np.trace(R) - a @ R @ a) / 2
+        return float(np.arctan2(s, c))
+    return float(a @ T[:3, 3])
+
+
 def average_poses(Ts: list[np.ndarray]) -> np.ndarray:
     R = project_rotation(sum(T[:3, :3] for T in Ts))
     t = np.mean([T[:3, 3] for T in Ts], axis=0)
@@ -147,15 +158,7 @@ class _Propagator:
         j = self.p.setup.frame(frame).joint
         T = average_poses(Ts)
         if j.is_scalar_joint:  # keep only the joint's own motion
-            a = np.asarray(j.axis, float)
-            if j.type == "revolute":
-                R = T[:3, :3]
-                s = a @ np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
-                c = (np.trace(R) - a @ R @ a) / 2
-                theta = np.arctan2(s, c)
-            else:
-                theta = a @ T[:3, 3]
-            T = joint_matrix(j.type, a, theta)
+            T = joint_matrix(j.type, np.asarray(j.axis, float), joint_motion(j, T))
         self.est[inst] = T
 
     def direct(self) -> bool:
@@ -350,15 +353,7 @@ def initial_values(problem: Problem, L: float | None = None) -> tuple[dict, list
             j = problem.setup.frame(v.name).joint
             cfg = problem.obs.configurations[v.config]
             if j.value == "unknown":
-                T = prop.est[(v.name, v.config)]
-                a = np.asarray(j.axis, float)
-                if j.type == "revolute":
-                    R = T[:3, :3]
-                    s = a @ np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
-                    c = (np.trace(R) - a @ R @ a) / 2
-                    th = np.arctan2(s, c)
-                else:
-                    th = a @ T[:3, 3]
+                th = joint_motion(j, prop.est[(v.name, v.config)])
                 init[v.key] = float(th - j.offset)
             else:
                 init[v.key] = float(cfg.measured[v.name])

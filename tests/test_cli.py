@@ -203,3 +203,20 @@ def test_entry_point_help_and_usage():
     assert r.returncode == 0 and "calibrate" in r.stdout
     r = subprocess.run(cmd + ["calibrate"], capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("what", ["initial", "initial_pose"])
+def test_missing_hints_exit_2(stereo, capsys, what):
+    """Until the hint-free initializer lands, a file without hints gets a clear error."""
+    tmp, setup, obs = stereo
+    if what == "initial":
+        for cam in obs["cameras"].values():
+            cam.pop("initial", None)
+    else:
+        for cfg in obs["configurations"]:
+            for ob in cfg["observations"]:
+                ob.pop("initial_pose", None)
+    s, o = write(tmp, setup, obs)
+    code, _, err = run(capsys, s, o, tmp / "out")
+    assert code == 2, err
+    assert "observations.json" in err and "initial" in err and "Traceback" not in err
