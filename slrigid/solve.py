@@ -410,6 +410,12 @@ def calibrate(
         graph=graph,
         gtsam_values=result,
     )
+    rms = residuals["all"]["rms_px_per_coordinate"]
+    if rms > 5.0:
+        res.warnings.append(
+            f"large residual ({rms:.3g} px per coordinate): the solve may be in a local minimum "
+            "(initial values far off) or the model may not fit the rig"
+        )
     if termination != "converged":
         raise SolveError(
             f"LM did not converge ({termination} after {iters} iterations, error "

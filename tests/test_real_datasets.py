@@ -60,3 +60,15 @@ def test_real_dataset_optimum(shared_dir, name, variant):
             assert mine[k] == pytest.approx(theirs[k], rel=2e-5, abs=1e-3), (cam.name, k)
         for k in ("k1", "k2"):
             assert mine[k] == pytest.approx(theirs[k], rel=2e-3, abs=1e-4), (cam.name, k)
+
+
+def test_poor_model_warns(shared_dir):
+    """perpendicular_both fits the two-arm data at ~24.8 px: the result carries a warning."""
+    d = shared_dir / "two_arm_gantry"
+    setup = slrigid.load_setup(d / "setup.yaml")
+    obs = slrigid.load_observations(d / "observations.json", setup)
+    res = slrigid.calibrate(setup, obs, variant="perpendicular_both")
+    assert any("large residual" in w for w in res.to_dict()["warnings"])
+    assert "WARNING" in res.summary()
+    ok = slrigid.calibrate(setup, obs)
+    assert ok.to_dict()["warnings"] == []
