@@ -64,6 +64,16 @@ class GaugeReport:
         }
 
 
+def joint_generator(joint) -> np.ndarray:
+    """Tangent direction ``[omega, v]`` moved by a unit change of a revolute/prismatic joint."""
+    g = np.zeros(6)
+    if joint.type == "revolute":
+        g[:3] = joint.axis
+    else:
+        g[3:] = joint.axis
+    return g
+
+
 def _describe_twists(W: np.ndarray, L: float) -> list[str]:
     """Words for a basis of twists ``W`` (6, m) in one frame's coordinates."""
     out = []
@@ -162,11 +172,7 @@ def analyse_gauge(problem: Problem, init: dict, scene_size: float, pin_sigma: fl
             q = init[qv.key] if qv is not None else float(cfg.measured[f.name])
             s = init[sv.key] if sv is not None else 1.0
             E = joint_matrix(j.type, np.asarray(j.axis, float), s * q + j.offset)
-            g = np.zeros(6)
-            if j.type == "revolute":
-                g[:3] = j.axis
-            else:
-                g[3:] = j.axis
+            g = joint_generator(j)
             absorb = g if (qv is not None and j.value == "unknown") else None
             scale_gen = (sidx[f.name], g * q) if sv is not None else None
             cond(f.name, f.parent, E, absorb=absorb, scale_gen=scale_gen)
@@ -214,8 +220,7 @@ def analyse_gauge(problem: Problem, init: dict, scene_size: float, pin_sigma: fl
                 dF = N[6 * fidx[f.name] : 6 * fidx[f.name] + 6]
                 dP = N[6 * fidx[f.parent] : 6 * fidx[f.parent] + 6]
                 r = dF - adjoint(inv_T(E)) @ dP
-                g = np.concatenate([j.axis, np.zeros(3)] if j.type == "revolute"
-                                   else [np.zeros(3), j.axis])
+                g = joint_generator(j)
                 dq = (g @ r) / s
                 blocks.append((dq if j.type == "revolute" else dq / L)[None, :])
             cols.append((v, 0, 0.7))

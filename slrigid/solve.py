@@ -268,10 +268,8 @@ def check_determined(problem: Problem, graph, vals, L: float, max_dense: int = 4
         if v.kind == "pose":
             scale += [1, 1, 1, L, L, L]
         elif v.role == "intrinsics":
-            cam = problem.setup.groups()[v.name][0]
             x = np.abs(read_value(vals, v.key, v.kind))
             scale += [max(x[0], 1.0) if i < 5 else 1.0 for i in range(v.dim)]
-            del cam
         else:
             scale += [1.0] * v.dim
     s = np.array(scale, dtype=float)
