@@ -16,6 +16,20 @@ Parameter vector: ``[fx, fy, s, cx, cy, k1, k2, p1, p2]`` (GTSAM's order).
 
 ``radial6`` is Caliber's lens model: ``g = 1 + k1 r^2 + ... + k6 r^12``, no tangential
 terms; parameter vector ``[fx, fy, s, cx, cy, k1, ..., k6]``.
+
+``Cal3Fisheye`` matches GTSAM's ``Cal3Fisheye`` (OpenCV's ``cv2.fisheye``, equidistant):
+``theta = atan2(sqrt(X^2 + Y^2), Z)``, ``theta_d = theta (1 + k1 theta^2 + k2 theta^4 +
+k3 theta^6 + k4 theta^8)``, ``(x_d, y_d) = theta_d (X, Y) / sqrt(X^2 + Y^2)``, then the
+same affine map as above; parameter vector ``[fx, fy, s, cx, cy, k1, k2, k3, k4]``.
+Computed from the 3-D point, so points at or beyond 90 degrees from the axis project too.
+
+``Cal3Unified`` matches GTSAM's ``Cal3Unified`` (Mei's unified omnidirectional model):
+the point goes to the unit sphere, is re-projected from a centre ``xi`` behind the sphere's
+centre, ``(m_x, m_y) = (X, Y) / (Z + xi |P|)``, and then distorted and mapped exactly like
+``Cal3DS2``; parameter vector ``[fx, fy, s, cx, cy, k1, k2, p1, p2, xi]``. With ``xi = 0``
+it is ``Cal3DS2``.
+
+See docs/lens_models.md.
 """
 
 from __future__ import annotations
@@ -136,7 +150,126 @@ class Radial6Model(LensModel):
         return xd, yd, (dxd_dx, dxd_dy, dyd_dx, dyd_dy, dxd_dk, dyd_dk)
 
 
-MODELS: dict[str, LensModel] = {m.name: m for m in (Cal3DS2Model(), Radial6Model())}
+class SphericalLensModel(LensModel):
+    """A model whose distortion needs the 3-D point (not only ``X/Z, Y/Z``).
+
+    Subclasses implement ``distort3(params, pts, want_jac) -> (xd, yd, (J_pts, J_k))``
+    with ``J_pts`` (N, 2, 3) = d(xd, yd)/d(X, Y, Z) and ``J_k`` (N, 2, P-5).
+    """
+
+    def distort3(self, params, pts, want_jac):  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def project(self, params: np.ndarray, pts_in_cam: np.ndarray, want_jac: bool = True):
+        fx, fy, s, cx, cy = params[:5]
+        xd, yd, jd = self.distort3(params, pts_in_cam, want_jac)
+        uv = np.empty((len(xd), 2))
+        uv[:, 0] = fx * xd + s * yd + cx
+        uv[:, 1] = fy * yd + cy
+        if not want_jac:
+            return uv, None, None
+        Dp, Dk = jd
+        n = len(xd)
+        Jp = np.zeros((n, 2, self.dim))
+        Jp[:, 0, 0] = xd
+        Jp[:, 0, 2] = yd
+        Jp[:, 0, 3] = 1.0
+        Jp[:, 1, 1] = yd
+        Jp[:, 1, 4] = 1.0
+        Jp[:, 0, 5:] = fx * Dk[:, 0] + s * Dk[:, 1]
+        Jp[:, 1, 5:] = fy * Dk[:, 1]
+        Jx = np.empty((n, 2, 3))
+        Jx[:, 0] = fx * Dp[:, 0] + s * Dp[:, 1]
+        Jx[:, 1] = fy * Dp[:, 1]
+        return uv, Jp, Jx
+
+
+class Cal3FisheyeModel(SphericalLensModel):
+    name = "Cal3Fisheye"
+    param_names = ("fx", "fy", "s", "cx", "cy", "k1", "k2", "k3", "k4")
+
+    def distort3(self, params, pts, want_jac):
+        k1, k2, k3, k4 = params[5:9]
+        X, Y, Z = pts[:, 0], pts[:, 1], pts[:, 2]
+        rho2 = X * X + Y * Y
+        rho = np.sqrt(rho2)
+        th = np.arctan2(rho, Z)
+        t2 = th * th
+        D = 1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))
+        thd = th * D
+        # c = theta_d / rho; on the axis (rho -> 0, Z > 0) its limit is 1/Z
+        axis = rho <= 1e-12 * np.abs(Z)
+        safe = np.where(axis, 1.0, rho)
+        c = np.where(axis, 1.0 / Z, thd / safe)
+        xd = c * X
+        yd = c * Y
+        if not want_jac:
+            return xd, yd, None
+        R2 = rho2 + Z * Z
+        dthd = 1.0 + t2 * (3.0 * k1 + t2 * (5.0 * k2 + t2 * (7.0 * k3 + t2 * 9.0 * k4)))
+        # dc/dX = X h, dc/dY = Y h, dc/dZ = -dthd / R2
+        h = np.where(axis, (2.0 * k1 - 2.0 / 3.0) / Z**3, (dthd * Z / R2 - c) / (safe * safe))
+        dcZ = -dthd / R2
+        n = len(X)
+        Dp = np.empty((n, 2, 3))
+        Dp[:, 0, 0] = c + X * X * h
+        Dp[:, 0, 1] = X * Y * h
+        Dp[:, 0, 2] = X * dcZ
+        Dp[:, 1, 0] = Dp[:, 0, 1]
+        Dp[:, 1, 1] = c + Y * Y * h
+        Dp[:, 1, 2] = Y * dcZ
+        # d theta_d / d k_i = theta^(2i+1); xd = theta_d X / rho
+        a = np.where(axis, 1.0 / Z, th / safe)  # theta / rho
+        tp = np.stack([t2, t2 * t2, t2**3, t2**4], axis=1)
+        Dk = np.empty((n, 2, 4))
+        Dk[:, 0] = (a * X)[:, None] * tp
+        Dk[:, 1] = (a * Y)[:, None] * tp
+        return xd, yd, (Dp, Dk)
+
+
+class Cal3UnifiedModel(SphericalLensModel):
+    name = "Cal3Unified"
+    param_names = ("fx", "fy", "s", "cx", "cy", "k1", "k2", "p1", "p2", "xi")
+    _ds2 = Cal3DS2Model()
+
+    def distort3(self, params, pts, want_jac):
+        xi = params[9]
+        X, Y, Z = pts[:, 0], pts[:, 1], pts[:, 2]
+        nrm = np.sqrt(X * X + Y * Y + Z * Z)
+        den = Z + xi * nrm
+        iden = 1.0 / den
+        mx = X * iden
+        my = Y * iden
+        xd, yd, jd = self._ds2.distort(params, mx, my, want_jac)
+        if not want_jac:
+            return xd, yd, None
+        dxd_dx, dxd_dy, dyd_dx, dyd_dy, dxd_dk, dyd_dk = jd
+        n = len(X)
+        # d(mx, my)/d(X, Y, Z): m = (X, Y) / den, d den = xi P / |P| + e_z
+        g = xi / nrm
+        dden = np.stack([g * X, g * Y, 1.0 + g * Z], axis=1)  # (N, 3)
+        Dm = np.zeros((n, 2, 3))
+        Dm[:, 0, 0] = iden
+        Dm[:, 1, 1] = iden
+        Dm[:, 0] -= (mx * iden)[:, None] * dden
+        Dm[:, 1] -= (my * iden)[:, None] * dden
+        A = np.empty((n, 2, 2))
+        A[:, 0, 0] = dxd_dx
+        A[:, 0, 1] = dxd_dy
+        A[:, 1, 0] = dyd_dx
+        A[:, 1, 1] = dyd_dy
+        Dp = np.einsum("nij,njk->nik", A, Dm)
+        dm_dxi = -np.stack([mx, my], axis=1) * (nrm * iden)[:, None]  # (N, 2)
+        Dk = np.empty((n, 2, 5))
+        Dk[:, 0, :4] = dxd_dk
+        Dk[:, 1, :4] = dyd_dk
+        Dk[:, :, 4] = np.einsum("nij,nj->ni", A, dm_dxi)
+        return xd, yd, (Dp, Dk)
+
+
+MODELS: dict[str, LensModel] = {
+    m.name: m for m in (Cal3DS2Model(), Radial6Model(), Cal3FisheyeModel(), Cal3UnifiedModel())
+}
 
 
 def get_model(name: str) -> LensModel:

@@ -78,6 +78,8 @@ class Frame:
 MODEL_PARAMS: dict[str, tuple[str, ...]] = {
     "Cal3DS2": ("fx", "fy", "s", "cx", "cy", "k1", "k2", "p1", "p2"),
     "radial6": ("fx", "fy", "s", "cx", "cy", "k1", "k2", "k3", "k4", "k5", "k6"),
+    "Cal3Fisheye": ("fx", "fy", "s", "cx", "cy", "k1", "k2", "k3", "k4"),
+    "Cal3Unified": ("fx", "fy", "s", "cx", "cy", "k1", "k2", "p1", "p2", "xi"),
 }
 
 
