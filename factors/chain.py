@@ -30,18 +30,20 @@ def skew(v: np.ndarray) -> np.ndarray:
 def adjoint(T: np.ndarray) -> np.ndarray:
     """GTSAM Pose3 adjoint for tangent order [omega, v]: ``T Exp(xi) T^-1 = Exp(Ad xi)``."""
     R = T[:3, :3]
+    x, y, z = T[:3, 3].tolist()
     A = np.zeros((6, 6))
     A[:3, :3] = R
     A[3:, 3:] = R
-    A[3:, :3] = skew(T[:3, 3]) @ R
+    A[3:, :3] = np.array(((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))) @ R  # skew(t) R
     return A
 
 
 def inv_T(T: np.ndarray) -> np.ndarray:
-    R = T[:3, :3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ T[:3, 3]
+    Rt = T[:3, :3].T
+    out = np.empty((4, 4))
+    out[:3, :3] = Rt
+    out[:3, 3] = -(Rt @ T[:3, 3])
+    out[3] = (0.0, 0.0, 0.0, 1.0)
     return out
 
 
@@ -105,6 +107,56 @@ def chain_keys(terms: list[Term]) -> list[int]:
     return keys
 
 
+_MINUS_I6 = -np.eye(6)
+_MINUS_I6.flags.writeable = False
+
+
+def _term_matrix(t: Term, vals: dict) -> np.ndarray:
+    if t.kind == "const":
+        return t.const
+    if t.kind == "pose":
+        X = vals[t.key]
+        return inv_T(X) if t.inverse else X
+    q = vals[t.key] if t.key is not None else t.value
+    s = vals[t.scale_key] if t.scale_key is not None else 1.0
+    G = joint_matrix(t.kind, t.axis, s * q + t.offset)
+    return inv_T(G) if t.inverse else G
+
+
+def evaluate_chain_left(terms: list[Term], vals: dict, want_jac: bool = True):
+    """``camera_T_target`` and its Jacobians in the *left* tangent: ``T(delta) = Exp(tau) T``.
+
+    The left Jacobian of term ``i`` is ``Ad(M_1 ... M_i)`` (times the joint generator for a
+    joint term), negated with ``Ad(M_1 ... M_{i-1})`` for an inverted term: only forward
+    products, no inverse of a partial product. Returns ``(T, {key: (6, d)})``.
+    """
+    T = None
+    jac: dict = {}
+    for t in terms:
+        M = _term_matrix(t, vals)
+        prev = T
+        T = M if T is None else T @ M
+        if not want_jac or t.kind == "const":
+            continue
+        if t.inverse:
+            D = -adjoint(prev) if prev is not None else _MINUS_I6
+        else:
+            D = adjoint(T)
+        if t.kind == "pose":
+            jac[t.key] = jac[t.key] + D if t.key in jac else D
+            continue
+        dg = (D @ t.generator())[:, None]  # d tau / d theta
+        q = vals[t.key] if t.key is not None else t.value
+        s = vals[t.scale_key] if t.scale_key is not None else 1.0
+        if t.key is not None:
+            jac[t.key] = jac.get(t.key, 0) + dg * s
+        if t.scale_key is not None:
+            jac[t.scale_key] = jac.get(t.scale_key, 0) + dg * q
+    if T is None:
+        T = np.eye(4)
+    return T, jac
+
+
 def evaluate_chain(terms: list[Term], vals: dict, want_jac: bool = True):
     """Evaluate ``camera_T_target`` and its Jacobians.
 
@@ -121,41 +173,8 @@ def evaluate_chain(terms: list[Term], vals: dict, want_jac: bool = True):
     jac : dict
         key -> ndarray (6, d) mapping the key's tangent (d = 6 or 1) to the right tangent of T.
     """
-    mats = []
-    for t in terms:
-        if t.kind == "const":
-            mats.append(t.const)
-        elif t.kind == "pose":
-            X = vals[t.key]
-            mats.append(inv_T(X) if t.inverse else X)
-        else:
-            q = vals[t.key] if t.key is not None else t.value
-            s = vals[t.scale_key] if t.scale_key is not None else 1.0
-            G = joint_matrix(t.kind, t.axis, s * q + t.offset)
-            mats.append(inv_T(G) if t.inverse else G)
-    n = len(mats)
-    suffix = [np.eye(4)] * (n + 1)
-    for i in range(n - 1, -1, -1):
-        suffix[i] = mats[i] @ suffix[i + 1]
-    T = suffix[0]
-    jac: dict = {}
-    if not want_jac:
+    T, jac = evaluate_chain_left(terms, vals, want_jac)
+    if not want_jac or not jac:
         return T, jac
-    for i, t in enumerate(terms):
-        if t.kind == "const":
-            continue
-        if t.inverse:
-            D = -adjoint(inv_T(suffix[i]))
-        else:
-            D = adjoint(inv_T(suffix[i + 1]))
-        if t.kind == "pose":
-            jac[t.key] = jac.get(t.key, 0) + D
-            continue
-        dg = (D @ t.generator())[:, None]  # d tau / d theta
-        q = vals[t.key] if t.key is not None else t.value
-        s = vals[t.scale_key] if t.scale_key is not None else 1.0
-        if t.key is not None:
-            jac[t.key] = jac.get(t.key, 0) + dg * s
-        if t.scale_key is not None:
-            jac[t.scale_key] = jac.get(t.scale_key, 0) + dg * q
-    return T, jac
+    A = adjoint(inv_T(T))  # right tangent = Ad(T^-1) left tangent
+    return T, {k: A @ D for k, D in jac.items()}

@@ -13,7 +13,7 @@ from functools import partial
 
 import numpy as np
 
-from .chain import Term, chain_keys, evaluate_chain, skew
+from .chain import Term, chain_keys, evaluate_chain_left, skew
 from .lens import LensModel
 from .values import read_value
 
@@ -51,7 +51,7 @@ def reprojection_residual(spec: ReprojectionSpec, vals: dict, want_jac: bool = T
     jac : dict or None
         key -> ndarray (2N, d) Jacobian with respect to the key's tangent.
     """
-    T, chain_jac = evaluate_chain(spec.terms, vals, want_jac)
+    T, chain_jac = evaluate_chain_left(spec.terms, vals, want_jac)
     params = vals[spec.calib_key]
     R, t = T[:3, :3], T[:3, 3]
     P = spec.target_points
@@ -61,13 +61,16 @@ def reprojection_residual(spec: ReprojectionSpec, vals: dict, want_jac: bool = T
     if not want_jac:
         return e, None
     n = len(P)
-    # d pts / d tau for T Exp(tau): [-R skew(P), R]
-    dq = np.empty((n, 3, 6))
-    RP = np.einsum("ij,nj->ni", R, P)  # R P
-    # -R skew(P) = skew(-R P) R  (since R skew(P) R^T = skew(R P))
-    dq[:, :, :3] = -np.einsum("nij,jk->nik", _skew_rows(RP), R)
-    dq[:, :, 3:] = R
-    du_dtau = np.einsum("nij,njk->nik", Jx, dq).reshape(2 * n, 6)
+    # d pts / d tau for the left tangent, Exp(tau) T: [-skew(pts), I]; a row a of Jx gives
+    # a^T (-skew(p)) = (p x a)^T. The chain Jacobians are left ones too (evaluate_chain_left).
+    du_dtau = np.empty((n, 2, 6))
+    du_dtau[:, :, 3:] = Jx
+    p0, p1, p2 = pts[:, 0, None], pts[:, 1, None], pts[:, 2, None]
+    a0, a1, a2 = Jx[:, :, 0], Jx[:, :, 1], Jx[:, :, 2]
+    du_dtau[:, :, 0] = p1 * a2 - p2 * a1
+    du_dtau[:, :, 1] = p2 * a0 - p0 * a2
+    du_dtau[:, :, 2] = p0 * a1 - p1 * a0
+    du_dtau = du_dtau.reshape(2 * n, 6)
     jac = {}
     Jcal = Jp.reshape(2 * n, -1) * spec.free_mask
     jac[spec.calib_key] = Jcal
