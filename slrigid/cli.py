@@ -98,6 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--noise", type=float, default=0.1, help="corner noise sigma [px]")
     s.add_argument("--force", action="store_true", help="overwrite existing files")
     s.set_defaults(func=cmd_synth)
+
+    from .detect import add_parser as add_detect_parser
+    from .export import add_parser as add_export_parser
+
+    add_detect_parser(sub)
+    add_export_parser(sub)
     return p
 
 
