@@ -1,0 +1,240 @@
+"""slrigid export: OpenCV FileStorage, Kalibr camchain and JSON, read back and checked."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+import slrigid
+from slrigid.cli import main
+from slrigid.errors import InputError
+from slrigid.export import build_export, opencv_distortion, stereo_pair
+from slrigid.factors.lens import get_model
+from slrigid.solve import camera_T_target
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "stereo_pair"
+
+
+@pytest.fixture(scope="module")
+def stereo(tmp_path_factory):
+    """calibrate data/stereo_pair (shipped synthetic data) -> OUTDIR and the result."""
+    setup = slrigid.load_setup(DATA / "setup.yaml")
+    obs = slrigid.load_observations(DATA / "observations.json", setup)
+    result = slrigid.calibrate(setup, obs)
+    out = tmp_path_factory.mktemp("stereo")
+    (out / "calibration.json").write_text(json.dumps(result.to_dict()))
+    return out, result
+
+
+def _copy(stereo, tmp_path):
+    out = tmp_path / "o"
+    shutil.copytree(stereo[0], out)
+    return out
+
+
+def _read_fs(path):
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    assert fs.isOpened()
+    return fs
+
+
+def test_opencv_projectpoints_reproduces_slrigid(stereo, tmp_path):
+    """Acceptance (issue 6 point 3): cv2.projectPoints with the export == slrigid, 1e-6 px."""
+    out, result = _copy(stereo, tmp_path), stereo[1]
+    assert main(["export", str(out), "--format", "opencv", "--setup",
+                 str(DATA / "setup.yaml")]) == 0
+    fs = _read_fs(out / "opencv.yaml")
+    cams = [fs.getNode("cameras").at(i).string() for i in range(fs.getNode("cameras").size())]
+    assert cams == ["camera1", "camera2"]
+    K = {c: fs.getNode(c).getNode("camera_matrix").mat() for c in cams}
+    D = {c: fs.getNode(c).getNode("distortion_coefficients").mat() for c in cams}
+    pair = fs.getNode("stereo_camera1_camera2")
+    R, T = pair.getNode("R").mat(), pair.getNode("T").mat()
+    E, F = pair.getNode("E").mat(), pair.getNode("F").mat()
+    fs.release()
+    worst = 0.0
+    model = get_model("Cal3DS2")
+    for ci, _, _cfg, ob in result.problem.obs.iter_observations():
+        c_T_t = camera_T_target(result, ci, ob.camera, ob.target)
+        pc = ob.target_points @ c_T_t[:3, :3].T + c_T_t[:3, 3]
+        ref, _, _ = model.project(np.array(list(result.intrinsics(ob.camera).values())), pc,
+                                  want_jac=False)
+        rvec, _ = cv2.Rodrigues(c_T_t[:3, :3])
+        uv, _ = cv2.projectPoints(ob.target_points, rvec, c_T_t[:3, 3], K[ob.camera],
+                                  D[ob.camera])
+        worst = max(worst, float(np.max(np.abs(uv.reshape(-1, 2) - ref))))
+        if ob.camera == "camera1":  # camera 2 through the exported pair: x2 = R x1 + T
+            p2 = pc @ R.T + T.ravel()
+            ref2, _, _ = model.project(np.array(list(result.intrinsics("camera2").values())),
+                                       p2, want_jac=False)
+            uv2, _ = cv2.projectPoints(p2, np.zeros(3), np.zeros(3), K["camera2"], D["camera2"])
+            worst = max(worst, float(np.max(np.abs(uv2.reshape(-1, 2) - ref2))))
+            # epipolar constraint on undistorted pixels
+            h1 = np.column_stack([pc[:, :2] / pc[:, 2:], np.ones(len(pc))]) @ K["camera1"].T
+            h2 = np.column_stack([p2[:, :2] / p2[:, 2:], np.ones(len(p2))]) @ K["camera2"].T
+            assert np.max(np.abs(np.einsum("ij,jk,ik->i", h2, F, h1))) < 1e-9
+            n1, n2 = h1 @ np.linalg.inv(K["camera1"]).T, h2 @ np.linalg.inv(K["camera2"]).T
+            assert np.max(np.abs(np.einsum("ij,jk,ik->i", n2, E, n1))) < 1e-9
+    print(f"max |projectPoints - slrigid| = {worst:.3g} px")
+    assert worst < 1e-6
+
+
+def test_pair_matches_cv2_stereocalibrate(stereo, tmp_path):
+    """R, T follow cv2.stereoCalibrate's convention (same data, intrinsics held)."""
+    out, result = _copy(stereo, tmp_path), stereo[1]
+    assert main(["export", str(out), "--format", "opencv", "--setup",
+                 str(DATA / "setup.yaml")]) == 0
+    fs = _read_fs(out / "opencv.yaml")
+    K1, K2 = (fs.getNode(c).getNode("camera_matrix").mat() for c in ("camera1", "camera2"))
+    D1, D2 = (fs.getNode(c).getNode("distortion_coefficients").mat()
+              for c in ("camera1", "camera2"))
+    R = fs.getNode("stereo_camera1_camera2").getNode("R").mat()
+    T = fs.getNode("stereo_camera1_camera2").getNode("T").mat()
+    fs.release()
+    objp, ip1, ip2 = [], [], []
+    for cfg in result.problem.obs.configurations:
+        byc = {o.camera: o for o in cfg.observations}
+        if {"camera1", "camera2"} <= set(byc):
+            objp.append(byc["camera1"].target_points.astype(np.float32))
+            ip1.append(byc["camera1"].image_points.astype(np.float32))
+            ip2.append(byc["camera2"].image_points.astype(np.float32))
+    ret = cv2.stereoCalibrate(objp, ip1, ip2, K1, D1, K2, D2, (1280, 960),
+                              flags=cv2.CALIB_FIX_INTRINSIC)
+    R_cv, T_cv = ret[5], ret[6]
+    ang = np.degrees(np.linalg.norm(cv2.Rodrigues(R_cv @ R.T)[0]))
+    assert ang < 0.05
+    assert np.linalg.norm(T_cv - T) < 0.01 * np.linalg.norm(T)
+
+
+def test_kalibr_camchain_round_trip(stereo, tmp_path):
+    out, result = _copy(stereo, tmp_path), stereo[1]
+    assert main(["export", str(out), "--format", "kalibr", "--setup",
+                 str(DATA / "setup.yaml")]) == 0
+    chain = yaml.safe_load((out / "camchain.yaml").read_text())
+    assert list(chain) == ["cam0", "cam1"]
+    c0, c1 = chain["cam0"], chain["cam1"]
+    assert "T_cn_cnm1" not in c0
+    i1 = result.intrinsics("camera1")
+    assert c0["intrinsics"] == [i1["fx"], i1["fy"], i1["cx"], i1["cy"]]
+    assert c0["distortion_model"] == "radtan" and c0["resolution"] == [1280, 960]
+    assert c0["distortion_coeffs"] == [i1["k1"], i1["k2"], i1["p1"], i1["p2"]]
+    T = np.array(c1["T_cn_cnm1"])
+    want = np.linalg.inv(result.world_T("camera2")) @ result.world_T("camera1")
+    assert np.allclose(T[:3, :3], want[:3, :3], atol=1e-12)
+    assert np.allclose(T[:3, 3], want[:3, 3] * 0.0254, atol=1e-12)  # inch -> metres
+
+
+def test_json_export(stereo, tmp_path):
+    out = _copy(stereo, tmp_path)
+    assert main(["export", str(out), "--format", "json", "--setup",
+                 str(DATA / "setup.yaml"), "-o", str(tmp_path / "x.json")]) == 0
+    d = json.loads((tmp_path / "x.json").read_text())
+    assert d["format"] == "slrigid-export/1" and len(d["pairs"]) == 1
+    assert d["cameras"]["camera2"]["opencv"]["distortion_model"] == "plumb_bob"
+
+
+def test_cal3ds2_distortion_conventions_numerically():
+    """GTSAM's p1/p2 are OpenCV's p1/p2 (random nonzero tangential terms); skew is ignored
+    by cv2.projectPoints, hence refused."""
+    gtsam = pytest.importorskip("gtsam")
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-1, -1, 2], [1, 1, 4], (50, 3))
+    for _ in range(5):
+        p = dict(zip(("fx", "fy", "s", "cx", "cy", "k1", "k2", "p1", "p2"),
+                     [900, 880, 0, 640, 480, *rng.normal(0, [0.2, 0.05, 0.003, 0.003])], strict=True))
+        _, dist = opencv_distortion("c", "Cal3DS2", p)
+        Kcv = np.array([[p["fx"], 0, p["cx"]], [0, p["fy"], p["cy"]], [0, 0, 1]])
+        uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), Kcv, dist)
+        cal = gtsam.Cal3DS2(*p.values())
+        ref = np.array([cal.uncalibrate(q[:2] / q[2]) for q in pts])
+        assert np.max(np.abs(uv.reshape(-1, 2) - ref)) < 1e-8
+    p["s"] = 2.0
+    Kcv[0, 1] = 2.0
+    uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), Kcv, dist)
+    cal = gtsam.Cal3DS2(*p.values())
+    ref = np.array([cal.uncalibrate(q[:2] / q[2]) for q in pts])
+    assert np.max(np.abs(uv.reshape(-1, 2) - ref)) > 0.1  # OpenCV drops the skew
+    with pytest.raises(InputError, match="skew"):
+        opencv_distortion("c", "Cal3DS2", p)
+
+
+def test_radial6_and_fisheye_mapping():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-1, -1, 2], [1, 1, 4], (40, 3))
+    p = dict(zip(("fx", "fy", "s", "cx", "cy", "k1", "k2", "k3", "k4", "k5", "k6"),
+                 [700, 690, 0, 320, 240, -0.2, 0.05, -0.01, 0, 0, 0], strict=True))
+    _, dist = opencv_distortion("c", "radial6", p)
+    Kcv = np.array([[700, 0, 320], [0, 690, 240], [0, 0, 1.0]])
+    uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), Kcv, dist)
+    x, y = pts[:, 0] / pts[:, 2], pts[:, 1] / pts[:, 2]
+    r2 = x * x + y * y
+    g = 1 - 0.2 * r2 + 0.05 * r2**2 - 0.01 * r2**3
+    assert np.allclose(uv.reshape(-1, 2), np.column_stack([700 * g * x + 320, 690 * g * y + 240]),
+                       atol=1e-9)
+    p["k5"] = 1e-3
+    with pytest.raises(InputError, match="k5"):
+        opencv_distortion("c", "radial6", p)
+    gtsam = pytest.importorskip("gtsam")
+    f = dict(zip(("fx", "fy", "s", "cx", "cy", "k1", "k2", "k3", "k4"),
+                 [400, 410, 1.5, 320, 240, 0.05, -0.01, 0.002, -0.0005], strict=True))
+    model, D = opencv_distortion("c", "Cal3Fisheye", f)
+    assert model == "fisheye"
+    Kf = np.array([[400, 1.5, 320], [0, 410, 240], [0, 0, 1.0]])
+    uvf, _ = cv2.fisheye.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), Kf,
+                                       D, alpha=1.5 / 400)
+    cal = gtsam.Cal3Fisheye(*f.values())
+    ref = np.array([cal.uncalibrate(q[:2] / q[2]) for q in pts])
+    assert np.max(np.abs(uvf.reshape(-1, 2) - ref)) < 1e-8
+    with pytest.raises(InputError, match="Cal3Unified"):
+        opencv_distortion("c", "Cal3Unified", {**p, "p1": 0, "p2": 0, "xi": 1.0})
+
+
+def test_not_rigidly_linked_cameras_get_no_pair():
+    pose = {"R": np.eye(3).tolist(), "t": [1.0, 0, 0]}
+    cal = {"format": "slrigid-calibration/1", "_file": "c.json", "unit": "m",
+           "cameras": {n: {"model": "Cal3DS2", "frame": n, "image_size": [640, 480],
+                           "intrinsics": {"fx": 500.0, "fy": 500.0, "s": 0.0, "cx": 320.0,
+                                          "cy": 240.0, "k1": 0, "k2": 0, "p1": 0, "p2": 0}}
+                       for n in ("a", "b", "c")},
+           "frames": {"a": {"parent": "world", "joint": "rigid", "pose": pose},
+                      "arm": {"parent": "world", "joint": "revolute"},
+                      "b": {"parent": "arm", "joint": "rigid", "pose": pose},
+                      "c": {"parent": "arm", "joint": "rigid", "pose": pose}}}
+    ex = build_export(cal)
+    assert ex.pairs() == [("b", "c")]
+    assert any("revolute joint of frame 'arm'" in n for n in ex.notes)
+    st = stereo_pair(np.eye(3), np.eye(3), ex.c2_T_c1("b", "c"))
+    assert np.allclose(st["T"].ravel(), 0)
+
+
+def test_export_bad_input(stereo, tmp_path, capsys):
+    out = _copy(stereo, tmp_path)
+    assert main(["export", str(tmp_path / "nope"), "--format", "opencv"]) == 2
+    assert "not a folder" in capsys.readouterr().err
+    assert main(["export", str(out), "--format", "matlab"]) == 2
+    assert main(["export", str(out), "--format", "opencv"]) == 2  # fixed camera1, no setup
+    err = capsys.readouterr().err
+    assert "frames.camera1" in err and "--setup" in err and "Traceback" not in err
+    args = ["export", str(out), "--format", "opencv", "--setup", str(DATA / "setup.yaml")]
+    assert main(args) == 0
+    assert main(args) == 2 and "--force" in capsys.readouterr().err
+    assert main([*args, "--force"]) == 0
+    (out / "calibration.json").write_text('{"format": "slrigid-setup/1"}')
+    assert main([*args, "--force"]) == 2
+    assert "expected format 'slrigid-calibration/1'" in capsys.readouterr().err
+    (out / "calibration.json").write_text("{not json")
+    assert main([*args, "--force"]) == 2
+    assert "cannot read calibration JSON" in capsys.readouterr().err
+    cal = json.loads((stereo[0] / "calibration.json").read_text())
+    cal["cameras"]["camera2"]["intrinsics"]["s"] = 0.7
+    (out / "calibration.json").write_text(json.dumps(cal))
+    assert main([*args, "--force"]) == 2
+    assert "camera 'camera2': skew s = 0.7" in capsys.readouterr().err
+    assert main(["export", str(out), "--format", "json", "--setup", str(DATA / "setup.yaml"),
+                 "--force"]) == 0
