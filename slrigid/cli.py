@@ -56,7 +56,8 @@ def cmd_calibrate(args) -> int:
     obs = load_observations(args.observations, setup)
     from .solve import SolveOptions
 
-    opts = SolveOptions(max_iterations=args.max_iterations)
+    opts = SolveOptions(loss=args.loss, reject=args.reject,
+                        max_iterations=args.max_iterations)
     result = calibrate(setup, obs, variant=args.variant, options=opts)
     write_json_atomic(out / "calibration.json", result.to_dict())
     print(result.summary())
@@ -88,6 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--variant", default=None, help="a rigidity variant named in the setup")
     c.add_argument("--force", action="store_true", help="overwrite an existing calibration.json")
     c.add_argument("--max-iterations", type=int, default=100, help="LM iteration cap (default 100)")
+    c.add_argument("--loss", default=None, metavar="KIND:PX",
+                   help="robust loss per corner: huber:K or cauchy:K, threshold K in px "
+                        "(append :image for one weight per image); default none (least squares)")
+    c.add_argument("--reject", type=float, nargs="?", const=4.0, default=None, metavar="K",
+                   help="iterative outlier rejection: drop corners beyond K robust sigmas and "
+                        "re-solve until stable (K = 4 when given without a value)")
     c.set_defaults(func=cmd_calibrate)
 
     s = sub.add_parser("synth", help="write a synthetic version of one of the paper's rigs")

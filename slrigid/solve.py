@@ -25,6 +25,7 @@ from .gauge import GaugeReport, add_pins, analyse_gauge
 from .initialize import initial_values, insert_value, scene_size
 from .model import Observations, Setup
 from .problem import Problem
+from .robust import make_robust_reprojection_factor, parse_loss, redescending
 
 FORMAT = "slrigid-calibration/1"
 
@@ -39,6 +40,8 @@ class SolveOptions:
     diagonal_damping: bool = False
     pin_sigma: float = 1e-6
     check_rank: bool = True
+    loss: str | None = None  # per-corner robust loss "huber:K" | "cauchy:K" [px] (slrigid.robust)
+    reject: float | None = None  # iterative outlier rejection at this many sigmas (slrigid.robust)
 
 
 def residual_stats(e: np.ndarray) -> dict:
@@ -81,6 +84,8 @@ class CalibrationResult:
     warnings: list[str] = field(default_factory=list)
     graph: object = None  # gtsam.NonlinearFactorGraph (with gauge pins)
     gtsam_values: object = None
+    rejected: list | None = None  # outlier rejection: the rejected corners (slrigid.robust)
+    rejection: dict | None = None  # outlier rejection: settings, sigma, rounds
 
     # -------------------------------------------------------------- accessors
     @property
@@ -188,6 +193,8 @@ class CalibrationResult:
             "n_residuals": 2 * p.obs.n_points,
             "notes": list(self.notes),
             "warnings": list(self.warnings),
+            **({} if self.rejected is None else
+               {"rejected": self.rejected, "outlier_rejection": self.rejection}),
         }
 
     def summary(self) -> str:
@@ -208,20 +215,26 @@ class CalibrationResult:
             lines.append(f"  gauge: {ln}")
         for n in self.notes:
             lines.append(f"  note: {n}")
+        if self.rejection is not None:
+            r = self.rejection
+            lines.append(f"  outlier rejection: {r['n_rejected']} of {r['n_corners']} corners beyond "
+                         f"{r['threshold_px_per_point']:.4g} px ({r['rounds']} rounds)")
         for w in self.warnings:
             lines.append(f"  WARNING: {w}")
         return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------- build
-def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_at: dict | None = None):
+def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_at: dict | None = None,
+                loss=None):
     """The factor graph: reprojection factors, fixed-intrinsics holds, encoder priors, pins."""
     import gtsam
 
     graph = gtsam.NonlinearFactorGraph()
     specs = problem.specs()
     for spec in specs:
-        graph.add(make_reprojection_factor(spec))
+        graph.add(make_reprojection_factor(spec) if loss is None
+                  else make_robust_reprojection_factor(spec, loss))
     # hold fixed intrinsics entries exactly: their Jacobian columns are zero, so a unit
     # prior at the initial value gives them a zero step and no coupling.
     for group, cams in problem.setup.groups().items():
@@ -343,6 +356,12 @@ def calibrate(
     from .readers import check_consistency
 
     opts = options or SolveOptions()
+    loss = parse_loss(opts.loss)
+    if opts.reject is not None or (initial is None and redescending(loss)):
+        from .robust import calibrate_robust  # rejection rounds / Huber warm start
+
+        return calibrate_robust(setup, observations, variant, initial=initial,
+                                gauge_at=gauge_at, options=opts)
     s = setup.with_variant(variant)
     check_consistency(s, observations)
     t0 = time.perf_counter()
@@ -354,7 +373,7 @@ def calibrate(
         init, init_notes = dict(initial), ["initial values given by the caller"]
     t_init = time.perf_counter() - t0
     gauge = analyse_gauge(problem, init, L, opts.pin_sigma)
-    graph, specs = build_graph(problem, init, gauge, gauge_at or init)
+    graph, specs = build_graph(problem, init, gauge, gauge_at or init, loss=loss)
     vals = to_gtsam_values(problem, init)
     if opts.check_rank:
         check_determined(problem, graph, vals, L)
@@ -385,6 +404,7 @@ def calibrate(
             raise SolveError(f"non-finite value for {problem.var_by_key(k).label(problem)}")
     solver = {
         "engine": "gtsam LevenbergMarquardt",
+        "loss": str(loss) if loss is not None else "none",
         "iterations": int(iters),
         "initial_error": float(initial_error),
         "final_error": float(final_error),
