@@ -50,7 +50,9 @@ def prepare_outdir(outdir: str, files: list[str], force: bool) -> Path:
 
 def cmd_calibrate(args) -> int:
     from . import calibrate, load_observations, load_setup
+    from .report import check_sigma, input_record
 
+    check_sigma(args.sigma)
     out = prepare_outdir(args.output, ["calibration.json"], args.force)
     setup = load_setup(args.setup)
     obs = load_observations(args.observations, setup)
@@ -59,7 +61,9 @@ def cmd_calibrate(args) -> int:
     opts = SolveOptions(loss=args.loss, reject=args.reject,
                         max_iterations=args.max_iterations)
     result = calibrate(setup, obs, variant=args.variant, options=opts)
-    write_json_atomic(out / "calibration.json", result.to_dict())
+    cal = result.to_dict(sigma=args.sigma)
+    cal["inputs"] = input_record(args)  # what `slrigid report` re-solves
+    write_json_atomic(out / "calibration.json", cal)
     print(result.summary())
     print(f"  wrote {out / 'calibration.json'}")
     return 0
@@ -73,6 +77,12 @@ def cmd_synth(args) -> int:
     )
     print(f"wrote synthetic rig {args.rig!r} (seed {args.seed}, noise {args.noise} px) to {path}")
     return 0
+
+
+def cmd_report(args) -> int:
+    from .report import run_report
+
+    return run_report(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -95,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--reject", type=float, nargs="?", const=4.0, default=None, metavar="K",
                    help="iterative outlier rejection: drop corners beyond K robust sigmas and "
                         "re-solve until stable (K = 4 when given without a value)")
+    c.add_argument("--sigma", type=float, default=None,
+                   help="corner noise [px] for the uncertainty block (default: estimated "
+                   "from the residuals)")
     c.set_defaults(func=cmd_calibrate)
 
     s = sub.add_parser("synth", help="write a synthetic version of one of the paper's rigs")
@@ -105,6 +118,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--noise", type=float, default=0.1, help="corner noise sigma [px]")
     s.add_argument("--force", action="store_true", help="overwrite existing files")
     s.set_defaults(func=cmd_synth)
+
+    r = sub.add_parser("report", help="uncertainty report of OUTDIR (written by calibrate): "
+                       "report.md, report.json and plots per camera")
+    r.add_argument("outdir", help="a folder holding calibration.json")
+    r.add_argument("--setup", default=None, help="setup.yaml if it moved since calibrate")
+    r.add_argument("--observations", default=None,
+                   help="observations.json if it moved since calibrate")
+    r.add_argument("--sigma", type=float, default=None,
+                   help="corner noise [px] (default: as calibrate used it)")
+    r.add_argument("--force", action="store_true", help="overwrite an existing report")
+    r.set_defaults(func=cmd_report)
 
     from .detect import add_parser as add_detect_parser
     from .export import add_parser as add_export_parser

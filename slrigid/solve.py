@@ -176,7 +176,29 @@ class CalibrationResult:
             }
         return out
 
-    def to_dict(self) -> dict:
+    def uncertainty(self, sigma: float | None = None):
+        """Covariances at the optimum (``slrigid.uncertainty.Uncertainty``); ``sigma`` is
+        the corner noise [px], estimated from the residuals when ``None``. Cached."""
+        from .uncertainty import Uncertainty
+
+        cache = self.__dict__.setdefault("_uncertainty_cache", {})
+        if sigma not in cache:
+            cache[sigma] = Uncertainty(self, sigma)
+        return cache[sigma]
+
+    def uncertainty_dict(self, sigma: float | None = None) -> dict:
+        """The ``uncertainty`` block of calibration.json; an ``error`` string, never a raise."""
+        from .errors import InputError
+
+        try:
+            return self.uncertainty(sigma).to_dict()
+        except InputError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - the calibration itself is still valid
+            return {"error": f"uncertainty not computed: {type(exc).__name__}: {exc}"}
+
+    def to_dict(self, sigma: float | None = None) -> dict:
+        """calibration.json; ``sigma`` [px]: given corner noise for the uncertainty block."""
         p = self.problem
         return {
             "format": FORMAT,
@@ -195,6 +217,7 @@ class CalibrationResult:
             "warnings": list(self.warnings),
             **({} if self.rejected is None else
                {"rejected": self.rejected, "outlier_rejection": self.rejection}),
+            "uncertainty": self.uncertainty_dict(sigma),
         }
 
     def summary(self) -> str:

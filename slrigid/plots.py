@@ -1,0 +1,97 @@
+"""PNG plots of the report (matplotlib, Agg backend: no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _image_axes(ax, cam):
+    W, H = cam.image_size
+    ax.set_xlim(-0.5, W - 0.5)
+    ax.set_ylim(H - 0.5, -0.5)  # image rows grow downwards
+    ax.set_aspect("equal")
+    ax.set_xlabel("u [px]")
+    ax.set_ylabel("v [px]")
+
+
+def residual_plot(cam, pts: np.ndarray, e: np.ndarray, path: Path) -> Path:
+    """Residual vectors (predicted - observed) at the observed corners, scaled up."""
+    plt = _plt()
+    W, _ = cam.image_size
+    d = np.hypot(e[:, 0], e[:, 1])
+    rms = float(np.sqrt(np.mean(d**2))) if len(d) else 1.0
+    k = 0.03 * W / max(rms, 1e-12)  # an RMS-sized residual is drawn 3 % of the width long
+    fig, ax = plt.subplots(figsize=(8, 6.5), dpi=110)
+    q = ax.quiver(pts[:, 0], pts[:, 1], k * e[:, 0], k * e[:, 1], d, angles="xy",
+                  scale_units="xy", scale=1.0, cmap="viridis", width=0.0022)
+    fig.colorbar(q, ax=ax, shrink=0.8, label="|residual| [px]")
+    _image_axes(ax, cam)
+    ax.set_title(f"{cam.name}: residual vectors x{k:.3g} ({len(d)} corners, "
+                 f"RMS {rms:.3g} px per point)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return Path(path)
+
+
+def histogram_plot(cam, e: np.ndarray, sigma: float, path: Path) -> Path:
+    """Per-coordinate residuals with the N(0, sigma) density of the noise estimate."""
+    plt = _plt()
+    x = e.ravel()
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+    lim = max(4 * sigma, float(np.max(np.abs(x))) if len(x) else 1.0)
+    bins = np.linspace(-lim, lim, 61)
+    ax.hist(e[:, 0], bins=bins, alpha=0.55, density=True, label="x residuals")
+    ax.hist(e[:, 1], bins=bins, alpha=0.55, density=True, label="y residuals")
+    g = np.linspace(-lim, lim, 400)
+    ax.plot(g, np.exp(-0.5 * (g / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi)), "k-",
+            label=f"N(0, {sigma:.3g} px)")
+    ax.set_xlabel("residual [px] (predicted - observed)")
+    ax.set_ylabel("density")
+    ax.set_title(f"{cam.name}: {len(x)} residual coordinates, RMS {np.sqrt(np.mean(x**2)):.3g} px")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return Path(path)
+
+
+def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path) -> Path:
+    """Projection 1-sigma heat maps (log colour scale, shared) with the observed corners."""
+    plt = _plt()
+    from matplotlib.colors import LogNorm
+
+    sig = [m.sigma for m in maps]
+    lo = max(min(float(np.min(s)) for s in sig), 1e-4)
+    hi = max(float(np.max(s)) for s in sig)
+    hi = min(max(hi, 1.01 * lo), 1e3 * lo)  # beyond 1000x the best, the colour saturates
+    fig, axes = plt.subplots(1, len(maps), figsize=(6.2 * len(maps), 4.8), dpi=110)
+    axes = np.atleast_1d(axes)
+    for ax, m, s in zip(axes, maps, sig, strict=True):
+        im = ax.pcolormesh(m.u, m.v, np.clip(s, lo, hi), norm=LogNorm(lo, hi), cmap="magma_r",
+                           shading="nearest")
+        levels = [x for x in (0.05, 0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100) if lo < x < hi]
+        if levels:
+            cs = ax.contour(m.u, m.v, s, levels=levels, colors="k", linewidths=0.6)
+            ax.clabel(cs, fmt="%g", fontsize=7)
+        ax.plot(pts[:, 0], pts[:, 1], ".", color="tab:cyan", markersize=1.5, alpha=0.6)
+        _image_axes(ax, cam)
+        where = "at infinity" if np.isinf(m.distance) else f"at {m.distance:.4g} {unit}"
+        c = s[s.shape[0] // 2, s.shape[1] // 2]
+        ax.set_title(f"{cam.name} {where}: centre {c:.3g} px, max {float(np.max(s)):.3g} px",
+                     fontsize=9)
+    fig.colorbar(im, ax=axes.tolist(), shrink=0.85, label="projection 1-sigma [px]")
+    fig.savefig(path)
+    plt.close(fig)
+    return Path(path)

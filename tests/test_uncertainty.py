@@ -1,0 +1,283 @@
+"""Uncertainty (slrigid/uncertainty.py): honest covariances, checked by Monte Carlo.
+
+The Monte Carlo machinery is in tests/mc_uncertainty.py. Noise 0.05 px per coordinate:
+at that level the first-order covariance holds over the whole image of both rigs (the
+synthetic stereo pair's 25 mm camera sees its boards in the centre only, so its k2 is
+barely determined: at 0.3 px the estimator is visibly nonlinear, see docs/uncertainty.md).
+
+Statistical bands are the ones that hold for the number of draws:
+- mean NEES of a d-dim block over n draws: n * mean ~ chi2(n d), 95 % band;
+- 95 % coverage of one scalar over n draws: Binomial(n, 0.95), two-sided 99.9 % band
+  (a band per scalar; many scalars are tested);
+- projection spread along the predicted worst direction at a grid point: n s^2 / sigma^2
+  ~ chi2(n), two-sided 99.9 % band per point (n = 50); within 15 % with n >= 600 (slow).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from mc_uncertainty import Rig, run_parallel, statistics
+from scipy import stats
+
+import slrigid
+from slrigid.cli import main
+from slrigid.factors.chain import evaluate_chain
+from slrigid.solve import calibrate
+from slrigid.synth import write_rig
+
+NOISE = 0.05
+RIGS = ("stereo_pair", "spherical_gantry")
+
+
+def _check(st: dict, proj_tol: float | None):
+    n = st["draws"]
+    lo_c = stats.binom.ppf(0.0005, n, 0.95) / n
+    hi_c = stats.binom.isf(0.0005, n, 0.95) / n
+    pooled = []
+    for name, b in st["blocks"].items():
+        lo, hi = b["band95"]
+        assert lo <= b["mean_nees"] <= hi, (name, b)
+        for label, c in b["coverage"].items():
+            assert lo_c <= c <= hi_c, (name, label, c, (lo_c, hi_c))
+            pooled.append(c)
+    for ck, pr in st["proj"].items():
+        r = np.asarray(pr["ratio"])
+        if proj_tol is None:
+            lo_r = np.sqrt(stats.chi2.ppf(0.0005, n) / n)
+            hi_r = np.sqrt(stats.chi2.isf(0.0005, n) / n)
+            assert np.all((r >= lo_r) & (r <= hi_r)), (ck, r.round(3), (lo_r, hi_r))
+        else:
+            assert np.all(np.abs(r - 1) <= proj_tol), (ck, r.round(3))
+    return float(np.mean(pooled))
+
+
+@pytest.mark.parametrize("rig", RIGS)
+def test_monte_carlo_50_draws(rig):
+    """50 noise draws: NEES in the 95 % band, coverage and projection spread honest."""
+    st = statistics(run_parallel(rig, 50, NOISE))
+    _check(st, None)
+    assert st["sigma_mean"] == pytest.approx(NOISE, rel=0.01)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rig", RIGS)
+def test_monte_carlo_600_draws(rig):
+    """600 draws: NEES in the 95 % band; each scalar's coverage in its binomial band and
+    all scalars together covering 93-97 %; projection spread within 15 % everywhere."""
+    st = statistics(run_parallel(rig, 600, NOISE, seed0=50_000))
+    pooled = _check(st, 0.15)
+    assert 0.93 <= pooled <= 0.97
+
+
+def test_noise_sigma_unbiased_with_dof_correction():
+    """E[sigma_hat^2] = sigma^2 only with the dof correction: on the stereo pair
+    (90 free parameters, 3072 residuals) the uncorrected estimate is 2.9 % low, far
+    outside this test's tolerance (3 standard errors of the mean over 40 draws)."""
+    rig = Rig.make("stereo_pair")
+    s2 = []
+    for k in range(40):
+        res = calibrate(rig.setup, rig.noisy(np.random.default_rng(77 + k), NOISE),
+                        initial=rig.truth, gauge_at=rig.truth,
+                        options=slrigid.solve.SolveOptions(check_rank=False, diagonal_damping=True))
+        u = res.uncertainty()
+        s2.append(u.sigma**2 / NOISE**2)
+        assert u.dof == 2 * u.n_points - u.n_eff
+    se = np.sqrt(2.0 / u.dof) / np.sqrt(len(s2))
+    assert abs(np.mean(s2) - 1) < 3 * se
+    assert u.n_eff / (2 * u.n_points) > 6 * se  # the correction is detectable here
+
+
+@pytest.mark.parametrize("rig", ["stereo_pair", "spherical_gantry", "two_arm_gantry"])
+def test_effective_parameters_equal_jacobian_rank(rig):
+    """n_free_parameters - gauge dof is the numerical rank of the data Jacobian."""
+    r = Rig.make(rig)
+    res = calibrate(r.setup, r.noisy(np.random.default_rng(0), NOISE), initial=r.truth,
+                    gauge_at=r.truth)
+    u = res.uncertainty()
+    J = u.J[: u.n_res].toarray()
+    J = J / np.linalg.norm(J, axis=0)
+    s = np.linalg.svd(J, compute_uv=False)
+    rank = int(np.sum(s > 1e-9 * s[0]))
+    assert rank == u.n_eff == res.problem.n_free_parameters() - res.gauge.dof
+    if res.gauge.dof:  # the numerical gauge basis is the Jacobian's null space
+        assert u.N.shape[1] == res.gauge.dof
+        assert np.abs(u.J[: u.n_res] @ u.N).max() < 1e-6 * np.abs(u.J).max()
+
+
+def _gantry():
+    r = Rig.make("spherical_gantry")
+    res = calibrate(r.setup, r.noisy(np.random.default_rng(3), 0.3), initial=r.truth,
+                    gauge_at=r.truth)
+    return r, res
+
+
+def test_marginals_agree_with_scaled_dense_inverse():
+    """gtsam.Marginals and the fallback (scaled sparse LU) give the same covariances."""
+    r, res = _gantry()
+    u = res.uncertainty()
+    assert u.engine == "gtsam.Marginals"
+    keys = [v.key for v in res.problem.variables]
+    C1 = u.cov(keys)
+    C2 = u._cov_numpy(keys, np.concatenate([[0], np.cumsum([v.dim for v in res.problem.variables])]))
+    # the pinned coordinates themselves (sigma ~1e-6 by construction) aside
+    off = {v.key: i for v, i in zip(res.problem.variables, np.cumsum(
+        [0] + [v.dim for v in res.problem.variables]), strict=False)}
+    pinned = [off[pn["key"]] + r for pn in res.gauge.pins for r in pn["rows"]]
+    keep = np.setdiff1d(np.arange(len(C1)), pinned)
+    C1, C2 = C1[np.ix_(keep, keep)], C2[np.ix_(keep, keep)]
+    d = np.sqrt(np.maximum(np.diag(C2), 1e-300))  # compare as correlations
+    np.testing.assert_allclose(C1 / np.outer(d, d), C2 / np.outer(d, d), atol=2e-6)
+
+
+def test_gauge_flags_and_fixed_entries():
+    r, res = _gantry()
+    out = res.to_dict()["uncertainty"]
+    assert "error" not in out
+    sig = out["cameras"]["camera"]["sigma"]
+    assert sig["s"] == 0 and sig["p1"] == 0 and sig["p2"] == 0
+    assert all(sig[k] > 0 for k in ("fx", "fy", "cx", "cy", "k1", "k2"))
+    # the gantry's gauge: world rotation about / translation along z, and the arm axis's
+    # rotation about / translation along x: arm, camera and board poses are conventions
+    assert set(out["gauge"]["gauge_referenced_frames"]) == {"arm", "camera", "board"}
+    rel = out["relative"]["arm_rotation"]["camera"]
+    assert rel["gauge_invariant"] is False
+    dirs = np.array(rel["gauge_directions"])
+    assert dirs.shape == (2, 6)
+
+
+def test_stereo_relative_pose_is_the_variable_and_gauge_free():
+    r = Rig.make("stereo_pair")
+    res = calibrate(r.setup, r.noisy(np.random.default_rng(5), NOISE), initial=r.truth,
+                    gauge_at=r.truth)
+    u = res.uncertainty()
+    pr = u.relative_pose("camera1", "camera2")
+    assert pr.gauge_invariant
+    pv = u.variable_pose(res.problem.var("rigid", "camera2"))  # camera1 is the world
+    np.testing.assert_allclose(pr.cov, pv.cov, rtol=1e-9, atol=1e-15)
+    d = res.to_dict()["uncertainty"]
+    rel = d["relative"]["camera1"]["camera2"]
+    assert rel["sigma_distance"] > 0 and rel["gauge_invariant"] is True
+    assert d["gauge"]["gauge_referenced_frames"] == []
+    # the reverse pose camera2_T_camera1 carries the same information
+    back = u.relative_pose("camera2", "camera1")
+    assert np.linalg.det(back.cov) == pytest.approx(np.linalg.det(pr.cov), rel=1e-6)
+
+
+def test_projection_jacobian_matches_finite_differences():
+    """The analytic projection covariance equals J C J^T with J by central differences
+    of the definition's own projection (``Uncertainty.reproject``), at a distance and at
+    infinity."""
+    import gtsam
+
+    r, res = _gantry()
+    u = res.uncertainty()
+    cam = "camera"
+    U, V = u.grid(cam, 4, 3)
+    pts = np.column_stack([U.ravel(), V.ravel()])
+    keys = [v.key for v in res.problem.variables]
+    C = u.cov(keys)
+    for d in (u.typical_distance(cam), np.inf):
+        chains, fixed, inf = u.projection_setup(cam, pts, d)
+        cols = []
+        for v in res.problem.variables:
+            for i in range(v.dim):
+                x = res.values[v.key]
+                h = 1e-6 * (max(1.0, abs(x[i])) if v.role == "intrinsics" else 1.0)
+                qs = []
+                for sgn in (1.0, -1.0):
+                    vals = dict(res.values)
+                    if v.kind == "pose":
+                        xi = np.zeros(6)
+                        xi[i] = sgn * h
+                        vals[v.key] = x @ gtsam.Pose3.Expmap(xi).matrix()
+                    elif v.role == "intrinsics":
+                        y = np.array(x, float)
+                        y[i] += sgn * h
+                        vals[v.key] = y
+                    else:
+                        vals[v.key] = x + sgn * h
+                    qs.append(u.reproject(cam, chains, fixed, inf, vals).ravel())
+                cols.append((qs[0] - qs[1]) / (2 * h))
+        Jn = np.array(cols).T.reshape(len(pts), 2, -1)
+        cov_n = np.einsum("nij,jk,nlk->nil", Jn, C, Jn)
+        pu = u.projection(cam, d, uv=pts)
+        np.testing.assert_allclose(pu.cov.reshape(-1, 2, 2), cov_n, rtol=2e-4,
+                                   atol=1e-6 * np.abs(cov_n).max())
+
+
+def test_relative_pose_bad_frames():
+    r, res = _gantry()
+    u = res.uncertainty()
+    with pytest.raises(slrigid.InputError, match="no frame"):
+        u.relative_pose("camera", "nowhere")
+    with pytest.raises(slrigid.InputError, match="configuration"):
+        u.relative_pose("camera", "board", 999)
+    with pytest.raises(slrigid.InputError, match="sigma"):
+        res.uncertainty(-1.0)
+
+
+def test_given_sigma_scales_covariances():
+    r, res = _gantry()
+    a = res.uncertainty()
+    b = res.uncertainty(2 * a.sigma)
+    assert b.sigma_given and not a.sigma_given
+    ka, kb = a.intrinsics_sigma("camera"), b.intrinsics_sigma("camera")
+    assert kb["fx"] == pytest.approx(2 * ka["fx"], rel=1e-9)
+    d = res.to_dict(sigma=0.5)["uncertainty"]
+    assert d["noise_sigma_source"] == "given" and d["noise_sigma_px"] == 0.5
+
+
+def test_relative_truth_chain_consistent():
+    """``relative_chain`` evaluated at the optimum is the reported pose."""
+    r, res = _gantry()
+    u = res.uncertainty()
+    for a, b, ci in (("camera", "board", 3), ("world", "camera", 0), ("arm", "board", 5)):
+        T, _ = evaluate_chain(u.relative_chain(a, b, ci), res.values, want_jac=False)
+        np.testing.assert_allclose(u.relative_pose(a, b, ci).T, T)
+        W = np.linalg.inv(res.world_T(a, ci)) @ res.world_T(b, ci)
+        np.testing.assert_allclose(T, W, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["stereo_pair", "spherical_gantry", "two_arm_gantry",
+                                  "facing_devices", "ladybug"])
+def test_real_datasets_uncertainty_block(shared_dir, name):
+    d = shared_dir / name
+    setup = slrigid.load_setup(d / "setup.yaml")
+    obs = slrigid.load_observations(d / "observations.json", setup)
+    res = slrigid.calibrate(setup, obs)
+    out = res.to_dict()["uncertainty"]
+    assert "error" not in out, out.get("error")
+    assert out["noise_sigma_source"] == "estimated"
+    rms = res.residuals["all"]["rms_px_per_coordinate"]
+    # sigma_hat = rms * sqrt(2N / (2N - n_eff)) (no encoder priors in these setups)
+    n2 = 2 * obs.n_points
+    assert out["noise_sigma_px"] == pytest.approx(rms * np.sqrt(n2 / (n2 - out["n_parameters_effective"])))
+    for cam in setup.cameras:
+        sig = out["cameras"][cam.name]["sigma"]
+        for k, v in sig.items():
+            assert (v == 0) == (k in cam.fix), (cam.name, k, v)
+            assert np.isfinite(v)
+    json.dumps(out, allow_nan=False)
+
+
+def test_cli_sigma_option(tmp_path):
+    d = write_rig("stereo_pair", tmp_path / "rig", seed=2, noise_px=0.1)
+    out = tmp_path / "out"
+    assert main(["calibrate", str(d / "setup.yaml"), str(d / "observations.json"), "-o", str(out),
+                 "--sigma", "0.25"]) == 0
+    cal = json.loads((out / "calibration.json").read_text())
+    assert cal["uncertainty"]["noise_sigma_px"] == 0.25
+    assert cal["uncertainty"]["noise_sigma_source"] == "given"
+
+
+@pytest.mark.parametrize("bad", ["-1", "0", "nan", "abc"])
+def test_cli_bad_sigma(tmp_path, capsys, bad):
+    d = write_rig("stereo_pair", tmp_path / "rig", seed=2, noise_px=0.1)
+    code = main(["calibrate", str(d / "setup.yaml"), str(d / "observations.json"), "-o",
+                 str(tmp_path / "o"), f"--sigma={bad}"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "sigma" in err and "Traceback" not in err
