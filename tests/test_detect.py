@@ -260,3 +260,36 @@ def test_cli_detect_filename_pattern_and_measured(tmp_path, capsys):
                    str(tmp_path / "m.yaml")) == 0, capsys.readouterr().err
     data = json.loads((tmp_path / "o.json").read_text())
     assert [c["measured"]["camera"] for c in data["configurations"]] == [10.0, 20.0]
+
+
+@pytest.mark.slow
+def test_images_detect_calibrate_recovers_intrinsics_within_3_sigma(tmp_path, capsys):
+    """Acceptance (issue 6 point 1b): render -> slrigid detect -> calibrate (no hints).
+
+    sigma: gtsam.Marginals of the solved graph (sigma 1 px factors) scaled by the residual
+    variance estimate 2 * final_error / (n_residuals - n_free_parameters).
+    """
+    gtsam = pytest.importorskip("gtsam")
+    import slrigid
+
+    spec = parse_board(CHESS)
+    rng = np.random.default_rng(21)
+    write_views(tmp_path / "images", spec, board_poses(spec, 12, rng, tilt_deg=40), rng)
+    (tmp_path / "setup.yaml").write_text(SETUP % "")
+    assert _detect(tmp_path, "--board", CHESS) == 0, capsys.readouterr().err
+    setup = slrigid.load_setup(tmp_path / "setup.yaml")
+    obs = slrigid.load_observations(tmp_path / "o.json", setup)
+    assert obs.n_observations == 12 and obs.cameras["camera"].initial is None
+    result = slrigid.calibrate(setup, obs)  # no hints: initial values from the corners
+    key = result.problem.var("intrinsics", "camera").key
+    est = np.asarray(result.values[key])
+    cov = gtsam.Marginals(result.graph, result.gtsam_values).marginalCovariance(key)
+    dof = 2 * obs.n_points - result.problem.n_free_parameters()
+    sigma = np.sqrt(np.diag(cov) * 2 * result.solver["final_error"] / dof)
+    z = (est - K_TRUE) / sigma
+    names = setup.camera("camera").param_names
+    print({n: f"{e:.5g} (truth {t:.5g}, z {zz:+.2f})"
+           for n, e, t, zz in zip(names, est, K_TRUE, z, strict=True)})
+    free = [i for i, n in enumerate(names) if n != "s"]
+    assert np.all(np.abs(z[free]) < 3.0), z
+    assert result.residuals["all"]["rms_px_per_point"] < 0.05
