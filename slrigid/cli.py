@@ -79,6 +79,43 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def _loocv_kwargs(args) -> dict:
+    return {"method": args.method, "jobs": args.jobs, "scheduler": args.scheduler,
+            "from_scratch": args.from_scratch, "progress": False if args.quiet else None}
+
+
+def cmd_loocv(args) -> int:
+    from . import load_observations, load_setup
+    from .loocv import loocv
+
+    out = prepare_outdir(args.output, ["loocv.json"], args.force)
+    setup = load_setup(args.setup)
+    obs = load_observations(args.observations, setup)
+    result = loocv(setup, obs, args.variant, **_loocv_kwargs(args))
+    write_json_atomic(out / "loocv.json", result.to_dict())
+    print(result.summary())
+    print(f"  wrote {out / 'loocv.json'}")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from . import load_observations, load_setup
+    from .compare import compare
+
+    files = ["compare.json", "compare.md", "compare.png"]
+    out = prepare_outdir(args.output, files, args.force)
+    setup = load_setup(args.setup)
+    obs = load_observations(args.observations, setup)
+    variants = None if args.variants is None else args.variants.split(",")
+    result = compare(setup, obs, variants, z_threshold=args.z, **_loocv_kwargs(args))
+    write_json_atomic(out / "compare.json", result.to_dict())
+    (out / "compare.md").write_text(result.summary() + "\n", encoding="utf-8")
+    result.plot(out / "compare.png")
+    print(result.summary())
+    print(f"  wrote {', '.join(str(out / f) for f in files)}")
+    return 0
+
+
 def cmd_report(args) -> int:
     from .report import run_report
 
@@ -135,6 +172,30 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_detect_parser(sub)
     add_export_parser(sub)
+
+    for name in ("loocv", "compare"):
+        h = ("leave-one-out cross-validation; write OUTDIR/loocv.json" if name == "loocv" else
+             "compare rigidity variants by LOOCV; write OUTDIR/compare.{json,md,png}")
+        x = sub.add_parser(name, help=h)
+        x.add_argument("setup", help="setup.yaml (format slrigid-setup/1)")
+        x.add_argument("observations", help="observations.json (format slrigid-observations/1)")
+        x.add_argument("-o", "--output", required=True, help="output folder")
+        if name == "loocv":
+            x.add_argument("--variant", default=None, help="a rigidity variant named in the setup")
+        else:
+            x.add_argument("--variants", default=None,
+                           help="comma-separated variants, e.g. base,perpendicular (default: all)")
+            x.add_argument("--z", type=float, default=2.0,
+                           help="z above which a variant counts as significantly worse (default 2)")
+        x.add_argument("--method", choices=("exact", "fast"), default="exact",
+                       help="re-solve per fold (exact, default) or one downdated Gauss-Newton step")
+        x.add_argument("--jobs", type=int, default=1, help="local worker processes (default 1)")
+        x.add_argument("--scheduler", default=None, help="Dask scheduler address, tcp://host:port")
+        x.add_argument("--from-scratch", action="store_true",
+                       help="exact folds re-run the whole pipeline instead of a warm start")
+        x.add_argument("--quiet", action="store_true", help="no progress bar")
+        x.add_argument("--force", action="store_true", help="overwrite existing output files")
+        x.set_defaults(func=cmd_loocv if name == "loocv" else cmd_compare)
     return p
 
 

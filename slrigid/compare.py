@@ -206,12 +206,14 @@ def compare(
     from_scratch: bool = False,
     options: SolveOptions | None = None,
     z_threshold: float = 2.0,
+    initial=None,
     progress: bool | None = None,
 ) -> Comparison:
     """LOOCV model comparison over setup variants (``"base"`` is the setup itself).
 
     ``variants`` defaults to ``base`` and every variant of the setup. A variant whose full
-    solve fails is reported with its error and left out of the comparison.
+    solve fails is reported with its error and left out of the comparison. ``initial`` is
+    an optional function ``problem -> initial values`` for each variant's full solve.
     """
     if variants is None:
         variants = ["base", *setup.variants]
@@ -231,7 +233,7 @@ def compare(
         try:
             lo = loocv(setup, observations, None if v == "base" else v, method=method, jobs=jobs,
                        scheduler=scheduler, from_scratch=from_scratch, options=options,
-                       progress=progress)
+                       initial=initial, progress=progress)
             rows.append(VariantRow(v, lo))
         except SolveError as e:
             rows.append(VariantRow(v, None, f"full solve failed: {e}"))

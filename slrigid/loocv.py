@@ -308,18 +308,18 @@ def _progress(total: int, enabled: bool | None, desc: str):
     return tqdm(total=total, desc=desc, file=sys.stderr, disable=not enabled, leave=False)
 
 
-def _run_exact(ctx: FoldContext, jobs: int, scheduler: str | None, progress, desc: str):
+def _run_exact(ctx: FoldContext, jobs: int, scheduler, progress, desc: str):
     n = len(ctx.refs)
     results: list[dict | None] = [None] * n
     bar = _progress(n, progress, desc)
     try:
-        if scheduler:
+        if scheduler is not None:  # a connected distributed.Client
             from . import parallel
 
             for r in parallel.dask_map_folds(scheduler, ctx, n):
                 results[r["i"]] = r
                 bar.update(1)
-            executor = f"dask {scheduler}"
+            executor = f"dask {scheduler.scheduler.address}"
         elif jobs > 1 and n > 1:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -449,6 +449,7 @@ def loocv(
     scheduler: str | None = None,
     from_scratch: bool = False,
     options: SolveOptions | None = None,
+    initial=None,
     full: CalibrationResult | None = None,
     progress: bool | None = None,
 ) -> LoocvResult:
@@ -471,7 +472,11 @@ def loocv(
         warm-started from the full solution.
     options : SolveOptions, optional
         For the full solve and the fold re-solves (folds get at least
-        ``FOLD_MAX_ITERATIONS`` iterations; warm-started ones use diagonal damping).
+        ``FOLD_MAX_ITERATIONS`` iterations).
+    initial : dict or callable, optional
+        Initial values of the full solve: ``key -> value`` as for ``calibrate``, or a
+        function ``problem -> dict`` (e.g. ``lambda p: values_from_truth(p, truth)``, the
+        synthetic protocol of Caliber). From-scratch folds always start from the hints.
     full : CalibrationResult, optional
         An existing full solve of the same setup, observations and variant (saves one solve).
     progress : bool, optional
@@ -494,12 +499,31 @@ def loocv(
         raise InputError("--scheduler: empty address")
     opts = options or SolveOptions()
     # folds start at the full optimum, but LM with tight tolerances can crawl along a flat
-    # valley (the gantries): allow more iterations, and diagonal damping for ill-scaled steps
-    fold_opts = dataclasses.replace(opts, max_iterations=max(opts.max_iterations, FOLD_MAX_ITERATIONS),
-                                    diagonal_damping=opts.diagonal_damping or not from_scratch)
+    # valley (the spherical gantry needs up to ~250 iterations): allow more iterations
+    fold_opts = dataclasses.replace(opts, max_iterations=max(opts.max_iterations, FOLD_MAX_ITERATIONS))
     t0 = time.perf_counter()
+    client = None
+    if scheduler is not None and method == "exact":
+        from .parallel import connect
+
+        client = connect(str(scheduler))  # fail fast, before the full solve
+    try:
+        return _loocv(setup, observations, variant, method, jobs, client, scheduler, from_scratch,
+                      opts, fold_opts, initial, full, progress, t0)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _loocv(setup, observations, variant, method, jobs, client, scheduler, from_scratch, opts,
+           fold_opts, initial, full, progress, t0) -> LoocvResult:
+    reused = full is not None
     if full is None:
-        full = calibrate(setup, observations, variant, options=opts)
+        if callable(initial):
+            from .problem import Problem
+
+            initial = initial(Problem.build(setup.with_variant(variant), observations))
+        full = calibrate(setup, observations, variant, initial=initial, options=opts)
     t_full = time.perf_counter() - t0
     p = full.problem
     specs = p.specs()
@@ -523,14 +547,15 @@ def loocv(
             ctx = FoldContext(setup, observations, variant, warm,
                               [(r.config, r.index) for r in p.refs], specs, names, fold_opts,
                               from_scratch)
-            recs, executor = _run_exact(ctx, jobs, scheduler, progress, desc)
+            recs, executor = _run_exact(ctx, jobs, client, progress, desc)
     t_folds = time.perf_counter() - t1
     for f, r in zip(folds, recs, strict=True):
         f.status, f.reason = r["status"], r["reason"]
         f.residuals, f.iterations, f.seconds = r["residuals"], r["iterations"], float(r["seconds"])
     timing = {
         "seconds_total": time.perf_counter() - t0,
-        "seconds_full_solve": t_full if full is not None else 0.0,
+        "seconds_full_solve": t_full,
+        "full_solve_reused": reused,
         "seconds_folds": t_folds,
         "seconds_fold_sum": float(sum(f.seconds for f in folds)),
         "jobs": jobs if scheduler is None and method == "exact" else 1,

@@ -72,7 +72,8 @@ def blas_threads(n: int = 1):
             put(ctypes.c_int(k))
 
 
-def _client(address: str):
+def connect(address: str):
+    """A ``distributed.Client`` for ``address``; :class:`InputError` if none answers."""
     try:
         from distributed import Client
     except ImportError as e:  # pragma: no cover - dask is an optional extra
@@ -80,22 +81,18 @@ def _client(address: str):
             "--scheduler needs Dask distributed: pip install 'slrigid[cluster]'"
         ) from e
     try:
-        return Client(address, timeout="10s", set_as_default=False)
+        return Client(address, timeout="5s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as e:
         raise InputError(f"--scheduler {address}: cannot connect to a Dask scheduler ({e})") from e
 
 
-def dask_map_folds(address: str, ctx, n: int):
-    """Yield ``run_fold(ctx, i)`` for ``i`` in ``range(n)`` computed on the cluster."""
+def dask_map_folds(client, ctx, n: int):
+    """Yield ``run_fold(ctx, i)`` for ``i`` in ``range(n)``, computed on the cluster."""
     from distributed import as_completed
 
     from .loocv import run_fold_1thread
 
-    client = _client(address)
-    try:
-        shared = client.scatter(ctx, broadcast=True)
-        futures = client.map(run_fold_1thread, [shared] * n, list(range(n)), pure=False)
-        for fut in as_completed(futures):
-            yield fut.result()
-    finally:
-        client.close()
+    shared = client.scatter(ctx, broadcast=True)
+    futures = client.map(run_fold_1thread, [shared] * n, list(range(n)), pure=False)
+    for fut in as_completed(futures, loop=client.loop):
+        yield fut.result()
