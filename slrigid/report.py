@@ -56,12 +56,17 @@ def input_record(args) -> dict:
         "setup_sha256": _sha256(args.setup),
         "observations_sha256": _sha256(args.observations),
         "variant": args.variant,
-        "max_iterations": args.max_iterations,
         "sigma": args.sigma,
+        # the calibrate options that are SolveOptions fields (whatever this version has)
+        "options": {k: getattr(args, k) for k in _option_names() if hasattr(args, k)},
     }
-    if getattr(args, "init", None) is not None:
-        rec["init"] = args.init
     return rec
+
+
+def _option_names() -> list[str]:
+    from .solve import SolveOptions
+
+    return list(SolveOptions.__dataclass_fields__)
 
 
 def _read_calibration(outdir: Path) -> dict:
@@ -104,9 +109,12 @@ def report_from_outdir(outdir, setup_path=None, observations_path=None):
                              f"calibration.json inputs.{what}_sha256); re-run calibrate")
     setup = load_setup(sp)
     obs = load_observations(op, setup)
-    kw = {"max_iterations": int(inp.get("max_iterations") or 100)}
-    if inp.get("init") is not None and "init" in SolveOptions.__dataclass_fields__:
-        kw["init"] = inp["init"]
+    opts = inp.get("options") if isinstance(inp.get("options"), dict) else {}
+    unknown = sorted(set(opts) - set(_option_names()))
+    if unknown:
+        raise InputError(f"{outdir / 'calibration.json'}: inputs.options {', '.join(unknown)} "
+                         "unknown to this slrigid version; re-run calibrate")
+    kw = {k: v for k, v in opts.items() if v is not None}
     variant = inp.get("variant", cal.get("variant"))
     variant = None if variant in (None, "base") else variant
     result = calibrate(setup, obs, variant=variant, options=SolveOptions(**kw))

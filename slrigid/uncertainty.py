@@ -792,6 +792,10 @@ class Uncertainty:
             d["relative_to"] = "joint frame"
             rel.setdefault(jf, {})[c] = d
         out["relative"] = rel
+        loss = self.result.solver.get("loss", "none")
+        if loss not in (None, "none"):
+            out["note"] = (f"robust loss {loss}: covariances from GTSAM's reweighted Hessian at "
+                           "the optimum, noise from the raw residuals (approximate)")
         out["engine"] = self.engine
         if self.engine_note:
             out["engine_note"] = self.engine_note
