@@ -227,7 +227,7 @@ def compare(
             known = ", ".join(["base", *sorted(setup.variants)])
             raise InputError(f"--variants: {setup.source} has no variant {v!r} (known: {known})")
     if not (isinstance(z_threshold, (int, float)) and z_threshold > 0 and math.isfinite(z_threshold)):
-        raise InputError(f"z_threshold: expected a positive number, got {z_threshold!r}")
+        raise InputError(f"--z (z_threshold): expected a positive number, got {z_threshold!r}")
     rows = []
     for v in variants:
         try:

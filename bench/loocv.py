@@ -1,0 +1,167 @@
+"""LOOCV benchmarks: the five shared datasets, model comparison, synthetic gantries.
+
+Usage::
+
+    python -m bench.loocv [--part datasets|compare|synth|all] [--seeds 20] [--noise 0.5]
+
+``datasets``: per dataset, exact LOOCV (jobs 1 and jobs 2, identical numbers required), fast
+LOOCV, the independent reference exact LOOCV and Caliber's published figure; timings against
+one full solve (median of 3, from the file's hints); Ladybug also with Caliber's ``radial6``
+lens (a modified setup written to a temp dir). ``compare``: ``slrigid.compare`` over the
+two-arm gantry's variants. ``synth``: synthetic spherical gantries (slrigid.synth), seeds
+0..N-1, axes tilted 2 deg (no offset) and exactly perpendicular; counts how often the
+``perpendicular`` variant is significantly worse than ``base`` (exact LOOCV, z > 2).
+Prints Markdown. Needs ../shared/datasets/caliber beside the project for the first two.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import slrigid
+from slrigid.compare import compare
+from slrigid.loocv import loocv
+from slrigid.readers import observations_from_dict, setup_from_dict, setup_to_dict, write_setup
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "caliber"
+CALIBER_LOOCV = {"stereo_pair": 0.141, "spherical_gantry": 1.927, "two_arm_gantry": 0.229,
+                 "facing_devices": 2.622, "ladybug": 0.0812}
+
+
+def load(name: str):
+    d = SHARED / name
+    s = slrigid.load_setup(d / "setup.yaml")
+    o = slrigid.load_observations(d / "observations.json", s)
+    ref = json.loads((d / "reference.json").read_text())["variants"]
+    return s, o, ref
+
+
+def ladybug_radial6(tmp: Path):
+    """The Ladybug setup with every camera on Caliber's radial6 lens (p1, p2 hints dropped)."""
+    s, _, ref = load("ladybug")
+    sd = setup_to_dict(s)
+    for c in sd["cameras"]:
+        c["model"] = "radial6"
+    write_setup(sd, tmp / "setup.yaml")
+    s6 = slrigid.load_setup(tmp / "setup.yaml")
+    od = json.loads((SHARED / "ladybug" / "observations.json").read_text())
+    for cam in od["cameras"].values():
+        cam["initial"] = {k: v for k, v in (cam.get("initial") or {}).items() if k not in ("p1", "p2")}
+    return s6, observations_from_dict(od, s6), ref["base+radial6"]
+
+
+def _same(a, b) -> bool:
+    return all(
+        (x.residuals is None and y.residuals is None)
+        or (x.residuals is not None and y.residuals is not None and np.array_equal(x.residuals, y.residuals))
+        for x, y in zip(a.folds, b.folds, strict=True)
+    )
+
+
+def datasets(jobs: int) -> str:
+    rows = []
+    cases = [(n, *load(n)) for n in CALIBER_LOOCV]
+    with tempfile.TemporaryDirectory() as tmp:
+        s6, o6, r6 = ladybug_radial6(Path(tmp))
+        cases.append(("ladybug (radial6)", s6, o6, {"base": r6}))
+        for name, s, o, ref in cases:
+            t_solve = []
+            for _ in range(3):
+                t = time.perf_counter()
+                full = slrigid.calibrate(s, o)
+                t_solve.append(time.perf_counter() - t)
+            solve = statistics.median(t_solve)
+            e1 = loocv(s, o, full=full, jobs=1, progress=False)
+            e2 = loocv(s, o, full=full, jobs=jobs, progress=False)
+            t_fast = []
+            for _ in range(3):
+                f = loocv(s, o, full=full, method="fast", progress=False)
+                t_fast.append(f.timing["seconds_folds"])
+            fast = statistics.median(t_fast)
+            refv = ref["base"]["loocv_exact_rms_px_per_coordinate"]
+            pub = CALIBER_LOOCV["ladybug" if name.startswith("ladybug") else name]
+            t1, t2 = e1.timing["seconds_folds"], e2.timing["seconds_folds"]
+            rows.append(
+                f"| {name} | {len(e1.folds)} | {e1.full.residuals['all']['rms_px_per_coordinate']:.5f} | "
+                f"**{e1.rms:.5f}** | {refv:.6g} | {pub} | {len(e1.unpredictable)} / {len(e1.failed)} | "
+                f"{f.rms:.5f} ({100 * (f.rms / e1.rms - 1):+.2f} %) | {solve:.3f} | {fast:.3f} "
+                f"({fast / solve:.2f}x, with solve {(fast + solve) / solve:.2f}x) | {t1:.2f} | {t2:.2f} "
+                f"({t1 / t2:.2f}x{'' if _same(e1, e2) else ', DIFFERENT NUMBERS'}) |"
+            )
+    head = (
+        "| dataset | folds | residual RMS/coord px | exact LOOCV RMS/coord px | reference exact LOOCV |"
+        " Caliber published | unpredictable / failed | fast LOOCV (vs exact) | one solve s |"
+        f" fast s (vs solve) | exact jobs 1 s | exact jobs {jobs} s (speed-up) |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|"
+    )
+    return head + "\n" + "\n".join(rows)
+
+
+def two_arm_compare(jobs: int) -> str:
+    s, o, ref = load("two_arm_gantry")
+    c = compare(s, o, ["base", *s.variants], jobs=jobs, progress=False)
+    refs = ", ".join(f"{v} {ref[v]['loocv_exact_rms_px_per_coordinate']}" for v in ["base", *s.variants])
+    return c.markdown() + f"\n\nReference exact LOOCV (independent solver): {refs}.\n\n" + c.conclusion
+
+
+def synth(seeds: int, noise: float, jobs: int, method: str) -> str:
+    from slrigid import synth as sy
+    from slrigid.truth import values_from_truth
+
+    out = []
+    lines = []
+    for label, kw in [("axes 2 deg from perpendicular", {"arm_tilt_deg": 2.0, "arm_offset": 0.0}),
+                      ("axes exactly perpendicular", {"variant": "perpendicular"})]:
+        worse, zs, t0 = 0, [], time.perf_counter()
+        for seed in range(seeds):
+            rig = sy.make_rig("spherical_gantry", seed=seed, noise_px=noise, **kw)
+            s = setup_from_dict(rig["setup"])
+            o = observations_from_dict(rig["observations"], s)
+            c = compare(s, o, ["base", "perpendicular"], method=method, jobs=jobs, progress=False,
+                        initial=lambda p, t=rig["truth"]: values_from_truth(p, t))
+            p = next(x for x in c.pairs if x["a"] == "perpendicular" and x["b"] == "base")
+            zs.append(p["z"])
+            worse += p["z"] > c.z_threshold
+            rms = " | ".join(f"{r['loocv_rms_px_per_coordinate']:.4f}" for r in c.table)
+            lines.append(f"| {label} | {seed} | {rms} | {p['z']:+.2f} | {c.recommended} |")
+        out.append(f"- {label}: perpendicular significantly worse (z > 2) in **{worse} / {seeds}** seeds; "
+                   f"z min {min(zs):+.2f}, median {statistics.median(zs):+.2f}, max {max(zs):+.2f} "
+                   f"({time.perf_counter() - t0:.0f} s)")
+    head = ("| truth | seed | LOOCV base px | LOOCV perpendicular px | z (perp - base) | recommended |\n"
+            "|---|---|---|---|---|---|")
+    return "\n".join(out) + "\n\n" + head + "\n" + "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--part", choices=("datasets", "compare", "synth", "all"), default="all")
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--noise", type=float, default=0.5)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--synth-method", choices=("exact", "fast"), default="exact")
+    a = ap.parse_args()
+    load1 = os.getloadavg()[0]
+    print(f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+          f"load average at start {load1:.1f}; `python -m bench.loocv --part {a.part}`\n")
+    if a.part in ("datasets", "all"):
+        print(datasets(a.jobs) + "\n")
+    if a.part in ("compare", "all"):
+        print(two_arm_compare(a.jobs) + "\n")
+    if a.part in ("synth", "all"):
+        print(f"Synthetic spherical gantry, noise {a.noise} px, {a.synth_method} LOOCV, full solves "
+              "started at the truth (Caliber's synthetic protocol):\n")
+        print(synth(a.seeds, a.noise, a.jobs, a.synth_method))
+    print(f"\nload average at end {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
