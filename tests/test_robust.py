@@ -281,3 +281,37 @@ def test_cli_bad_robust_options_exit_2(cli_files, capsys, args, words):
     assert code == 2, err
     assert "Traceback" not in err and words in err, err
     assert not (tmp / "out" / "calibration.json").exists()
+
+
+def _bench(seeds=(2, 3, 4)):  # pragma: no cover - `python tests/test_robust.py` (BENCHMARKS.md)
+    import time
+
+    rows = [("least squares", {}), ("huber:1.5", {"loss": "huber:1.5"}),
+            ("cauchy:1", {"loss": "cauchy:1"}), ("huber:1.5:image", {"loss": "huber:1.5:image"}),
+            ("--reject 4", {"reject": 4.0}), ("huber:1.5 --reject 4", {"loss": "huber:1.5", "reject": 4.0}),
+            ("cauchy:1 --reject 4", {"loss": "cauchy:1", "reject": 4.0})]
+    for rig_name in ("ladybug", "adhoc_cluster"):
+        for seed in seeds:
+            rig = make_rig(rig_name, seed=seed, noise_px=0.2)
+            setup = setup_from_dict(rig["setup"])
+            obs = observations_from_dict(rig["observations"], setup)
+            tv = values_from_truth(Problem.build(setup, obs), rig["truth"])
+            bad, moved = contaminate(obs, np.random.default_rng(seed + 3))
+            clean = calibrate(setup, obs, gauge_at=tv)
+            print(f"{rig_name} seed {seed}: {obs.n_points} corners, {len(moved)} moved")
+            for label, kw in rows:
+                t = time.perf_counter()
+                try:
+                    res = calibrate(setup, bad, gauge_at=tv, options=SolveOptions(**kw))
+                except Exception as exc:  # noqa: BLE001
+                    print(f"  {label:<22} failed: {exc}")
+                    continue
+                dt = time.perf_counter() - t
+                worst, where = worst_sigma_ratio(clean, res)
+                frac, false = flagged_fraction(res, moved)
+                print(f"  {label:<22} worst {worst:8.3f} sigma ({where}), flagged {100 * frac:5.1f} %, "
+                      f"false {false}, {dt:.2f} s")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _bench()
