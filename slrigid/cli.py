@@ -59,7 +59,7 @@ def cmd_calibrate(args) -> int:
     from .solve import SolveOptions
 
     opts = SolveOptions(loss=args.loss, reject=args.reject,
-                        max_iterations=args.max_iterations)
+                        max_iterations=args.max_iterations, init=args.init)
     result = calibrate(setup, obs, variant=args.variant, options=opts)
     cal = result.to_dict(sigma=args.sigma)
     cal["inputs"] = input_record(args)  # what `slrigid report` re-solves
@@ -135,13 +135,17 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", required=True, help="output folder")
     c.add_argument("--variant", default=None, help="a rigidity variant named in the setup")
     c.add_argument("--force", action="store_true", help="overwrite an existing calibration.json")
-    c.add_argument("--max-iterations", type=int, default=100, help="LM iteration cap (default 100)")
+    c.add_argument("--max-iterations", type=_positive_int, default=100,
+                   help="LM iteration cap (default 100)")
     c.add_argument("--loss", default=None, metavar="KIND:PX",
                    help="robust loss per corner: huber:K or cauchy:K, threshold K in px "
                         "(append :image for one weight per image); default none (least squares)")
     c.add_argument("--reject", type=float, nargs="?", const=4.0, default=None, metavar="K",
                    help="iterative outlier rejection: drop corners beyond K robust sigmas and "
                         "re-solve until stable (K = 4 when given without a value)")
+    c.add_argument("--init", choices=("auto", "hints", "corners"), default="auto",
+                   help="initial values from the file's hints, from the corners alone (Zhang + PnP), "
+                   "or hints where given and corners elsewhere (auto, the default)")
     c.add_argument("--sigma", type=float, default=None,
                    help="corner noise [px] for the uncertainty block (default: estimated "
                    "from the residuals)")
@@ -199,7 +203,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {n}")
+    return n
+
+
 def main(argv: list[str] | None = None) -> int:
+    for a in sys.argv[1:] if argv is None else argv:
+        if "\0" in str(a):  # the OS cannot take such a path; refuse before argparse
+            print(f"slrigid: error: argument {str(a)!r}: a NUL character is not allowed",
+                  file=sys.stderr)
+            return 2
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -212,6 +231,10 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except (InputError, SlrigidError) as e:
         print(f"slrigid: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # an output folder that cannot be made or written (bad -o, disk full)
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"slrigid: error: {where}cannot write: {e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("slrigid: interrupted", file=sys.stderr)

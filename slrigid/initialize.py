@@ -1,8 +1,8 @@
-"""Initial values from the observation file's hints (``initial``, ``initial_pose``).
+"""Initial values of every variable: Caliber's kinematic estimation.
 
-Each observation's hint ``camera_T_target = Q`` is one equation on the tree edges of its
-chain. The unknown edge instances (a rigid edge; a casual edge or an unknown joint value
-in one configuration) are found in this order:
+Each observation's ``camera_T_target = Q`` (a hint, or PnP from its corners) is one
+equation on the tree edges of its chain. The unknown edge instances (a rigid edge; a casual
+edge or an unknown joint value in one configuration) are found in this order:
 
 1. **Direct** (Caliber's triangle closing): an observation whose chain has exactly one
    unknown instance gives it, ``U = A^-1 Q B^-1``; the estimates of one instance from all
@@ -18,6 +18,15 @@ in one configuration) are found in this order:
    least-squares fit (GTSAM LM) to the hints.
 
 Unknown joint values are projected from their estimated transform; unknown gains start at 1.
+
+Where the hints come from (``mode``):
+
+- ``hints``: the observation file's ``initial`` intrinsics and ``initial_pose`` per image
+  (an error where they are missing);
+- ``corners``: ignore every hint; intrinsics by Zhang's closed form and every
+  ``camera_T_target`` by PnP (``slrigid.corners_init``);
+- ``auto`` (default): hints where given, corners elsewhere (per intrinsics group and per
+  image).
 """
 
 from __future__ import annotations
@@ -27,9 +36,16 @@ from collections import defaultdict
 
 import numpy as np
 
+from .corners_init import (
+    camera_matrix,
+    intrinsics_from_corners,
+    opencv_distortion,
+    pose_candidates,
+    refine_intrinsics,
+)
 from .errors import InputError
-from .factors.chain import inv_T, joint_matrix
-from .kinematics import make_T, project_rotation
+from .factors.chain import evaluate_chain, inv_T, joint_matrix
+from .kinematics import make_T, project_rotation, rot_axis_angle
 from .problem import Problem
 
 
@@ -64,48 +80,90 @@ def average_poses(Ts: list[np.ndarray]) -> np.ndarray:
     return make_T(R, t)
 
 
-def intrinsics_from_hints(problem: Problem) -> dict[int, np.ndarray]:
-    """Intrinsics vector per group from ``cameras.<name>.initial`` (first camera that has it)."""
-    out = {}
+MODES = ("auto", "hints", "corners")
+
+
+def _group_hint(problem: Problem, cams) -> dict | None:
+    for c in cams:
+        info = problem.obs.cameras.get(c.name)
+        if info is not None and info.initial:
+            return info.initial
+    return None
+
+
+def initial_intrinsics(problem: Problem, mode: str = "auto") -> tuple[dict[int, np.ndarray], list[str]]:
+    """Intrinsics vector per group: from ``cameras.<name>.initial`` (first camera of the group
+    that has it) or from the corners, as ``mode`` says; and notes on how."""
+    out, notes = {}, []
     for group, cams in problem.setup.groups().items():
         var = problem.var("intrinsics", group)
-        hint = None
-        for c in cams:
-            info = problem.obs.cameras.get(c.name)
-            if info is not None and info.initial:
-                hint = info.initial
-                break
-        if hint is None:
-            names = ", ".join(c.name for c in cams)
-            raise InputError(
-                f"{problem.obs.source}: cameras.{cams[0].name}.initial: no initial intrinsics "
-                f"for camera(s) {names}; the hint-free initializer is not implemented yet, "
-                "so every camera (or one camera per intrinsics group) needs `initial`"
-            )
+        hint = _group_hint(problem, cams)
         names = cams[0].param_names
-        vec = np.array([float(hint.get(n, 0.0)) for n in names])
-        for req in ("fx", "fy", "cx", "cy"):
-            if req not in hint:
-                raise InputError(
-                    f"{problem.obs.source}: cameras.{cams[0].name}.initial.{req}: missing "
-                    "(fx, fy, cx, cy are needed to start the solve)"
-                )
-        out[var.key] = vec
-    return out
+        if hint is not None and mode != "corners":
+            for req in ("fx", "fy", "cx", "cy"):
+                if req not in hint:
+                    raise InputError(
+                        f"{problem.obs.source}: cameras.{cams[0].name}.initial.{req}: missing "
+                        "(fx, fy, cx, cy are needed to start the solve)"
+                    )
+            out[var.key] = np.array([float(hint.get(n, 0.0)) for n in names])
+            continue
+        if mode == "hints":
+            raise InputError(
+                f"{problem.obs.source}: cameras.{cams[0].name}.initial: no initial intrinsics for "
+                f"camera(s) {', '.join(c.name for c in cams)} (initialisation mode `hints`; use "
+                "`auto` or `corners` to estimate them from the corners)"
+            )
+        vec, note = intrinsics_from_corners(problem, group, cams, hint)
+        out[var.key], n = refine_intrinsics(problem, group, cams, vec)
+        if n:
+            note += f", refined by a bundle adjustment of {n} of its views"
+        notes.append(f"initial {note}")
+    return out, notes
+
+
+def observation_poses(problem: Problem, intr: dict, mode: str = "auto") -> tuple[list, int]:
+    """Candidate ``camera_T_target`` per ``problem.refs`` entry (the hint, or PnP's solutions,
+    best first; [] if neither works), and the number of images posed by PnP."""
+    out, n_pnp = [], 0
+    for ref in problem.refs:
+        ob = problem.obs.configurations[ref.config].observations[ref.index]
+        if ob.initial_pose is not None and mode != "corners":
+            out.append([np.asarray(ob.initial_pose, float)])
+            continue
+        if mode == "hints":
+            out.append([])
+            continue
+        cam = problem.setup.camera(ref.camera)
+        vec = intr[problem.var("intrinsics", cam.group).key]
+        K = camera_matrix(vec, cam.param_names)
+        cands = pose_candidates(K, opencv_distortion(vec, cam.param_names), ob.target_points,
+                                ob.image_points)
+        n_pnp += bool(cands)
+        out.append(cands)
+    return out, n_pnp
 
 
 class _Propagator:
-    def __init__(self, problem: Problem, scene_size: float):
+    def __init__(self, problem: Problem, scene_size: float, poses: list):
         self.p = problem
         self.L = scene_size
         self.est: dict = {}  # instance -> 4x4
         self._known: dict = {}
         self._inst: dict = {}
         self.items = []
-        for ref in problem.refs:
-            ob = problem.obs.configurations[ref.config].observations[ref.index]
+        self.alts = []  # per item: its candidate camera_T_target (PnP may give two)
+        for ref, cands in zip(problem.refs, poses, strict=True):
             chain = [(f, True) for f in reversed(ref.cam_path)] + [(f, False) for f in ref.tgt_path]
-            self.items.append((ref, chain, ob.initial_pose))
+            self.items.append((ref, chain, cands[0] if cands else None))
+            self.alts.append(list(cands))
+
+    def pick(self, i: int, k: int) -> None:
+        ref, chain, _ = self.items[i]
+        self.items[i] = (ref, chain, self.alts[i][k])
+
+    def poses(self) -> list:
+        return [Q for _, _, Q in self.items]
 
     # instance of an edge in a configuration, or None if the edge is known
     def instance(self, frame: str, ci: int):
@@ -164,8 +222,8 @@ class _Propagator:
     def direct(self) -> bool:
         any_progress = False
         while True:
-            cands = defaultdict(list)
-            for ref, chain, Q in self.items:
+            cands = defaultdict(list)  # instance -> [(item, [estimate per alternative])]
+            for n, (ref, chain, Q) in enumerate(self.items):
                 mats = self.mats(ref, chain)
                 unk = [i for i, M in enumerate(mats) if M is None]
                 if len(unk) != 1 or Q is None:
@@ -177,18 +235,22 @@ class _Propagator:
                 B = np.eye(4)
                 for M in mats[i + 1 :]:
                     B = B @ M
-                U = inv_T(A) @ Q @ inv_T(B)
+                Ai, Bi = inv_T(A), inv_T(B)
                 f, inv = chain[i]
-                cands[self.instance(f, ref.config)].append(inv_T(U) if inv else U)
+                Us = [Ai @ Qa @ Bi for Qa in self.alts[n]]
+                cands[self.instance(f, ref.config)].append((n, [inv_T(U) if inv else U for U in Us]))
             if not cands:
                 return any_progress
-            for inst, Ts in cands.items():
-                self.set_estimate(inst, Ts)
+            for inst, group in cands.items():
+                choice = robust_pick([ts for _, ts in group], self.L)
+                for (n, _), k in zip(group, choice, strict=True):
+                    self.pick(n, k)
+                self.set_estimate(inst, [ts[k] for (_, ts), k in zip(group, choice, strict=True)])
             any_progress = True
 
     def pairs(self) -> bool:
         groups = defaultdict(list)
-        for ref, chain, Q in self.items:
+        for n, (ref, chain, Q) in enumerate(self.items):
             if Q is None:
                 continue
             mats = self.mats(ref, chain)
@@ -206,12 +268,28 @@ class _Propagator:
                 Mid = Mid @ M
             for M in mats[k + 1 :]:
                 C = C @ M
-            Bo = inv_T(A) @ Q @ inv_T(C)
-            groups[tuple(insts) + (chain[i][1], chain[k][1])].append((Bo, Mid))
-        for (u, w, inv_u, inv_w), eqs in sorted(groups.items(), key=lambda kv: -len(kv[1])):
-            sol = solve_pair(eqs)
+            Ai, Ci = inv_T(A), inv_T(C)
+            Bos = [Ai @ Qa @ Ci for Qa in self.alts[n]]
+            k0 = next(k for k, Qa in enumerate(self.alts[n]) if Qa is Q)
+            groups[tuple(insts) + (chain[i][1], chain[k][1])].append((n, Bos, k0, Mid))
+        for (u, w, inv_u, inv_w), rows in sorted(groups.items(), key=lambda kv: -len(kv[1])):
+            choice = [k0 for _, _, k0, _ in rows]
+            sol = None
+            for _ in range(3):  # solve; re-pick each image's PnP alternative; re-solve
+                eqs = [(Bos[k], Mid) for (_, Bos, _, Mid), k in zip(rows, choice, strict=True)]
+                sol = solve_pair(eqs, self.L, thorough=self.depth == 0)
+                if sol is None:
+                    break
+                U, W = sol
+                new = [int(np.argmin([_pose_distance(B, U @ Mid @ W, self.L) for B in Bos]))
+                       for _, Bos, _, Mid in rows]
+                if new == choice:
+                    break
+                choice = new
             if sol is None:
                 continue
+            for (n, _, _, _), k in zip(rows, choice, strict=True):
+                self.pick(n, k)
             U, W = sol
             self.est[u] = inv_T(U) if inv_u else U
             self.est[w] = inv_T(W) if inv_w else W
@@ -227,6 +305,15 @@ class _Propagator:
                     seen.append(inst)
         return seen
 
+    def unknown_instances(self) -> set:
+        out = set()
+        for ref, chain, _ in self.items:
+            for f, _inv in chain:
+                inst = self.instance(f, ref.config)
+                if inst is not None and inst not in self.est:
+                    out.add(inst)
+        return out
+
     def complete(self) -> bool:
         for ref, chain, _ in self.items:
             if any(M is None for M in self.mats(ref, chain)):
@@ -235,6 +322,7 @@ class _Propagator:
 
     def run(self, depth: int = 0) -> bool:
         """Propagate; returns True if a guess was needed."""
+        self.depth = depth
         guessed = False
         while True:
             self.direct()
@@ -256,15 +344,16 @@ class _Propagator:
                         counts[inst] += 1
             inst = max(cands, key=lambda c: counts[c])
             rots = cube_rotations() if depth == 0 else cube_rotations()[:1]
-            saved = dict(self.est)
+            saved, saved_items = dict(self.est), list(self.items)
             for R in rots:
-                self.est = dict(saved)
+                self.est, self.items = dict(saved), list(saved_items)
                 self.est[inst] = make_T(R, np.zeros(3))
                 self.run(depth + 1)
+                self.depth = depth
                 score = self.score()
                 if best is None or score < best[0]:
-                    best = (score, dict(self.est))
-            self.est = best[1]
+                    best = (score, dict(self.est), list(self.items))
+            _, self.est, self.items = best
             return True
 
     def score(self) -> float:
@@ -285,27 +374,69 @@ class _Propagator:
         return tot / max(n, 1)
 
 
-def solve_pair(eqs):
-    """Solve ``B_o = U M_o W`` for constant poses U, W; None when degenerate."""
-    if len(eqs) < 2:
-        return None
-    # rotations: U^T B = M W  ->  X B - M Z = 0 with X = U^T, Z = W
-    rows = []
-    for B, M in eqs:
-        RB, RM = B[:3, :3], M[:3, :3]
-        rows.append(np.hstack([np.kron(RB.T, np.eye(3)), -np.kron(np.eye(3), RM)]))
-    A = np.vstack(rows)
-    _, s, vt = np.linalg.svd(A)
-    if s[-2] < 1e-3 * s[0]:
-        return None  # null space larger than one: the middle motion is degenerate
-    x = vt[-1]
-    X = x[:9].reshape(3, 3, order="F")
-    Z = x[9:].reshape(3, 3, order="F")
-    if np.linalg.det(X) < 0:
-        X, Z = -X, -Z
-    RU = project_rotation(X).T
-    RW = project_rotation(Z)
-    # translations: t_B = RU (RM t_W + t_M) + t_U
+def _rotvecs(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors of a stack of rotation matrices (n, 3, 3)."""
+    c = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(c)
+    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    s = np.sin(th)
+    f = np.where(th < 1e-8, 0.5, th / (2.0 * np.where(s == 0, 1.0, s)))
+    out = f[:, None] * w
+    for i in np.where(np.pi - th < 1e-4)[0]:  # near a half turn: axis from the symmetric part
+        A = (R[i] + np.eye(3)) / 2.0
+        k = int(np.argmax(np.diag(A)))
+        a = A[:, k] / np.sqrt(max(A[k, k], 1e-300))
+        out[i] = th[i] * a * (1.0 if a @ w[i] >= 0 else -1.0)
+    return out
+
+
+def _exp(xi: np.ndarray) -> np.ndarray:
+    w = xi[:3]
+    th = np.linalg.norm(w)
+    R = np.eye(3) if th < 1e-12 else rot_axis_angle(w / th, th)
+    return make_T(R, xi[3:])
+
+
+def _pair_residual(U, W, eqs, L) -> np.ndarray:
+    Binv, M = eqs
+    E = Binv @ (U @ M @ W)
+    return np.concatenate([_rotvecs(E[:, :3, :3]), E[:, :3, 3] / L], axis=1).ravel()
+
+
+def _pair_refine(U, W, eqs, L, iterations: int = 20):
+    """Levenberg-Marquardt on ``B_o^-1 U M_o W = I`` (rotation [rad], translation / L);
+    returns ``(U, W, cost, J)`` with the Jacobian at the end point."""
+    lam = 1e-3
+    r = _pair_residual(U, W, eqs, L)
+    cost = float(r @ r)
+    h = 1e-6
+    steps = [_exp(h * np.eye(6)[i]) for i in range(6)]
+    for _ in range(iterations):
+        J = np.empty((len(r), 12))
+        for i in range(6):
+            J[:, i] = (_pair_residual(U @ steps[i], W, eqs, L) - r) / h
+            J[:, 6 + i] = (_pair_residual(U, W @ steps[i], eqs, L) - r) / h
+        H, g = J.T @ J, J.T @ r
+        done = False
+        while True:
+            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
+            Un, Wn = U @ _exp(step[:6]), W @ _exp(step[6:])
+            rn = _pair_residual(Un, Wn, eqs, L)
+            cn = float(rn @ rn)
+            if cn < cost:
+                done = cost - cn < 1e-10 * max(cost, 1e-300)
+                U, W, r, cost, lam = Un, Wn, rn, cn, max(lam / 10, 1e-9)
+                break
+            lam *= 10
+            if lam > 1e8:
+                return U, W, cost, J
+        if done:
+            break
+    return U, W, cost, J
+
+
+def _pair_translations(RU, RW, eqs):
+    # t_B = RU (RM t_W + t_M) + t_U, linear in (t_U, t_W)
     Am, bm = [], []
     for B, M in eqs:
         Am.append(np.hstack([np.eye(3), RU @ M[:3, :3]]))
@@ -314,35 +445,132 @@ def solve_pair(eqs):
     return make_T(RU, sol[:3]), make_T(RW, sol[3:])
 
 
-def scene_size(problem: Problem) -> float:
-    """Largest camera-target distance among the hints (or the target extent)."""
-    d = [np.linalg.norm(ob.initial_pose[:3, 3]) for _, _, _, ob in problem.obs.iter_observations()
-         if ob.initial_pose is not None]
+def _pair_linear(eqs):
+    """Closed-form rotations (null space of ``X B_o - M_o Z = 0``), or None."""
+    rows = []
+    for B, M in eqs:
+        RB, RM = B[:3, :3], M[:3, :3]
+        rows.append(np.hstack([np.kron(RB.T, np.eye(3)), -np.kron(np.eye(3), RM)]))
+    A = np.vstack(rows)
+    w, V = np.linalg.eigh(A.T @ A)  # ascending: squared singular values of A
+    sv = np.sqrt(np.maximum(w, 0.0))
+    if sv[1] < 1e-3 * sv[-1]:
+        return None
+    x = V[:, 0]
+    X = x[:9].reshape(3, 3, order="F")
+    Z = x[9:].reshape(3, 3, order="F")
+    if np.linalg.det(X) < 0:
+        X, Z = -X, -Z
+    return project_rotation(X).T, project_rotation(Z)
+
+
+def _pose_distance(A: np.ndarray, B: np.ndarray, L: float) -> float:
+    """Rotation angle [rad] + translation distance / L between two poses."""
+    D = inv_T(A) @ B
+    ang = np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))
+    return float(ang + np.linalg.norm(D[:3, 3]) / L)
+
+
+def robust_pick(groups: list[list[np.ndarray]], L: float, tol: float = 0.15) -> list[int]:
+    """For estimates of one transform from several images (each with one or more
+    alternatives), the alternative per image that agrees with most of the others: the
+    candidate with the most images having an alternative within ``tol`` (rad + length/L)
+    wins (ties: earlier alternatives, i.e. the better PnP fits), then each image takes its
+    alternative closest to it."""
+    if all(len(g) == 1 for g in groups) or len(groups) == 1:
+        return [0] * len(groups)
+    C = np.array([c for g in groups for c in g])
+    gid = np.repeat(np.arange(len(groups)), [len(g) for g in groups])
+    alt = np.concatenate([np.arange(len(g)) for g in groups])
+    R, t = C[:, :3, :3], C[:, :3, 3]
+    cos = (np.einsum("aij,bij->ab", R, R) - 1.0) / 2.0
+    D = np.arccos(np.clip(cos, -1.0, 1.0)) + np.linalg.norm(t[:, None] - t[None], axis=2) / L
+    starts = np.flatnonzero(np.r_[True, gid[1:] != gid[:-1]])
+    per_group = np.minimum.reduceat(D, starts, axis=1)  # (candidates, groups)
+    support = (per_group < tol).sum(axis=1) - 1  # minus the candidate's own group
+    best = int(np.lexsort((alt, -support))[0])
+    return [int(k) for k in np.argmin(np.where(gid[None] == np.arange(len(groups))[:, None],
+                                                 D[best][None], np.inf), axis=1) - starts]
+
+
+def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
+    """Solve ``B_o = U M_o W`` for constant poses U, W; None when degenerate.
+
+    Starts: the closed-form rotations and (``thorough``, or when the closed form is
+    degenerate) the 24 cube rotations for U (W then by chordal averaging); translations by
+    linear least squares; the three best starts are refined by
+    Levenberg-Marquardt on rotations and translations together (so a middle motion that is
+    nearly a pure translation still fixes U through the translations). None when the
+    refined Jacobian is rank-deficient (the middle motion does not determine U and W).
+    """
+    if len(eqs) < 2:
+        return None
+    stack = (np.array([inv_T(B) for B, _ in eqs]), np.array([M for _, M in eqs]))
+    starts = []
+    lin = _pair_linear(eqs)
+    rots = ([lin[0]] if lin is not None else []) + (cube_rotations() if thorough or lin is None else [])
+    for RU in rots:
+        RW = project_rotation(sum(M[:3, :3].T @ RU.T @ B[:3, :3] for B, M in eqs))
+        U, W = _pair_translations(RU, RW, eqs)
+        r = _pair_residual(U, W, stack, L)
+        starts.append((float(r @ r), U, W))
+    starts.sort(key=lambda c: c[0])
+    best = None
+    for _, U, W in starts[:3]:
+        U, W, cost, J = _pair_refine(U, W, stack, L)
+        if best is None or cost < best[2]:
+            best = (U, W, cost, J)
+    U, W, _, J = best
+    sv = np.linalg.svd(J, compute_uv=False)
+    if sv[-1] < 1e-6 * sv[0]:
+        return None
+    return U, W
+
+
+def scene_size(problem: Problem, values: dict | None = None, poses: list | None = None) -> float:
+    """Largest camera-target distance: from ``values`` (chains evaluated), else from the
+    per-image ``poses``, else the hints; the target extent x 5 when none is available."""
+    if values is not None:
+        d = []
+        for ref in problem.refs:
+            terms = problem.chain(ref)
+            vals = {k: values[k] for t in terms for k in (t.key, t.scale_key) if k is not None}
+            T, _ = evaluate_chain(terms, vals, want_jac=False)
+            d.append(np.linalg.norm(T[:3, 3]))
+    else:
+        if poses is None:
+            poses = [ob.initial_pose for _, _, _, ob in problem.obs.iter_observations()]
+        d = [np.linalg.norm(Q[:3, 3]) for Q in poses if Q is not None]
+    d = [x for x in d if np.isfinite(x) and x > 0]
     if d:
         return float(max(d))
     ext = [np.ptp(ob.target_points, axis=0).max() for _, _, _, ob in problem.obs.iter_observations()]
     return float(max(ext) * 5 if ext else 1.0)
 
 
-def initial_values(problem: Problem, L: float | None = None) -> tuple[dict, list[str]]:
-    """Initial numpy values of every variable, from the hints; and notes on how."""
-    notes: list[str] = []
-    L = scene_size(problem) if L is None else L
-    missing = [
-        f"configurations[{r.config}].observations[{r.index}]"
-        for r in problem.refs
-        if problem.obs.configurations[r.config].observations[r.index].initial_pose is None
-        and (r.cam_path or r.tgt_path)
-    ]
-    init: dict = intrinsics_from_hints(problem)
-    prop = _Propagator(problem, L)
+def initial_values(problem: Problem, L: float | None = None, mode: str = "auto") -> tuple[dict, list[str]]:
+    """Initial numpy values of every variable (see the module text); and notes on how."""
+    if mode not in MODES:
+        raise InputError(f"initialisation mode {mode!r}: expected one of {', '.join(MODES)}")
+    init, notes = initial_intrinsics(problem, mode)
+    poses, n_pnp = observation_poses(problem, init, mode)
+    if n_pnp:
+        notes.append(f"initial camera_T_target of {n_pnp} image(s) by PnP from the corners")
+    L = scene_size(problem, poses=[c[0] if c else None for c in poses]) if L is None else L
+    prop = _Propagator(problem, L, poses)
     guessed = prop.run()
     if not prop.complete():
+        missing = [
+            f"configurations[{r.config}].observations[{r.index}]"
+            for r, Q in zip(problem.refs, poses, strict=True)
+            if not Q and (r.cam_path or r.tgt_path)
+        ]
+        left = sorted({f"{f}" + ("" if c is None else f"@{problem.obs.configurations[c].id}")
+                       for f, c in prop.unknown_instances()})
         where = "; ".join(missing[:3]) if missing else "the tree"
         raise InputError(
-            f"{problem.obs.source}: cannot compute initial values from the hints "
-            f"(initial_pose missing or insufficient at {where}); the hint-free initializer "
-            "is not implemented yet"
+            f"{problem.obs.source}: cannot compute initial values of {', '.join(left[:6])}: no "
+            f"camera_T_target (hint or PnP) reaches them (missing at {where})"
         )
     for v in problem.variables:
         if v.role == "rigid":
@@ -360,14 +588,15 @@ def initial_values(problem: Problem, L: float | None = None) -> tuple[dict, list
         elif v.role == "scale":
             init[v.key] = 1.0
     if guessed:
-        notes.append("initial values: a rigid edge was guessed (24 cube rotations) and refined "
-                     "by a pose-level fit to the hints")
-        init = refine_poses(problem, init, L)
+        notes.append("initial values: a rigid edge was guessed (24 cube rotations)")
+    if guessed or n_pnp:
+        init = refine_poses(problem, init, L, prop.poses())
+        notes.append("initial values refined by a pose-level fit to the per-image poses")
     return init, notes
 
 
-def refine_poses(problem: Problem, init: dict, L: float) -> dict:
-    """Least-squares fit of all pose/joint variables to the ``initial_pose`` hints."""
+def refine_poses(problem: Problem, init: dict, L: float, poses: list) -> dict:
+    """Least-squares fit of all pose/joint variables to the per-image ``camera_T_target``."""
     import gtsam
 
     from .factors.pose_residual import make_pose_factor
@@ -376,12 +605,11 @@ def refine_poses(problem: Problem, init: dict, L: float) -> dict:
     vals = gtsam.Values()
     kinds = problem.kinds
     keys = set()
-    for ref in problem.refs:
-        ob = problem.obs.configurations[ref.config].observations[ref.index]
-        if ob.initial_pose is None:
+    for ref, Q in zip(problem.refs, poses, strict=True):
+        if Q is None:
             continue
         terms = problem.chain(ref)
-        f = make_pose_factor(terms, ob.initial_pose, L, kinds)
+        f = make_pose_factor(terms, Q, L, kinds)
         if f is None:
             continue
         graph.add(f)

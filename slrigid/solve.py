@@ -42,6 +42,7 @@ class SolveOptions:
     check_rank: bool = True
     loss: str | None = None  # per-corner robust loss "huber:K" | "cauchy:K" [px] (slrigid.robust)
     reject: float | None = None  # iterative outlier rejection at this many sigmas (slrigid.robust)
+    init: str = "auto"  # initial values: "auto" | "hints" | "corners" (slrigid.initialize)
 
 
 def residual_stats(e: np.ndarray) -> dict:
@@ -312,6 +313,8 @@ def check_determined(problem: Problem, graph, vals, L: float, max_dense: int = 4
     Hs = H * s[:, None] * s[None, :]
     d = np.sqrt(np.maximum(np.diag(Hs), 1e-300))
     Hn = Hs / d[:, None] / d[None, :]
+    if _clearly_determined(Hn, 1e-10):
+        return
     w, V = np.linalg.eigh(Hn)
     bad = np.where(w < 1e-10 * max(w.max(), 1.0))[0]
     if len(bad) == 0:
@@ -329,6 +332,33 @@ def check_determined(problem: Problem, graph, vals, L: float, max_dense: int = 4
         f"{problem.obs.source}: the data leave {len(bad)} direction(s) undetermined "
         f"(beyond the gauge freedoms, which are fixed): " + "; ".join(words)
     )
+
+
+def _clearly_determined(Hn: np.ndarray, rel: float) -> bool:
+    """True when every eigenvalue of ``Hn`` exceeds ``rel * max(lambda_max, 1)``, without an
+    eigendecomposition: with ``tau = rel * max(g, 1)``, ``g`` the Gershgorin bound (>=
+    lambda_max), ``Hn - tau I`` has a symmetric LDL^T factorisation with positive pivots iff
+    ``Hn > tau I`` (Sylvester). The factorisation is SuperLU's (sparse, fill-reducing
+    symmetric ordering, no pivoting): milliseconds where dense ``eigh`` takes seconds in a
+    threaded BLAS on a loaded machine. False leaves the decision (and the naming of the
+    directions) to the dense eigendecomposition.
+    """
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+
+    n = len(Hn)
+    if n == 0:
+        return True
+    g = float(np.max(np.sum(np.abs(Hn), axis=1)))
+    M = sp.csc_matrix(Hn - rel * max(g, 1.0) * np.eye(n))
+    try:
+        lu = sla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                      options={"SymmetricMode": True})
+    except RuntimeError:  # exactly singular
+        return False
+    if not np.array_equal(lu.perm_r, lu.perm_c):  # an off-diagonal pivot: not the LDL^T
+        return False
+    return bool(np.all(lu.U.diagonal() > 0))
 
 
 def _ordering(problem: Problem):
@@ -374,8 +404,6 @@ def calibrate(
     SolveError
         The solve did not converge or produced non-finite values (CLI exit 1).
     """
-    import gtsam
-
     from .readers import check_consistency
 
     opts = options or SolveOptions()
@@ -389,38 +417,33 @@ def calibrate(
     check_consistency(s, observations)
     t0 = time.perf_counter()
     problem = Problem.build(s, observations)
-    L = scene_size(problem)
     if initial is None:
-        init, init_notes = initial_values(problem, L)
+        init, init_notes = initial_values(problem, mode=opts.init)
     else:
         init, init_notes = dict(initial), ["initial values given by the caller"]
+    L = scene_size(problem, init)
     t_init = time.perf_counter() - t0
     gauge = analyse_gauge(problem, init, L, opts.pin_sigma)
     graph, specs = build_graph(problem, init, gauge, gauge_at or init, loss=loss)
     vals = to_gtsam_values(problem, init)
     if opts.check_rank:
         check_determined(problem, graph, vals, L)
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(opts.max_iterations)
-    params.setRelativeErrorTol(opts.relative_error_tol)
-    params.setAbsoluteErrorTol(opts.absolute_error_tol)
-    params.setDiagonalDamping(opts.diagonal_damping)
     t1 = time.perf_counter()
     initial_error = graph.error(vals)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, vals, params)
-    result = optimizer.optimize()
+    result, iters, final_error, lam, termination = _run_lm(graph, vals, opts, opts.diagonal_damping)
+    if termination != "converged" and initial is None:
+        # LM from a kinematic estimate that is far off can stall with one damping and pass with
+        # the other (the shared ladybug set from the corners alone: only with Marquardt's
+        # diagonal damping); retry once with the other one.
+        retry = _run_lm(graph, vals, opts, not opts.diagonal_damping)
+        if retry[4] == "converged" or retry[2] < final_error:
+            init_notes.append(f"LM stalled ({termination} after {iters} iterations) and was re-run "
+                              f"with diagonal damping {'off' if opts.diagonal_damping else 'on'}")
+            result, iters2, final_error, lam, termination = retry
+            iters += iters2
     t_lm = time.perf_counter() - t1
-    iters = optimizer.iterations()
-    final_error = optimizer.error()
-    lam = optimizer.lambda_()
     if not np.isfinite(final_error):
         raise SolveError("the solve produced a non-finite error", {"iterations": iters})
-    if iters >= opts.max_iterations:
-        termination = "max_iterations"
-    elif lam >= params.getlambdaUpperBound():
-        termination = "lambda_upper_bound"
-    else:
-        termination = "converged"
     values = from_gtsam_values(problem, result)
     for k, x in values.items():
         if not np.all(np.isfinite(x)):
@@ -464,6 +487,27 @@ def calibrate(
             {"solver": solver, "residuals": residuals},
         )
     return res
+
+
+def _run_lm(graph, vals, opts: SolveOptions, diagonal_damping: bool):
+    """One GTSAM LM run: ``(values, iterations, final error, lambda, termination)``."""
+    import gtsam
+
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(opts.max_iterations)
+    params.setRelativeErrorTol(opts.relative_error_tol)
+    params.setAbsoluteErrorTol(opts.absolute_error_tol)
+    params.setDiagonalDamping(diagonal_damping)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, vals, params)
+    result = optimizer.optimize()
+    iters, err, lam = optimizer.iterations(), optimizer.error(), optimizer.lambda_()
+    if iters >= opts.max_iterations:
+        termination = "max_iterations"
+    elif lam >= params.getlambdaUpperBound():
+        termination = "lambda_upper_bound"
+    else:
+        termination = "converged"
+    return result, iters, err, lam, termination
 
 
 def evaluate_residuals(problem: Problem, specs, values: dict):

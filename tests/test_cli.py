@@ -205,10 +205,7 @@ def test_entry_point_help_and_usage():
     assert r.returncode == 2 and "Traceback" not in r.stderr
 
 
-@pytest.mark.parametrize("what", ["initial", "initial_pose"])
-def test_missing_hints_exit_2(stereo, capsys, what):
-    """Until the hint-free initializer lands, a file without hints gets a clear error."""
-    tmp, setup, obs = stereo
+def _strip(obs, what):
     if what == "initial":
         for cam in obs["cameras"].values():
             cam.pop("initial", None)
@@ -216,7 +213,30 @@ def test_missing_hints_exit_2(stereo, capsys, what):
         for cfg in obs["configurations"]:
             for ob in cfg["observations"]:
                 ob.pop("initial_pose", None)
+
+
+@pytest.mark.parametrize("what", ["initial", "initial_pose"])
+def test_missing_hints_exit_2_in_hints_mode(stereo, capsys, what):
+    """``--init hints`` insists on hints: a file without them gets a clear error."""
+    tmp, setup, obs = stereo
+    _strip(obs, what)
     s, o = write(tmp, setup, obs)
-    code, _, err = run(capsys, s, o, tmp / "out")
+    code, _, err = run(capsys, s, o, tmp / "out", "--init", "hints")
     assert code == 2, err
     assert "observations.json" in err and "initial" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("what", ["initial", "initial_pose"])
+def test_missing_hints_solved_from_corners(stereo, capsys, what):
+    """By default missing hints are estimated from the corners; same optimum as with hints."""
+    tmp, setup, obs = stereo
+    s, o = write(tmp, setup, obs)
+    code, _, err = run(capsys, s, o, tmp / "with")
+    assert code == 0, err
+    _strip(obs, what)
+    s, o = write(tmp, setup, obs)
+    code, _, err = run(capsys, s, o, tmp / "without")
+    assert code == 0, err
+    a = json.loads((tmp / "with" / "calibration.json").read_text())["residuals"]["all"]
+    b = json.loads((tmp / "without" / "calibration.json").read_text())["residuals"]["all"]
+    assert b["rms_px_per_coordinate"] == pytest.approx(a["rms_px_per_coordinate"], rel=1e-6)

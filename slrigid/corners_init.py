@@ -1,0 +1,256 @@
+"""Initial intrinsics and per-image poses from the corners alone (no hints).
+
+This is the first half of Caliber's kinematic estimation: every observation gets its own
+``camera_T_target`` before anything is known about the tree.
+
+Intrinsics, per intrinsics group (the views of every camera of the group are pooled):
+
+- **planar targets** (all target points within 1e-4 of the target's extent of a plane):
+  Zhang's closed form as OpenCV implements it in ``cv2.initCameraMatrix2D`` (one
+  homography per view; principal point at the image centre, square pixels, no skew,
+  no distortion). It needs views that are not all parallel to each other.
+- **non-planar targets** (>= 6 points per view): the direct linear transform of each view
+  (``P = K [R | t]``, RQ decomposition); the median focal length over views, principal point
+  at the image centre.
+
+Entries named in the camera's ``fix`` are held at the observations' ``initial`` value, else 0
+(FORMATS.md); ``fx``, ``fy``, ``cx``, ``cy`` cannot be fixed without an initial value.
+
+Then a short bundle adjustment of the group alone refines them (distortion included): up to
+``MAX_REFINE_VIEWS`` views spread over the group's cameras, each with its own free
+``camera_T_target``, by GTSAM LM with the project's own reprojection factor (so every lens
+model is covered). Homographies of small or distorted boards can put the closed-form focal
+length far off (on the shared ladybug set, 781 px against 378 at the optimum); the rigid
+chains cannot be started from poses that far off.
+
+Poses: ``camera_T_target`` of each observation by PnP with those intrinsics (and the hinted
+distortion, if any): ``SOLVEPNP_IPPE`` on planar targets (closed form, the better of its two
+solutions), ``SOLVEPNP_SQPNP`` on non-planar ones.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+from .kinematics import inv_T, make_T
+
+PLANAR_TOL = 1e-4
+MAX_REFINE_VIEWS = 8
+
+
+def plane_frame(points: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    """``(target_T_plane, plane_points)`` if the points are planar, else ``(None, points)``.
+
+    ``plane_points`` have z = 0 and ``target_T_plane @ [p, 1]`` gives the target points.
+    """
+    P = np.asarray(points, float)
+    c = P.mean(axis=0)
+    _, s, vt = np.linalg.svd(P - c)
+    extent = max(float(s[0]), 1e-300)
+    if s[2] > PLANAR_TOL * extent:
+        return None, P
+    if np.all(np.abs(P[:, 2] - P[0, 2]) <= PLANAR_TOL * np.ptp(P, axis=0).max()):
+        T = make_T(np.eye(3), np.array([0.0, 0.0, P[0, 2]]))
+    else:
+        R = vt.T.copy()
+        if np.linalg.det(R) < 0:
+            R[:, 2] = -R[:, 2]
+        T = make_T(R, c)
+    Q = (P - T[:3, 3]) @ T[:3, :3]
+    Q[:, 2] = 0.0
+    return T, Q
+
+
+def camera_matrix(vec: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+    d = dict(zip(names, vec, strict=True))
+    return np.array([[d["fx"], d.get("s", 0.0), d["cx"]], [0.0, d["fy"], d["cy"]], [0, 0, 1.0]])
+
+
+def opencv_distortion(vec: np.ndarray, names: tuple[str, ...]) -> np.ndarray | None:
+    """OpenCV (k1, k2, p1, p2) from a Cal3DS2-style vector, or None for other models."""
+    d = dict(zip(names, vec, strict=True))
+    if set(names) != {"fx", "fy", "s", "cx", "cy", "k1", "k2", "p1", "p2"}:
+        return None
+    return np.array([d["k1"], d["k2"], d["p1"], d["p2"]], float)
+
+
+def _dlt_focal(target_points: np.ndarray, image_points: np.ndarray) -> float | None:
+    """Focal length from the DLT of one non-planar view, or None if degenerate."""
+    import cv2
+
+    X = np.asarray(target_points, float)
+    x = np.asarray(image_points, float)
+    if len(X) < 6:
+        return None
+    rows = []
+    for (a, b, c), (u, v) in zip(X, x, strict=True):
+        rows.append([a, b, c, 1, 0, 0, 0, 0, -u * a, -u * b, -u * c, -u])
+        rows.append([0, 0, 0, 0, a, b, c, 1, -v * a, -v * b, -v * c, -v])
+    _, s, vt = np.linalg.svd(np.asarray(rows))
+    if s[-2] < 1e-9 * s[0]:
+        return None
+    P = vt[-1].reshape(3, 4)
+    K = cv2.decomposeProjectionMatrix(P)[0]
+    K = K / K[2, 2]
+    f = 0.5 * (abs(K[0, 0]) + abs(K[1, 1]))
+    return float(f) if np.isfinite(f) and f > 0 else None
+
+
+def intrinsics_from_corners(problem, group: str, cams, hint: dict | None) -> tuple[np.ndarray, str]:
+    """Initial intrinsics vector of one group; and a note saying how it was found."""
+    import cv2
+
+    names = cams[0].param_names
+    fixed = set(cams[0].fix)
+    hint = hint or {}
+    for req in ("fx", "fy", "cx", "cy"):
+        if req in fixed and req not in hint:
+            raise InputError(
+                f"{problem.obs.source}: cameras.{cams[0].name}.initial.{req}: `{req}` is fixed "
+                "in the setup but has no initial value to be fixed at"
+            )
+    cam_names = {c.name for c in cams}
+    w, h = cams[0].image_size
+    planar_obj, planar_img, focals = [], [], []
+    for _, _, _, ob in problem.obs.iter_observations():
+        if ob.camera not in cam_names or len(ob.image_points) < 4:
+            continue
+        T, Q = plane_frame(ob.target_points)
+        if T is not None:
+            planar_obj.append(Q.astype(np.float64))
+            planar_img.append(np.asarray(ob.image_points, np.float64))
+        else:
+            f = _dlt_focal(ob.target_points, ob.image_points)
+            if f is not None:
+                focals.append(f)
+    label = f"intrinsics group {group!r}" if len(cams) > 1 or group != cams[0].name else (
+        f"camera {cams[0].name!r}")
+    f = None
+    how = ""
+    if len(planar_obj) >= 2:
+        K = cv2.initCameraMatrix2D(planar_obj, planar_img, (int(w), int(h)), 1.0)
+        if np.all(np.isfinite(K)) and K[0, 0] > 0:
+            f = float(K[0, 0])
+            how = f"Zhang's closed form over {len(planar_obj)} planar views"
+    if f is None and focals:
+        f = float(np.median(focals))
+        how = f"DLT over {len(focals)} non-planar views"
+    if f is None:
+        raise InputError(
+            f"{problem.obs.source}: cannot estimate the intrinsics of {label} from the corners: "
+            f"it needs >= 2 views of a planar target (or >= 1 of a non-planar one with >= 6 "
+            f"points); it has {len(planar_obj)} planar and {len(focals)} usable non-planar views. "
+            f"Give cameras.{cams[0].name}.initial or more views"
+        )
+    start = {"fx": f, "fy": f, "cx": (w - 1) / 2.0, "cy": (h - 1) / 2.0}
+    vec = np.array([float(hint[n]) if n in fixed and n in hint else start.get(n, 0.0) for n in names])
+    return vec, f"{label}: {how} (f = {f:.6g} px)"
+
+
+def pose_candidates(K: np.ndarray, dist, target_points, image_points) -> list[np.ndarray]:
+    """``camera_T_target`` candidates by PnP, best reprojection first; [] when PnP fails.
+
+    A planar target gives IPPE's two solutions (a small or distant board is often ambiguous
+    between a pose and its mirror tilt; the tree's consistency picks between them).
+    """
+    import cv2
+
+    T_tp, Q = plane_frame(target_points)
+    img = np.asarray(image_points, np.float64).reshape(-1, 1, 2)
+    if T_tp is not None:
+        if len(Q) < 4:
+            return []
+        flags = cv2.SOLVEPNP_IPPE
+    else:
+        if len(Q) < 6:
+            return []
+        flags, T_tp = cv2.SOLVEPNP_SQPNP, np.eye(4)
+    try:
+        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(Q.reshape(-1, 1, 3), img, K, dist, flags=flags)
+    except cv2.error:
+        return []
+    out = []
+    for rvec, tvec in zip(rvecs[:n], tvecs[:n], strict=True):
+        if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+            continue
+        R, _ = cv2.Rodrigues(rvec)
+        T = make_T(R, np.asarray(tvec, float).ravel()) @ inv_T(T_tp)
+        if T[2, 3] > 0:
+            out.append(T)
+    return out
+
+
+def pose_from_corners(K: np.ndarray, dist, target_points, image_points) -> np.ndarray | None:
+    """The best ``camera_T_target`` by PnP; None when it fails or is behind the camera."""
+    c = pose_candidates(K, dist, target_points, image_points)
+    return c[0] if c else None
+
+
+def _spread(items: list, n: int) -> list:
+    if len(items) <= n:
+        return list(items)
+    idx = np.unique(np.linspace(0, len(items) - 1, n).round().astype(int))
+    return [items[i] for i in idx]
+
+
+def refine_intrinsics(problem, group: str, cams, vec: np.ndarray, max_views: int = MAX_REFINE_VIEWS,
+                      iterations: int = 30) -> tuple[np.ndarray, int]:
+    """Bundle-adjust the group's intrinsics over a few of its views (see the module text);
+    returns the refined vector and the number of views used (0: not refined)."""
+    import gtsam
+
+    from .factors.chain import Term
+    from .factors.lens import get_model
+    from .factors.priors import make_pin_factor
+    from .factors.reprojection import ReprojectionSpec, make_reprojection_factor
+    from .factors.values import CAL3DS2, POSE, VECTOR, read_value
+    from .initialize import insert_value
+
+    cam = cams[0]
+    model = get_model(cam.model)
+    kind = CAL3DS2 if cam.model == "Cal3DS2" else VECTOR
+    K = camera_matrix(vec, cam.param_names)
+    dist = opencv_distortion(vec, cam.param_names)
+    per_cam = {c.name: [] for c in cams}
+    for _, _, _, ob in problem.obs.iter_observations():
+        if ob.camera in per_cam and len(ob.image_points) >= 6:
+            per_cam[ob.camera].append(ob)
+    # round-robin over cameras, each camera's views spread over its sequence
+    lists = [_spread(v, max_views) for v in per_cam.values() if v]
+    chosen = []
+    while len(chosen) < max_views and any(lists):
+        for lst in lists:
+            if lst and len(chosen) < max_views:
+                chosen.append(lst.pop(0))
+    graph, vals = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    ck = gtsam.symbol("k", 0)
+    free = np.array([n not in cam.fix for n in cam.param_names], dtype=float)
+    n = 0
+    for i, ob in enumerate(chosen):
+        T = pose_from_corners(K, dist, ob.target_points, ob.image_points)
+        if T is None:
+            continue
+        key = gtsam.symbol("x", i)
+        spec = ReprojectionSpec([Term("pose", key=key)], ck, model, ob.image_points, ob.target_points,
+                                free, {ck: kind, key: POSE})
+        graph.add(make_reprojection_factor(spec))
+        insert_value(vals, key, POSE, T)
+        n += 1
+    if n < 2:
+        return vec, 0
+    insert_value(vals, ck, kind, vec)
+    rows = [i for i, nm in enumerate(cam.param_names) if nm in cam.fix]
+    if rows:
+        graph.add(make_pin_factor(ck, kind, vec, rows, 1.0))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(iterations)
+    params.setRelativeErrorTol(1e-6)
+    try:
+        res = gtsam.LevenbergMarquardtOptimizer(graph, vals, params).optimize()
+    except RuntimeError:  # an indeterminant system: keep the closed form
+        return vec, 0
+    out = np.asarray(read_value(res, ck, kind), float)
+    if not np.all(np.isfinite(out)) or out[0] <= 0 or out[1] <= 0:
+        return vec, 0
+    return out, n
