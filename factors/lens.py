@@ -274,3 +274,30 @@ MODELS: dict[str, LensModel] = {
 
 def get_model(name: str) -> LensModel:
     return MODELS[name]
+
+
+def from_cal3ds2(name: str, ds2: np.ndarray, max_angle: float = np.radians(60.0)) -> np.ndarray:
+    """A start for model ``name`` from Cal3DS2 parameters ``ds2`` (e.g. a Cal3DS2 optimum).
+
+    ``Cal3DS2``: unchanged. ``Cal3Unified``: the same with ``xi = 0`` (the same lens
+    exactly). ``radial6``: fx .. cy, k1, k2, zeros (p1, p2 dropped). ``Cal3Fisheye``: fx .. cy
+    and k1 .. k4 fitted by linear least squares to Cal3DS2's radial curve
+    ``theta -> tan(theta) g(tan(theta))`` for off-axis angles up to ``max_angle`` [rad]
+    (tangential terms dropped).
+    """
+    ds2 = np.asarray(ds2, dtype=float)
+    if name == "Cal3DS2":
+        return ds2.copy()
+    if name == "Cal3Unified":
+        return np.concatenate([ds2, [0.0]])
+    if name == "radial6":
+        return np.concatenate([ds2[:7], np.zeros(4)])
+    if name == "Cal3Fisheye":
+        k1, k2 = ds2[5:7]
+        th = np.linspace(1e-3, max_angle, 200)
+        r = np.tan(th)
+        rd = r * (1.0 + k1 * r**2 + k2 * r**4)
+        A = np.stack([th ** (2 * i + 3) for i in range(4)], axis=1)  # theta^3 .. theta^9
+        k, *_ = np.linalg.lstsq(A, rd - th, rcond=None)
+        return np.concatenate([ds2[:5], k])
+    raise KeyError(name)

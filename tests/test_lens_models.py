@@ -130,6 +130,24 @@ def test_special_cases():
     np.testing.assert_allclose(r, f * theta, rtol=1e-12)
 
 
+def test_from_cal3ds2_starts():
+    """Unified(xi = 0) and radial6 reproduce a tangential-free Cal3DS2 exactly; the fitted
+    fisheye is within 0.5 px of it over the fitted field (0.14 px at its edge)."""
+    from slrigid.factors.lens import from_cal3ds2
+
+    ds2 = np.array([380.0, 378.0, 0.0, 400.0, 310.0, -0.25, 0.06, 0.0, 0.0])
+    rng = np.random.default_rng(5)
+    pts = front_points(rng, 200, 50.0)
+    want = MODELS["Cal3DS2"].project(ds2, pts, want_jac=False)[0]
+    for name, tol in (("Cal3Unified", 1e-9), ("radial6", 1e-9), ("Cal3Fisheye", 0.5), ("Cal3DS2", 0)):
+        q = from_cal3ds2(name, ds2, np.radians(50.0))
+        assert len(q) == MODELS[name].dim
+        got = MODELS[name].project(q, pts, want_jac=False)[0]
+        assert np.max(np.abs(got - want)) <= tol, name
+    with pytest.raises(KeyError):
+        from_cal3ds2("pinhole", ds2)
+
+
 # ------------------------------------------------------------------- setup file / CLI
 MODEL_EXTRA = {  # lens truth beyond fx, fy, s, cx, cy
     "Cal3Fisheye": {"k1": 0.03, "k2": -0.01, "k3": 0.004, "k4": -0.001},
@@ -298,3 +316,29 @@ def test_ladybug_radial6_reaches_caliber(shared_dir, tmp_path):
     got_k = [mine[f"k{i}"] for i in range(1, 7)]
     want_k = [theirs["k1"], theirs["k2"], *theirs["kr"]]
     np.testing.assert_allclose(got_k, want_k, rtol=5e-3, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_ladybug_radial6_hint_free_via_cal3ds2(shared_dir, tmp_path):
+    """Without hints: solve Cal3DS2 from the corners (``init="corners"``), convert its
+    optimum with ``from_cal3ds2`` and solve radial6 from there: Caliber's residual again."""
+    import slrigid
+    from slrigid.factors.lens import from_cal3ds2
+    from slrigid.solve import SolveOptions
+
+    d = shared_dir / "ladybug"
+    s0 = slrigid.load_setup(d / "setup.yaml")
+    ds2 = calibrate(s0, slrigid.load_observations(d / "observations.json", s0),
+                    options=SolveOptions(init="corners"))
+    assert ds2.residuals["all"]["rms_px_per_coordinate"] == pytest.approx(CAL3DS2_LADYBUG, rel=1e-6)
+    s, o, ref = ladybug_radial6(shared_dir, tmp_path)
+    setup = slrigid.load_setup(s)
+    obs = slrigid.load_observations(o, setup)
+    p = Problem.build(setup, obs)
+    init = {}
+    for v in p.variables:
+        x = ds2.values[ds2.problem.var(v.role, v.name, v.config).key]
+        init[v.key] = from_cal3ds2("radial6", x) if v.role == "intrinsics" else x
+    res = calibrate(setup, obs, initial=init)
+    rms = res.residuals["all"]["rms_px_per_coordinate"]
+    assert rms == pytest.approx(ref["rms_px_per_coordinate"], rel=1e-6)
