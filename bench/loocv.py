@@ -2,15 +2,17 @@
 
 Usage::
 
-    python -m bench.loocv [--part datasets|compare|synth|all] [--seeds 20] [--noise 0.5]
+    python -m bench.loocv [--part datasets|speedup|compare|synth|all] [--seeds 20] [--noise 0.5]
 
 ``datasets``: per dataset, exact LOOCV (jobs 1 and jobs 2, identical numbers required), fast
 LOOCV, the independent reference exact LOOCV and Caliber's published figure; timings against
 one full solve (median of 3, from the file's hints); Ladybug also with Caliber's ``radial6``
-lens (a modified setup written to a temp dir). ``compare``: ``slrigid.compare`` over the
-two-arm gantry's variants. ``synth``: synthetic spherical gantries (slrigid.synth), seeds
-0..N-1, axes tilted 2 deg (no offset) and exactly perpendicular; counts how often the
-``perpendicular`` variant is significantly worse than ``base`` (exact LOOCV, z > 2).
+lens (a modified setup written to a temp dir). ``speedup``: jobs 1 vs 2 on the two-arm
+gantry with CPU accounting (the wall-clock speed-up needs otherwise idle cores).
+``compare``: ``slrigid.compare`` over the two-arm gantry's variants. ``synth``: synthetic
+spherical gantries (slrigid.synth), seeds 0..N-1, axes tilted 2 deg (no offset) and exactly
+perpendicular; counts how often the ``perpendicular`` variant is significantly worse than
+``base`` (exact LOOCV, z > 2).
 Prints Markdown. Needs ../shared/datasets/caliber beside the project for the first two.
 """
 
@@ -106,6 +108,33 @@ def datasets(jobs: int) -> str:
     return head + "\n" + "\n".join(rows)
 
 
+def speedup(jobs: int, repeats: int) -> str:
+    """Exact LOOCV of the two-arm gantry (59 folds) with jobs 1 and ``jobs``: wall and CPU
+    seconds (this process and its children), and the load average (other work on the box)."""
+    s, o, _ = load("two_arm_gantry")
+    full = slrigid.calibrate(s, o)
+    rows = []
+    for _ in range(repeats):
+        for j in (1, jobs):
+            la = os.getloadavg()[0]
+            c0, t0 = os.times(), time.perf_counter()
+            lo = loocv(s, o, full=full, jobs=j, progress=False)
+            wall = time.perf_counter() - t0
+            c1 = os.times()
+            cpu = (c1.user - c0.user) + (c1.system - c0.system) + (c1.children_user - c0.children_user) \
+                + (c1.children_system - c0.children_system)
+            rows.append((j, wall, cpu, la, lo.rms))
+    lines = ["| jobs | wall s | CPU s (self + workers) | CPU/wall (cores used) | load avg before |"
+             " LOOCV RMS |",
+             "|---|---|---|---|---|---|"]
+    for j, wall, cpu, la, rms in rows:
+        lines.append(f"| {j} | {wall:.2f} | {cpu:.2f} | {cpu / wall:.2f} | {la:.1f} | {rms:.6f} |")
+    w1 = statistics.median(r[1] for r in rows if r[0] == 1)
+    w2 = statistics.median(r[1] for r in rows if r[0] == jobs)
+    lines.append(f"\nmedian wall speed-up jobs {jobs} vs 1: **{w1 / w2:.2f}x**")
+    return "\n".join(lines)
+
+
 def two_arm_compare(jobs: int) -> str:
     s, o, ref = load("two_arm_gantry")
     c = compare(s, o, ["base", *s.variants], jobs=jobs, progress=False)
@@ -143,7 +172,8 @@ def synth(seeds: int, noise: float, jobs: int, method: str) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=("datasets", "compare", "synth", "all"), default="all")
+    ap.add_argument("--part", choices=("datasets", "speedup", "compare", "synth", "all"), default="all")
+    ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--noise", type=float, default=0.5)
     ap.add_argument("--jobs", type=int, default=2)
@@ -154,6 +184,8 @@ def main() -> None:
           f"load average at start {load1:.1f}; `python -m bench.loocv --part {a.part}`\n")
     if a.part in ("datasets", "all"):
         print(datasets(a.jobs) + "\n")
+    if a.part in ("speedup", "all"):
+        print(speedup(a.jobs, a.repeats) + "\n")
     if a.part in ("compare", "all"):
         print(two_arm_compare(a.jobs) + "\n")
     if a.part in ("synth", "all"):
