@@ -81,6 +81,11 @@ MAX_OBSERVATIONS_BYTES = 2**30
 ROTATION_TOL = 1e-6
 #: Axes shorter than this are refused as zero (they are normalised to unit length).
 MIN_AXIS_NORM = 1e-9
+#: Largest accepted magnitude of any number in the files (lengths, pixels, angles, intrinsics):
+#: beyond it squares of residuals lose all precision or overflow.
+MAX_MAGNITUDE = 1e15
+#: Largest accepted image width or height [px].
+MAX_IMAGE_SIDE = 2**20
 #: Accepted spellings of camera parameters (FORMATS.md writes Cal3DS2's cx, cy as u0, v0).
 PARAM_ALIASES = {"u0": "cx", "v0": "cy"}
 
@@ -184,10 +189,47 @@ def _overridden(setup: Setup) -> set[str]:
 
 
 class _NonFinite:
-    """Stand-in for a ``NaN``/``Infinity`` literal met in JSON (reported with its path)."""
+    """Stand-in for a ``NaN``/``Infinity`` literal or an over-long integer met in JSON
+    (reported with its path)."""
 
-    def __init__(self, text: str):
+    def __init__(self, text: str, why: str = "NaN and Infinity are not JSON numbers"):
         self.text = text
+        self.why = why
+
+
+#: Python refuses to convert integers with more digits than this from text.
+_MAX_INT_DIGITS = 4000
+# a JSON or YAML escape of a UTF-16 surrogate (\ud800 ... \udfff), lone or paired
+_SURROGATE_ESCAPE = re.compile(r"\\u[dD][89a-fA-F]|\\U0000[dD][89a-fA-F]")
+
+
+def _bad_text(s: str) -> bool:
+    """True for a string that is not valid Unicode text (a lone surrogate)."""
+    try:
+        s.encode("utf-8")
+    except UnicodeEncodeError:
+        return True
+    return False
+
+
+def _check_unicode(data: Any, file: str) -> None:
+    """Refuse strings (keys or values) holding lone surrogates, naming the first one's path."""
+    stack: list[tuple[str, Any]] = [("", data)]
+    while stack:
+        path, v = stack.pop()
+        if isinstance(v, str):
+            if _bad_text(v):
+                raise ConfigError(file, path, f"expected valid Unicode text, got {v!r} (a lone "
+                                              "UTF-16 surrogate escape)")
+        elif isinstance(v, dict):
+            items = list(v.items())
+            for k, _ in items:
+                if isinstance(k, str) and _bad_text(k):
+                    raise ConfigError(file, path, f"expected valid Unicode text, got the key "
+                                                  f"{k!r} (a lone UTF-16 surrogate escape)")
+            stack.extend(reversed([(_key(path, k), x) for k, x in items]))
+        elif isinstance(v, list):
+            stack.extend(reversed([(_key(path, i), x) for i, x in enumerate(v)]))
 
 
 class _DupDict(dict):
@@ -266,6 +308,8 @@ class _Checker:
             self.fail(path, f"expected a finite number, got a too large {_describe(v)}")
         if not math.isfinite(x):
             self.fail(path, f"expected a finite number, got {x!r}")
+        if abs(x) > MAX_MAGNITUDE:
+            self.fail(path, f"expected a number of magnitude at most {MAX_MAGNITUDE:g}, got {x!r}")
         return x
 
     def positive(self, v: object, path: str) -> float:
@@ -276,10 +320,11 @@ class _Checker:
 
     def image_size(self, v: object, path: str) -> tuple[int, int]:
         ok = isinstance(v, list) and len(v) == 2
-        ok = ok and all(type(x) is int and x > 0 for x in v)
+        ok = ok and all(type(x) is int and 0 < x <= MAX_IMAGE_SIDE for x in v)
         if not ok:
             found = f"[{', '.join(_describe(x) for x in v)}]" if isinstance(v, list) else _describe(v)
-            self.fail(path, f"expected 2 positive integers [width, height], got {found}")
+            self.fail(path, f"expected 2 positive integers [width, height] of at most "
+                            f"{MAX_IMAGE_SIDE} px, got {found}")
         return (v[0], v[1])
 
     def points(self, v: object, path: str, cols: int, rows: int | None = None) -> np.ndarray:
@@ -304,7 +349,24 @@ class _Checker:
         if bad.any():
             i, j = (int(k) for k in np.argwhere(bad)[0])
             self.fail(f"{path}[{i}][{j}]", f"expected a finite number, got {v[i][j]!r}")
+        big = np.abs(a) > MAX_MAGNITUDE
+        if big.any():
+            i, j = (int(k) for k in np.argwhere(big)[0])
+            self.fail(f"{path}[{i}][{j}]", f"expected a number of magnitude at most "
+                                           f"{MAX_MAGNITUDE:g}, got {v[i][j]!r}")
         return a
+
+    def pixels(self, v: object, path: str, size: tuple[int, int]) -> np.ndarray:
+        """Image points: finite, and at most one image size outside the image."""
+        uv = self.points(v, path, 2)
+        w, h = size
+        out = (uv[:, 0] < -w) | (uv[:, 0] > 2 * w) | (uv[:, 1] < -h) | (uv[:, 1] > 2 * h)
+        if out.any():
+            i = int(np.argmax(out))
+            self.fail(_key(path, i), f"expected a pixel position in or near the {w}x{h} image "
+                                     f"(u in [{-w}, {2 * w}], v in [{-h}, {2 * h}]), got "
+                                     f"{uv[i].tolist()}")
+        return uv
 
     def vector(self, v: object, path: str, n: int) -> np.ndarray:
         if not isinstance(v, list) or len(v) != n:
@@ -349,6 +411,8 @@ class _Checker:
 def _read_text(path: str | os.PathLike, cap: int) -> tuple[str, str]:
     """``(file, text)``: the path as given and the file's UTF-8 text, or ConfigError."""
     file = os.fsdecode(path)
+    if "\0" in file:
+        raise ConfigError(file, "", "cannot read the file: the path contains a NUL character")
     try:
         with open(path, "rb") as fh:
             size = os.fstat(fh.fileno()).st_size
@@ -401,7 +465,7 @@ class _StrictLoader(yaml.SafeLoader):
         super().__init__(stream)
         self.file = file
         self._stack: list[str] = [""]
-        self._mapping_paths: dict[int, str] = {}
+        self._mapping_paths: dict[int, str] = {}  # every node's key path, by id
 
     def compose_node(self, parent, index):  # noqa: D102 (PyYAML hook)
         path = self._stack[-1]
@@ -426,9 +490,24 @@ class _StrictLoader(yaml.SafeLoader):
             node = super().compose_node(parent, index)
         finally:
             self._stack.pop()
-        if isinstance(node, MappingNode):
-            self._mapping_paths[id(node)] = path
+        self._mapping_paths[id(node)] = path
         return node
+
+    def construct_object(self, node, deep=False):  # noqa: D102 (PyYAML hook)
+        try:
+            return super().construct_object(node, deep=deep)
+        except (ConfigError, yaml.YAMLError, RecursionError, MemoryError):
+            raise
+        except Exception:  # noqa: BLE001 - any failure of a constructor on a bad scalar
+            # e.g. an integer beyond Python's digit limit, a timestamp with month 13
+            path = self._mapping_paths.get(id(node), "")
+            m = node.start_mark
+            where = f"line {m.line + 1}, column {m.column + 1}"
+            if node.tag == "tag:yaml.org,2002:int":
+                what = f"expected a finite number, got an integer of {len(str(node.value))} digits"
+            else:
+                what = f"invalid {node.tag.rsplit(':', 1)[-1]} value {str(node.value)[:40]!r}"
+            raise ConfigError(self.file, path, f"{what} (at {where})") from None
 
     def construct_mapping(self, node, deep=False):  # noqa: D102 (PyYAML hook)
         if isinstance(node, MappingNode):
@@ -468,23 +547,38 @@ _Dumper.add_representer(
 )
 
 
+def _ord(c: object) -> int:
+    return c if isinstance(c, int) else ord(c) if isinstance(c, str) and len(c) == 1 else 0
+
+
 def _parse_yaml(text: str, file: str) -> Any:
     loader = None
     try:
         loader = _StrictLoader(text, file)  # checks for unprintable characters
-        return loader.get_single_data()
+        data = loader.get_single_data()
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         what = ", ".join(x for x in (e.context, e.problem) if x) or "syntax error"
         raise ConfigError(file, "", f"invalid YAML{where}: {what}") from None
+    except yaml.reader.ReaderError as e:  # a control character; e.position counts characters
+        pos = int(e.position)
+        line = text.count("\n", 0, pos) + 1
+        col = pos - (text.rfind("\n", 0, pos) + 1) + 1
+        raise ConfigError(file, "", f"invalid YAML at line {line}, column {col}: unacceptable "
+                                    f"character #x{_ord(e.character):04x} (control characters are not "
+                                    "allowed)") from None
     except yaml.YAMLError as e:
-        raise ConfigError(file, "", f"invalid YAML: {e}") from None
+        what = " ".join(str(e).split())
+        raise ConfigError(file, "", f"invalid YAML: {what}") from None
     except RecursionError:
         raise ConfigError(file, "", "invalid YAML: nested too deeply") from None
     finally:
         if loader is not None:
             loader.dispose()
+    if "\\u" in text or "\\U" in text:
+        _check_unicode(data, file)
+    return data
 
 
 # --------------------------------------------------------------------------- JSON
@@ -508,8 +602,16 @@ def _parse_json(text: str, file: str) -> Any:
         flagged = True
         return _NonFinite(text)
 
+    def integer(text: str) -> int | _NonFinite:
+        nonlocal flagged
+        if len(text) > _MAX_INT_DIGITS:
+            flagged = True
+            return _NonFinite(f"an integer of {len(text.lstrip('-'))} digits", "too large")
+        return int(text)
+
     try:
-        data = json.loads(text, object_pairs_hook=pairs, parse_constant=constant)
+        data = json.loads(text, object_pairs_hook=pairs, parse_constant=constant,
+                          parse_int=integer)
     except json.JSONDecodeError as e:
         raise ConfigError(file, "", f"invalid JSON at line {e.lineno}, column {e.colno}: "
                                     f"{e.msg}") from None
@@ -517,6 +619,8 @@ def _parse_json(text: str, file: str) -> Any:
         raise ConfigError(file, "", "invalid JSON: nested too deeply") from None
     if flagged:
         _report_json_flag(data, file)
+    if _SURROGATE_ESCAPE.search(text):
+        _check_unicode(data, file)
     return data
 
 
@@ -526,8 +630,7 @@ def _report_json_flag(data: Any, file: str) -> NoReturn:
     while stack:
         path, v = stack.pop()
         if isinstance(v, _NonFinite):
-            raise ConfigError(file, path, f"expected a finite number, got {v.text} "
-                                          "(NaN and Infinity are not JSON numbers)")
+            raise ConfigError(file, path, f"expected a finite number, got {v.text} ({v.why})")
         if isinstance(v, _DupDict):
             raise ConfigError(file, _key(path, v.dup), f"duplicate key {v.dup!r}; each key may "
                                                        "appear only once in an object")
@@ -909,7 +1012,7 @@ def _read_observation(c: _Checker, ob: object, p: str,
                               f"{_names(cameras)})")
     target = c.name(ob["target"], f"{p}.target", "a target name")
     image = c.text(ob["image"], f"{p}.image") if "image" in ob else ""
-    uv = c.points(ob["image_points"], f"{p}.image_points", 2)
+    uv = c.pixels(ob["image_points"], f"{p}.image_points", cameras[cam].image_size)
     xyz = c.points(ob["target_points"], f"{p}.target_points", 3)
     if len(uv) != len(xyz):
         c.fail(f"{p}.target_points", f"expected {len(uv)} points (one per image point), "
