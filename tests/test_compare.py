@@ -13,7 +13,7 @@ import pytest
 from slrigid import synth
 from slrigid.cli import main
 from slrigid.compare import compare, paired_difference
-from slrigid.loocv import Fold
+from slrigid.loocv import Fold, loocv
 from slrigid.readers import observations_from_dict, setup_from_dict, write_observations, write_setup
 from slrigid.truth import values_from_truth
 
@@ -178,6 +178,10 @@ def test_real_two_arm_compare(shared_dir):
     for v, r in rows.items():
         assert r["loocv_rms_px_per_coordinate"] == pytest.approx(
             ref[v]["loocv_exact_rms_px_per_coordinate"], rel=5e-3)
+    assert round(rows["base"]["loocv_rms_px_per_coordinate"], 3) <= 0.229  # Caliber's figure
     both = next(x for x in c.pairs if x["a"] == "perpendicular_both" and x["b"] == c.best)
     assert both["z"] > 2.0
     assert c.recommended in ("base", "perpendicular")
+    lo = next(r.loocv for r in c.rows if r.variant == "base")
+    fast = loocv(s, o, method="fast", full=lo.full, progress=False)
+    assert abs(fast.rms - lo.rms) <= 0.1 * lo.rms

@@ -212,10 +212,11 @@ def _load(shared_dir, name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", list(CALIBER_LOOCV))
+@pytest.mark.parametrize("name", [n for n in CALIBER_LOOCV if n != "two_arm_gantry"])
 def test_real_exact_loocv_matches_reference(shared_dir, name):
     """Exact LOOCV equals the independent solver's exact LOOCV and is no worse than
-    Caliber's published figure (ladybug: Cal3DS2 here; see test below for radial6)."""
+    Caliber's published figure (ladybug: Cal3DS2 here; see test below for radial6; the
+    two-arm gantry is checked, per variant, in tests/test_compare.py)."""
     s, o, ref = _load(shared_dir, name)
     lo = loocv(s, o, jobs=2, progress=False)
     assert lo.failed == [] and lo.unpredictable == []
@@ -247,3 +248,21 @@ def test_real_ladybug_radial6_loocv(shared_dir, tmp_path):
     assert lo.failed == [] and lo.unpredictable == []
     assert lo.rms == pytest.approx(ref["base+radial6"]["loocv_exact_rms_px_per_coordinate"], rel=2e-3)
     assert round(lo.rms, 4) <= CALIBER_LOOCV["ladybug"] + 1e-12
+
+
+def test_from_scratch_agrees_with_warm_start(stereo, stereo_exact):
+    """Re-running the whole pipeline per fold reaches the same fold optima."""
+    s, o, _ = stereo
+    lo = loocv(s, o, from_scratch=True, full=stereo_exact.full, progress=False)
+    assert lo.to_dict()["from_scratch"] is True and lo.to_dict()["warm_start"] is False
+    for a, b in zip(lo.folds, stereo_exact.folds, strict=True):
+        np.testing.assert_allclose(a.residuals, b.residuals, atol=2e-3)
+
+
+def test_progress_bar_on_stderr_only_when_asked(stereo, stereo_exact, capsys):
+    s, o, _ = stereo
+    loocv(s, o, method="fast", full=stereo_exact.full, progress=True)
+    cap = capsys.readouterr()
+    assert "loocv stereo_pair" in cap.err and cap.out == ""
+    loocv(s, o, method="fast", full=stereo_exact.full)  # stderr is not a terminal here
+    assert capsys.readouterr().err == ""
