@@ -238,12 +238,21 @@ def _gray(image: np.ndarray) -> np.ndarray:
     return image
 
 
+def _window_for(spacing: float) -> int:
+    """Half-width of the cornerSubPix window: a quarter of the corner spacing, 2 to 7 px.
+
+    Measured on rendered images (docs/detect.md): with 30 px squares the RMS error falls
+    from 0.049 px (half-width 3) to 0.029 px (7); with 60 px squares half-widths above 7
+    get worse again (the lens curves the edges inside a large window).
+    """
+    return int(np.clip(round(spacing / 4.0), 2, 7))
+
+
 def _subpix_window(uv: np.ndarray, cols: int) -> int:
-    """Half-width of the cornerSubPix window: an eighth of the corner spacing, 2 to 11 px."""
+    """:func:`_window_for` the smallest spacing between neighbours along the rows."""
     grid = uv.reshape(-1, cols, 2)
     d = np.hypot(*np.diff(grid, axis=1).reshape(-1, 2).T)
-    spacing = float(np.min(d)) if d.size else 16.0
-    return int(np.clip(round(spacing / 8.0), 2, 11))
+    return _window_for(float(np.min(d)) if d.size else 8.0)
 
 
 def _subpix(gray: np.ndarray, corners: np.ndarray, cols: int) -> np.ndarray:
@@ -258,8 +267,8 @@ def _subpix(gray: np.ndarray, corners: np.ndarray, cols: int) -> np.ndarray:
 def _detect_chessboard(gray: np.ndarray, spec: BoardSpec) -> Detection | None:
     """``findChessboardCornersSB``, else the classic detector; ``cornerSubPix`` on both.
 
-    On rendered images (tests/test_detect.py) the SB corners alone are 0.14 px RMS off the
-    truth and 0.03 px after ``cornerSubPix``, so both paths are refined.
+    On rendered images (tests/test_detect.py) the SB corners alone were 0.14 px RMS off the
+    truth and about 0.03 px after ``cornerSubPix``, so both paths are refined.
     """
     import cv2
 
@@ -308,8 +317,45 @@ def _orient_chessboard(gray: np.ndarray, uv: np.ndarray, spec: BoardSpec) -> np.
     return grid.reshape(-1, 2).copy()
 
 
+def _paint_out_markers(gray: np.ndarray, marker_corners, grow_px: float) -> np.ndarray:
+    """A copy of ``gray`` with every detected marker (grown by ``grow_px``) filled with the
+    grey level just outside it, so that the corners look like plain chessboard corners."""
+    import cv2
+
+    out = gray.copy()
+    h, w = gray.shape
+    for q in marker_corners:
+        q = np.asarray(q, dtype=float).reshape(4, 2)
+        c = q.mean(axis=0)
+        side = float(np.mean(np.hypot(*np.diff(np.vstack([q, q[:1]]), axis=0).T)))
+        if side <= 0:
+            continue
+        ring = c + (q - c) * (1 + 2 * (grow_px + 1) / side)
+        ring = np.vstack([ring, (ring + np.roll(ring, -1, axis=0)) / 2])
+        inside = (ring[:, 0] >= 0) & (ring[:, 0] <= w - 1) & (ring[:, 1] >= 0) & \
+                 (ring[:, 1] <= h - 1)
+        if not np.any(inside):
+            continue
+        r = np.rint(ring[inside]).astype(int)
+        level = int(np.median(gray[r[:, 1], r[:, 0]]))
+        poly = c + (q - c) * (1 + 2 * grow_px / side)
+        cv2.fillConvexPoly(out, np.rint(poly * 16).astype(np.int32), level,
+                           lineType=cv2.LINE_AA, shift=4)
+    return out
+
+
 def _detect_charuco(gray: np.ndarray, spec: BoardSpec, detector) -> Detection | None:
-    ch_corners, ch_ids, _, _ = detector.detectBoard(gray)
+    """``CharucoDetector``, then ``cornerSubPix`` on the image with the markers painted out.
+
+    The markers sit close to the corners (a margin of (square - marker)/2); painting them
+    out lets the refinement use the chessboard's window (:func:`_window_for`): on rendered
+    images that took the corners from 0.05-0.06 px RMS (detector alone) to 0.03 px. When
+    the margin is under 3 px the markers are left and the window shrinks to 0.65 x the
+    margin instead.
+    """
+    import cv2
+
+    ch_corners, ch_ids, marker_corners, _ = detector.detectBoard(gray)
     if ch_ids is None or len(ch_ids) < MIN_CHARUCO_CORNERS:
         return None
     ids = np.asarray(ch_ids, dtype=int).ravel()
@@ -319,21 +365,24 @@ def _detect_charuco(gray: np.ndarray, spec: BoardSpec, detector) -> Detection | 
     uv = np.asarray(ch_corners, dtype=float).reshape(-1, 2)
     order = np.argsort(ids)
     ids, uv = ids[order], uv[order]
-    # refine with cornerSubPix; the window must stay clear of the markers: 0.65 x the
-    # white margin between a corner and the nearest marker, at most 1/8 of the spacing
     n = spec.cols - 1
     nxt = np.searchsorted(ids, ids + 1).clip(max=len(ids) - 1)
     same_row = (ids[nxt] == ids + 1) & ((ids % n) != n - 1)
     d = np.hypot(*(uv[nxt] - uv)[same_row].T)
     spacing = float(np.min(d)) if d.size else 16.0
     margin = spacing * (spec.square - spec.marker) / (2 * spec.square)
-    w = int(np.clip(min(int(0.65 * margin), round(spacing / 8.0)), 2, 11))
-    import cv2
-
+    if margin >= 3.0 and marker_corners is not None and len(marker_corners):
+        image = _paint_out_markers(gray, marker_corners, min(1.0, 0.25 * margin))
+        w = _window_for(spacing)
+        method = "CharucoDetector+markers painted out+cornerSubPix"
+    else:
+        image = gray
+        w = int(np.clip(min(int(0.65 * margin), _window_for(spacing)), 2, 7))
+        method = "CharucoDetector+cornerSubPix"
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
     c = np.ascontiguousarray(uv, dtype=np.float32).reshape(-1, 1, 2)
-    uv = np.asarray(cv2.cornerSubPix(gray, c, (w, w), (-1, -1), crit), float).reshape(-1, 2)
-    return Detection(ids, uv, "CharucoDetector+cornerSubPix")
+    uv = np.asarray(cv2.cornerSubPix(image, c, (w, w), (-1, -1), crit), float).reshape(-1, 2)
+    return Detection(ids, uv, method)
 
 
 def detect_board(image: np.ndarray, spec: BoardSpec, detector=None) -> Detection | None:

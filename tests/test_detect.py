@@ -263,7 +263,8 @@ def test_cli_detect_filename_pattern_and_measured(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_images_detect_calibrate_recovers_intrinsics_within_3_sigma(tmp_path, capsys):
+@pytest.mark.parametrize("board", [CHESS, CHARUCO])
+def test_images_detect_calibrate_recovers_intrinsics_within_3_sigma(board, tmp_path, capsys):
     """Acceptance (issue 6 point 1b): render -> slrigid detect -> calibrate (no hints).
 
     sigma: gtsam.Marginals of the solved graph (sigma 1 px factors) scaled by the residual
@@ -272,11 +273,15 @@ def test_images_detect_calibrate_recovers_intrinsics_within_3_sigma(tmp_path, ca
     gtsam = pytest.importorskip("gtsam")
     import slrigid
 
-    spec = parse_board(CHESS)
+    spec = parse_board(board)
     rng = np.random.default_rng(21)
-    write_views(tmp_path / "images", spec, board_poses(spec, 12, rng, tilt_deg=40), rng)
+    poses = board_poses(spec, 12, rng, tilt_deg=40)
+    if spec.kind == "charuco":
+        for T in poses[::4]:
+            T[0, 3] += 0.15  # partial views
+    write_views(tmp_path / "images", spec, poses, rng)
     (tmp_path / "setup.yaml").write_text(SETUP % "")
-    assert _detect(tmp_path, "--board", CHESS) == 0, capsys.readouterr().err
+    assert _detect(tmp_path, "--board", board) == 0, capsys.readouterr().err
     setup = slrigid.load_setup(tmp_path / "setup.yaml")
     obs = slrigid.load_observations(tmp_path / "o.json", setup)
     assert obs.n_observations == 12 and obs.cameras["camera"].initial is None
