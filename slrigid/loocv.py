@@ -27,10 +27,11 @@ Methods
 A fold is *unpredictable* when the reduced problem cannot determine what the left-out
 observation depends on: the observation needs a variable no other observation has (the
 only view of a casual board pose), the reduced problem is undetermined
-(:class:`~slrigid.errors.UndeterminedError`, or, for ``fast``, a singular downdated
-Hessian), or the reduced observations are inconsistent with the setup (a camera left with
-no image). Such folds are listed and counted, never predicted. A fold whose re-solve fails
-(:class:`~slrigid.errors.SolveError`) is listed as *failed*.
+(:class:`~slrigid.errors.UndeterminedError`; more gauge freedoms than the full problem; for
+``fast``, a singular downdated Hessian), or the reduced observations are inconsistent with
+the setup (a camera left with no image). Such folds are listed and counted, never
+predicted. A fold whose re-solve fails (:class:`~slrigid.errors.SolveError`) is listed as
+*failed*.
 
 Parallel folds: ``jobs > 1`` runs exact folds in a local process pool; ``scheduler="tcp://..."``
 runs them on a Dask distributed cluster (same fold function, same numbers).
@@ -222,6 +223,7 @@ class FoldContext:
     names: dict  # full key -> (role, name, config)
     options: SolveOptions
     from_scratch: bool = False
+    gauge_dof: int = 0  # of the full problem
 
 
 def _structural_gap(spec, names: dict, reduced) -> str | None:
@@ -256,6 +258,12 @@ def run_fold(ctx: FoldContext, i: int) -> dict:
                 initial = {v.key: ctx.warm[(v.role, v.name, v.config)] for v in reduced.variables}
             res = calibrate(ctx.setup, reduced_obs, ctx.variant, initial=initial,
                             options=ctx.options)
+            if res.gauge.dof > ctx.gauge_dof:
+                # same variables (no structural gap), more gauge freedoms: the left-out
+                # observation was what fixed them, and its prediction would depend on the pins
+                raise UndeterminedError(
+                    f"without it the data leave {res.gauge.dof - ctx.gauge_dof} more gauge "
+                    f"freedom(s) ({'; '.join(res.gauge.lines())})")
             if [(v.role, v.name, v.config) for v in res.problem.variables] != [
                 (v.role, v.name, v.config) for v in reduced.variables
             ]:  # pragma: no cover - Problem.build is deterministic
@@ -546,7 +554,7 @@ def _loocv(setup, observations, variant, method, jobs, client, scheduler, from_s
             warm = {(v.role, v.name, v.config): full.values[v.key] for v in p.variables}
             ctx = FoldContext(setup, observations, variant, warm,
                               [(r.config, r.index) for r in p.refs], specs, names, fold_opts,
-                              from_scratch)
+                              from_scratch, full.gauge.dof)
             recs, executor = _run_exact(ctx, jobs, client, progress, desc)
     t_folds = time.perf_counter() - t1
     for f, r in zip(folds, recs, strict=True):

@@ -266,3 +266,22 @@ def test_progress_bar_on_stderr_only_when_asked(stereo, stereo_exact, capsys):
     assert "loocv stereo_pair" in cap.err and cap.out == ""
     loocv(s, o, method="fast", full=stereo_exact.full)  # stderr is not a terminal here
     assert capsys.readouterr().err == ""
+
+
+def test_fold_that_fixes_a_gauge_freedom_is_unpredictable():
+    """Gantry whose arm joint takes a second angle in one configuration only: without that
+    image the arm/camera split gains gauge freedoms the image depends on. Exact (gauge
+    count) and fast (singular downdate) both refuse it instead of predicting from pins."""
+    rig = synth.make_rig("spherical_gantry", seed=0, noise_px=0.3)
+    od = copy.deepcopy(rig["observations"])
+    od["configurations"] = [c for k, c in enumerate(od["configurations"]) if k % 4 == 0 or k == 1]
+    s = setup_from_dict(rig["setup"])
+    o = observations_from_dict(od, s)
+    init = lambda p: values_from_truth(p, rig["truth"])  # noqa: E731
+    exact = loocv(s, o, initial=init, progress=False)
+    fast = loocv(s, o, method="fast", full=exact.full, progress=False)
+    for lo in (exact, fast):
+        assert [f.configuration for f in lo.unpredictable] == ["c01"]
+        assert len(lo.predicted) == o.n_observations - 1
+    assert "gauge" in exact.unpredictable[0].reason
+    assert fast.rms == pytest.approx(exact.rms, rel=0.05)
