@@ -72,6 +72,28 @@ def blas_threads(n: int = 1):
             put(ctypes.c_int(k))
 
 
+def _probe(address: str) -> None:
+    """Fail fast (refused, unknown host) for a ``tcp://host:port`` address."""
+    import socket
+    from urllib.parse import urlsplit
+
+    if "://" not in address:
+        raise InputError(f"--scheduler {address}: expected an address like tcp://host:8786")
+    u = urlsplit(address)
+    if u.scheme != "tcp":
+        return  # other protocols (tls, inproc, ...): left to distributed
+    try:
+        port = u.port
+    except ValueError:
+        port = None
+    if not u.hostname or port is None:
+        raise InputError(f"--scheduler {address}: expected tcp://host:port")
+    try:
+        socket.create_connection((u.hostname, port), timeout=5.0).close()
+    except OSError as e:
+        raise InputError(f"--scheduler {address}: cannot connect to a Dask scheduler ({e})") from e
+
+
 def connect(address: str):
     """A ``distributed.Client`` for ``address``; :class:`InputError` if none answers."""
     try:
@@ -80,8 +102,9 @@ def connect(address: str):
         raise InputError(
             "--scheduler needs Dask distributed: pip install 'slrigid[cluster]'"
         ) from e
+    _probe(address)
     try:
-        return Client(address, timeout="5s", set_as_default=False)
+        return Client(address, timeout="10s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as e:
         raise InputError(f"--scheduler {address}: cannot connect to a Dask scheduler ({e})") from e
 

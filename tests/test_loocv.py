@@ -115,8 +115,10 @@ def test_noiseless_predictions_vanish():
 
 def test_unpredictable_fold_listed_not_faked():
     s, o, _ = _stereo(n_configs=5, drop_first_camera2=True)
+    exact = loocv(s, o, progress=False)
     for method in ("exact", "fast"):
-        lo = loocv(s, o, method=method, progress=False)
+        lo = exact if method == "exact" else loocv(s, o, method="fast", full=exact.full,
+                                                   progress=False)
         un = lo.unpredictable
         assert [(f.configuration, f.camera) for f in un] == [("c00", "camera1")], method
         assert "casual board" in un[0].reason and un[0].residuals is None
@@ -182,6 +184,7 @@ def test_cli_loocv_writes_json(stereo_files, tmp_path, capsys):
         (["--variant", "nope"], "no variant 'nope'"),
         (["--method", "fast", "--from-scratch"], "--from-scratch"),
         (["--scheduler", "tcp://127.0.0.1:9"], "cannot connect"),
+        (["--scheduler", "127.0.0.1:9"], "expected an address"),
     ],
 )
 def test_cli_loocv_bad_input_exit_2(stereo_files, tmp_path, capsys, extra, words):
