@@ -69,6 +69,24 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def cmd_check(args) -> int:
+    from . import load_observations, load_setup
+    from .check import check
+
+    setup = load_setup(args.setup)
+    obs = load_observations(args.observations, setup)
+    rep = check(setup, obs, variant=args.variant, init=args.init)
+    print("\n".join(rep.lines()))
+    if args.json:
+        write_json_atomic(Path(args.json), rep.to_dict())
+        print(f"  wrote {args.json}")
+    if not rep.ok:
+        what = "cannot be initialised" if rep.init_error else "is undetermined by the data"
+        print(f"slrigid: error: {args.observations}: the problem {what} (see above)", file=sys.stderr)
+        return 2
+    return 0
+
+
 def cmd_synth(args) -> int:
     from .synth import write_rig
 
@@ -150,6 +168,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="corner noise [px] for the uncertainty block (default: estimated "
                    "from the residuals)")
     c.set_defaults(func=cmd_calibrate)
+
+    k = sub.add_parser("check", help="say what the data determine, what is gauge, and what is "
+                       "undetermined, before any solve (exit 2 when something is undetermined)")
+    k.add_argument("setup", help="setup.yaml (format slrigid-setup/1)")
+    k.add_argument("observations", help="observations.json (format slrigid-observations/1)")
+    k.add_argument("--variant", default=None, help="a rigidity variant named in the setup")
+    k.add_argument("--init", choices=("auto", "hints", "corners"), default="auto",
+                   help="how the initial point of the rank check is found (as for calibrate)")
+    k.add_argument("--json", default=None, help="also write the report as JSON to this file")
+    k.set_defaults(func=cmd_check)
 
     s = sub.add_parser("synth", help="write a synthetic version of one of the paper's rigs")
     s.add_argument("rig", help="stereo_pair, spherical_gantry, stereo_tablet, two_arm_gantry, "

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import SolveError, UndeterminedError
+from .errors import SolveError
 from .factors.chain import inv_T
 from .factors.priors import make_pin_factor
 from .factors.reprojection import make_reprojection_factor, reprojection_residual
@@ -43,6 +43,7 @@ class SolveOptions:
     loss: str | None = None  # per-corner robust loss "huber:K" | "cauchy:K" [px] (slrigid.robust)
     reject: float | None = None  # iterative outlier rejection at this many sigmas (slrigid.robust)
     init: str = "auto"  # initial values: "auto" | "hints" | "corners" (slrigid.initialize)
+    restart: bool = True  # restart a failed / local-minimum solve (slrigid.degeneracy.finish)
 
 
 def residual_stats(e: np.ndarray) -> dict:
@@ -293,72 +294,14 @@ def from_gtsam_values(problem: Problem, vals) -> dict:
     return {v.key: read_value(vals, v.key, v.kind) for v in problem.variables}
 
 
-def check_determined(problem: Problem, graph, vals, L: float, max_dense: int = 4000) -> None:
-    """Refuse a problem whose Hessian (gauge pinned) is singular: name the directions."""
-    n = sum(v.dim for v in problem.variables)
-    if n > max_dense:
-        return
-    lin = graph.linearize(vals)
-    H, _ = lin.hessian(_ordering(problem))
-    scale = []
-    for v in problem.variables:
-        if v.kind == "pose":
-            scale += [1, 1, 1, L, L, L]
-        elif v.role == "intrinsics":
-            x = np.abs(read_value(vals, v.key, v.kind))
-            scale += [max(x[0], 1.0) if i < 5 else 1.0 for i in range(v.dim)]
-        else:
-            scale += [1.0] * v.dim
-    s = np.array(scale, dtype=float)
-    Hs = H * s[:, None] * s[None, :]
-    d = np.sqrt(np.maximum(np.diag(Hs), 1e-300))
-    Hn = Hs / d[:, None] / d[None, :]
-    if _clearly_determined(Hn, 1e-10):
-        return
-    w, V = np.linalg.eigh(Hn)
-    bad = np.where(w < 1e-10 * max(w.max(), 1.0))[0]
-    if len(bad) == 0:
-        return
-    labels = []
-    for v in problem.variables:
-        labels += [v.label(problem)] * v.dim
-    words = []
-    for b in bad[:6]:
-        vec = V[:, b]
-        top = np.argsort(-np.abs(vec))[:4]
-        names = sorted({labels[i] for i in top if abs(vec[i]) > 0.1})
-        words.append(" + ".join(names))
-    raise UndeterminedError(
-        f"{problem.obs.source}: the data leave {len(bad)} direction(s) undetermined "
-        f"(beyond the gauge freedoms, which are fixed): " + "; ".join(words)
-    )
+def check_determined(problem: Problem, graph, vals, L: float) -> None:
+    """Refuse a problem whose Hessian (gauge pinned) is singular, naming the directions
+    (``slrigid.check``; skipped above ``check.MAX_DENSE`` parameters)."""
+    from .check import undetermined_error
 
-
-def _clearly_determined(Hn: np.ndarray, rel: float) -> bool:
-    """True when every eigenvalue of ``Hn`` exceeds ``rel * max(lambda_max, 1)``, without an
-    eigendecomposition: with ``tau = rel * max(g, 1)``, ``g`` the Gershgorin bound (>=
-    lambda_max), ``Hn - tau I`` has a symmetric LDL^T factorisation with positive pivots iff
-    ``Hn > tau I`` (Sylvester). The factorisation is SuperLU's (sparse, fill-reducing
-    symmetric ordering, no pivoting): milliseconds where dense ``eigh`` takes seconds in a
-    threaded BLAS on a loaded machine. False leaves the decision (and the naming of the
-    directions) to the dense eigendecomposition.
-    """
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as sla
-
-    n = len(Hn)
-    if n == 0:
-        return True
-    g = float(np.max(np.sum(np.abs(Hn), axis=1)))
-    M = sp.csc_matrix(Hn - rel * max(g, 1.0) * np.eye(n))
-    try:
-        lu = sla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                      options={"SymmetricMode": True})
-    except RuntimeError:  # exactly singular
-        return False
-    if not np.array_equal(lu.perm_r, lu.perm_c):  # an off-diagonal pivot: not the LDL^T
-        return False
-    return bool(np.all(lu.U.diagonal() > 0))
+    err = undetermined_error(problem, graph, vals, L)
+    if err is not None:
+        raise err
 
 
 def _ordering(problem: Problem):
@@ -426,8 +369,9 @@ def calibrate(
     gauge = analyse_gauge(problem, init, L, opts.pin_sigma)
     graph, specs = build_graph(problem, init, gauge, gauge_at or init, loss=loss)
     vals = to_gtsam_values(problem, init)
-    if opts.check_rank:
-        check_determined(problem, graph, vals, L)
+    from .degeneracy import finish, rank_check  # degenerate data, failed solves, restarts
+
+    deferred = rank_check(problem, graph, vals, L, init) if opts.check_rank else None
     t1 = time.perf_counter()
     initial_error = graph.error(vals)
     result, iters, final_error, lam, termination = _run_lm(graph, vals, opts, opts.diagonal_damping)
@@ -480,13 +424,9 @@ def calibrate(
             f"large residual ({rms:.3g} px per coordinate): the solve may be in a local minimum "
             "(initial values far off) or the model may not fit the rig"
         )
-    if termination != "converged":
-        raise SolveError(
-            f"LM did not converge ({termination} after {iters} iterations, error "
-            f"{initial_error:.6g} -> {final_error:.6g})",
-            {"solver": solver, "residuals": residuals},
-        )
-    return res
+    return finish(res, termination, deferred=deferred, L0=L, setup=setup,
+                  observations=observations, variant=variant, initial=initial,
+                  gauge_at=gauge_at, options=opts)
 
 
 def _run_lm(graph, vals, opts: SolveOptions, diagonal_damping: bool):
