@@ -30,6 +30,7 @@ import os
 import re
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -580,11 +581,35 @@ def _read_image(path: Path):
     return img
 
 
+_DETECTORS: dict[BoardSpec, Any] = {}  # per process: CharucoDetector of each spec
+
+
+def _run_job(images_dir: Path, boards: dict[str, BoardSpec], sizes: dict[str, tuple],
+             source: str, reader: Callable[[Path], np.ndarray],
+             job: ImageJob) -> list[tuple[str, Detection | None]]:
+    """Read one image, check its size, detect each of its targets' boards."""
+    img = reader(images_dir / job.path)
+    h, w = img.shape[:2]
+    want = sizes[job.camera]
+    if (w, h) != want:
+        raise InputError(f"{images_dir / job.path}: image is {w}x{h} px but camera "
+                         f"{job.camera!r} has image_size {list(want)} in {source}")
+    gray = _gray(img)
+    out = []
+    for t in job.targets:
+        spec = boards[t]
+        if spec.kind == "charuco" and spec not in _DETECTORS:
+            _DETECTORS[spec] = _charuco_detector(spec)
+        out.append((t, detect_board(gray, spec, _DETECTORS.get(spec))))
+    return out
+
+
 def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[str, BoardSpec],
                   pattern: str = DEFAULT_PATTERN,
                   measured: Mapping[str, Mapping[str, Any]] | None = None,
                   progress: bool | None = None,
-                  reader: Callable[[Path], np.ndarray] = _read_image) -> DetectReport:
+                  reader: Callable[[Path], np.ndarray] = _read_image,
+                  jobs_n: int = 1) -> DetectReport:
     """Detect the boards in every image and build the observations (file layout, no hints).
 
     Parameters
@@ -598,6 +623,10 @@ def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[s
         Measured joint values as written in observations.json (degrees, lengths, poses).
     progress : bool or None
         tqdm bar (None: only on a terminal).
+    reader : callable
+        Reads one image (a module-level function when ``jobs_n > 1``).
+    jobs_n : int
+        Worker processes (1: detect in this process).
 
     Raises
     ------
@@ -611,23 +640,23 @@ def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[s
     if not images_dir.is_dir():
         raise InputError(f"{images_dir}: not a folder")
     jobs = map_images(images_dir, setup, boards, pattern)
-    detectors = {t: _charuco_detector(b) for t, b in boards.items() if b.kind == "charuco"}
     points = {t: b.target_points() for t, b in boards.items()}
     per_config: dict[str, list[dict]] = {}
     report = DetectReport({}, len(jobs), 0)
-    bar = tqdm(jobs, desc="detect", unit="image", disable=(None if progress is None
-                                                            else not progress))
-    for job in bar:
-        img = reader(images_dir / job.path)
-        h, w = img.shape[:2]
-        want = tuple(setup.camera(job.camera).image_size)
-        if (w, h) != want:
-            raise InputError(f"{images_dir / job.path}: image is {w}x{h} px but camera "
-                             f"{job.camera!r} has image_size {list(want)} in {setup.source}")
-        gray = _gray(img)
+    sizes = {c.name: tuple(c.image_size) for c in setup.cameras}
+    work = partial(_run_job, images_dir, dict(boards), sizes, setup.source, reader)
+    disable = None if progress is None else not progress
+    if jobs_n > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=jobs_n) as pool:
+            found = list(tqdm(pool.map(work, jobs, chunksize=4), total=len(jobs),
+                              desc="detect", unit="image", disable=disable))
+    else:
+        found = [work(job) for job in tqdm(jobs, desc="detect", unit="image", disable=disable)]
+    for job, dets in zip(jobs, found, strict=True):
         per_config.setdefault(job.configuration, [])
-        for t in job.targets:
-            det = detect_board(gray, boards[t], detectors.get(t))
+        for t, det in dets:
             if det is None:
                 report.failed.append((job.path, t, f"no {boards[t].kind} {boards[t].text} found"))
                 continue
@@ -691,6 +720,7 @@ def add_parser(sub) -> None:
     d.add_argument("--measured", default=None, metavar="FILE",
                    help="YAML/JSON: configuration id -> {frame: measured value} (degrees, "
                    "lengths, poses as in observations.json)")
+    d.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.add_argument("--force", action="store_true", help="overwrite an existing output file")
     d.set_defaults(func=cmd_detect)
@@ -705,11 +735,13 @@ def cmd_detect(args) -> int:
         raise InputError(f"-o {out}: exists; use --force to overwrite")
     if out.is_dir():
         raise InputError(f"-o {out}: is a folder (expected the observations.json to write)")
+    if args.jobs < 1:
+        raise InputError(f"--jobs {args.jobs}: expected a positive number of processes")
     setup, from_setup = load_setup_with_boards(args.setup)
     boards = resolve_boards(setup, from_setup, args.board)
     measured = load_measured(args.measured) if args.measured else None
     report = detect_images(setup, args.images, boards, args.pattern, measured,
-                           progress=False if args.quiet else None)
+                           progress=False if args.quiet else None, jobs_n=args.jobs)
     obs = observations_from_dict(report.observations, setup, file=str(out))
     out.parent.mkdir(parents=True, exist_ok=True)
     write_observations(obs, out, setup)

@@ -298,3 +298,58 @@ def test_images_detect_calibrate_recovers_intrinsics_within_3_sigma(board, tmp_p
     free = [i for i, n in enumerate(names) if n != "s"]
     assert np.all(np.abs(z[free]) < 3.0), z
     assert result.residuals["all"]["rms_px_per_point"] < 0.05
+
+
+TWO_TARGETS = SETUP.replace("  - {name: board, frame: board%s}\n",
+                            "  - {name: board, frame: board}\n  - {name: plate, frame: plate}\n"
+                            ).replace("joint: casual}\n", "joint: casual}\n  - {name: plate, "
+                                      "parent: world, joint: casual}\n")
+
+
+@pytest.fixture(scope="module")
+def _charuco_image():
+    spec = parse_board(CHARUCO)
+    rng = np.random.default_rng(6)
+    img = render_board(K_TRUE, SIZE, board_poses(spec, 1, rng)[0], spec, supersample=2, rng=rng)
+    return cv2.imencode(".png", img)[1].tobytes()
+
+
+def test_cli_detect_two_targets(small_set, _charuco_image, capsys):
+    """{target} in the pattern picks the board; without it every board is tried."""
+    (small_set / "setup.yaml").write_text(TWO_TARGETS)
+    (small_set / "images" / "camera" / "c07.png").unlink()
+    (small_set / "images" / "camera" / "c05.png").write_bytes(_charuco_image)
+    boards = ["--board", f"board={CHESS}", "--board", f"plate={CHARUCO}"]
+    assert _detect(small_set, *boards) == 0, capsys.readouterr().err
+    out = capsys.readouterr().out
+    assert "no board found in 3 image(s)" in out  # chessboard images have no plate etc.
+    data = json.loads((small_set / "o.json").read_text())
+    seen = {(c["id"], o["target"]) for c in data["configurations"] for o in c["observations"]}
+    assert seen == {("c00", "board"), ("c01", "board"), ("c05", "plate")}
+    # one folder per target
+    imgs = small_set / "images"
+    for name, t in (("c00.png", "board"), ("c01.png", "board"), ("c05.png", "plate")):
+        (imgs / t / "camera").mkdir(parents=True, exist_ok=True)
+        (imgs / "camera" / name).rename(imgs / t / "camera" / name)
+    (imgs / "camera").rmdir()
+    assert _detect(small_set, *boards, "--pattern", "{target}/{camera}/{configuration}.png",
+                   "--force") == 0
+    assert "no board found" not in capsys.readouterr().out
+    data2 = json.loads((small_set / "o.json").read_text())
+    assert [len(c["observations"]) for c in data2["configurations"]] == [1, 1, 1]
+    assert _detect(small_set, "--board", CHESS, "--force") == 2
+    assert "--board TARGET=SPEC" in capsys.readouterr().err
+
+
+def test_cli_detect_jobs_and_bad_measured(small_set, capsys):
+    assert _detect(small_set, "--jobs", "2") == 0
+    one = json.loads((small_set / "o.json").read_text())
+    assert _detect(small_set, "--force") == 0
+    assert json.loads((small_set / "o.json").read_text()) == one
+    assert _detect(small_set, "--jobs", "0", "--force") == 2
+    assert "--jobs 0" in capsys.readouterr().err
+    (small_set / "m.yaml").write_text("[1, 2]\n")
+    assert _detect(small_set, "--measured", str(small_set / "m.yaml"), "--force") == 2
+    assert "m.yaml" in capsys.readouterr().err
+    assert _detect(small_set, "--measured", str(small_set / "none.yaml"), "--force") == 2
+    assert "no such file" in capsys.readouterr().err
