@@ -374,17 +374,8 @@ def calibrate(
     deferred = rank_check(problem, graph, vals, L, init) if opts.check_rank else None
     t1 = time.perf_counter()
     initial_error = graph.error(vals)
+    # (a stalled LM is restarted, e.g. with the other damping, by degeneracy.finish)
     result, iters, final_error, lam, termination = _run_lm(graph, vals, opts, opts.diagonal_damping)
-    if termination != "converged" and initial is None:
-        # LM from a kinematic estimate that is far off can stall with one damping and pass with
-        # the other (the shared ladybug set from the corners alone: only with Marquardt's
-        # diagonal damping); retry once with the other one.
-        retry = _run_lm(graph, vals, opts, not opts.diagonal_damping)
-        if retry[4] == "converged" or retry[2] < final_error:
-            init_notes.append(f"LM stalled ({termination} after {iters} iterations) and was re-run "
-                              f"with diagonal damping {'off' if opts.diagonal_damping else 'on'}")
-            result, iters2, final_error, lam, termination = retry
-            iters += iters2
     t_lm = time.perf_counter() - t1
     if not np.isfinite(final_error):
         raise SolveError("the solve produced a non-finite error", {"iterations": iters})
