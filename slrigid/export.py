@@ -249,10 +249,15 @@ def build_export(cal: dict, setup=None) -> Export:
         blocked[name] = why
     notes = []
     if len(groups) > 1:
-        for g in groups.values():
-            why = blocked[g[0]] or "world"
-            notes.append(f"cameras {', '.join(g)} are rigidly linked to each other (up to the "
-                         f"{why}); no R, T to cameras outside that set")
+        notes.append(f"{len(groups)} sets of rigidly linked cameras; cameras in different "
+                     "sets get no R, T")
+        for root, g in groups.items():
+            who = f"camera {g[0]}" if len(g) == 1 else f"cameras {', '.join(g)}"
+            if root == "world":
+                notes.append(f"{who}: rigid/fixed joints up to the world")
+            else:
+                notes.append(f"{who}: rigid/fixed joints up to frame {root!r}, which the "
+                             f"{blocked[g[0]]} moves against the rest")
     return Export(cal, cameras, groups, root_T, blocked, notes)
 
 

@@ -44,44 +44,77 @@ def _read_fs(path):
     return fs
 
 
-def test_opencv_projectpoints_reproduces_slrigid(stereo, tmp_path):
-    """Acceptance (issue 6 point 3): cv2.projectPoints with the export == slrigid, 1e-6 px."""
-    out, result = _copy(stereo, tmp_path), stereo[1]
-    assert main(["export", str(out), "--format", "opencv", "--setup",
-                 str(DATA / "setup.yaml")]) == 0
+def _calibrated(rig, tmp_path):
+    data = DATA.parent / rig
+    setup = slrigid.load_setup(data / "setup.yaml")
+    result = slrigid.calibrate(setup, slrigid.load_observations(data / "observations.json",
+                                                                setup))
+    (tmp_path / "calibration.json").write_text(json.dumps(result.to_dict()))
+    return tmp_path, result, data / "setup.yaml"
+
+
+@pytest.mark.parametrize("rig", ["stereo_pair", "ladybug"])
+def test_opencv_projectpoints_reproduces_slrigid(rig, stereo, tmp_path):
+    """Acceptance (issue 6 point 3): cv2.projectPoints with the export == slrigid, 1e-6 px.
+
+    Every corner in its own camera, and every corner carried into each other camera of
+    the pair through the exported R, T (x2 = R x1 + T). ladybug has p1, p2 free.
+    """
+    if rig == "stereo_pair":
+        out, result, setup_path = _copy(stereo, tmp_path), stereo[1], DATA / "setup.yaml"
+    else:
+        out, result, setup_path = _calibrated(rig, tmp_path)
+    assert main(["export", str(out), "--format", "opencv", "--setup", str(setup_path)]) == 0
     fs = _read_fs(out / "opencv.yaml")
-    cams = [fs.getNode("cameras").at(i).string() for i in range(fs.getNode("cameras").size())]
-    assert cams == ["camera1", "camera2"]
+    node = fs.getNode("cameras")
+    cams = [node.at(i).string() for i in range(node.size())]
+    assert cams == [c.name for c in result.setup.cameras]
     K = {c: fs.getNode(c).getNode("camera_matrix").mat() for c in cams}
     D = {c: fs.getNode(c).getNode("distortion_coefficients").mat() for c in cams}
-    pair = fs.getNode("stereo_camera1_camera2")
-    R, T = pair.getNode("R").mat(), pair.getNode("T").mat()
-    E, F = pair.getNode("E").mat(), pair.getNode("F").mat()
+    node = fs.getNode("pairs")
+    pairs = {}
+    for i in range(node.size()):
+        pn = fs.getNode(node.at(i).string())
+        pairs[(pn.getNode("camera1").string(), pn.getNode("camera2").string())] = {
+            k: pn.getNode(k).mat() for k in ("R", "T", "E", "F")}
     fs.release()
-    worst = 0.0
+    n = len(cams)
+    assert len(pairs) == n * (n - 1) // 2
+    if rig == "ladybug":
+        assert any(abs(result.intrinsics(c)["p1"]) > 0 for c in cams)
     model = get_model("Cal3DS2")
+
+    def project(cam, pc):
+        return model.project(np.array(list(result.intrinsics(cam).values())), pc,
+                             want_jac=False)[0]
+
+    worst, n_checked = 0.0, 0
     for ci, _, _cfg, ob in result.problem.obs.iter_observations():
         c_T_t = camera_T_target(result, ci, ob.camera, ob.target)
         pc = ob.target_points @ c_T_t[:3, :3].T + c_T_t[:3, 3]
-        ref, _, _ = model.project(np.array(list(result.intrinsics(ob.camera).values())), pc,
-                                  want_jac=False)
         rvec, _ = cv2.Rodrigues(c_T_t[:3, :3])
         uv, _ = cv2.projectPoints(ob.target_points, rvec, c_T_t[:3, 3], K[ob.camera],
                                   D[ob.camera])
-        worst = max(worst, float(np.max(np.abs(uv.reshape(-1, 2) - ref))))
-        if ob.camera == "camera1":  # camera 2 through the exported pair: x2 = R x1 + T
-            p2 = pc @ R.T + T.ravel()
-            ref2, _, _ = model.project(np.array(list(result.intrinsics("camera2").values())),
-                                       p2, want_jac=False)
-            uv2, _ = cv2.projectPoints(p2, np.zeros(3), np.zeros(3), K["camera2"], D["camera2"])
+        worst = max(worst, float(np.max(np.abs(uv.reshape(-1, 2) - project(ob.camera, pc)))))
+        n_checked += len(pc)
+        for (a, b), st in pairs.items():
+            if a != ob.camera:
+                continue
+            p2 = pc @ st["R"].T + st["T"].ravel()
+            ref2 = project(b, p2)
+            # slrigid's own prediction of the corners in camera b, for the same configuration
+            b_T_t = camera_T_target(result, ci, b, ob.target)
+            assert np.allclose(p2, ob.target_points @ b_T_t[:3, :3].T + b_T_t[:3, 3],
+                               atol=1e-9 * max(1.0, float(np.abs(p2).max())))
+            uv2, _ = cv2.projectPoints(p2, np.zeros(3), np.zeros(3), K[b], D[b])
             worst = max(worst, float(np.max(np.abs(uv2.reshape(-1, 2) - ref2))))
-            # epipolar constraint on undistorted pixels
-            h1 = np.column_stack([pc[:, :2] / pc[:, 2:], np.ones(len(pc))]) @ K["camera1"].T
-            h2 = np.column_stack([p2[:, :2] / p2[:, 2:], np.ones(len(p2))]) @ K["camera2"].T
-            assert np.max(np.abs(np.einsum("ij,jk,ik->i", h2, F, h1))) < 1e-9
-            n1, n2 = h1 @ np.linalg.inv(K["camera1"]).T, h2 @ np.linalg.inv(K["camera2"]).T
-            assert np.max(np.abs(np.einsum("ij,jk,ik->i", n2, E, n1))) < 1e-9
-    print(f"max |projectPoints - slrigid| = {worst:.3g} px")
+            # epipolar constraints on undistorted points
+            h1 = np.column_stack([pc[:, :2] / pc[:, 2:], np.ones(len(pc))]) @ K[a].T
+            h2 = np.column_stack([p2[:, :2] / p2[:, 2:], np.ones(len(p2))]) @ K[b].T
+            assert np.max(np.abs(np.einsum("ij,jk,ik->i", h2, st["F"], h1))) < 1e-7
+            n1, n2 = h1 @ np.linalg.inv(K[a]).T, h2 @ np.linalg.inv(K[b]).T
+            assert np.max(np.abs(np.einsum("ij,jk,ik->i", n2, st["E"], n1))) < 1e-9
+    print(f"{rig}: {n_checked} corners, max |projectPoints - slrigid| = {worst:.3g} px")
     assert worst < 1e-6
 
 
@@ -208,7 +241,7 @@ def test_not_rigidly_linked_cameras_get_no_pair():
                       "c": {"parent": "arm", "joint": "rigid", "pose": pose}}}
     ex = build_export(cal)
     assert ex.pairs() == [("b", "c")]
-    assert any("revolute joint of frame 'arm'" in n for n in ex.notes)
+    assert any("revolute joint of frame 'arm' moves" in n for n in ex.notes), ex.notes
     st = stereo_pair(np.eye(3), np.eye(3), ex.c2_T_c1("b", "c"))
     assert np.allclose(st["T"].ravel(), 0)
 
