@@ -271,3 +271,87 @@ def test_export_bad_input(stereo, tmp_path, capsys):
     assert "camera 'camera2': skew s = 0.7" in capsys.readouterr().err
     assert main(["export", str(out), "--format", "json", "--setup", str(DATA / "setup.yaml"),
                  "--force"]) == 0
+
+
+def _hint_free_stereo(model, fix, tmp_path):
+    """data/stereo_pair solved with another lens model (hints dropped: they are Cal3DS2's)."""
+    from slrigid.readers import observations_from_dict, setup_from_dict
+
+    d = yaml.safe_load((DATA / "setup.yaml").read_text())
+    for c in d["cameras"]:
+        c["model"], c["fix"] = model, list(fix)
+    setup = setup_from_dict(d)
+    (tmp_path / "setup.yaml").write_text(yaml.safe_dump(d))
+    o = json.loads((DATA / "observations.json").read_text())
+    for c in o["cameras"].values():
+        c.pop("initial", None)
+    for cfg in o["configurations"]:
+        for ob in cfg["observations"]:
+            ob.pop("initial_pose", None)
+    result = slrigid.calibrate(setup, observations_from_dict(o, setup))
+    (tmp_path / "calibration.json").write_text(json.dumps(result.to_dict()))
+    return result
+
+
+@pytest.mark.parametrize("model, fix", [("Cal3Fisheye", ["s"]),
+                                        ("radial6", ["s", "k4", "k5", "k6"])])
+def test_other_models_reproduced_by_opencv(model, fix, tmp_path, capsys):
+    """Cal3Fisheye -> cv2.fisheye.projectPoints, radial6 (k4..k6 = 0) -> cv2.projectPoints."""
+    result = _hint_free_stereo(model, fix, tmp_path)
+    assert main(["export", str(tmp_path), "--format", "opencv", "--setup",
+                 str(tmp_path / "setup.yaml")]) == 0
+    fs = _read_fs(tmp_path / "opencv.yaml")
+    lens = get_model(model)
+    worst = 0.0
+    for ci, _, _cfg, ob in result.problem.obs.iter_observations():
+        node = fs.getNode(ob.camera)
+        K, D = node.getNode("camera_matrix").mat(), node.getNode("distortion_coefficients").mat()
+        c_T_t = camera_T_target(result, ci, ob.camera, ob.target)
+        pc = ob.target_points @ c_T_t[:3, :3].T + c_T_t[:3, 3]
+        ref = lens.project(np.array(list(result.intrinsics(ob.camera).values())), pc,
+                           want_jac=False)[0]
+        rvec, _ = cv2.Rodrigues(c_T_t[:3, :3])
+        if model == "Cal3Fisheye":
+            assert node.getNode("distortion_model").string() == "fisheye"
+            uv, _ = cv2.fisheye.projectPoints(ob.target_points.reshape(-1, 1, 3), rvec,
+                                              c_T_t[:3, 3], K, D,
+                                              alpha=node.getNode("fisheye_alpha").real())
+        else:
+            uv, _ = cv2.projectPoints(ob.target_points, rvec, c_T_t[:3, 3], K, D)
+        worst = max(worst, float(np.max(np.abs(uv.reshape(-1, 2) - ref))))
+    fs.release()
+    print(f"{model}: max |OpenCV - slrigid| = {worst:.3g} px")
+    assert worst < 1e-6
+    rc = main(["export", str(tmp_path), "--format", "kalibr", "--setup",
+               str(tmp_path / "setup.yaml")])
+    if model == "radial6":  # k3 is estimated: Kalibr's radtan cannot hold it
+        assert rc == 2 and "k3 = " in capsys.readouterr().err
+        return
+    assert rc == 0
+    chain = yaml.safe_load((tmp_path / "camchain.yaml").read_text())
+    assert chain["cam0"]["distortion_model"] == "equidistant"
+    assert chain["cam0"]["distortion_coeffs"] == [result.intrinsics("camera1")[k]
+                                                  for k in ("k1", "k2", "k3", "k4")]
+
+
+def test_cal3unified_is_the_mei_model_kalibr_omni_uses():
+    """GTSAM's Cal3Unified == Mei's model (Kalibr omni + radtan): x / (z + xi |p|), radtan."""
+    gtsam = pytest.importorskip("gtsam")
+    from slrigid.export import kalibr_camera
+
+    p = dict(zip(("fx", "fy", "s", "cx", "cy", "k1", "k2", "p1", "p2", "xi"),
+                 [400, 410, 0, 320, 240, -0.1, 0.02, 0.001, -0.002, 0.9], strict=True))
+    k = kalibr_camera("c", "Cal3Unified", p)
+    assert k["camera_model"] == "omni" and k["intrinsics"] == [0.9, 400, 410, 320, 240]
+    xi, fu, fv, pu, pv = k["intrinsics"]
+    k1, k2, r1, r2 = k["distortion_coeffs"]
+    cal = gtsam.Cal3Unified(*p.values())
+    rng = np.random.default_rng(2)
+    for q in rng.uniform([-1, -1, 0.3], [1, 1, 2], (20, 3)):
+        m = q[:2] / (q[2] + xi * np.linalg.norm(q))
+        r2_ = m @ m
+        g = k1 * r2_ + k2 * r2_**2
+        xd = m[0] + m[0] * g + 2 * r1 * m[0] * m[1] + r2 * (r2_ + 2 * m[0] ** 2)
+        yd = m[1] + m[1] * g + 2 * r2 * m[0] * m[1] + r1 * (r2_ + 2 * m[1] ** 2)
+        assert np.allclose(cal.uncalibrate(q[:2] / q[2]), [fu * xd + pu, fv * yd + pv],
+                           atol=1e-9)
