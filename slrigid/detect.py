@@ -707,10 +707,11 @@ def add_parser(sub) -> None:
     d = sub.add_parser("detect", help="detect board corners in images; write observations.json",
                        description="Detect chessboard/ChArUco corners in the images below "
                        "IMAGES_DIR and write observations.json (see docs/detect.md).")
-    d.add_argument("setup", help="setup.yaml (format slrigid-setup/1); targets may carry "
+    d.add_argument("setup", metavar="SETUP", help="setup.yaml (format slrigid-setup/1); targets may carry "
                    "`board: SPEC`")
-    d.add_argument("images", help="folder of images")
-    d.add_argument("-o", "--output", required=True, help="observations.json to write")
+    d.add_argument("images", metavar="IMAGES_DIR", help="folder of images")
+    d.add_argument("-o", "--output", required=True, metavar="OBS",
+                   help="observations.json to write")
     d.add_argument("--board", action="append", default=[], metavar="[TARGET=]SPEC",
                    help="board geometry: chessboard:COLSxROWS:SQUARE (inner corners) or "
                    "charuco:COLSxROWS:SQUARE:MARKER:DICT (squares); repeat per target")
@@ -720,7 +721,7 @@ def add_parser(sub) -> None:
     d.add_argument("--measured", default=None, metavar="FILE",
                    help="YAML/JSON: configuration id -> {frame: measured value} (degrees, "
                    "lengths, poses as in observations.json)")
-    d.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    d.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (default 1)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.add_argument("--force", action="store_true", help="overwrite an existing output file")
     d.set_defaults(func=cmd_detect)

@@ -431,13 +431,13 @@ def add_parser(sub) -> None:
     e = sub.add_parser("export", help="export OUTDIR/calibration.json to OpenCV, Kalibr or JSON",
                        description="Export the calibration of `slrigid calibrate -o OUTDIR` "
                        "(see docs/export.md).")
-    e.add_argument("outdir", help="folder holding calibration.json")
+    e.add_argument("outdir", metavar="OUTDIR", help="folder holding calibration.json")
     e.add_argument("--format", required=True, choices=tuple(FORMATS),
                    help="opencv (FileStorage YAML), kalibr (camchain.yaml) or json")
-    e.add_argument("-o", "--output", default=None,
+    e.add_argument("-o", "--output", default=None, metavar="FILE",
                    help="file to write (default OUTDIR/" + ", ".join(
                        f"{v} for {k}" for k, v in FORMATS.items()) + ")")
-    e.add_argument("--setup", default=None,
+    e.add_argument("--setup", default=None, metavar="SETUP",
                    help="the setup.yaml, needed when a fixed joint lies between cameras "
                    "(calibration.json does not hold fixed poses)")
     e.add_argument("--unit-scale", type=float, default=None, metavar="METRES_PER_UNIT",
