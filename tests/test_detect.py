@@ -234,6 +234,9 @@ def test_cli_detect_wrong_image_size_and_pattern(small_set, capsys):
     cv2.imwrite(str(small_set / "images" / "camera" / "c09.png"), np.zeros((100, 100), np.uint8))
     assert _detect(small_set) == 2
     assert "c09.png: image is 100x100 px" in capsys.readouterr().err
+    (small_set / "images" / "camera" / "c09.png").write_bytes(b"not an image")
+    assert _detect(small_set) == 2
+    assert "c09.png: cannot read the image" in capsys.readouterr().err
     (small_set / "images" / "camera" / "c09.png").unlink()
     assert _detect(small_set, "--pattern", "{camera}.png") == 2
     assert "{configuration} exactly once" in capsys.readouterr().err

@@ -254,6 +254,12 @@ def test_export_bad_input(stereo, tmp_path, capsys):
     assert main(["export", str(out), "--format", "opencv"]) == 2  # fixed camera1, no setup
     err = capsys.readouterr().err
     assert "frames.camera1" in err and "--setup" in err and "Traceback" not in err
+    assert main(["export", str(out), "--format", "opencv", "--setup",
+                 str(DATA.parent / "ladybug" / "setup.yaml")]) == 2
+    assert "calibration.json was made from 'stereo_pair'" in capsys.readouterr().err
+    assert main(["export", str(out), "--format", "kalibr", "--setup", str(DATA / "setup.yaml"),
+                 "--unit-scale", "-1"]) == 2
+    assert "--unit-scale" in capsys.readouterr().err
     args = ["export", str(out), "--format", "opencv", "--setup", str(DATA / "setup.yaml")]
     assert main(args) == 0
     assert main(args) == 2 and "--force" in capsys.readouterr().err
@@ -271,6 +277,17 @@ def test_export_bad_input(stereo, tmp_path, capsys):
     assert "camera 'camera2': skew s = 0.7" in capsys.readouterr().err
     assert main(["export", str(out), "--format", "json", "--setup", str(DATA / "setup.yaml"),
                  "--force"]) == 0
+    cal["cameras"]["camera2"]["intrinsics"]["s"] = 0.0
+    cal["unit"] = "furlong"
+    (out / "calibration.json").write_text(json.dumps(cal))
+    kalibr = ["export", str(out), "--format", "kalibr", "--setup", str(DATA / "setup.yaml")]
+    assert main(kalibr) == 2
+    assert "unit 'furlong'" in capsys.readouterr().err
+    assert main([*kalibr, "--unit-scale", "201.168"]) == 0
+    chain = yaml.safe_load((out / "camchain.yaml").read_text())
+    r = stereo[1]
+    want = (np.linalg.inv(r.world_T("camera2")) @ r.world_T("camera1"))[:3, 3] * 201.168
+    assert np.allclose(np.array(chain["cam1"]["T_cn_cnm1"])[:3, 3], want, rtol=1e-12)
 
 
 def _hint_free_stereo(model, fix, tmp_path):
