@@ -19,11 +19,15 @@ and the summary):
   configurations: its axis cannot be located.
 
 The same detectors explain refusals: when the rank check finds directions the data leave
-undetermined (an exactly fronto-parallel camera, a joint that never moves, collinear
-corners on a board seen once), :func:`rank_check` raises the ``UndeterminedError`` (exit 2)
-with the detectors' findings appended. A rank failure that no detector explains may come
-from a bad initial point (a corner at zero depth makes the Jacobian-normalised Hessian
-singular); the check is then repeated at the solution and only a failure there refuses.
+undetermined (an exactly fronto-parallel camera, collinear corners on a board seen once),
+the ``UndeterminedError`` (exit 2) carries the detectors' findings. A rank failure at the
+initial values may come from the initial point alone (a corner near zero depth makes the
+Jacobian-normalised Hessian singular; seen from perturbed starts), so :func:`rank_check`
+defers it and :func:`finish` repeats the check at the end point of the solve: it refuses
+when the end point is rank-deficient too, or when a detector finds degenerate geometry
+there (noise can lift an exact degeneracy just above the rank threshold). A joint that
+never moves is not a refusal: the gauge analysis finds the extra freedom (the links on both
+sides trade along the axis) and pins it.
 
 **Failed solves** (:func:`solution_failure`), turned into :class:`SolveError` (exit 1):
 LM not converged (iteration cap, damping at its bound), non-finite values, a corner behind
@@ -241,17 +245,14 @@ def geometry_warnings(problem: Problem, values: dict) -> list[str]:
 
 # --------------------------------------------------------------------------- rank check
 def rank_check(problem: Problem, graph, vals, L: float, init: dict) -> UndeterminedError | None:
-    """The rank check at the initial values: raise when the data are degenerate in a way a
-    detector explains; return the (deferred) error when the initial point alone may be to
-    blame, to be repeated at the solution by :func:`finish`; None when the check passes."""
+    """The rank check at the initial values: None when it passes, else the error, which
+    :func:`finish` re-checks at the end point of the solve (a far-off initial point can be
+    rank-deficient by itself) and raises with the degeneracies found there."""
     from .solve import check_determined
 
     try:
         check_determined(problem, graph, vals, L)
     except UndeterminedError as err:
-        why = geometry_warnings(problem, init)
-        if why:
-            raise UndeterminedError(f"{err}. Degenerate data: " + "; ".join(why)) from None
         return err
     return None
 
@@ -332,17 +333,18 @@ def finish(result, termination: str, *, deferred: UndeterminedError | None, L0: 
     suspected local minimum is returned with a warning (``result.suspect`` says why)."""
     from .solve import calibrate, check_determined
 
-    if deferred is not None and termination == "converged":
+    geometry = geometry_warnings(result.problem, result.values)
+    if deferred is not None:  # the initial point was rank-deficient: is the end point?
         try:
             check_determined(result.problem, result.graph, result.gtsam_values, L0)
         except UndeterminedError as err:
-            why = geometry_warnings(result.problem, result.values)
-            raise UndeterminedError(str(err) + ("; degenerate data: " + "; ".join(why)
-                                                if why else "")) from None
-    if deferred is not None and termination != "converged":
-        # singular at the start and LM could not settle: the data leave it undetermined
-        raise deferred
-    result.warnings += geometry_warnings(result.problem, result.values)
+            deferred = err
+        else:
+            deferred = deferred if geometry else None  # degenerate data, not a bad start
+        if deferred is not None:
+            raise UndeterminedError(str(deferred) + (". Degenerate data: " + "; ".join(geometry)
+                                                     if geometry else "")) from None
+    result.warnings += geometry
     hard = hard_failure(result, termination, L0)
     soft = None if hard else residual_test(result)
     result.suspect = soft
@@ -350,7 +352,8 @@ def finish(result, termination: str, *, deferred: UndeterminedError | None, L0: 
         return result
     if not getattr(options, "restart", True):
         if hard:
-            raise SolveError(f"{hard}; {_state(result)}",
+            geo = f"; degenerate geometry: {'; '.join(result.warnings)}" if result.warnings else ""
+            raise SolveError(f"{hard}; {_state(result)}{geo}",
                              {"solver": result.solver, "residuals": result.residuals})
         result.warnings.append(f"local minimum suspected: {soft}")
         return result
@@ -391,6 +394,8 @@ def finish(result, termination: str, *, deferred: UndeterminedError | None, L0: 
         candidates.append(alt)
     first = hard or f"local minimum suspected: {soft}"
     tail = f"; restarts did not help: {'; '.join(failures)}" if failures else ""
+    if result.warnings:
+        tail += f"; degenerate geometry: {'; '.join(result.warnings)}"
     if candidates and len(candidates) > 1:
         errs = ", ".join(f"{c.solver['final_error']:.6g}" for c in candidates)
         tail += f"; the starts reached different optima (errors {errs}), none near the noise floor"
