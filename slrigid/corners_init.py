@@ -16,12 +16,10 @@ Intrinsics, per intrinsics group (the views of every camera of the group are poo
 Entries named in the camera's ``fix`` are held at the observations' ``initial`` value, else 0
 (FORMATS.md); ``fx``, ``fy``, ``cx``, ``cy`` cannot be fixed without an initial value.
 
-Then a short bundle adjustment of the group alone refines them (distortion included): up to
-``MAX_REFINE_VIEWS`` views spread over the group's cameras, each with its own free
-``camera_T_target``, by GTSAM LM with the project's own reprojection factor (so every lens
-model is covered). Homographies of small or distorted boards can put the closed-form focal
-length far off (on the shared ladybug set, 781 px against 378 at the optimum); the rigid
-chains cannot be started from poses that far off.
+No per-camera nonlinear refinement is done: it is slow next to the whole solve, and where
+the closed form is far off it does not help (on the shared ladybug set, Zhang gives 781 px
+against 378 at the optimum, and a bundle adjustment of the group's views alone settles near
+660: one camera's small boards do not fix the focal length; the rigid chains do).
 
 Poses: ``camera_T_target`` of each observation by PnP with those intrinsics (and the hinted
 distortion, if any): ``SOLVEPNP_IPPE`` on planar targets (closed form, the better of its two
@@ -36,7 +34,6 @@ from .errors import InputError
 from .kinematics import inv_T, make_T
 
 PLANAR_TOL = 1e-4
-MAX_REFINE_VIEWS = 8
 
 
 def plane_frame(points: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
@@ -185,72 +182,3 @@ def pose_from_corners(K: np.ndarray, dist, target_points, image_points) -> np.nd
     """The best ``camera_T_target`` by PnP; None when it fails or is behind the camera."""
     c = pose_candidates(K, dist, target_points, image_points)
     return c[0] if c else None
-
-
-def _spread(items: list, n: int) -> list:
-    if len(items) <= n:
-        return list(items)
-    idx = np.unique(np.linspace(0, len(items) - 1, n).round().astype(int))
-    return [items[i] for i in idx]
-
-
-def refine_intrinsics(problem, group: str, cams, vec: np.ndarray, max_views: int = MAX_REFINE_VIEWS,
-                      iterations: int = 30) -> tuple[np.ndarray, int]:
-    """Bundle-adjust the group's intrinsics over a few of its views (see the module text);
-    returns the refined vector and the number of views used (0: not refined)."""
-    import gtsam
-
-    from .factors.chain import Term
-    from .factors.lens import get_model
-    from .factors.priors import make_pin_factor
-    from .factors.reprojection import ReprojectionSpec, make_reprojection_factor
-    from .factors.values import CAL3DS2, POSE, VECTOR, read_value
-    from .initialize import insert_value
-
-    cam = cams[0]
-    model = get_model(cam.model)
-    kind = CAL3DS2 if cam.model == "Cal3DS2" else VECTOR
-    K = camera_matrix(vec, cam.param_names)
-    dist = opencv_distortion(vec, cam.param_names)
-    per_cam = {c.name: [] for c in cams}
-    for _, _, _, ob in problem.obs.iter_observations():
-        if ob.camera in per_cam and len(ob.image_points) >= 6:
-            per_cam[ob.camera].append(ob)
-    # round-robin over cameras, each camera's views spread over its sequence
-    lists = [_spread(v, max_views) for v in per_cam.values() if v]
-    chosen = []
-    while len(chosen) < max_views and any(lists):
-        for lst in lists:
-            if lst and len(chosen) < max_views:
-                chosen.append(lst.pop(0))
-    graph, vals = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    ck = gtsam.symbol("k", 0)
-    free = np.array([n not in cam.fix for n in cam.param_names], dtype=float)
-    n = 0
-    for i, ob in enumerate(chosen):
-        T = pose_from_corners(K, dist, ob.target_points, ob.image_points)
-        if T is None:
-            continue
-        key = gtsam.symbol("x", i)
-        spec = ReprojectionSpec([Term("pose", key=key)], ck, model, ob.image_points, ob.target_points,
-                                free, {ck: kind, key: POSE})
-        graph.add(make_reprojection_factor(spec))
-        insert_value(vals, key, POSE, T)
-        n += 1
-    if n < 2:
-        return vec, 0
-    insert_value(vals, ck, kind, vec)
-    rows = [i for i, nm in enumerate(cam.param_names) if nm in cam.fix]
-    if rows:
-        graph.add(make_pin_factor(ck, kind, vec, rows, 1.0))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(iterations)
-    params.setRelativeErrorTol(1e-6)
-    try:
-        res = gtsam.LevenbergMarquardtOptimizer(graph, vals, params).optimize()
-    except RuntimeError:  # an indeterminant system: keep the closed form
-        return vec, 0
-    out = np.asarray(read_value(res, ck, kind), float)
-    if not np.all(np.isfinite(out)) or out[0] <= 0 or out[1] <= 0:
-        return vec, 0
-    return out, n

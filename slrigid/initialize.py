@@ -41,7 +41,6 @@ from .corners_init import (
     intrinsics_from_corners,
     opencv_distortion,
     pose_candidates,
-    refine_intrinsics,
 )
 from .errors import InputError
 from .factors.chain import evaluate_chain, inv_T, joint_matrix
@@ -114,10 +113,7 @@ def initial_intrinsics(problem: Problem, mode: str = "auto") -> tuple[dict[int, 
                 f"camera(s) {', '.join(c.name for c in cams)} (initialisation mode `hints`; use "
                 "`auto` or `corners` to estimate them from the corners)"
             )
-        vec, note = intrinsics_from_corners(problem, group, cams, hint)
-        out[var.key], n = refine_intrinsics(problem, group, cams, vec)
-        if n:
-            note += f", refined by a bundle adjustment of {n} of its views"
+        out[var.key], note = intrinsics_from_corners(problem, group, cams, hint)
         notes.append(f"initial {note}")
     return out, notes
 
@@ -152,6 +148,7 @@ class _Propagator:
         self._known: dict = {}
         self._inst: dict = {}
         self.items = []
+        self._consts: dict[str, np.ndarray] = {}
         self.alts = []  # per item: its candidate camera_T_target (PnP may give two)
         for ref, cands in zip(problem.refs, poses, strict=True):
             chain = [(f, True) for f in reversed(ref.cam_path)] + [(f, False) for f in ref.tgt_path]
@@ -173,6 +170,8 @@ class _Propagator:
         return self._inst[key]
 
     def _instance(self, frame: str, ci: int):
+        if frame.startswith("#"):  # a constant of a composite chain
+            return None
         j = self.p.setup.frame(frame).joint
         if j.type == "rigid":
             return (frame, None)
@@ -189,6 +188,8 @@ class _Propagator:
         return self._known[key]
 
     def _known_T(self, frame: str, ci: int) -> np.ndarray:
+        if frame.startswith("#"):
+            return self._consts[frame]
         j = self.p.setup.frame(frame).joint
         cfg = self.p.obs.configurations[ci]
         if j.type == "fixed":
@@ -248,9 +249,46 @@ class _Propagator:
                 self.set_estimate(inst, [ts[k] for (_, ts), k in zip(group, choice, strict=True)])
             any_progress = True
 
+    def composites(self) -> list:
+        """Chains through a still unknown per-configuration edge Z seen by two images of one
+        configuration, ``Q_i = P_i Z S_i`` and ``Q_j = P_j Z S_j``, joined with Z eliminated:
+        ``Q_j = P_j P_i^-1 [Q_i] S_i^-1 S_j`` (Caliber's graph closes this cycle through the
+        configuration's vertex; two facing devices are solved this way)."""
+        out = []
+        by_cfg = defaultdict(list)
+        for n, (ref, _chain, Q) in enumerate(self.items):
+            if Q is not None:
+                by_cfg[ref.config].append(n)
+        for ci, idx in by_cfg.items():
+            for a, b in itertools.combinations(idx, 2):
+                (_, ci_chain, Qi), (rj, cj_chain, Qj) = self.items[a], self.items[b]
+                zs_i = [k for k, (f, _) in enumerate(ci_chain) if self._open(f, ci)]
+                zs_j = {f: k for k, (f, _) in enumerate(cj_chain) if self._open(f, ci)}
+                for k in zs_i:
+                    f = ci_chain[k][0]
+                    if f not in zs_j or sum(g == f for g, _ in ci_chain) != 1:
+                        continue
+                    chi, Qa = (ci_chain, Qi) if not ci_chain[k][1] else _invert_chain(ci_chain, Qi)
+                    chj, Qb = (cj_chain, Qj) if not cj_chain[zs_j[f]][1] else _invert_chain(cj_chain, Qj)
+                    ki = next(m for m, (g, _) in enumerate(chi) if g == f)
+                    kj = next(m for m, (g, _) in enumerate(chj) if g == f)
+                    name = f"#{len(self._consts)}"
+                    self._consts[name] = Qa
+                    flip = [(g, not inv) for g, inv in reversed(chi[:ki])]
+                    tail = [(g, not inv) for g, inv in reversed(chi[ki + 1:])]
+                    chain = chj[:kj] + flip + [(name, False)] + tail + chj[kj + 1:]
+                    out.append((rj, chain, Qb))
+                    break
+        return out
+
+    def _open(self, frame: str, ci: int) -> bool:
+        inst = self.instance(frame, ci)
+        return inst is not None and inst[1] is not None and inst not in self.est
+
     def pairs(self) -> bool:
         groups = defaultdict(list)
-        for n, (ref, chain, Q) in enumerate(self.items):
+        extra = self.composites()
+        for n, (ref, chain, Q) in enumerate(self.items + extra):
             if Q is None:
                 continue
             mats = self.mats(ref, chain)
@@ -269,8 +307,9 @@ class _Propagator:
             for M in mats[k + 1 :]:
                 C = C @ M
             Ai, Ci = inv_T(A), inv_T(C)
-            Bos = [Ai @ Qa @ Ci for Qa in self.alts[n]]
-            k0 = next(k for k, Qa in enumerate(self.alts[n]) if Qa is Q)
+            alts = self.alts[n] if n < len(self.items) else [Q]
+            Bos = [Ai @ Qa @ Ci for Qa in alts]
+            k0 = next(k for k, Qa in enumerate(alts) if Qa is Q)
             groups[tuple(insts) + (chain[i][1], chain[k][1])].append((n, Bos, k0, Mid))
         for (u, w, inv_u, inv_w), rows in sorted(groups.items(), key=lambda kv: -len(kv[1])):
             choice = [k0 for _, _, k0, _ in rows]
@@ -289,12 +328,64 @@ class _Propagator:
             if sol is None:
                 continue
             for (n, _, _, _), k in zip(rows, choice, strict=True):
-                self.pick(n, k)
+                if n < len(self.items):
+                    self.pick(n, k)
             U, W = sol
             self.est[u] = inv_T(U) if inv_u else U
             self.est[w] = inv_T(W) if inv_w else W
             return True
         return False
+
+    def single(self) -> bool:
+        """Caliber's AX = XB rule for one unknown rigid edge X: two images whose chains agree
+        beyond X up to known terms, ``P_i X K_i S = Q_i``, give ``A X = X B`` with
+        ``A = P_i^-1 Q_i Q_j^-1 P_j`` and ``B = K_i K_j^-1`` (the common rest S cancels); the
+        same from the other end of the chain. Solved by :func:`solve_ax_xb`."""
+        groups = defaultdict(list)
+        for ref, chain, Q in self.items + self.composites():
+            if Q is None:
+                continue
+            mats = self.mats(ref, chain)
+            insts = [self.instance(f, ref.config) for f, _ in chain]
+            for rev in (False, True):
+                ms = [None if M is None else inv_T(M) for M in reversed(mats)] if rev else mats
+                ins = list(reversed(insts)) if rev else insts
+                invs = [(not inv) if rev else inv for _, inv in (reversed(chain) if rev else chain)]
+                Qv = inv_T(Q) if rev else Q
+                unk = [i for i, M in enumerate(ms) if M is None]
+                if not unk:
+                    continue
+                p = unk[0]
+                if ins[p][1] is not None:  # only constant (rigid) edges
+                    continue
+                m = unk[1] if len(unk) > 1 else len(ms)
+                P = np.eye(4)
+                for M in ms[:p]:
+                    P = P @ M
+                K = np.eye(4)
+                for M in ms[p + 1 : m]:
+                    K = K @ M
+                rest = tuple(
+                    (ins[i], invs[i]) if ms[i] is None else np.round(ms[i], 9).tobytes()
+                    for i in range(m, len(ms))
+                )
+                groups[(ins[p], invs[p], rest)].append((inv_T(P) @ Qv, K))
+        best = None
+        for (inst, inv, _), rows in groups.items():
+            if len(rows) < 2:
+                continue
+            eqs = []
+            for a in range(len(rows)):
+                for b in range(a + 1, len(rows)):
+                    (Ga, Ka), (Gb, Kb) = rows[a], rows[b]
+                    eqs.append((Ga @ inv_T(Gb), Ka @ inv_T(Kb)))
+            sol = solve_ax_xb(eqs, self.L)
+            if sol is not None and (best is None or sol[1] < best[1]):
+                best = (inst, sol[1], inv_T(sol[0]) if inv else sol[0])
+        if best is None:
+            return False
+        self.est[best[0]] = best[2]
+        return True
 
     def unknown_rigid(self) -> list:
         seen = []
@@ -329,6 +420,8 @@ class _Propagator:
             if self.complete():
                 return guessed
             if self.pairs():
+                continue
+            if self.single():
                 continue
             cands = self.unknown_rigid()
             if not cands:
@@ -464,6 +557,10 @@ def _pair_linear(eqs):
     return project_rotation(X).T, project_rotation(Z)
 
 
+def _invert_chain(chain: list, Q: np.ndarray):
+    return [(f, not inv) for f, inv in reversed(chain)], inv_T(Q)
+
+
 def _pose_distance(A: np.ndarray, B: np.ndarray, L: float) -> float:
     """Rotation angle [rad] + translation distance / L between two poses."""
     D = inv_T(A) @ B
@@ -493,33 +590,88 @@ def robust_pick(groups: list[list[np.ndarray]], L: float, tol: float = 0.15) -> 
                                                  D[best][None], np.inf), axis=1) - starts]
 
 
+def solve_ax_xb(eqs, L: float, tol_rot: float = 1e-2):
+    """``A_k X = X B_k`` for X: ``(X, dof)`` or None without rotational information.
+
+    Rotation: ``R_X beta_k = alpha_k`` for the rotation vectors of B_k and A_k (pairs whose
+    rotation is below ``tol_rot`` rad are dropped); Kabsch when the axes span two or more
+    directions (0 dof), else the smallest rotation taking the mean axis of B onto that of A
+    (coincident axes: a revolute joint, 1 dof of rotation about the axis left, plus the
+    translation along it). Translation: least squares on ``(R_A - I) t = R t_B - t_A``, the
+    minimum-norm solution when the axes leave it free (Caliber's and Chen's choice).
+    """
+    A = np.array([a for a, _ in eqs])
+    B = np.array([b for _, b in eqs])
+    al, be = _rotvecs(A[:, :3, :3]), _rotvecs(B[:, :3, :3])
+    na, nb = np.linalg.norm(al, axis=1), np.linalg.norm(be, axis=1)
+    ok = (na > tol_rot) & (nb > tol_rot) & (np.abs(na - nb) < 0.2 * np.maximum(nb, tol_rot))
+    if ok.sum() < 1:
+        return None
+    A, B, al, be = A[ok], B[ok], al[ok], be[ok]
+    bu = be / np.linalg.norm(be, axis=1, keepdims=True)
+    sv = np.linalg.svd(bu, compute_uv=False)
+    if len(sv) > 1 and sv[1] > 0.05 * sv[0]:
+        R = project_rotation(al.T @ be)  # argmin sum |alpha - R beta|^2
+        dof = 0
+    else:
+        ref = bu[0]
+        sgn = np.sign(bu @ ref)
+        b = (be * sgn[:, None]).sum(axis=0)
+        a = (al * sgn[:, None]).sum(axis=0)
+        b, a = b / np.linalg.norm(b), a / np.linalg.norm(a)
+        v, c = np.cross(b, a), float(b @ a)
+        if np.linalg.norm(v) < 1e-12:
+            R = np.eye(3) if c > 0 else rot_axis_angle(_any_perpendicular(b), np.pi)
+        else:
+            R = rot_axis_angle(v / np.linalg.norm(v), float(np.arctan2(np.linalg.norm(v), c)))
+        dof = 2
+    M = np.concatenate([A[:, :3, :3] - np.eye(3)])
+    rhs = np.einsum("ij,kj->ki", R, B[:, :3, 3]) - A[:, :3, 3]
+    t, *_ = np.linalg.lstsq(M.reshape(-1, 3), rhs.reshape(-1), rcond=1e-6)
+    return make_T(R, t), dof
+
+
+def _any_perpendicular(v: np.ndarray) -> np.ndarray:
+    w = np.cross(v, [1.0, 0.0, 0.0])
+    if np.linalg.norm(w) < 1e-6:
+        w = np.cross(v, [0.0, 1.0, 0.0])
+    return w / np.linalg.norm(w)
+
+
+GOOD_FIT = 0.1  # RMS per image of (rotation [rad] + translation / L) a closed form is kept at
+
+
 def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
     """Solve ``B_o = U M_o W`` for constant poses U, W; None when degenerate.
 
-    Starts: the closed-form rotations and (``thorough``, or when the closed form is
-    degenerate) the 24 cube rotations for U (W then by chordal averaging); translations by
-    linear least squares; the three best starts are refined by
+    The closed-form rotations (with translations by linear least squares) are refined by
     Levenberg-Marquardt on rotations and translations together (so a middle motion that is
-    nearly a pure translation still fixes U through the translations). None when the
-    refined Jacobian is rank-deficient (the middle motion does not determine U and W).
+    nearly a pure translation still fixes U through the translations). When that fit is poor
+    (RMS above ``GOOD_FIT`` per image) or the closed form is degenerate, and ``thorough``,
+    the 24 cube rotations are tried for U too (W by chordal averaging) and the three best
+    starts refined. None when the refined Jacobian is rank-deficient (the middle motion does
+    not determine U and W).
     """
     if len(eqs) < 2:
         return None
     stack = (np.array([inv_T(B) for B, _ in eqs]), np.array([M for _, M in eqs]))
-    starts = []
-    lin = _pair_linear(eqs)
-    rots = ([lin[0]] if lin is not None else []) + (cube_rotations() if thorough or lin is None else [])
-    for RU in rots:
+
+    def start(RU):
         RW = project_rotation(sum(M[:3, :3].T @ RU.T @ B[:3, :3] for B, M in eqs))
         U, W = _pair_translations(RU, RW, eqs)
         r = _pair_residual(U, W, stack, L)
-        starts.append((float(r @ r), U, W))
-    starts.sort(key=lambda c: c[0])
+        return float(r @ r), U, W
+
     best = None
-    for _, U, W in starts[:3]:
-        U, W, cost, J = _pair_refine(U, W, stack, L)
-        if best is None or cost < best[2]:
-            best = (U, W, cost, J)
+    lin = _pair_linear(eqs)
+    if lin is not None:
+        _, U, W = start(lin[0])
+        best = _pair_refine(U, W, stack, L)
+    if best is None or (thorough and best[2] > GOOD_FIT**2 * len(eqs)):
+        for _, U, W in sorted((start(R) for R in cube_rotations()), key=lambda c: c[0])[:3]:
+            cand = _pair_refine(U, W, stack, L)
+            if best is None or cand[2] < best[2]:
+                best = cand
     U, W, _, J = best
     sv = np.linalg.svd(J, compute_uv=False)
     if sv[-1] < 1e-6 * sv[0]:
