@@ -1,0 +1,107 @@
+"""One entry point for the benchmarks: ``python -m bench [NAME ...] [options]``.
+
+NAME is ``caliber`` (the shared Caliber datasets), ``opencv`` (stereo rigs side by side with
+OpenCV), ``scaling`` (synthetic rigs, 2 -> 128 cameras, 12 -> 2000 configurations, a gantry
+chain; one subprocess per point), ``loocv-timing`` (``slrigid.loocv`` against one solve), or
+``all`` (the default). Each writes its own ``<!-- section:NAME -->`` of BENCHMARKS.md (the
+other sections are left as they are) and its plot under ``bench/img/``; ``--no-write``
+prints the Markdown instead. ``--quick`` runs a small subset (used by the tests).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import common
+
+NAMES = ("caliber", "opencv", "scaling", "loocv-timing")
+
+
+def _header(m: dict) -> str:
+    return ("Machine: " + common.machine_line(m) + ".\n\nEvery figure is a median over "
+            "repeated runs in one process (the number is in each command); where a peer "
+            "exists (OpenCV), both are timed alternately in the same run and the ratio is of "
+            "the medians. Wall seconds unless marked CPU. Regenerate with `python -m bench` "
+            "(all, ~15 min) or `python -m bench NAME`.")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n\n")[0])
+    ap.add_argument("names", nargs="*", default=["all"], help=f"{', '.join(NAMES)} or all")
+    ap.add_argument("--repeats", type=int, default=None, help="runs per figure (median)")
+    ap.add_argument("--quick", action="store_true", help="small subset (smoke test)")
+    ap.add_argument("--no-write", action="store_true", help="print, do not touch BENCHMARKS.md")
+    ap.add_argument("--out", type=Path, default=common.BENCHMARKS, help="the Markdown file")
+    ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--json", type=Path, default=None, help="also save the raw figures here")
+    ap.add_argument("--from-json", type=Path, default=None,
+                    help="re-render sections and plots from figures saved with --json")
+    a = ap.parse_args(argv)
+    names = list(NAMES) if "all" in a.names else a.names
+    bad = [n for n in names if n not in NAMES]
+    if bad:
+        print(f"python -m bench: unknown benchmark {', '.join(bad)} (known: {', '.join(NAMES)}, "
+              "all)", file=sys.stderr)
+        return 2
+    if a.repeats is not None and a.repeats < 1:
+        print("python -m bench: --repeats must be at least 1", file=sys.stderr)
+        return 2
+    saved = None
+    if a.from_json:
+        try:
+            saved = json.loads(a.from_json.read_text())
+        except (OSError, ValueError) as e:
+            print(f"python -m bench: cannot read {a.from_json}: {e}", file=sys.stderr)
+            return 2
+        names = [n for n in names if n in saved]
+    m = saved["machine"] if saved else common.machine()
+    sections = {"bench-machine": _header(m)}
+    plots = not a.no_plots
+    raw = {"machine": m}
+    for name in names:
+        if name == "caliber":
+            from . import caliber as b
+
+            quick = ["stereo_pair"] if a.quick else None
+            data = saved[name] if saved else b.run(a.repeats or 5, datasets=quick)
+            raw[name] = data
+            sections[name] = b.markdown(data, b.plot(data) if plots else None)
+        elif name == "opencv":
+            from . import opencv_stereo as b
+
+            data = saved[name] if saved else b.run(a.repeats or 7, quick=a.quick)
+            raw[name] = data
+            sections[name] = b.markdown(data, b.plot(data) if plots else None)
+        elif name == "scaling":
+            from . import scaling as b
+
+            data = saved[name] if saved else b.run(a.repeats or 3, quick=a.quick)
+            raw[name] = data
+            sections[name] = b.markdown(data, b.plot(data) if plots else None)
+        elif name == "loocv-timing":
+            from . import loocv_bench as b
+
+            if not b.available():
+                sections[name] = "## LOOCV timing against one solve\n\nTODO: slrigid.loocv not present."
+                continue
+            quick = ["stereo_pair"] if a.quick else b.DATASETS
+            data = saved[name] if saved else b.run(a.repeats or 3, datasets=quick)
+            raw[name] = data
+            sections[name] = b.markdown(data)
+    if a.json:
+        a.json.write_text(json.dumps(raw, indent=1, default=float))
+    for name, text in sections.items():
+        if a.no_write:
+            print(f"<!-- section:{name} -->\n{text}\n<!-- /section:{name} -->\n")
+        else:
+            common.write_section(name, text, a.out)
+    if not a.no_write:
+        print(f"wrote {', '.join(sections)} to {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

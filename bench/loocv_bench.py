@@ -1,0 +1,66 @@
+"""LOOCV (``slrigid.loocv``, exact and fast) timed against one solve of the same rig.
+
+``python -m bench loocv-timing [--repeats N]``. Exact: one warm-started LM re-solve per left-out
+observation; fast: one Gauss-Newton step per fold from the full optimum (Woodbury
+downdate). Both in this process (``jobs=1``); the full solve is passed in (``full=``), so
+the LOOCV figures exclude it.
+"""
+
+from __future__ import annotations
+
+from .common import SHARED, med, timed
+
+DATASETS = ("stereo_pair", "facing_devices", "spherical_gantry")
+
+
+def available() -> bool:
+    try:
+        import slrigid.loocv  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def run(repeats: int = 3, datasets=DATASETS) -> dict:
+    import slrigid
+    from slrigid.loocv import loocv
+
+    rows = []
+    for name in datasets:
+        d = SHARED / name
+        if not d.exists():
+            continue
+        setup = slrigid.load_setup(d / "setup.yaml")
+        obs = slrigid.load_observations(d / "observations.json", setup)
+        solve_s, _, full, _ = timed(lambda s=setup, o=obs: slrigid.calibrate(s, o), repeats)
+        row = {"dataset": name, "images": obs.n_observations, "solve_s": solve_s}
+        for method in ("fast", "exact"):
+            n = repeats if method == "fast" else max(1, min(repeats, 2))
+            t, _, res, _ = timed(lambda m=method, s=setup, o=obs, f=full: loocv(
+                s, o, method=m, full=f, progress=False), n)
+            row[method] = {"s": t, "ratio": t / solve_s, "rms": _stats(res),
+                           "predicted": len(res.predicted)}
+        rows.append(row)
+    return {"rows": rows, "repeats": repeats}
+
+
+def _stats(res) -> float:
+    return float(res.rms)
+
+
+def markdown(data) -> str:
+    out = ["## LOOCV timing against one solve", "",
+           f"Command: `python -m bench loocv-timing --repeats {data['repeats']}`. "
+           + __doc__.split("\n\n")[1].split(". ", 1)[1].replace("\n", " "), "",
+           "| dataset | folds | one solve s | fast LOOCV s (x solve) | fast RMS/coord px |"
+           " exact LOOCV s (x solve) | exact RMS/coord px |",
+           "|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        f, e = r["fast"], r["exact"]
+        out.append(f"| {r['dataset']} | {r['images']} | {r['solve_s']:.3f} | {f['s']:.3f} "
+                   f"(x{f['ratio']:.1f}) | {f['rms']:.4f} | {e['s']:.3f} (x{e['ratio']:.1f}) | "
+                   f"{e['rms']:.4f} |")
+    return "\n".join(out)
+
+
+__all__ = ["available", "run", "markdown", "med"]

@@ -1,0 +1,100 @@
+"""The benchmark entry point runs (no timing assertions) and its helpers are right."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "bench", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=300)
+
+
+def test_entry_point_writes_only_its_section(tmp_path):
+    out = tmp_path / "B.md"
+    out.write_text("# Benchmarks\n\n<!-- section:other -->\nkeep me\n<!-- /section:other -->\n"
+                   "\n<!-- section:opencv -->\nstale\n<!-- /section:opencv -->\n")
+    p = _run("opencv", "--quick", "--repeats", "1", "--no-plots", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    text = out.read_text()
+    assert "keep me" in text and "stale" not in text
+    assert text.count("<!-- section:opencv -->") == 1
+    assert "Side by side with OpenCV" in text and "<!-- section:bench-machine -->" in text
+    # both optima are reported and agree on the well-conditioned wide-angle rig
+    row = next(ln for ln in text.splitlines() if ln.startswith("| synthetic wide-angle"))
+    rms_cv, rms_sl = (float(x) for x in row.split("|")[3:5])
+    assert abs(rms_cv - rms_sl) <= 1e-6 * rms_sl
+
+
+@pytest.mark.parametrize("args, words", [(["nonsense"], "unknown benchmark"),
+                                         (["caliber", "--repeats", "0"], "--repeats")])
+def test_bad_arguments_exit_2(args, words, tmp_path):
+    p = _run(*args, "--out", str(tmp_path / "B.md"))
+    assert p.returncode == 2
+    assert words in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "B.md").exists()
+
+
+def test_write_section_appends_then_replaces(tmp_path):
+    from bench.common import write_section
+
+    f = tmp_path / "B.md"
+    write_section("a", "one", f)
+    write_section("b", "two", f)
+    write_section("a", "three", f)
+    t = f.read_text()
+    assert "three" in t and "one" not in t and "two" in t
+    assert t.index("section:a") < t.index("section:b")
+
+
+def _eig_decision(Hn, rel):
+    w = np.linalg.eigvalsh(Hn)
+    return not np.any(w < rel * max(w.max(), 1.0))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fast_rank_check_never_accepts_what_eigh_refuses(seed):
+    try:
+        from slrigid.check import _clearly_determined
+    except ImportError:
+        from slrigid.solve import _clearly_determined
+
+    rng = np.random.default_rng(seed)
+    n = 40
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    for lam_min in (1e-3, 1e-8, 1e-11, 1e-14, 0.0):
+        w = np.exp(rng.uniform(-3, 2, n))
+        w[0] = lam_min
+        H = (Q * w) @ Q.T
+        d = np.sqrt(np.diag(H))
+        Hn = H / d[:, None] / d[None, :]
+        fast = _clearly_determined(Hn, 1e-10)
+        if fast:
+            assert _eig_decision(Hn, 1e-10)
+        if lam_min >= 1e-8:
+            assert fast  # well determined: decided without the eigendecomposition
+
+
+@pytest.mark.parametrize("which", ["rigid", "gantry"])
+def test_bench_rigs_are_consistent_with_their_truth(which):
+    import slrigid
+    from bench.rigs import gantry_chain, load, rigid_rig
+    from slrigid.problem import Problem
+    from slrigid.truth import perturb, values_from_truth
+
+    rig = rigid_rig(3, 4, noise_px=0.0) if which == "rigid" else gantry_chain(8, noise_px=0.0)
+    setup, obs = load(rig)
+    p = Problem.build(setup, obs)
+    truth = values_from_truth(p, rig["truth"])
+    init = perturb(p, truth, np.random.default_rng(1), 1.0, 0.01, 0.02, 3.0)
+    r = slrigid.calibrate(setup, obs, initial=init, gauge_at=truth)
+    assert r.residuals["all"]["rms_px_per_coordinate"] < 1e-8
+    for k, x in truth.items():
+        np.testing.assert_allclose(r.values[k], x, atol=1e-7)
