@@ -106,8 +106,9 @@ def _edge(cal: dict, frame: str, setup) -> np.ndarray | None:
         if "pose" in e:
             return _pose(e["pose"], where)
         if setup is None:
+            why = cal.get("_setup_note", "")
             raise InputError(f"{where}: the frame has a fixed joint, whose pose calibration.json "
-                             "does not record: pass --setup SETUP.yaml")
+                             f"does not record{why}: pass --setup SETUP.yaml")
         j = setup.frame(frame).joint
         return np.eye(4) if j.pose is None else np.asarray(j.pose, dtype=float)
     return None
@@ -376,6 +377,36 @@ def export_json(ex: Export) -> dict:
                            "pixel"}
 
 
+def _recorded_setup(cal: dict):
+    """The setup that ``slrigid calibrate`` recorded in ``inputs`` if it is unchanged, else
+    None (the reason is kept in ``cal["_setup_note"]`` for the error message)."""
+    import hashlib
+
+    from .readers import load_setup
+
+    inp = cal.get("inputs")
+    path = inp.get("setup") if isinstance(inp, dict) else None
+    if not isinstance(path, str):
+        return None
+    if not os.path.isfile(path):
+        cal["_setup_note"] = f" (its recorded setup {path} is gone)"
+        return None
+    with open(path, "rb") as fh:
+        digest = hashlib.sha256(fh.read()).hexdigest()
+    if inp.get("setup_sha256") not in (None, digest):
+        cal["_setup_note"] = f" (its recorded setup {path} has changed since)"
+        return None
+    try:
+        setup = load_setup(path)
+    except InputError as e:
+        cal["_setup_note"] = f" (its recorded setup does not load: {e})"
+        return None
+    if setup.name != cal.get("setup"):
+        cal["_setup_note"] = f" (its recorded setup {path} is of rig {setup.name!r})"
+        return None
+    return setup
+
+
 def write_export(outdir: str | os.PathLike, fmt: str, *, output: str | None = None,
                  setup_path: str | None = None, force: bool = False,
                  unit_scale: float | None = None) -> tuple[list[Path], Export]:
@@ -396,6 +427,8 @@ def write_export(outdir: str | os.PathLike, fmt: str, *, output: str | None = No
         if setup.name != cal.get("setup"):
             raise InputError(f"--setup {setup_path}: setup {setup.name!r}, but calibration.json "
                              f"was made from {cal.get('setup')!r}")
+    if setup is None:
+        setup = _recorded_setup(cal)
     ex = build_export(cal, setup)
     target = Path(output) if output else outdir / FORMATS[fmt]
     if fmt == "kalibr":
@@ -438,8 +471,9 @@ def add_parser(sub) -> None:
                    help="file to write (default OUTDIR/" + ", ".join(
                        f"{v} for {k}" for k, v in FORMATS.items()) + ")")
     e.add_argument("--setup", default=None, metavar="SETUP",
-                   help="the setup.yaml, needed when a fixed joint lies between cameras "
-                   "(calibration.json does not hold fixed poses)")
+                   help="the setup.yaml, for fixed joints between cameras (calibration.json "
+                   "does not hold fixed poses); default: the setup recorded by calibrate, "
+                   "if unchanged")
     e.add_argument("--unit-scale", type=float, default=None, metavar="METRES_PER_UNIT",
                    help="kalibr: metres per length unit when the unit is not m/cm/mm/inch/ft")
     e.add_argument("--force", action="store_true", help="overwrite existing output files")

@@ -372,3 +372,23 @@ def test_cal3unified_is_the_mei_model_kalibr_omni_uses():
         yd = m[1] + m[1] * g + 2 * r2 * m[0] * m[1] + r1 * (r2_ + 2 * m[1] ** 2)
         assert np.allclose(cal.uncalibrate(q[:2] / q[2]), [fu * xd + pu, fv * yd + pv],
                            atol=1e-9)
+
+
+def test_export_uses_the_setup_recorded_by_calibrate(tmp_path, capsys):
+    for f in ("setup.yaml", "observations.json"):
+        shutil.copy(DATA / f, tmp_path / f)
+    out = tmp_path / "out"
+    assert main(["calibrate", str(tmp_path / "setup.yaml"), str(tmp_path / "observations.json"),
+                 "-o", str(out)]) == 0
+    assert main(["export", str(out), "--format", "opencv"]) == 0  # no --setup needed
+    fs = _read_fs(out / "opencv.yaml")
+    assert fs.getNode("pairs").size() == 1
+    fs.release()
+    with open(tmp_path / "setup.yaml", "a") as fh:
+        fh.write("# edited\n")
+    capsys.readouterr()
+    assert main(["export", str(out), "--format", "opencv", "--force"]) == 2
+    err = capsys.readouterr().err
+    assert "has changed since" in err and "--setup" in err
+    assert main(["export", str(out), "--format", "opencv", "--force", "--setup",
+                 str(tmp_path / "setup.yaml")]) == 0
