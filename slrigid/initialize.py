@@ -770,7 +770,8 @@ def refine_poses(problem: Problem, init: dict, L: float, poses: list) -> dict:
         insert_value(vals, k, kinds[k], init[k])
     params = gtsam.LevenbergMarquardtParams()
     params.setDiagonalDamping(True)
-    params.setMaxIterations(100)
+    params.setMaxIterations(20)  # a start for the real solve, not an estimate
+    params.setRelativeErrorTol(1e-3)
     res = gtsam.LevenbergMarquardtOptimizer(graph, vals, params).optimize()
     out = dict(init)
     from .factors.values import read_value
