@@ -29,7 +29,8 @@ every corner whose residual distance exceeds ``K`` sigma; re-solve from the prev
 optimum on the kept corners; repeat until the set of rejected corners does not change
 (each round re-tests every corner, so a corner wrongly rejected early comes back).
 Under Gaussian noise a corner passes ``K`` sigma with probability ``exp(-K^2 / 2)``
-(3.4e-4 at the default K = 4). An image left with fewer than 4 corners is dropped as a
+(3.4e-4 at the default K = 4); sigma has a floor of 1e-3 px, so noiseless synthetic data
+keep every corner. An image left with fewer than 4 corners is dropped as a
 whole. The result lists every rejected corner (``CalibrationResult.rejected``,
 ``calibration.json`` key ``rejected``). See docs/robust.md.
 """
@@ -48,6 +49,7 @@ from .factors.reprojection import ReprojectionSpec, read_vals, reprojection_resi
 LOSSES = ("huber", "cauchy")
 MAD_TO_SIGMA = 1.4826  # sigma of a normal distribution / its median absolute deviation
 MIN_CORNERS = 4  # an image keeping fewer corners is dropped
+MIN_SIGMA = 1e-3  # [px] floor of the robust sigma: noiseless synthetic data keep every corner
 
 
 @dataclass(frozen=True)
@@ -248,18 +250,42 @@ def redescending(loss: Loss | None) -> bool:
     return loss is not None and loss.kind == "cauchy"
 
 
-def _solve_warm(setup, observations, variant, initial, gauge_at, opts, loss):
-    """One solve; a redescending loss from scratch starts at the Huber optimum (same K)."""
+def _once(setup, observations, variant, initial, gauge_at, opts):
+    """``calibrate`` without the local-minimum restarts of ``slrigid.degeneracy.finish``.
+
+    Its local-minimum test compares the raw residual RMS with a robust sigma, which gross
+    outliers always fail: with a loss, or before rejection, that is the data, not a local
+    minimum (the result keeps a warning instead of restarting and refusing). A hard
+    failure (LM not converged, diverged) is retried once with the other LM damping.
+    """
     from .solve import calibrate
 
-    if not (redescending(loss) and initial is None):
+    quiet = dataclasses.replace(opts, restart=False) if hasattr(opts, "restart") else opts
+    try:
         return calibrate(setup, observations, variant, initial=initial, gauge_at=gauge_at,
-                         options=opts)
+                         options=quiet)
+    except SolveError as first:
+        if not getattr(opts, "restart", False):
+            raise
+        other = dataclasses.replace(quiet, diagonal_damping=not quiet.diagonal_damping)
+        try:
+            res = calibrate(setup, observations, variant, initial=initial, gauge_at=gauge_at,
+                            options=other)
+        except SolveError:
+            raise first from None
+        res.notes.append(f"restarted with the other LM damping: the first solve failed: {first}")
+        return res
+
+
+def _solve_warm(setup, observations, variant, initial, gauge_at, opts, loss):
+    """One solve; a redescending loss from scratch starts at the Huber optimum (same K)."""
+    if not (redescending(loss) and initial is None):
+        return _once(setup, observations, variant, initial, gauge_at, opts)
     huber = Loss("huber", loss.scale, loss.per)
-    warm = calibrate(setup, observations, variant, gauge_at=gauge_at,
-                     options=dataclasses.replace(opts, loss=str(huber)))
-    res = calibrate(setup, observations, variant, initial=warm.values,
-                    gauge_at=gauge_at if gauge_at is not None else warm.initial, options=opts)
+    warm = _once(setup, observations, variant, None, gauge_at,
+                 dataclasses.replace(opts, loss=str(huber)))
+    res = _once(setup, observations, variant, warm.values,
+                gauge_at if gauge_at is not None else warm.initial, opts)
     res.initial = warm.initial
     res.notes = list(warm.notes) + [f"{loss} solve started at the {huber} optimum "
                                     f"({warm.solver['iterations']} LM iterations)"]
@@ -279,13 +305,14 @@ def calibrate_robust(setup, observations, variant=None, *, initial=None, gauge_a
     (settings, sigma, rounds) filled in when rejection ran.
     """
     from .problem import Problem
-    from .solve import SolveOptions, calibrate
+    from .solve import SolveOptions
 
     opts = options or SolveOptions()
     loss = parse_loss(opts.loss)
     inner = dataclasses.replace(opts, reject=None)
     if opts.reject is None:
-        return _solve_warm(setup, observations, variant, initial, gauge_at, inner, loss)
+        return _explain(_solve_warm(setup, observations, variant, initial, gauge_at, inner, loss),
+                        loss)
     try:
         k = float(opts.reject)
     except (TypeError, ValueError):
@@ -306,7 +333,7 @@ def calibrate_robust(setup, observations, variant=None, *, initial=None, gauge_a
         E = _all_residuals(full, res)
         kept_e = [E[key][keep[key]].reshape(-1) for key in keep if E[key] is not None
                   and keep[key].sum() >= MIN_CORNERS]
-        sigma = robust_sigma(np.concatenate(kept_e)) if kept_e else 0.0
+        sigma = max(robust_sigma(np.concatenate(kept_e)) if kept_e else 0.0, MIN_SIGMA)
         new = {}
         for key, e in E.items():
             if e is None:  # image dropped and its variables gone: stays rejected
@@ -332,7 +359,7 @@ def calibrate_robust(setup, observations, variant=None, *, initial=None, gauge_a
         if missing:  # cannot happen (the kept problem's variables are a subset)
             raise SolveError(f"outlier rejection: no value for {', '.join(missing)}")
         g_at = _map_values(first.problem, gauge_at, sp) if gauge_at is not None else None
-        res = calibrate(setup, sub, variant, initial=init, gauge_at=g_at or None, options=inner)
+        res = _once(setup, sub, variant, init, g_at or None, inner)
     E = _all_residuals(full, res)
     rejected = []
     cfgs = observations.configurations
@@ -365,6 +392,18 @@ def calibrate_robust(setup, observations, variant=None, *, initial=None, gauge_a
     if not stable:
         res.warnings.append(f"outlier rejection did not settle in {max_rounds} rounds; the last "
                             "round's rejections are reported")
+    return _explain(res, loss)
+
+
+def _explain(res, loss):
+    """With a loss, residuals far above the noise floor are the outliers the loss is there
+    for: say so instead of "local minimum suspected" (the test itself is unchanged)."""
+    if loss is None:
+        return res
+    prefix = "local minimum suspected: "
+    res.warnings = [f"with the robust loss {loss}, outliers remain in the residuals (a local "
+                    f"minimum only if the inliers fit badly; --reject lists them): "
+                    f"{w[len(prefix):]}" if w.startswith(prefix) else w for w in res.warnings]
     return res
 
 

@@ -351,8 +351,9 @@ def calibrate(
 
     opts = options or SolveOptions()
     loss = parse_loss(opts.loss)
-    if opts.reject is not None or (initial is None and redescending(loss)):
-        from .robust import calibrate_robust  # rejection rounds / Huber warm start
+    if (opts.reject is not None or (loss is not None and opts.restart)
+            or (initial is None and redescending(loss))):
+        from .robust import calibrate_robust  # rejection rounds, Huber warm start, restarts
 
         return calibrate_robust(setup, observations, variant, initial=initial,
                                 gauge_at=gauge_at, options=opts)

@@ -21,6 +21,7 @@ import pytest
 import yaml
 
 from slrigid.cli import main
+from slrigid.errors import SolveError
 from slrigid.factors.lens import MODELS
 from slrigid.factors.reprojection import ReprojectionSpec, make_reprojection_factor, reprojection_residual
 from slrigid.problem import Problem
@@ -209,15 +210,30 @@ def test_robust_solve_lands_on_clean_solution(contaminated, loss):
     d = res.to_dict()
     assert d["outlier_rejection"]["stable"] and d["outlier_rejection"]["n_rejected"] == len(d["rejected"])
     assert d["residuals"]["all"]["rms_px_per_coordinate"] < 0.25  # the inliers' noise is 0.2
+    assert not [w for w in d["warnings"] if "noise floor" in w]  # the kept corners fit
 
 
 def test_plain_lm_does_not(contaminated):
+    """Plain LM (without the restarts of a suspected local minimum) lands many sigma off
+    and flags nothing."""
     setup, obs, bad, moved, tv, clean = contaminated
-    plain = calibrate(setup, bad, gauge_at=tv)
+    plain = calibrate(setup, bad, gauge_at=tv, options=SolveOptions(restart=False))
+    assert any(w.startswith("local minimum suspected") for w in plain.warnings)
     worst, _ = worst_sigma_ratio(clean, plain)
     assert worst > 5.0
     assert plain.rejected is None and flagged_fraction(plain, moved)[0] == 0.0
     assert "rejected" not in plain.to_dict()
+
+
+@pytest.mark.slow
+def test_plain_lm_with_restarts_refuses_or_is_far(contaminated):
+    setup, obs, bad, moved, tv, clean = contaminated
+    try:
+        plain = calibrate(setup, bad, gauge_at=tv)
+    except SolveError as e:
+        assert "noise floor" in str(e)
+    else:
+        assert worst_sigma_ratio(clean, plain)[0] > 5.0 and plain.warnings
 
 
 @pytest.mark.slow
@@ -234,6 +250,32 @@ def test_loss_alone(contaminated, loss):
         assert worst < 1.0, (worst, where)
         assert any("huber:1 optimum" in n for n in res.notes)
     assert res.solver["loss"] == str(parse_loss(loss))
+
+
+def test_noiseless_rejects_nothing_and_one_bad_image_is_dropped():
+    """Noiseless data: nothing rejected (sigma floor). An image whose corners are all
+    moved is dropped as a whole and listed corner by corner."""
+    rig = make_rig("ladybug", seed=1, noise_px=0.0)
+    setup = setup_from_dict(rig["setup"])
+    obs = observations_from_dict(rig["observations"], setup)
+    tv = values_from_truth(Problem.build(setup, obs), rig["truth"])
+    res = calibrate(setup, obs, gauge_at=tv, options=SolveOptions(reject=4.0))
+    assert res.rejected == [] and res.rejection["stable"]
+    assert res.residuals["all"]["rms_px_per_coordinate"] < 1e-6
+    # all corners of one image scrambled (a wrong detection): the image goes
+    ci, oi = 2, 0
+    ob = obs.configurations[ci].observations[oi]
+    uv = ob.image_points + np.random.default_rng(0).normal(0, 30, ob.image_points.shape)
+    cfgs = list(obs.configurations)
+    c = cfgs[ci]
+    cfgs[ci] = dataclasses.replace(c, observations=(dataclasses.replace(ob, image_points=uv),)
+                                   + c.observations[1:])
+    bad = dataclasses.replace(obs, configurations=tuple(cfgs))
+    res = calibrate(setup, bad, gauge_at=tv, options=SolveOptions(loss="huber:1", reject=4.0))
+    mine = [r for r in res.rejected if r["configuration"] == c.id and r["camera"] == ob.camera]
+    assert sorted(r["corner"] for r in mine) == list(range(len(uv)))
+    assert len(res.rejected) == len(uv)
+    assert res.residuals["all"]["rms_px_per_coordinate"] < 1e-5
 
 
 # --------------------------------------------------------------------------- CLI
@@ -286,7 +328,7 @@ def test_cli_bad_robust_options_exit_2(cli_files, capsys, args, words):
 def _bench(seeds=(2, 3, 4)):  # pragma: no cover - `python tests/test_robust.py` (BENCHMARKS.md)
     import time
 
-    rows = [("least squares", {}), ("huber:1.5", {"loss": "huber:1.5"}),
+    rows = [("least squares", {"restart": False}), ("huber:1.5", {"loss": "huber:1.5"}),
             ("cauchy:1", {"loss": "cauchy:1"}), ("huber:1.5:image", {"loss": "huber:1.5:image"}),
             ("--reject 4", {"reject": 4.0}), ("huber:1.5 --reject 4", {"loss": "huber:1.5", "reject": 4.0}),
             ("cauchy:1 --reject 4", {"loss": "cauchy:1", "reject": 4.0})]
