@@ -175,7 +175,7 @@ class Comparison:
         ax1.set_ylabel("RMS per coordinate [px]")
         if max(lo + res) > 20 * min(lo + res):
             ax1.set_yscale("log")
-        ax1.set_title(f"{self.setup_name}: {self.method} LOOCV")
+        ax1.set_title(f"{self.setup_name}: {self.method} LOOCV (recommended: {self.recommended})")
         ax1.legend()
         vs = {p["a"]: p for p in self.pairs if p["b"] == self.best}
         dd = [vs[n]["mse_difference"] if n in vs else 0.0 for n in names]
