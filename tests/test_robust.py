@@ -207,6 +207,9 @@ def test_robust_solve_lands_on_clean_solution(contaminated, loss):
     frac, false = flagged_fraction(res, moved)
     assert frac >= 0.95
     assert false <= 3  # Gaussian tail beyond 4 sigma: ~0.5 expected among ~1400 corners
+    for r in res.rejected:  # residuals at the final optimum: the displacement (5-50 px)
+        if (r["configuration"], r["camera"], r["target"], r["corner"]) in moved:
+            assert 4.0 < r["residual_norm_px"] < 51.0 and r["reason"] == "residual"
     d = res.to_dict()
     assert d["outlier_rejection"]["stable"] and d["outlier_rejection"]["n_rejected"] == len(d["rejected"])
     assert d["residuals"]["all"]["rms_px_per_coordinate"] < 0.25  # the inliers' noise is 0.2
@@ -223,6 +226,22 @@ def test_plain_lm_does_not(contaminated):
     assert worst > 5.0
     assert plain.rejected is None and flagged_fraction(plain, moved)[0] == 0.0
     assert "rejected" not in plain.to_dict()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("rig_name", "seed"), [("ladybug", 3), ("ladybug", 4), ("adhoc_cluster", 2)])
+def test_acceptance_more_rigs(rig_name, seed):
+    rig = make_rig(rig_name, seed=seed, noise_px=0.2)
+    setup = setup_from_dict(rig["setup"])
+    obs = observations_from_dict(rig["observations"], setup)
+    tv = values_from_truth(Problem.build(setup, obs), rig["truth"])
+    bad, moved = contaminate(obs, np.random.default_rng(seed + 3))
+    clean = calibrate(setup, obs, gauge_at=tv)
+    res = calibrate(setup, bad, gauge_at=tv, options=SolveOptions(loss="huber:1.5", reject=4.0))
+    assert worst_sigma_ratio(clean, res)[0] < 1.0
+    assert flagged_fraction(res, moved)[0] >= 0.95
+    plain = calibrate(setup, bad, gauge_at=tv, options=SolveOptions(restart=False, max_iterations=300))
+    assert worst_sigma_ratio(clean, plain)[0] > 5.0
 
 
 @pytest.mark.slow
