@@ -111,6 +111,17 @@ def test_fisheye_wide_and_axis():
     assert np.all(np.isfinite(Jx0)) and np.all(np.isfinite(Jp0))
 
 
+def test_unified_beyond_90_degrees():
+    """xi > 1 projects points behind the image plane (Z < 0, Z + xi |P| > 0)."""
+    rng = np.random.default_rng(6)
+    q = UNIFIED.copy()
+    q[9] = 1.6
+    pts = front_points(rng, 80, 120.0)
+    pts = pts[np.degrees(np.arccos(pts[:, 2] / np.linalg.norm(pts, axis=1))) > 95]
+    assert len(pts) >= 5 and np.all(pts[:, 2] + q[9] * np.linalg.norm(pts, axis=1) > 0)
+    check_jacobians(MODELS["Cal3Unified"], q, pts)
+
+
 def test_special_cases():
     rng = np.random.default_rng(4)
     pts = front_points(rng, 30, 60.0)
