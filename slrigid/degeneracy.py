@@ -333,8 +333,11 @@ def finish(result, termination: str, *, deferred: UndeterminedError | None, L0: 
     suspected local minimum is returned with a warning (``result.suspect`` says why)."""
     from .solve import calibrate, check_determined
 
-    geometry = geometry_warnings(result.problem, result.values)
-    if deferred is not None:  # the initial point was rank-deficient: is the end point?
+    # the geometry of an end point LM did not settle at says nothing about the data
+    converged = termination == "converged"
+    geometry = geometry_warnings(result.problem, result.values) if converged else []
+    singular_start = deferred
+    if deferred is not None and converged:  # the initial point was rank-deficient: the end?
         try:
             check_determined(result.problem, result.graph, result.gtsam_values, L0)
         except UndeterminedError as err:
@@ -399,5 +402,8 @@ def finish(result, termination: str, *, deferred: UndeterminedError | None, L0: 
     if candidates and len(candidates) > 1:
         errs = ", ".join(f"{c.solver['final_error']:.6g}" for c in candidates)
         tail += f"; the starts reached different optima (errors {errs}), none near the noise floor"
+    if singular_start is not None and hard and not candidates:
+        # singular at the start and no start settles: the data leave it undetermined
+        raise UndeterminedError(f"{singular_start} (and no solve settled: {first})")
     raise SolveError(f"{first}; {_state(result)}{tail}",
                      {"solver": result.solver, "residuals": result.residuals})
