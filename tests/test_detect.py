@@ -48,10 +48,10 @@ def board_poses(spec, n, rng, distance=0.42, tilt_deg=35.0):
     return out
 
 
-def write_views(folder, spec, poses, rng, camera="camera", ext="png"):
+def write_views(folder, spec, poses, rng, camera="camera", ext="png", supersample=3):
     (folder / camera).mkdir(parents=True, exist_ok=True)
     for i, T in enumerate(poses):
-        img = render_board(K_TRUE, SIZE, T, spec, supersample=3, rng=rng)
+        img = render_board(K_TRUE, SIZE, T, spec, supersample=supersample, rng=rng)
         cv2.imwrite(str(folder / camera / f"c{i:02d}.{ext}"), img)
 
 
@@ -153,7 +153,7 @@ def _small_images(tmp_path_factory):
     spec = parse_board(CHESS)
     rng = np.random.default_rng(4)
     folder = tmp_path_factory.mktemp("render")
-    write_views(folder, spec, board_poses(spec, 2, rng), rng)
+    write_views(folder, spec, board_poses(spec, 2, rng), rng, supersample=2)
     return {p.name: p.read_bytes() for p in (folder / "camera").iterdir()}
 
 
