@@ -76,7 +76,8 @@ def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path) -> Path:
     lo = max(min(float(np.min(s)) for s in sig), 1e-4)
     hi = max(float(np.max(s)) for s in sig)
     hi = min(max(hi, 1.01 * lo), 1e3 * lo)  # beyond 1000x the best, the colour saturates
-    fig, axes = plt.subplots(1, len(maps), figsize=(6.2 * len(maps), 4.8), dpi=110)
+    fig, axes = plt.subplots(1, len(maps), figsize=(6.2 * len(maps), 3.9), dpi=110,
+                             layout="constrained")
     axes = np.atleast_1d(axes)
     for ax, m, s in zip(axes, maps, sig, strict=True):
         im = ax.pcolormesh(m.u, m.v, np.clip(s, lo, hi), norm=LogNorm(lo, hi), cmap="magma_r",

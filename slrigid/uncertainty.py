@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .factors.chain import Term, evaluate_chain, simplify, skew
+from .factors.chain import Term, evaluate_chain, simplify
 from .factors.lens import get_model
 from .factors.reprojection import reprojection_residual
 from .model import WORLD
@@ -92,6 +92,15 @@ def _scene_size(result) -> float:
 
 def _deg(x):
     return np.degrees(x)
+
+
+def _skew_rows(v: np.ndarray) -> np.ndarray:
+    """Skew matrices of the rows of ``v`` (N, 3) -> (N, 3, 3)."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
+    return out
 
 
 def unproject(model, params: np.ndarray, uv: np.ndarray, iterations: int = 50) -> np.ndarray:
@@ -541,8 +550,12 @@ class Uncertainty:
             if not ok:
                 raise InputError(f"relative_pose: frame {f!r} is not estimated in "
                                  f"configuration {config} (no observation passes it)")
-        terms = [p.edge_term(f, config, True) for f in reversed(a[n:])]
-        terms += [p.edge_term(f, config, False) for f in b[n:]]
+        try:
+            terms = [p.edge_term(f, config, True) for f in reversed(a[n:])]
+            terms += [p.edge_term(f, config, False) for f in b[n:]]
+        except (KeyError, AttributeError) as exc:
+            raise InputError(f"relative_pose: {frame_a!r} to {frame_b!r} in configuration "
+                             f"{config}: an edge on the chain is not known there ({exc})") from None
         return simplify(terms)
 
     def rigid_pairs(self) -> list[tuple[str, str]]:
@@ -684,7 +697,7 @@ class Uncertainty:
             pc_acc += pa @ R.T + (0.0 if inf else T[:3, 3])
             # d (R Exp(w) (pa) + t + R v) = -R skew(pa) w + R v
             Dt = np.zeros((M, 3, 6))
-            Dt[:, :, :3] = -np.einsum("ij,njk->nik", R, np.stack([skew(x) for x in pa]))
+            Dt[:, :, :3] = -np.einsum("ij,njk->nik", R, _skew_rows(pa))
             if not inf:
                 Dt[:, :, 3:] = R
             for k, D in jac.items():
@@ -743,9 +756,9 @@ class Uncertainty:
             out[f.name] = entry
         return out
 
-    def gauge_referenced(self) -> list[str]:
+    def gauge_referenced(self, frames: dict | None = None) -> list[str]:
         """Frames whose estimated edge (pose, joint value) the gauge moves."""
-        fr = self.frames_dict()
+        fr = self.frames_dict() if frames is None else frames
         out = []
         for name, e in fr.items():
             if not e.get("gauge_invariant", True) or e.get("gauge_dependent_values") or (
@@ -781,7 +794,7 @@ class Uncertainty:
             entry["projection_uncertainty"] = pr
             cams[c.name] = entry
         out["cameras"] = cams
-        out["frames"] = self.frames_dict()
+        out["frames"] = frames = self.frames_dict()
         rel: dict = {}
         for a, b in self.rigid_pairs():
             fa, fb = p.setup.camera(a).frame, p.setup.camera(b).frame
@@ -802,7 +815,7 @@ class Uncertainty:
         out["gauge"] = {
             "dof": int(self.result.gauge.dof),
             "pinned": [pn["text"] for pn in self.result.gauge.pins],
-            "gauge_referenced_frames": self.gauge_referenced(),
+            "gauge_referenced_frames": self.gauge_referenced(frames),
             "note": "intrinsics and poses between cameras and targets are gauge-invariant; "
                     "the values and sigmas of gauge-referenced frames hold in the pinned "
                     "convention only (their pinned coordinates have sigma ~0 by construction)",

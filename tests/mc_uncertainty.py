@@ -9,7 +9,8 @@ predicted covariance give the NEES and the 95 % coverage of each scalar; per cam
 the projection of fixed points (held as the uncertainty definition holds them) gives the
 Monte Carlo spread of the reprojected pixels.
 
-Run alone: ``python -m tests.mc_uncertainty RIG DRAWS`` prints the statistics.
+Run alone: ``cd tests && python mc_uncertainty.py RIG DRAWS [NOISE_PX [SEED0]]`` prints the
+statistics as JSON.
 """
 
 from __future__ import annotations
@@ -202,7 +203,11 @@ def statistics(runs: list[dict]) -> dict:
         u = V[..., -1]  # predicted worst direction per grid point
         sig_pred = np.sqrt(w[..., -1])
         s_mc = np.sqrt(np.mean(np.einsum("nmi,mi->nm", dq, u) ** 2, axis=0))
-        out["proj"]["/".join(ck)] = {"ratio": (s_mc / sig_pred).tolist(), "sigma_pred": sig_pred.tolist()}
+        # 2-D NEES of the reprojected point per draw, with that draw's own prediction
+        P = np.stack([r["proj"][ck][1] for r in runs])  # (n, M, 2, 2)
+        nees = np.einsum("nmi,nmi->nm", dq, np.linalg.solve(P, dq[..., None])[..., 0])
+        out["proj"]["/".join(ck)] = {"ratio": (s_mc / sig_pred).tolist(), "sigma_pred": sig_pred.tolist(),
+                                     "mean_nees": nees.mean(axis=0).tolist()}
     return out
 
 
@@ -212,6 +217,7 @@ if __name__ == "__main__":  # pragma: no cover
 
     t = time.perf_counter()
     noise = float(sys.argv[3]) if len(sys.argv) > 3 else 0.05
-    st = statistics(run_parallel(sys.argv[1], int(sys.argv[2]), noise))
+    seed0 = int(sys.argv[4]) if len(sys.argv) > 4 else 1000
+    st = statistics(run_parallel(sys.argv[1], int(sys.argv[2]), noise, seed0=seed0))
     st["seconds"] = time.perf_counter() - t
     print(json.dumps(st, indent=1, default=str))
