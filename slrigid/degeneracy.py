@@ -230,12 +230,15 @@ def still_joints(problem: Problem, values: dict) -> list[str]:
 
 
 DETECTORS = (fronto_parallel, edge_on, few_corners, collinear, still_joints)
+#: the detectors that mostly read the data (measured joint values, corner counts, target
+#: points), which hold at an end point LM did not settle at
+DATA_DETECTORS = (few_corners, collinear, still_joints)
 
 
-def geometry_warnings(problem: Problem, values: dict) -> list[str]:
-    """Warnings of every degenerate-geometry detector at ``values`` (key -> numpy value)."""
+def geometry_warnings(problem: Problem, values: dict, detectors=DETECTORS) -> list[str]:
+    """Warnings of the degenerate-geometry detectors at ``values`` (key -> numpy value)."""
     out: list[str] = []
-    for detector in DETECTORS:
+    for detector in detectors:
         try:
             out += detector(problem, values)
         except (ValueError, KeyError, FloatingPointError, np.linalg.LinAlgError):
@@ -335,7 +338,8 @@ def finish(result, termination: str, *, deferred: UndeterminedError | None, L0: 
 
     # the geometry of an end point LM did not settle at says nothing about the data
     converged = termination == "converged"
-    geometry = geometry_warnings(result.problem, result.values) if converged else []
+    geometry = geometry_warnings(result.problem, result.values,
+                                 DETECTORS if converged else DATA_DETECTORS)
     singular_start = deferred
     if deferred is not None and converged:  # the initial point was rank-deficient: the end?
         try:
