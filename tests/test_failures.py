@@ -1,0 +1,141 @@
+"""Failed solves exit 1 with the reason and the last state, never a success-looking file.
+
+Cases: LM not converged (iteration cap), non-finite values in the graph, a diverged
+(mirrored) solution with corners behind the camera, and a local minimum (recognised by the
+residual test of slrigid.degeneracy without the truth; recovered by a restart, or exit 1
+when the restarts fail too).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import slrigid.solve
+from slrigid import degeneracy
+from slrigid.cli import main
+from slrigid.errors import SolveError
+from slrigid.kinematics import make_T
+from slrigid.problem import Problem
+from slrigid.readers import observations_from_dict, setup_from_dict
+from slrigid.solve import SolveOptions, calibrate
+from slrigid.synth import make_rig
+from slrigid.truth import perturb, values_from_truth
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+CALIBRATE = slrigid.solve.calibrate
+
+
+@pytest.fixture(scope="module")
+def stereo():
+    rig = make_rig("stereo_pair", seed=0, noise_px=0.1)
+    s = setup_from_dict(rig["setup"])
+    o = observations_from_dict(rig["observations"], s)
+    p = Problem.build(s, o)
+    return rig, s, o, p, values_from_truth(p, rig["truth"])
+
+
+def test_not_converged_exit_1_with_last_state(tmp_path, capsys):
+    src = DATA / "spherical_gantry"
+    code = main(["calibrate", str(src / "setup.yaml"), str(src / "observations.json"),
+                 "-o", str(tmp_path / "out"), "--max-iterations", "1"])
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert err.startswith("slrigid: solve failed: LM did not converge"), err
+    assert "last state:" in err and "RMS" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out" / "calibration.json").exists()
+    assert not list((tmp_path / "out").glob("*.tmp")) if (tmp_path / "out").exists() else True
+
+
+def test_nan_in_the_graph_is_a_solve_error(stereo):
+    rig, s, o, p, tv = stereo
+    init = dict(tv)
+    v = next(v for v in p.variables if v.role == "casual")
+    T = init[v.key].copy()
+    T[0, 3] = np.nan
+    init[v.key] = T
+    with pytest.raises(SolveError, match="non-finite"):
+        calibrate(s, o, initial=init)
+
+
+def _single_camera(rig):
+    setup = copy.deepcopy(rig["setup"])
+    setup["cameras"] = [c for c in setup["cameras"] if c["name"] == "camera1"]
+    setup["frames"] = [f for f in setup["frames"] if f["name"] != "camera2"]
+    obs = copy.deepcopy(rig["observations"])
+    del obs["cameras"]["camera2"]
+    for cfg in obs["configurations"]:
+        cfg["observations"] = [ob for ob in cfg["observations"] if ob["camera"] == "camera1"]
+    s = setup_from_dict(setup)
+    o = observations_from_dict(obs, s)
+    return s, o
+
+
+def test_mirrored_solution_is_diverged(stereo):
+    """Boards mirrored through the camera centre project exactly like the truth, with every
+    corner behind the camera: LM stops at once; that end point is refused (exit 1) without
+    restarts, and recovered by the restart from the corners alone."""
+    rig = stereo[0]
+    s, o = _single_camera(rig)
+    p = Problem.build(s, o)
+    tv = values_from_truth(p, rig["truth"])
+    flip = np.diag([-1.0, -1.0, 1.0])  # 180 deg about the board normal
+    init = dict(tv)
+    for v in p.variables:
+        if v.role == "casual":
+            T = tv[v.key]
+            init[v.key] = make_T(T[:3, :3] @ flip, -T[:3, 3])
+    with pytest.raises(SolveError, match="behind their camera") as info:
+        calibrate(s, o, initial=init, options=SolveOptions(restart=False))
+    assert "last state:" in str(info.value)
+    res = calibrate(s, o, initial=init)
+    ref = calibrate(s, o, initial=tv)
+    assert res.solver["final_error"] == pytest.approx(ref.solver["final_error"], rel=1e-6)
+    assert any("restarted" in n and "behind" in n for n in res.notes), res.notes
+
+
+def _local_minimum_start(stereo):
+    rig, s, o, p, tv = stereo
+    L = rig["truth"]["scene_size"]
+    return perturb(p, tv, np.random.default_rng(0), rot_deg=10, trans=0.2 * L)
+
+
+def test_local_minimum_recognised_without_the_truth(stereo):
+    """From this start LM converges to a local minimum (error ~20x the optimum); the
+    residual test flags it from the residuals alone."""
+    rig, s, o, p, tv = stereo
+    ref = calibrate(s, o, initial=tv)
+    assert degeneracy.residual_test(ref) is None
+    res = calibrate(s, o, initial=_local_minimum_start(stereo), options=SolveOptions(restart=False))
+    assert res.solver["termination"] == "converged"
+    assert res.solver["final_error"] > 5 * ref.solver["final_error"]
+    assert res.suspect and "noise floor" in res.suspect
+    assert any(w.startswith("local minimum suspected") for w in res.warnings)
+
+
+def test_local_minimum_recovered_by_restart(stereo):
+    rig, s, o, p, tv = stereo
+    ref = calibrate(s, o, initial=tv)
+    res = calibrate(s, o, initial=_local_minimum_start(stereo))
+    assert res.solver["final_error"] == pytest.approx(ref.solver["final_error"], rel=1e-6)
+    assert any("restarted" in n for n in res.notes)
+    assert res.suspect is None
+
+
+def test_local_minimum_exit_1_when_restarts_fail(stereo, monkeypatch, tmp_path):
+    """Restarts that fail leave the local minimum refused with its reason (exit 1)."""
+    rig, s, o, p, tv = stereo
+
+    def failing(*args, **kwargs):
+        raise SolveError("restart failed (test)")
+
+    monkeypatch.setattr(slrigid.solve, "calibrate", failing)  # what finish() restarts with
+    with pytest.raises(SolveError, match="local minimum suspected") as info:
+        CALIBRATE(s, o, initial=_local_minimum_start(stereo))
+    assert "restart failed (test)" in str(info.value) and "last state" in str(info.value)
+    assert json.dumps(info.value.state["solver"])  # the last state travels with the error
