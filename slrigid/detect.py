@@ -265,24 +265,45 @@ def _subpix(gray: np.ndarray, corners: np.ndarray, cols: int) -> np.ndarray:
     return cv2.cornerSubPix(gray, c, (w, w), (-1, -1), crit)
 
 
-def _detect_chessboard(gray: np.ndarray, spec: BoardSpec) -> Detection | None:
+#: Chessboards are searched for on a copy downscaled to at most this many pixels per side
+#: (``findChessboardCornersSB`` takes tens of seconds on 12-megapixel images); the corners
+#: are then refined at full resolution.
+CHESSBOARD_SEARCH_SIDE = 2000
+
+
+def _detect_chessboard(gray: np.ndarray, spec: BoardSpec,
+                       search_side: int = CHESSBOARD_SEARCH_SIDE) -> Detection | None:
     """``findChessboardCornersSB``, else the classic detector; ``cornerSubPix`` on both.
 
     On rendered images (tests/test_detect.py) the SB corners alone were 0.14 px RMS off the
-    truth and about 0.03 px after ``cornerSubPix``, so both paths are refined.
+    truth and about 0.03 px after ``cornerSubPix``, so both paths are refined. Images
+    larger than ``search_side`` are searched at a reduced size (``INTER_AREA``); a corner
+    found at ``u_small`` maps back to ``(u_small + 0.5) / scale - 0.5`` (pixel centres at
+    integers in both images) before the full-resolution refinement.
     """
     import cv2
 
+    scale = min(1.0, search_side / max(gray.shape))
+    small = gray
+    if scale < 1.0:
+        size_small = (max(1, round(gray.shape[1] * scale)), max(1, round(gray.shape[0] * scale)))
+        small = cv2.resize(gray, size_small, interpolation=cv2.INTER_AREA)
+        sx, sy = size_small[0] / gray.shape[1], size_small[1] / gray.shape[0]
     size = (spec.cols, spec.rows)
     flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
-    ok, corners = cv2.findChessboardCornersSB(gray, size, flags=flags)
+    ok, corners = cv2.findChessboardCornersSB(small, size, flags=flags)
     method = "findChessboardCornersSB+cornerSubPix"
     if not ok:
         flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-        ok, corners = cv2.findChessboardCorners(gray, size, flags=flags)
+        ok, corners = cv2.findChessboardCorners(small, size, flags=flags)
         if not ok:
             return None
         method = "findChessboardCorners+cornerSubPix"
+    if scale < 1.0:
+        c = np.asarray(corners, dtype=float).reshape(-1, 2)
+        c = np.column_stack([(c[:, 0] + 0.5) / sx - 0.5, (c[:, 1] + 0.5) / sy - 0.5])
+        corners = c
+        method += f" (searched at {small.shape[1]}x{small.shape[0]})"
     corners = _subpix(gray, corners, spec.cols)
     uv = _orient_chessboard(gray, np.asarray(corners, dtype=float).reshape(-1, 2), spec)
     return Detection(np.arange(len(uv)), uv, method)

@@ -147,6 +147,22 @@ def test_chessboard_orientation_is_the_boards():
         assert np.max(np.abs(e)) < 0.3
 
 
+def test_large_images_are_searched_downscaled():
+    """The reduced-size search maps corners back with the half-pixel rule (same result)."""
+    from slrigid.detect import _detect_chessboard
+
+    spec = parse_board(CHESS)
+    rng = np.random.default_rng(9)
+    T = board_poses(spec, 1, rng)[0]
+    img = render_board(K_TRUE, SIZE, T, spec, supersample=3, rng=rng)
+    full = _detect_chessboard(img, spec)
+    small = _detect_chessboard(img, spec, search_side=400)
+    assert "searched at 400x300" in small.method and "searched" not in full.method
+    assert np.max(np.abs(small.image_points - full.image_points)) < 0.01
+    e = small.image_points - true_corners(K_TRUE, T, spec)
+    assert np.sqrt(np.mean(np.sum(e**2, axis=1))) < 0.05
+
+
 # ------------------------------------------------------------------------------- CLI
 @pytest.fixture(scope="module")
 def _small_images(tmp_path_factory):
