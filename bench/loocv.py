@@ -2,12 +2,13 @@
 
 Usage::
 
-    python -m bench.loocv [--part datasets|speedup|compare|synth|all] [--seeds 20] [--noise 0.5]
+    python -m bench.loocv [--part datasets|scratch|speedup|compare|synth|all] [--seeds 20]
 
 ``datasets``: per dataset, exact LOOCV (jobs 1 and jobs 2, identical numbers required), fast
 LOOCV, the independent reference exact LOOCV and Caliber's published figure; timings against
 one full solve (median of 3, from the file's hints); Ladybug also with Caliber's ``radial6``
-lens (a modified setup written to a temp dir). ``speedup``: jobs 1 vs 2 on the two-arm
+lens (a modified setup written to a temp dir). ``scratch``: exact LOOCV with every fold
+re-running the whole pipeline from the hints (``--from-scratch``). ``speedup``: jobs 1 vs 2 on the two-arm
 gantry with CPU accounting (the wall-clock speed-up needs otherwise idle cores).
 ``compare``: ``slrigid.compare`` over the two-arm gantry's variants. ``synth``: synthetic
 spherical gantries (slrigid.synth), seeds 0..N-1, axes tilted 2 deg (no offset) and exactly
@@ -23,6 +24,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -108,6 +110,22 @@ def datasets(jobs: int) -> str:
     return head + "\n" + "\n".join(rows)
 
 
+def scratch(jobs: int) -> str:
+    """Exact LOOCV re-running the whole pipeline per fold (Caliber's ``Tree.loocv``)."""
+    rows = ["| dataset | from-scratch LOOCV RMS/coord px | warm-started | unpredictable / failed | s |",
+            "|---|---|---|---|---|"]
+    for name in CALIBER_LOOCV:
+        s, o, _ = load(name)
+        full = slrigid.calibrate(s, o)
+        t = time.perf_counter()
+        a = loocv(s, o, full=full, from_scratch=True, jobs=jobs, progress=False)
+        dt = time.perf_counter() - t
+        b = loocv(s, o, full=full, jobs=jobs, progress=False)
+        rows.append(f"| {name} | {a.rms:.6f} | {b.rms:.6f} | {len(a.unpredictable)} / {len(a.failed)} | "
+                    f"{dt:.1f} |")
+    return "\n".join(rows)
+
+
 def speedup(jobs: int, repeats: int) -> str:
     """Exact LOOCV of the two-arm gantry (59 folds) with jobs 1 and ``jobs``: wall and CPU
     seconds (this process and its children), and the load average (other work on the box)."""
@@ -172,7 +190,8 @@ def synth(seeds: int, noise: float, jobs: int, method: str) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=("datasets", "speedup", "compare", "synth", "all"), default="all")
+    ap.add_argument("--part", choices=("datasets", "scratch", "speedup", "compare", "synth", "all"),
+                    default="all")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--noise", type=float, default=0.5)
@@ -181,9 +200,11 @@ def main() -> None:
     a = ap.parse_args()
     load1 = os.getloadavg()[0]
     print(f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-          f"load average at start {load1:.1f}; `python -m bench.loocv --part {a.part}`\n")
+          f"load average at start {load1:.1f}; `python -m bench.loocv {' '.join(sys.argv[1:])}`\n")
     if a.part in ("datasets", "all"):
         print(datasets(a.jobs) + "\n")
+    if a.part in ("scratch", "all"):
+        print(scratch(a.jobs) + "\n")
     if a.part in ("speedup", "all"):
         print(speedup(a.jobs, a.repeats) + "\n")
     if a.part in ("compare", "all"):

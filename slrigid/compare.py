@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError, SolveError
+from .errors import InputError, SolveError, UndeterminedError
 from .loocv import LoocvResult, loocv
 from .model import Observations, Setup
 from .solve import SolveOptions
@@ -212,7 +212,7 @@ def compare(
     """LOOCV model comparison over setup variants (``"base"`` is the setup itself).
 
     ``variants`` defaults to ``base`` and every variant of the setup. A variant whose full
-    solve fails is reported with its error and left out of the comparison. ``initial`` is
+    solve fails or is undetermined is reported with its error and left out of the comparison. ``initial`` is
     an optional function ``problem -> initial values`` for each variant's full solve.
     """
     if variants is None:
@@ -237,6 +237,8 @@ def compare(
             rows.append(VariantRow(v, lo))
         except SolveError as e:
             rows.append(VariantRow(v, None, f"full solve failed: {e}"))
+        except UndeterminedError as e:
+            rows.append(VariantRow(v, None, f"undetermined: {e}"))
     cmp_ = Comparison(setup.name, method, rows, float(z_threshold))
     cmp_.table = [r.to_dict() for r in rows]
     good = [r for r in rows if r.ok]
