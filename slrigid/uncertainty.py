@@ -264,10 +264,13 @@ class Uncertainty:
 
     def _cols(self, key) -> np.ndarray:
         """Free-column indices of a variable's tangent rows (-1 for fixed entries)."""
-        m = self.mask[key]
-        out = -np.ones(len(m), dtype=int)
-        out[m] = self.col0[key] + np.arange(int(m.sum()))
-        return out
+        cache = self.__dict__.setdefault("_cols_cache", {})
+        if key not in cache:
+            m = self.mask[key]
+            out = -np.ones(len(m), dtype=int)
+            out[m] = self.col0[key] + np.arange(int(m.sum()))
+            cache[key] = out
+        return cache[key]
 
     def _jacobian(self):
         """Sparse data Jacobian (free columns only) and the stacked residuals."""
@@ -433,17 +436,27 @@ class Uncertainty:
             H = ((Jr.T @ Jr + sp.diags(prec)) / self.sigma**2 + (Je.T @ Je)).tocsc()
             d = np.sqrt(np.maximum(H.diagonal(), 1e-300))
             Dm = sp.diags(1.0 / d)
-            self._fact = (spl.splu((Dm @ H @ Dm).tocsc()), d)
+            Hs = (Dm @ H @ Dm).tocsc()
+            if self.n_cols <= 3000:  # small: one dense inverse, then indexing
+                import scipy.linalg as sla
+
+                Ci = sla.cho_solve(sla.cho_factor(Hs.toarray()), np.eye(self.n_cols))
+                self._fact = (None, d, Ci / np.outer(d, d))
+            else:
+                self._fact = (spl.splu(Hs), d, None)
         return self._fact
 
     def _cov_numpy(self, keys, off):
-        lu, d = self._factor()
+        lu, d, full = self._factor()
         cols = np.concatenate([self._cols(k) for k in keys])
         ok = cols >= 0
         c = cols[ok]
-        E = np.zeros((self.n_cols, len(c)))
-        E[c, np.arange(len(c))] = 1.0 / d[c]
-        X = lu.solve(E)[c] / d[c][:, None]
+        if full is not None:
+            X = full[np.ix_(c, c)]
+        else:
+            E = np.zeros((self.n_cols, len(c)))
+            E[c, np.arange(len(c))] = 1.0 / d[c]
+            X = lu.solve(E)[c] / d[c][:, None]
         C = np.zeros((off[-1], off[-1]))
         C[np.ix_(ok, ok)] = 0.5 * (X + X.T)
         return C

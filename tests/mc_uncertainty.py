@@ -111,7 +111,8 @@ def one_draw(rig: Rig, seed: int, noise_px: float, grid_cache: dict):
     u = res.uncertainty()
     if u.error:
         raise RuntimeError(u.error)
-    out = {"sigma": u.sigma, "blocks": {}, "proj": {}}
+    out = {"sigma": u.sigma, "dof": u.dof, "n_eff": u.n_eff, "two_n": 2 * u.n_points,
+           "blocks": {}, "proj": {}}
     for name, kind, spec in blocks(u):
         if kind == "intrinsics":
             cam = rig.setup.camera(spec)
@@ -182,7 +183,9 @@ def statistics(runs: list[dict]) -> dict:
     from scipy import stats
 
     n = len(runs)
-    out = {"draws": n, "blocks": {}, "proj": {}, "sigma_mean": float(np.mean([r["sigma"] for r in runs]))}
+    out = {"draws": n, "blocks": {}, "proj": {}, "sigma_mean": float(np.mean([r["sigma"] for r in runs])),
+           "sigma2_mean": float(np.mean([r["sigma"] ** 2 for r in runs])),
+           "dof": runs[0]["dof"], "n_eff": runs[0]["n_eff"], "two_n": runs[0]["two_n"]}
     z = stats.norm.ppf(0.975)
     for name in runs[0]["blocks"]:
         nees, cover = [], []

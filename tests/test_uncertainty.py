@@ -74,7 +74,15 @@ def test_monte_carlo_50_draws(rig):
     within the bands that hold for 50 draws."""
     st = statistics(run_parallel(rig, 50, NOISE))
     _check(st, None)
-    assert st["sigma_mean"] == pytest.approx(NOISE, rel=0.01)
+    # E[sigma_hat^2] = sigma^2 only with the dof correction (sigma^2 = SSR / (2N - n_eff)):
+    # within 3 standard errors of the 50-draw mean; on the stereo pair (90 parameters,
+    # 3072 residuals) the uncorrected estimate would be 2.9 % low, > 6 standard errors
+    two_n, n_eff = st["two_n"], st["n_eff"]
+    assert st["dof"] == two_n - n_eff
+    se = np.sqrt(2.0 / st["dof"]) / np.sqrt(st["draws"])
+    assert abs(st["sigma2_mean"] / NOISE**2 - 1) < 3 * se
+    if rig == "stereo_pair":
+        assert n_eff / two_n > 6 * se
 
 
 @pytest.mark.slow
@@ -85,24 +93,6 @@ def test_monte_carlo_400_draws(rig):
     st = statistics(run_parallel(rig, 400, NOISE, seed0=50_000))
     pooled = _check(st, 0.15)
     assert 0.93 <= pooled <= 0.97
-
-
-def test_noise_sigma_unbiased_with_dof_correction():
-    """E[sigma_hat^2] = sigma^2 only with the dof correction: on the stereo pair
-    (90 free parameters, 3072 residuals) the uncorrected estimate is 2.9 % low, far
-    outside this test's tolerance (3 standard errors of the mean over 40 draws)."""
-    rig = Rig.make("stereo_pair")
-    s2 = []
-    for k in range(40):
-        res = calibrate(rig.setup, rig.noisy(np.random.default_rng(77 + k), NOISE),
-                        initial=rig.truth, gauge_at=rig.truth,
-                        options=slrigid.solve.SolveOptions(check_rank=False, diagonal_damping=True))
-        u = res.uncertainty()
-        s2.append(u.sigma**2 / NOISE**2)
-        assert u.dof == 2 * u.n_points - u.n_eff
-    se = np.sqrt(2.0 / u.dof) / np.sqrt(len(s2))
-    assert abs(np.mean(s2) - 1) < 3 * se
-    assert u.n_eff / (2 * u.n_points) > 6 * se  # the correction is detectable here
 
 
 @pytest.mark.parametrize("rig", ["stereo_pair", "spherical_gantry", "two_arm_gantry"])
