@@ -415,7 +415,7 @@ class Uncertainty:
     def _fallback(self, exc):
         """Switch to the scaled sparse factorization (GTSAM's Cholesky refused)."""
         self.marginals = None
-        self.engine = "numpy (Jacobi-scaled sparse LU of the Gauss-Newton Hessian)"
+        self.engine = "numpy (Jacobi-scaled factorization of the Gauss-Newton Hessian)"
         self.engine_note = (f"gtsam.Marginals failed ({type(exc).__name__}: "
                             f"{str(exc).strip().splitlines()[0]}); same Hessian, factorized "
                             "after scaling its diagonal to 1")
