@@ -23,7 +23,8 @@ from .factors.reprojection import make_reprojection_factor, reprojection_residua
 from .factors.values import read_value
 from .gauge import GaugeReport, add_pins, analyse_gauge
 from .initialize import initial_values, insert_value, scene_size
-from .model import Observations, Setup
+from .limits import check_memory
+from .model import MODEL_PARAMS, Observations, Setup
 from .problem import Problem
 from .robust import make_robust_reprojection_factor, parse_loss, redescending
 
@@ -361,8 +362,9 @@ def calibrate(
     check_consistency(s, observations)
     t0 = time.perf_counter()
     problem = Problem.build(s, observations)
+    check_memory(problem)  # refuse up front what would not fit (slrigid.limits)
     if initial is None:
-        init, init_notes = initial_values(problem, mode=opts.init)
+        init, init_notes = _staged_start(problem, opts) or initial_values(problem, mode=opts.init)
     else:
         init, init_notes = dict(initial), ["initial values given by the caller"]
     L = scene_size(problem, init)
@@ -419,6 +421,49 @@ def calibrate(
     return finish(res, termination, deferred=deferred, L0=L, setup=setup,
                   observations=observations, variant=variant, initial=initial,
                   gauge_at=gauge_at, options=opts)
+
+
+def _staged_start(problem: Problem, opts: SolveOptions):
+    """Initial values for a rig with non-Cal3DS2 lenses whose intrinsics come from the corners:
+    the same rig solved with Cal3DS2 lenses first (from the corners), its optimum converted
+    (``factors.lens.from_cal3ds2``; entries the setup fixes held at their initial value, else
+    0) and its poses kept. A zero-distortion start of a wide radial6 / fisheye lens does not
+    converge (the ladybug); None when no group needs this."""
+    import dataclasses
+
+    from .factors.lens import from_cal3ds2
+    from .initialize import _group_hint
+
+    setup, obs = problem.setup, problem.obs
+    ds2 = set(MODEL_PARAMS["Cal3DS2"])
+    staged = {g: cams for g, cams in setup.groups().items() if cams[0].model != "Cal3DS2"
+              and (opts.init == "corners" or _group_hint(problem, cams) is None)}
+    if not staged or opts.init == "hints":
+        return None
+    cams = tuple(
+        dataclasses.replace(c, model="Cal3DS2", fix=tuple(
+            sorted((set(c.fix) & ds2) | {"s"} | ({"p1", "p2"} if "p1" not in c.param_names else set()))))
+        if c.group in staged else c
+        for c in setup.cameras
+    )
+    first = calibrate(dataclasses.replace(setup, cameras=cams), obs,
+                      options=dataclasses.replace(opts, init=opts.init))
+    by_label = {(v.role, v.name, v.config): v.key for v in first.problem.variables}
+    init = {}
+    for v in problem.variables:
+        x = first.values[by_label[(v.role, v.name, v.config)]]
+        if v.role == "intrinsics" and v.name in staged:
+            cam = staged[v.name][0]
+            x = from_cal3ds2(cam.model, x)
+            hint = _group_hint(problem, staged[v.name]) or {}
+            for i, n in enumerate(cam.param_names):
+                if n in cam.fix:
+                    x[i] = float(hint.get(n, 0.0))
+        init[v.key] = x
+    names = ", ".join(f"{g} ({c[0].model})" for g, c in staged.items())
+    return init, [f"initial values: the rig solved first with Cal3DS2 lenses for {names} "
+                  f"(RMS {first.residuals['all']['rms_px_per_coordinate']:.4g} px per coordinate), "
+                  "converted and refined", *first.notes]
 
 
 def _run_lm(graph, vals, opts: SolveOptions, diagonal_damping: bool):

@@ -139,3 +139,51 @@ def test_local_minimum_exit_1_when_restarts_fail(stereo, monkeypatch, tmp_path):
         CALIBRATE(s, o, initial=_local_minimum_start(stereo))
     assert "restart failed (test)" in str(info.value) and "last state" in str(info.value)
     assert json.dumps(info.value.state["solver"])  # the last state travels with the error
+
+
+# --------------------------------------------------------------------------- memory limits
+def test_memory_estimate_refuses_a_huge_count_without_allocating():
+    """10^9 corners and 6 x 10^6 parameters: refused from the counts alone."""
+    from slrigid import limits
+
+    counts = {"n_points": 10**9, "jacobian_entries": 2 * 10**9 * 19, "n_parameters": 6 * 10**6,
+              "global_dim": 30, "local_dims": [6] * 10**6}
+    need = limits.estimate_bytes(dense_limit=4000, **counts)
+    assert need > 300 * 2**30
+    with pytest.raises(limits.MemoryLimitError, match=r"would need about \d+\.\d GiB") as info:
+        limits.check_memory(counts=counts, limit=64 * 2**30)
+    assert "1000000000 corners" in str(info.value) and limits.ENV in str(info.value)
+    assert limits.check_memory(counts=counts, limit=10**15) == need
+
+
+def test_memory_limit_env_var_and_cli_exit_2(tmp_path, capsys, monkeypatch):
+    from slrigid import limits
+
+    src = DATA / "stereo_pair"
+    monkeypatch.setenv(limits.ENV, "100M")
+    code = main(["calibrate", str(src / "setup.yaml"), str(src / "observations.json"),
+                 "-o", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "observations.json" in err and "of memory" in err and "SLRIGID_MEMORY_LIMIT=100M" in err
+    assert not (tmp_path / "out" / "calibration.json").exists()
+    monkeypatch.setenv(limits.ENV, "lots")
+    code = main(["calibrate", str(src / "setup.yaml"), str(src / "observations.json"),
+                 "-o", str(tmp_path / "out2")])
+    assert code == 2 and "expected a number of bytes" in capsys.readouterr().err
+    monkeypatch.setenv(limits.ENV, "off")
+    assert limits.check_memory(counts={"n_points": 10**12, "jacobian_entries": 10**13,
+                                       "n_parameters": 10, "global_dim": 10}) > 0
+
+
+def test_memory_estimate_matches_the_problem_counts(stereo):
+    from slrigid import limits
+
+    rig, s, o, p, tv = stereo
+    c = limits.problem_counts(p)
+    assert c["n_points"] == o.n_points
+    specs = p.specs()
+    dims = {v.key: v.dim for v in p.variables}
+    assert c["jacobian_entries"] == sum(2 * len(sp.image_points) * (sum(dims[k] for k in sp.keys) + 1)
+                                        for sp in specs)
+    assert c["global_dim"] + sum(c["local_dims"]) == c["n_parameters"]

@@ -1,0 +1,135 @@
+"""Resource limits: refuse a solve that would not fit in memory, before building the graph.
+
+:func:`estimate_bytes` estimates the peak memory of a solve from the counts alone (corners,
+observations, variables), without building anything:
+
+- the linearised graph: every reprojection factor holds a dense ``2N x (d + 1)`` Jacobian
+  block (N corners, d the dimensions of its variables), and the Python residual code needs
+  about 4 more arrays of that size while it runs: ``5 x 8 x sum 2N (d + 1)`` bytes;
+- the elimination: per-configuration variables (casual poses, unknown joint values) are
+  eliminated first, so the fill-in is about ``g^2 + sum_c l_c (l_c + g)`` entries, ``g``
+  the dimension of the global variables (rigid links, intrinsics, gains) and ``l_c`` that
+  of configuration c's variables; LM keeps about 3 such factorizations: ``3 x 8 x fill``;
+- the dense rank check (``slrigid.check``, skipped above its ``MAX_DENSE`` parameters):
+  the Hessian and the eigendecomposition, ``4 x 8 x n^2`` bytes;
+- the observations themselves: ``8 x 5 N`` bytes, and a fixed ~300 MB for Python, numpy,
+  GTSAM.
+
+:func:`check_memory` compares the estimate with the memory available (``MemAvailable`` of
+``/proc/meminfo``, else the physical memory), or with the limit set by the environment
+variable :data:`ENV` (bytes, or with a suffix ``K``, ``M``, ``G``, ``T``; ``0`` or ``off``
+turns the check off), and raises :class:`MemoryLimitError` (an InputError: exit 2) with the
+estimate when it does not fit.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+
+from .errors import InputError
+
+ENV = "SLRIGID_MEMORY_LIMIT"
+BASE_BYTES = 300 * 2**20  #: Python, numpy, GTSAM and the rest of the process
+_SUFFIX = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
+
+
+class MemoryLimitError(InputError):
+    """The solve would need more memory than is available (exit 2)."""
+
+
+def estimate_bytes(*, n_points: int, jacobian_entries: int, n_parameters: int,
+                   global_dim: int, local_dims: list[int] | tuple[int, ...] = (),
+                   dense_limit: int | None = None) -> int:
+    """Peak memory of a solve [bytes] from its counts (module text).
+
+    ``jacobian_entries`` is ``sum over factors of 2 N_f (d_f + 1)``; ``local_dims`` the
+    dimension of each configuration's own variables; ``dense_limit`` the parameter count
+    above which the dense rank check is skipped (``slrigid.check.MAX_DENSE``)."""
+    g = int(global_dim)
+    fill = g * g + sum(int(lc) * (int(lc) + g) for lc in local_dims)
+    n = int(n_parameters)
+    dense = 4 * n * n if dense_limit is None or n <= dense_limit else 0
+    return int(BASE_BYTES + 8 * (5 * int(jacobian_entries) + 3 * fill + dense + 5 * int(n_points)))
+
+
+def problem_counts(problem) -> dict:
+    """The counts :func:`estimate_bytes` needs, from a built ``Problem`` (no graph)."""
+    dims = {(v.role, v.name, v.config): v.dim for v in problem.variables}
+    entries = 0
+    for ref in problem.refs:
+        ob = problem.obs.configurations[ref.config].observations[ref.index]
+        d = sum(dims.get(("rigid", f, None), 0) + dims.get(("casual", f, ref.config), 0)
+                + dims.get(("value", f, ref.config), 0) + dims.get(("scale", f, None), 0)
+                for f in ref.cam_path + ref.tgt_path)
+        cam = problem.setup.camera(ref.camera)
+        d += dims.get(("intrinsics", cam.group, None), 0)
+        entries += 2 * len(ob.image_points) * (d + 1)
+    local: dict[int, int] = {}
+    global_dim = 0
+    for v in problem.variables:
+        if v.config is None:
+            global_dim += v.dim
+        else:
+            local[v.config] = local.get(v.config, 0) + v.dim
+    return {"n_points": problem.obs.n_points, "jacobian_entries": entries,
+            "n_parameters": sum(v.dim for v in problem.variables), "global_dim": global_dim,
+            "local_dims": list(local.values())}
+
+
+def parse_bytes(text: str) -> int | None:
+    """``"8G"`` -> 8 GiB; ``"0"``/``"off"`` -> None (no limit)."""
+    t = text.strip().upper().removesuffix("B").removesuffix("I")
+    if t in ("0", "OFF", "NONE", ""):
+        return None
+    m = re.fullmatch(r"(\d+(?:\.\d+)?)\s*([KMGT]?)", t)
+    if not m:
+        raise InputError(f"{ENV}={text!r}: expected a number of bytes such as 8G, 512M or "
+                         "1000000000, or 0/off to turn the memory check off")
+    return int(float(m.group(1)) * _SUFFIX[m.group(2)])
+
+
+def available_bytes() -> int | None:
+    """Memory available to this process [bytes] (MemAvailable, else physical), or None."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _gb(n: int) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.0f} MiB"
+
+
+def check_memory(problem=None, *, counts: dict | None = None, limit: int | None = None) -> int:
+    """Raise :class:`MemoryLimitError` when the solve of ``problem`` (or of ``counts``)
+    would not fit; return the estimate [bytes]. ``limit`` overrides the environment
+    variable and the available memory."""
+    from .check import MAX_DENSE
+
+    c = dict(counts) if counts is not None else problem_counts(problem)
+    need = estimate_bytes(dense_limit=MAX_DENSE, **c)
+    source = "the given limit"
+    if limit is None:
+        env = os.environ.get(ENV)
+        if env is not None:
+            limit, source = parse_bytes(env), f"{ENV}={env}"
+            if limit is None:
+                return need
+        else:
+            limit, source = available_bytes(), "the memory available"
+    if limit is not None and need > limit:
+        where = f"{problem.obs.source}: " if problem is not None else ""
+        raise MemoryLimitError(
+            f"{where}the solve would need about {_gb(need)} of memory ({c['n_points']} corners, "
+            f"{c['n_parameters']} parameters), more than {_gb(limit)} ({source}); "
+            f"refusing before building the graph (set {ENV}=<bytes> to change the limit, "
+            "0 to turn the check off)")
+    return need
