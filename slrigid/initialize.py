@@ -162,6 +162,21 @@ class _Propagator:
     def poses(self) -> list:
         return [Q for _, _, Q in self.items]
 
+    def repick(self) -> None:
+        """Once every edge has an estimate: each image takes the PnP alternative closest to
+        what the tree predicts for it (an image never used to estimate anything keeps its
+        first alternative until now)."""
+        for n, (ref, chain, Q) in enumerate(self.items):
+            if len(self.alts[n]) < 2:
+                continue
+            mats = self.mats(ref, chain)
+            if any(M is None for M in mats):
+                continue
+            T = np.eye(4)
+            for M in mats:
+                T = T @ M
+            self.pick(n, int(np.argmin([_pose_distance(Qa, T, self.L) for Qa in self.alts[n]])))
+
     # instance of an edge in a configuration, or None if the edge is known
     def instance(self, frame: str, ci: int):
         key = (frame, ci)
@@ -724,6 +739,7 @@ def initial_values(problem: Problem, L: float | None = None, mode: str = "auto")
             f"{problem.obs.source}: cannot compute initial values of {', '.join(left[:6])}: no "
             f"camera_T_target (hint or PnP) reaches them (missing at {where})"
         )
+    prop.repick()
     for v in problem.variables:
         if v.role == "rigid":
             init[v.key] = prop.est[(v.name, None)]

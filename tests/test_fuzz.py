@@ -43,7 +43,7 @@ COUNTS: dict[str, int] = {}
 
 # words that say what was expected (every message must carry one)
 EXPECT = re.compile(
-    r"expected|allowed|missing|unknown|duplicate|twice|not allowed|cannot|invalid|larger than|"
+    r"expected|allowed|missing|undetermined|unknown|duplicate|twice|not allowed|cannot|invalid|larger than|"
     r"never reaches|cycle|own parent|is not|has no|appears in no|is only allowed|needs|no frame|"
     r"refusing|use --force|not a folder|known",
     re.IGNORECASE,

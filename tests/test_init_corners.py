@@ -167,3 +167,23 @@ def test_report_json_roundtrip(tmp_path):
     d = calibrate(s, o).to_dict()
     text = json.dumps(d["notes"])
     assert "Zhang" in text and "PnP" in text
+
+
+@pytest.mark.parametrize("model,target", [("radial6", 0.0678496), ("Cal3Fisheye", 0.0679371)])
+def test_ladybug_wide_models_without_hints(shared_dir, model, target):
+    """radial6 / Cal3Fisheye from the corners alone: solved first with Cal3DS2 lenses, then
+    converted; reaches the hinted optimum (radial6: Caliber's 0.0678)."""
+    import yaml
+
+    d = shared_dir / "ladybug"
+    setup_d = yaml.safe_load((d / "setup.yaml").read_text())
+    obs_d = json.loads((d / "observations.json").read_text())
+    for c in setup_d["cameras"]:
+        c["model"], c["fix"] = model, ["s"]
+    for c in obs_d["cameras"].values():
+        c.pop("initial", None)
+    s = setup_from_dict(setup_d, "setup.yaml")
+    o = strip_hints(observations_from_dict(obs_d, s, "observations.json"))
+    r = calibrate(s, o)
+    assert any("solved first with Cal3DS2" in n for n in r.notes)
+    assert r.residuals["all"]["rms_px_per_coordinate"] == pytest.approx(target, rel=1e-4)
