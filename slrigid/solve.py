@@ -162,8 +162,6 @@ class CalibrationResult:
                 if not vals and sv is None:
                     entry["note"] = "known: nothing estimated"
             else:
-                if j.type == "fixed":
-                    entry["pose"] = pose_dict(np.eye(4) if j.pose is None else np.asarray(j.pose))
                 entry["note"] = "known: nothing estimated"
             out[f.name] = entry
         return out
