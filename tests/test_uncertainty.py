@@ -286,3 +286,36 @@ def test_cli_bad_sigma(tmp_path, capsys, bad):
     assert code == 2
     err = capsys.readouterr().err
     assert "sigma" in err and "Traceback" not in err
+
+
+def test_unknown_joint_values_get_sigmas_and_gauge_flags():
+    """Gantry with the arm angle unknown per configuration: every angle gets a sigma in
+    degrees, and all of them are gauge-dependent (the angle's zero is a gauge freedom)."""
+    import copy
+
+    from slrigid.problem import Problem
+    from slrigid.readers import observations_from_dict, setup_from_dict
+    from slrigid.synth import make_rig
+    from slrigid.truth import values_from_truth
+
+    rig = make_rig("spherical_gantry", seed=1, noise_px=0.1)
+    sd = copy.deepcopy(rig["setup"])
+    for f in sd["frames"]:
+        if f["name"] == "arm_rotation":
+            f["joint"]["angle"] = "unknown"
+    setup = setup_from_dict(sd)
+    od = copy.deepcopy(rig["observations"])
+    meas = {c["id"]: c["measured"].pop("arm_rotation") for c in od["configurations"]}
+    obs = observations_from_dict(od, setup)
+    truth = copy.deepcopy(rig["truth"])
+    truth["frames"]["arm_rotation"] = {"values": meas}
+    tv = values_from_truth(Problem.build(setup, obs), truth)
+    res = calibrate(setup, obs, initial=tv, gauge_at=tv)
+    d = res.to_dict()["uncertainty"]
+    assert "error" not in d and d["gauge"]["dof"] == res.gauge.dof == 5
+    e = d["frames"]["arm_rotation"]
+    sig = e["sigma_values_deg"]
+    assert len(sig) == 24 and all(0 < x < 1 for x in sig.values())
+    assert sorted(e["gauge_dependent_values"]) == sorted(sig)
+    assert "arm_rotation" in d["gauge"]["gauge_referenced_frames"]
+    assert d["cameras"]["camera"]["sigma"]["fx"] > 0
