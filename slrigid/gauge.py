@@ -92,16 +92,20 @@ def _describe_twists(W: np.ndarray, L: float) -> list[str]:
             tj = trans[3:, j] / np.linalg.norm(trans[3:, j])
             v = v - (v @ tj) * tj
         n = np.linalg.norm(w)
+        if w[np.argmax(np.abs(w))] < 0:  # a basis vector's sign is arbitrary: say it one way
+            w, v = -w, -v
         axis = w / n
         p = np.cross(w, v) / n**2
         pitch = (w @ v) / n**2
-        txt = f"rotation about axis {np.round(axis, 4).tolist()} through {np.round(p, 4).tolist()}"
+        ax_, at_ = (np.round(axis, 4) + 0.0).tolist(), (np.round(p, 4) + 0.0).tolist()  # no -0.0
+        txt = f"rotation about axis {ax_} through {at_}"
         if abs(pitch) > 1e-6 * L:
             txt += f" (screw, pitch {pitch:.4g} per rad)"
         out.append(txt)
     for j in range(trans.shape[1]):
         d = trans[3:, j] / np.linalg.norm(trans[3:, j])
-        out.append(f"translation along {np.round(d, 4).tolist()}")
+        d = -d if d[np.argmax(np.abs(d))] < 0 else d
+        out.append(f"translation along {(np.round(d, 4) + 0.0).tolist()}")
     return out
 
 
@@ -183,10 +187,26 @@ def analyse_gauge(problem: Problem, init: dict, scene_size: float, pin_sigma: fl
     Cs = C / Dc[None, :]  # unknown is Dc * delta
     Cs = Cs * np.tile(D, len(rows))[:, None] if len(rows) else Cs
     if C.shape[0]:
-        _, sv_, vt = np.linalg.svd(Cs, full_matrices=True)
-        smax = sv_.max() if sv_.size else 1.0
-        rank = int(np.sum(sv_ > 1e-9 * max(1.0, smax)))
-        Ns = vt[rank:].T
+        # frames holding a camera or target do not move: their columns are zero in the null
+        # space, so it is sought in the other columns only; a tall matrix is first reduced
+        # to its (square) R factor, which has the same singular values (keeps the SVD small
+        # for rigs with many cameras or configurations)
+        keep = np.ones(ncol, dtype=bool)
+        for F in pinned_frames:
+            keep[6 * fidx[F] : 6 * fidx[F] + 6] = False
+        Cr = Cs[:, keep]
+        Cr = Cr[np.any(Cr != 0.0, axis=1)]
+        if Cr.shape[0] > Cr.shape[1]:
+            Cr = np.linalg.qr(Cr, mode="r")
+        if Cr.shape[0]:
+            _, sv_, vt = np.linalg.svd(Cr, full_matrices=True)
+            smax = sv_.max() if sv_.size else 1.0
+            rank = int(np.sum(sv_ > 1e-9 * max(1.0, smax)))
+            Nk = vt[rank:].T
+        else:
+            Nk = np.eye(int(keep.sum()))
+        Ns = np.zeros((ncol, Nk.shape[1]))
+        Ns[keep] = Nk
     else:
         Ns = np.eye(ncol)
     N = Ns / Dc[:, None]  # back to delta units
