@@ -90,7 +90,8 @@ def test_real_dataset_without_hints(shared_dir, name):
     o = load_observations(d / "observations.json", s)
     for variant in [None, *s.variants]:
         a = calibrate(s, o, variant, options=SolveOptions(init="hints"))
-        b = calibrate(s, o, variant, options=SolveOptions(init="corners"))
+        b = calibrate(s, strip_hints(o), variant)  # no hints to fall back on
+        assert not any("hints" in n for n in b.notes), b.notes
         assert_same_optimum(a, b)
 
 
