@@ -11,9 +11,9 @@ lens (a modified setup written to a temp dir). ``scratch``: exact LOOCV with eve
 re-running the whole pipeline from the hints (``--from-scratch``). ``speedup``: jobs 1 vs 2 on the two-arm
 gantry with CPU accounting (the wall-clock speed-up needs otherwise idle cores).
 ``compare``: ``slrigid.compare`` over the two-arm gantry's variants. ``synth``: synthetic
-spherical gantries (slrigid.synth), seeds 0..N-1, axes tilted 2 deg (no offset) and exactly
-perpendicular; counts how often the ``perpendicular`` variant is significantly worse than
-``base`` (exact LOOCV, z > 2).
+gantries (slrigid.synth, ``--rig``), seeds 0..N-1, axes intersecting at exactly 92 deg
+(:func:`gantry_axes_at`) and exactly perpendicular; counts how often the ``perpendicular``
+variant is significantly worse than ``base`` (z > 2).
 Prints Markdown. Needs ../shared/datasets/caliber beside the project for the first two.
 """
 
@@ -35,10 +35,48 @@ import slrigid
 from slrigid.compare import compare
 from slrigid.loocv import loocv
 from slrigid.readers import observations_from_dict, setup_from_dict, setup_to_dict, write_setup
+from slrigid.solve import SolveOptions
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "caliber"
+OPTS = SolveOptions(max_iterations=1000)
 CALIBER_LOOCV = {"stereo_pair": 0.141, "spherical_gantry": 1.927, "two_arm_gantry": 0.229,
                  "facing_devices": 2.622, "ladybug": 0.0812}
+
+
+def gantry_axes_at(rig_name: str, seed: int, noise_px: float, angle_deg: float):
+    """A synthetic gantry whose two joint axes intersect at exactly ``90 + angle_deg`` degrees.
+
+    ``slrigid.synth``'s ``arm_tilt_deg`` turns the arm about a *random* axis, and only the
+    component about the axes' common perpendicular changes the angle between them (the
+    other two are gauge motions), so the axes end up 0.04-1.9 deg from perpendicular for a
+    2 deg tilt. Here the perpendicular rig's truth gets ``arm = Ry(angle_deg)`` and its
+    corners are re-projected through the tree at the truth, plus Gaussian noise.
+    Returns ``(setup, observations, truth)``.
+    """
+    import copy
+
+    from slrigid import synth as sy
+    from slrigid.factors.reprojection import reprojection_residual
+    from slrigid.problem import Problem
+    from slrigid.truth import values_from_truth
+
+    rig = sy.make_rig(rig_name, seed=seed, noise_px=0.0, variant="perpendicular")
+    truth = rig["truth"]
+    c, s_ = np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))
+    truth["frames"]["arm"] = {"type": "rigid",
+                              "pose": {"R": [[c, 0, s_], [0, 1, 0], [-s_, 0, c]], "t": [0, 0, 0]}}
+    setup = setup_from_dict(rig["setup"])
+    obs = observations_from_dict(rig["observations"], setup)
+    p = Problem.build(setup, obs)
+    vals = values_from_truth(p, truth)
+    rng = np.random.default_rng(10_000 + seed)
+    od = copy.deepcopy(rig["observations"])
+    for ref, spec in zip(p.refs, p.specs(), strict=True):
+        e, _ = reprojection_residual(spec, {k: vals[k] for k in spec.keys}, want_jac=False)
+        uv = spec.image_points + e.reshape(-1, 2)
+        od["configurations"][ref.config]["observations"][ref.index]["image_points"] = (
+            uv + noise_px * rng.standard_normal(uv.shape)).tolist()
+    return setup, observations_from_dict(od, setup), truth
 
 
 def load(name: str):
@@ -160,21 +198,21 @@ def two_arm_compare(jobs: int) -> str:
     return c.markdown() + f"\n\nReference exact LOOCV (independent solver): {refs}.\n\n" + c.conclusion
 
 
-def synth(seeds: int, noise: float, jobs: int, method: str) -> str:
-    from slrigid import synth as sy
+def synth(seeds: int, noise: float, jobs: int, method: str, rig_name: str = "spherical_gantry") -> str:
     from slrigid.truth import values_from_truth
+
+    # the wrong (perpendicular) model of a 92 deg gantry can need more than LM's default 100
+    # iterations to converge (spherical seed 10: 5.2 px RMS after 100)
 
     out = []
     lines = []
-    for label, kw in [("axes 2 deg from perpendicular", {"arm_tilt_deg": 2.0, "arm_offset": 0.0}),
-                      ("axes exactly perpendicular", {"variant": "perpendicular"})]:
+    for label, angle in [("axes at 92 deg (2 deg from perpendicular)", 2.0),
+                         ("axes exactly perpendicular", 0.0)]:
         worse, zs, t0 = 0, [], time.perf_counter()
         for seed in range(seeds):
-            rig = sy.make_rig("spherical_gantry", seed=seed, noise_px=noise, **kw)
-            s = setup_from_dict(rig["setup"])
-            o = observations_from_dict(rig["observations"], s)
+            s, o, truth = gantry_axes_at(rig_name, seed, noise, angle)
             c = compare(s, o, ["base", "perpendicular"], method=method, jobs=jobs, progress=False,
-                        initial=lambda p, t=rig["truth"]: values_from_truth(p, t))
+                        initial=lambda p, t=truth: values_from_truth(p, t), options=OPTS)
             p = next(x for x in c.pairs if x["a"] == "perpendicular" and x["b"] == "base")
             zs.append(p["z"])
             worse += p["z"] > c.z_threshold
@@ -197,6 +235,9 @@ def main() -> None:
     ap.add_argument("--noise", type=float, default=0.5)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--synth-method", choices=("exact", "fast"), default="exact")
+    ap.add_argument("--rig", choices=("spherical_gantry", "two_arm_gantry"), default="spherical_gantry",
+                    help="synthetic gantry of the synth part (two-arm: arm2, rigid in both "
+                    "models, keeps synth's tilt)")
     a = ap.parse_args()
     load1 = os.getloadavg()[0]
     print(f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
@@ -210,9 +251,9 @@ def main() -> None:
     if a.part in ("compare", "all"):
         print(two_arm_compare(a.jobs) + "\n")
     if a.part in ("synth", "all"):
-        print(f"Synthetic spherical gantry, noise {a.noise} px, {a.synth_method} LOOCV, full solves "
+        print(f"Synthetic {a.rig}, noise {a.noise} px, {a.synth_method} LOOCV, full solves "
               "started at the truth (Caliber's synthetic protocol):\n")
-        print(synth(a.seeds, a.noise, a.jobs, a.synth_method))
+        print(synth(a.seeds, a.noise, a.jobs, a.synth_method, a.rig))
     print(f"\nload average at end {os.getloadavg()[0]:.1f}")
 
 

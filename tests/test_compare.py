@@ -3,6 +3,7 @@ tilted and perpendicular axes, table/AIC/BIC, plot, the CLI and its bad input.""
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from types import SimpleNamespace
@@ -15,6 +16,7 @@ from slrigid.cli import main
 from slrigid.compare import compare, paired_difference
 from slrigid.loocv import Fold, loocv
 from slrigid.readers import observations_from_dict, setup_from_dict, write_observations, write_setup
+from slrigid.solve import SolveOptions
 from slrigid.truth import values_from_truth
 
 
@@ -65,6 +67,33 @@ def _gantry(seed, **kw):
     return s, o, (lambda p: values_from_truth(p, rig["truth"]))
 
 
+def _gantry_axes_at(seed, angle_deg, noise_px=0.5):
+    """Spherical gantry whose joint axes intersect at exactly 90 + angle_deg degrees: the
+    perpendicular rig's truth with ``arm = Ry(angle_deg)``, corners re-projected through the
+    tree at the truth plus noise. (``synth``'s ``arm_tilt_deg`` turns the arm about a random
+    axis; only its component about the axes' common perpendicular changes their angle.)"""
+    from slrigid.factors.reprojection import reprojection_residual
+    from slrigid.problem import Problem
+
+    rig = synth.make_rig("spherical_gantry", seed=seed, noise_px=0.0, variant="perpendicular")
+    truth = rig["truth"]
+    c, s_ = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
+    truth["frames"]["arm"] = {"type": "rigid",
+                              "pose": {"R": [[c, 0, s_], [0, 1, 0], [-s_, 0, c]], "t": [0, 0, 0]}}
+    s = setup_from_dict(rig["setup"])
+    o = observations_from_dict(rig["observations"], s)
+    p = Problem.build(s, o)
+    vals = values_from_truth(p, truth)
+    rng = np.random.default_rng(10_000 + seed)
+    od = copy.deepcopy(rig["observations"])
+    for ref, spec in zip(p.refs, p.specs(), strict=True):
+        e, _ = reprojection_residual(spec, {k: vals[k] for k in spec.keys}, want_jac=False)
+        uv = spec.image_points + e.reshape(-1, 2)
+        od["configurations"][ref.config]["observations"][ref.index]["image_points"] = (
+            uv + noise_px * rng.standard_normal(uv.shape)).tolist()
+    return s, observations_from_dict(od, s), (lambda q: values_from_truth(q, truth))
+
+
 def _perp_vs_base(c):
     return next(x for x in c.pairs if x["a"] == "perpendicular" and x["b"] == "base")
 
@@ -95,17 +124,25 @@ def test_perpendicular_axes_simpler_model_recommended():
     assert c.recommended == "perpendicular"
 
 
+def test_axes_at_exactly_92_deg_detected():
+    """The angle between the axes is what the perpendicular model gets wrong."""
+    s, o, init = _gantry_axes_at(5, 2.0)
+    c = compare(s, o, ["base", "perpendicular"], method="fast", initial=init, progress=False)
+    assert _perp_vs_base(c)["z"] > 2.0 and c.recommended == "base"
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("truth, need", [("tilted", 19), ("perpendicular", 18)])
 def test_synthetic_gantries_20_seeds(truth, need):
     """Acceptance: 20 seeds each; axes 2 deg from perpendicular -> perpendicular model
     significantly worse in >= 19; truly perpendicular -> not significantly worse in >= 18.
     (fast LOOCV here for the CI budget; bench/loocv.py runs the same with exact LOOCV.)"""
-    kw = {"arm_tilt_deg": 2.0, "arm_offset": 0.0} if truth == "tilted" else {"variant": "perpendicular"}
     worse = 0
     for seed in range(20):
-        s, o, init = _gantry(seed, **kw)
-        c = compare(s, o, ["base", "perpendicular"], method="fast", initial=init, progress=False)
+        s, o, init = _gantry_axes_at(seed, 2.0 if truth == "tilted" else 0.0)
+        # the wrong model can need more than LM's default 100 iterations (seed 10)
+        c = compare(s, o, ["base", "perpendicular"], method="fast", initial=init, progress=False,
+                    options=SolveOptions(max_iterations=1000))
         worse += _perp_vs_base(c)["z"] > c.z_threshold
     if truth == "tilted":
         assert worse >= need
