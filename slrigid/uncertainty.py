@@ -379,6 +379,9 @@ class Uncertainty:
         """
 
         keys = list(dict.fromkeys(keys))
+        memo = self.__dict__.setdefault("_cov_memo", {})
+        if tuple(keys) in memo:
+            return memo[tuple(keys)].copy()
         dims = [self.var_of[k].dim for k in keys]
         off = np.concatenate([[0], np.cumsum(dims)])
         C = None
@@ -392,6 +395,8 @@ class Uncertainty:
         m = np.concatenate([self.mask[k] for k in keys])
         C[~m, :] = 0.0
         C[:, ~m] = 0.0
+        if len(memo) < 64:
+            memo[tuple(keys)] = C.copy()
         return C
 
     def _cov_marginals(self, keys, off):
@@ -715,7 +720,7 @@ class Uncertainty:
                 Dt[:, :, 3:] = R
             for k, D in jac.items():
                 D = np.atleast_2d(D).reshape(6, -1)
-                dpc[k] = dpc.get(k, 0.0) + np.einsum("nij,jk->nik", Dt, D)
+                dpc[k] = dpc.get(k, 0.0) + (Dt.reshape(3 * M, 6) @ D).reshape(M, 3, -1)
                 if k not in keys:
                     keys.append(k)
         nA = len(chains)
@@ -729,7 +734,8 @@ class Uncertainty:
             if k in dpc:
                 Jq[:, :, off[i]:off[i + 1]] += np.einsum("nij,njk->nik", Jx, dpc[k] / nA)
         C = self.cov(keys)
-        cov = np.einsum("nij,jk,nlk->nil", Jq, C, Jq)
+        A = (Jq.reshape(2 * M, -1) @ C).reshape(M, 2, -1)
+        cov = np.einsum("nip,nlp->nil", A, Jq)
         shape = U.shape
         return ProjectionUncertainty(camera, float(distance), U, V,
                                      cov.reshape(*shape, 2, 2), nA)
