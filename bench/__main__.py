@@ -22,10 +22,14 @@ NAMES = ("caliber", "opencv", "scaling", "loocv-timing")
 
 def _header(m: dict) -> str:
     return ("Machine: " + common.machine_line(m) + ".\n\nEvery figure is a median over "
-            "repeated runs in one process (the number is in each command); where a peer "
-            "exists (OpenCV), both are timed alternately in the same run and the ratio is of "
-            "the medians. Wall seconds unless marked CPU. Regenerate with `python -m bench` "
-            "(all, ~15 min) or `python -m bench NAME`.")
+            "repeated runs (the number is in each command); where a peer exists (OpenCV), both "
+            "are timed alternately in the same run and the ratio is of the medians. Both wall "
+            "and CPU seconds (of the process, all threads) are given: these runs shared 2 "
+            "cores with other jobs (load average 12-15), which stretched wall times 3-10x, so "
+            "the CPU seconds are the figures to read against the targets. Regenerate with "
+            "`python -m bench` (all; about an hour on this loaded machine) or "
+            "`python -m bench NAME`; `--json F` saves the raw figures, `--from-json F` "
+            "re-renders them.")
 
 
 def main(argv=None) -> int:

@@ -104,19 +104,24 @@ def run(repeats: int = 5, datasets=None) -> dict:
 def plot(data) -> str:
     pyplot = plt()
     rows = [r for r in data["rows"] if r["variant"] == "base"]
-    fig, ax = pyplot.subplots(figsize=(7.5, 3.6))
-    x = range(len(rows))
-    w = 0.2
-    ax.bar([i - 1.5 * w for i in x], [r["init_cpu_s"] for r in rows], w, label="slrigid init (CPU)")
-    ax.bar([i - 0.5 * w for i in x], [r["lm_cpu_s"] for r in rows], w, label="slrigid LM (CPU)")
-    ax.bar([i + 0.5 * w for i in x], [r["ke_s"] for r in rows], w, label="Caliber KE (paper)")
-    ax.bar([i + 1.5 * w for i in x], [r["opt_s"] for r in rows], w, label="Caliber Opt (paper)")
+    fig, ax = pyplot.subplots(figsize=(7.5, 3.8))
+    x = list(range(len(rows)))
+    w = 0.38
+    ini = [r["init_cpu_s"] for r in rows]
+    lm = [r["lm_cpu_s"] for r in rows]
+    ax.bar([i - w / 2 for i in x], ini, w, label="slrigid init (CPU)", color="tab:blue")
+    ax.bar([i - w / 2 for i in x], lm, w, bottom=ini, label="slrigid LM (CPU)", color="tab:cyan")
+    ke = [r["ke_s"] for r in rows]
+    ax.bar([i + w / 2 for i in x], ke, w, label="Caliber KE (paper)", color="tab:red")
+    ax.bar([i + w / 2 for i in x], [r["opt_s"] for r in rows], w, bottom=ke,
+           label="Caliber Opt (paper)", color="tab:orange")
     ax.axhline(0.25, color="k", ls=":", lw=1, label="0.25 s target (init + LM)")
     ax.set_yscale("log")
-    ax.set_xticks(list(x), [r["dataset"] for r in rows], rotation=15)
-    ax.set_ylabel("seconds (median)")
-    ax.set_title(f"Shared Caliber datasets: slrigid vs the paper's MATLAB (median of {data['repeats']})")
-    ax.legend(fontsize=7, ncol=2)
+    ax.set_xticks(x, [r["dataset"] for r in rows], rotation=15)
+    ax.set_ylabel("seconds (stacked; median)")
+    ax.set_title(f"Shared Caliber datasets: slrigid vs the paper's MATLAB (median of {data['repeats']})",
+                 fontsize=10)
+    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.22))
     return savefig(fig, "bench_caliber.png")
 
 

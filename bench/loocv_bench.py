@@ -32,14 +32,15 @@ def run(repeats: int = 3, datasets=DATASETS) -> dict:
             continue
         setup = slrigid.load_setup(d / "setup.yaml")
         obs = slrigid.load_observations(d / "observations.json", setup)
-        solve_s, _, full, _ = timed(lambda s=setup, o=obs: slrigid.calibrate(s, o), repeats)
-        row = {"dataset": name, "images": obs.n_observations, "solve_s": solve_s}
+        solve_s, solve_cpu, full, _ = timed(lambda s=setup, o=obs: slrigid.calibrate(s, o), repeats)
+        row = {"dataset": name, "images": obs.n_observations, "solve_s": solve_s,
+               "solve_cpu_s": solve_cpu}
         for method in ("fast", "exact"):
             n = repeats if method == "fast" else max(1, min(repeats, 2))
-            t, _, res, _ = timed(lambda m=method, s=setup, o=obs, f=full: loocv(
+            t, c, res, _ = timed(lambda m=method, s=setup, o=obs, f=full: loocv(
                 s, o, method=m, full=f, progress=False), n)
-            row[method] = {"s": t, "ratio": t / solve_s, "rms": _stats(res),
-                           "predicted": len(res.predicted)}
+            row[method] = {"s": t, "cpu_s": c, "ratio": t / solve_s, "ratio_cpu": c / solve_cpu,
+                           "rms": _stats(res), "predicted": len(res.predicted)}
         rows.append(row)
     return {"rows": rows, "repeats": repeats}
 
@@ -52,14 +53,14 @@ def markdown(data) -> str:
     out = ["## LOOCV timing against one solve", "",
            f"Command: `python -m bench loocv-timing --repeats {data['repeats']}`. "
            + __doc__.split("\n\n")[1].split(". ", 1)[1].replace("\n", " "), "",
-           "| dataset | folds | one solve s | fast LOOCV s (x solve) | fast RMS/coord px |"
-           " exact LOOCV s (x solve) | exact RMS/coord px |",
+           "| dataset | folds | one solve CPU s (wall) | fast LOOCV CPU s (x solve) |"
+           " fast RMS/coord px | exact LOOCV CPU s (x solve) | exact RMS/coord px |",
            "|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
         f, e = r["fast"], r["exact"]
-        out.append(f"| {r['dataset']} | {r['images']} | {r['solve_s']:.3f} | {f['s']:.3f} "
-                   f"(x{f['ratio']:.1f}) | {f['rms']:.4f} | {e['s']:.3f} (x{e['ratio']:.1f}) | "
-                   f"{e['rms']:.4f} |")
+        out.append(f"| {r['dataset']} | {r['images']} | {r['solve_cpu_s']:.3f} ({r['solve_s']:.3f})"
+                   f" | {f['cpu_s']:.3f} (x{f['ratio_cpu']:.1f}) | {f['rms']:.4f} | "
+                   f"{e['cpu_s']:.3f} (x{e['ratio_cpu']:.1f}) | {e['rms']:.4f} |")
     return "\n".join(out)
 
 

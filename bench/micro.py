@@ -6,7 +6,8 @@
 ``python -m bench.micro blas``    dense eigh / eigvalsh / Cholesky / SuperLU of n x n SPD
                                   matrices (run it with and without OPENBLAS_NUM_THREADS=1);
 ``python -m bench.micro solvers`` GTSAM LM linear solver x ordering on synthetic rigs;
-``python -m bench.micro gauge``   analyse_gauge CPU seconds on many-camera rigs.
+``python -m bench.micro gauge``   analyse_gauge CPU seconds on many-camera rigs;
+``python -m bench.micro lm``      GTSAM LM damping variants on the shared datasets.
 """
 
 from __future__ import annotations
@@ -41,12 +42,15 @@ def factor():
         spec = p.specs()[-1]
         v = R.read_vals(spec, vals)
         f = R.make_reprojection_factor(spec)
+        from slrigid.factors.chain import evaluate_chain
+
+        T, _ = evaluate_chain(spec.terms, v, False)
+        pts = spec.target_points @ T[:3, :3].T + T[:3, 3]  # in the camera frame
         n = 2000
         us = {k: 1e6 * _best(fn, n) for k, fn in (
             ("residual+jacobian", lambda: R.reprojection_residual(spec, v, True)),
             ("residual", lambda: R.reprojection_residual(spec, v, False)),
-            ("lens project+jac", lambda: spec.model.project(v[spec.calib_key],
-                                                             spec.target_points, True)),
+            ("lens project+jac", lambda: spec.model.project(v[spec.calib_key], pts, True)),
             ("gtsam linearize", lambda: f.linearize(vals)),
             ("gtsam error", lambda: f.error(vals)))}
         print(f"{name}: {len(spec.image_points)} corners, {len(spec.terms)} chain terms: "
@@ -121,9 +125,46 @@ def gauge():
         print(f"{kind} {a}x{b}: analyse_gauge CPU {time.process_time() - c0:.3f} s, dof {g.dof}")
 
 
+def lm():
+    import gtsam
+
+    import slrigid
+    from slrigid.solve import to_gtsam_values
+
+    cases = [("stereo_pair", None), ("spherical_gantry", None),
+             ("two_arm_gantry", "perpendicular_both"), ("ladybug", None), ("two_arm_gantry", None),
+             ("facing_devices", None)]
+    variants = [("default", {}), ("diagonal", {"diag": True}), ("adaptive", {"fixed": False}),
+                ("diagonal+adaptive", {"diag": True, "fixed": False}),
+                ("lambda0 1e-3", {"lam0": 1e-3}), ("factor 2", {"lf": 2.0})]
+    for name, var in cases:
+        d = SHARED / name
+        s = slrigid.load_setup(d / "setup.yaml")
+        o = slrigid.load_observations(d / "observations.json", s)
+        r = slrigid.calibrate(s, o, variant=var)
+        vals = to_gtsam_values(r.problem, r.initial)
+        out = []
+        for label, cfg in variants:
+            prm = gtsam.LevenbergMarquardtParams()
+            prm.setRelativeErrorTol(1e-10)
+            prm.setAbsoluteErrorTol(1e-12)
+            prm.setDiagonalDamping(cfg.get("diag", False))
+            prm.setUseFixedLambdaFactor(cfg.get("fixed", True))
+            if "lam0" in cfg:
+                prm.setlambdaInitial(cfg["lam0"])
+            if "lf" in cfg:
+                prm.setlambdaFactor(cfg["lf"])
+            c0 = time.process_time()
+            opt = gtsam.LevenbergMarquardtOptimizer(r.graph, vals, prm)
+            opt.optimize()
+            out.append(f"{label}: {opt.iterations()} it {time.process_time() - c0:.3f} s "
+                       f"error {opt.error():.9g}")
+        print(name, var or "base", " | ".join(out), flush=True)
+
+
 if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else ""
-    fns = {"factor": factor, "blas": blas, "solvers": solvers, "gauge": gauge}
+    fns = {"factor": factor, "blas": blas, "solvers": solvers, "gauge": gauge, "lm": lm}
     if what not in fns:
         print(__doc__, file=sys.stderr)
         sys.exit(2)

@@ -9,8 +9,10 @@ OpenCV: ``cv2.calibrateCamera`` for each camera (its own initialisation, no gues
 cameras' intrinsics, the rig transform and one board pose per view: the same parameters
 as slrigid's ``camera1 fixed, camera2 rigid, board casual`` tree), criteria (COUNT + EPS,
 100, 1e-12) for all three calls. slrigid: ``slrigid.calibrate`` in process (initialisation
-from the files' hints + LM + checks). Timed alternately in the same run; the ratio is of
-medians. Corners are float64 on both sides (float32 corners move OpenCV's optimum by
+from the files' hints + LM + checks). Timed alternately in the same run (OpenCV also
+with ``cv2.setNumThreads(1)``: GTSAM's wheel is single-threaded); ratios are of medians.
+On a loaded machine OpenCV's worker threads inflate its wall time, so the single-thread
+CPU ratio is the fair figure. Corners are float64 on both sides (float32 corners move OpenCV's optimum by
 ~1e-6 relative).
 """
 
@@ -109,12 +111,14 @@ def cases(quick: bool = False):
 
     from .rigs import rigid_rig
 
-    out = [("synthetic stereo_pair (slrigid.synth seed 0, 0.1 px; f 7000 / 3500 px)",
-            make_rig("stereo_pair", seed=0, noise_px=0.1)),
-           ("synthetic wide-angle stereo (bench.rigs.rigid_rig(2, 12), f 1000 px, 0.1 px)",
+    out = [("synthetic wide-angle stereo (bench.rigs.rigid_rig(2, 12), f 1000 px, 0.1 px)",
             rigid_rig(2, 12, seed=0, noise_px=0.1))]
+    if quick:
+        return out
+    out.insert(0, ("synthetic stereo_pair (slrigid.synth seed 0, 0.1 px; f 7000 / 3500 px)",
+                   make_rig("stereo_pair", seed=0, noise_px=0.1)))
     d = SHARED / "stereo_pair"
-    if d.exists() and not quick:
+    if d.exists():
         import yaml
 
         setup = yaml.safe_load((d / "setup.yaml").read_text())
@@ -140,12 +144,23 @@ def run(repeats: int = 7, quick: bool = False) -> dict:
         objp, ip1, ip2 = _corners(rig["observations"], cams)
         opencv_solve(objp, ip1, ip2, size)  # warm-up
         slrigid.calibrate(setup, obs)
-        tcv, tsl, ccv, csl = [], [], [], []
+        import cv2
+
+        tcv, tsl, ccv, csl, tcv1, ccv1 = [], [], [], [], [], []
+        nthreads = cv2.getNumThreads()
         for _ in range(repeats):  # alternate, so both see the same machine load
             c0, t0 = time.process_time(), time.perf_counter()
             cv = opencv_solve(objp, ip1, ip2, size)
             tcv.append(time.perf_counter() - t0)
             ccv.append(time.process_time() - c0)
+            cv2.setNumThreads(1)  # single-threaded, like GTSAM's wheel
+            try:
+                c0, t0 = time.process_time(), time.perf_counter()
+                opencv_solve(objp, ip1, ip2, size)
+                tcv1.append(time.perf_counter() - t0)
+                ccv1.append(time.process_time() - c0)
+            finally:
+                cv2.setNumThreads(nthreads)
             c0, t0 = time.process_time(), time.perf_counter()
             res = slrigid.calibrate(setup, obs)
             tsl.append(time.perf_counter() - t0)
@@ -158,7 +173,9 @@ def run(repeats: int = 7, quick: bool = False) -> dict:
                "iters": res.solver["iterations"],
                "t_opencv": med(tcv), "t_slrigid": med(tsl), "cpu_opencv": med(ccv),
                "cpu_slrigid": med(csl), "ratio": med(tsl) / med(tcv),
-               "ratio_cpu": med(csl) / med(ccv),
+               "ratio_cpu": med(csl) / med(ccv), "t_opencv1": med(tcv1),
+               "cpu_opencv1": med(ccv1), "ratio1": med(tsl) / med(tcv1),
+               "ratio1_cpu": med(csl) / med(ccv1), "cv_threads": nthreads,
                "init_s": res.solver["seconds_initialization"], "lm_s": res.solver["seconds_lm"],
                "ratios": [a / b for a, b in zip(tsl, tcv, strict=True)]}
         row["cv_from_sl"], row["sl_from_cv"], row["sl_from_cv_iters"] = _cross_starts(
@@ -172,16 +189,17 @@ def plot(data) -> str:
     rows = data["rows"]
     fig, ax = pyplot.subplots(figsize=(7, 3.2))
     y = np.arange(len(rows))
-    ax.barh(y + 0.2, [r["t_opencv"] * 1e3 for r in rows], 0.4,
-            label="OpenCV calibrateCamera x2 + stereoCalibrate")
-    ax.barh(y - 0.2, [r["t_slrigid"] * 1e3 for r in rows], 0.4,
+    ax.barh(y + 0.2, [r["cpu_opencv1"] * 1e3 for r in rows], 0.4,
+            label="OpenCV calibrateCamera x2 + stereoCalibrate (1 thread)")
+    ax.barh(y - 0.2, [r["cpu_slrigid"] * 1e3 for r in rows], 0.4,
             label="slrigid.calibrate (init + LM + checks)")
     for i, r in enumerate(rows):
-        ax.text(max(r["t_opencv"], r["t_slrigid"]) * 1e3 * 1.02, i, f"x{r['ratio']:.2f}", va="center")
+        ax.text(max(r["cpu_opencv1"], r["cpu_slrigid"]) * 1e3 * 1.02, i,
+                f"x{r['ratio1_cpu']:.2f}", va="center")
     ax.set_yticks(y, [r["case"].split(" (")[0] for r in rows])
-    ax.set_xlabel("ms (median, wall)")
+    ax.set_xlabel("CPU ms (median)")
     ax.set_title(f"Stereo: slrigid vs OpenCV, same corners and model (median of {data['repeats']})")
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.25), ncol=2)
     return savefig(fig, "bench_opencv.png")
 
 
@@ -193,17 +211,32 @@ def markdown(data, img: str | None) -> str:
         + __doc__.split("\n\n")[2].replace("\n", " "),
         "",
         "| case | images / corners | RMS/point OpenCV | RMS/point slrigid | relative difference |"
-        " slrigid LM iters | OpenCV s | slrigid s (init / LM) | ratio slrigid/OpenCV wall (CPU) |"
+        " slrigid LM iters | OpenCV s wall / CPU (threads) | OpenCV 1 thread s wall / CPU |"
+        " slrigid s wall / CPU | ratio slrigid / OpenCV 1 thread, wall (CPU) |"
+        " ratio slrigid / OpenCV default, wall (CPU) |"
         " OpenCV from slrigid's optimum | slrigid from OpenCV's |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in data["rows"]:
         out.append(
             f"| {r['case']} | {r['images']} / {r['corners']} | {r['rms_opencv']:.9f} | "
-            f"{r['rms_slrigid']:.9f} | {r['rel']:.1e} | {r['iters']} | {r['t_opencv']:.3f} | "
-            f"{r['t_slrigid']:.3f} ({r['init_s']:.3f} / {r['lm_s']:.3f}) | "
-            f"**{r['ratio']:.2f}** ({r['ratio_cpu']:.2f}) | {r['cv_from_sl']:.9f} | "
+            f"{r['rms_slrigid']:.9f} | {r['rel']:.1e} | {r['iters']} | "
+            f"{r['t_opencv']:.3f} / {r['cpu_opencv']:.3f} ({r['cv_threads']}) | "
+            f"{r['t_opencv1']:.3f} / {r['cpu_opencv1']:.3f} | "
+            f"{r['t_slrigid']:.3f} / {r['cpu_slrigid']:.3f} | "
+            f"**{r['ratio1']:.2f}** (**{r['ratio1_cpu']:.2f}**) | {r['ratio']:.2f} "
+            f"({r['ratio_cpu']:.2f}) | {r['cv_from_sl']:.9f} | "
             f"{r['sl_from_cv']:.9f} ({r['sl_from_cv_iters']} it) |")
+    out += ["", "Same optimum: both minimise the same sum of squares over the same parameters "
+            "(one board pose per view, the rig transform, 2 x 8 intrinsics). On the paper-like "
+            "synthetic stereo_pair (f 7000 / 3500 px: fx, k2 and the board distance are nearly "
+            "interchangeable) OpenCV's LM stops about 8e-7 (relative RMS) above slrigid's "
+            "optimum: started at slrigid's optimum it stays there (last columns), and slrigid "
+            "started at OpenCV's result descends to its own, so the gap is OpenCV's looser "
+            "termination in that flat valley (in a side run with float32 corners its result did "
+            "not move for iteration caps from 30 to 3000, at EPS 1e-15; float32 corners alone "
+            "widen the gap to 1.4e-6). The slrigid time includes its initialisation from the "
+            "files' hints; OpenCV initialises from nothing (Zhang's method)."]
     if img:
         out += ["", f"![OpenCV comparison]({img})"]
     return "\n".join(out)

@@ -88,6 +88,8 @@ def one(kind: str, a: int, b: int, repeats: int, init_hints: bool, timeout_init:
     out["lm_cpu_s"] = time.process_time() - c0
     out["lm_cpu_iterations"] = int(opt.iterations())
     out["per_iteration_cpu_s"] = out["lm_cpu_s"] / max(opt.iterations(), 1)
+    out["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(json.dumps(out), flush=True)  # the solve's figures, in case the initialiser is slow
     if init_hints:
         from slrigid.initialize import initial_values
 
@@ -105,7 +107,13 @@ def _child(kind, a, b, repeats, init_hints, timeout):
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     try:
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env)
-    except subprocess.TimeoutExpired:
+    except subprocess.TimeoutExpired as e:
+        text = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
+        lines = [ln for ln in text.strip().splitlines() if ln.startswith("{")]
+        if lines:  # the solve finished, the initialiser did not
+            r = json.loads(lines[-1])
+            r["init_hints_cpu_s"] = f"> {timeout} s wall"
+            return r
         return {"kind": kind, "a": a, "b": b, "error": f"timeout {timeout} s"}
     if p.returncode != 0:
         return {"kind": kind, "a": a, "b": b, "error": p.stderr.strip().splitlines()[-1:]}
@@ -119,7 +127,7 @@ def run(repeats: int = 3, quick: bool = False, series=None, timeout: float = 900
         rows = []
         for kind, a, b in plan[name]:
             big = a * b >= 2000
-            r = _child(kind, a, b, 1 if big else repeats, init_hints=(a * b <= 1000), timeout=timeout)
+            r = _child(kind, a, b, 1 if big else repeats, init_hints=(a * b <= 500), timeout=timeout)
             print(f"scaling {name}: {r}", file=sys.stderr)
             rows.append(r)
         out[name] = rows
@@ -185,7 +193,8 @@ def markdown(data, img) -> str:
             if "error" in r:
                 out.append(f"| {name} | {rig} | – | – | – | {r['error']} | | | | | | |")
                 continue
-            ini = f"{r['init_hints_cpu_s']:.2f}" if "init_hints_cpu_s" in r else "–"
+            ini = r.get("init_hints_cpu_s", "–")
+            ini = f"{ini:.2f}" if isinstance(ini, float) else ini
             out.append(
                 f"| {name} | {rig} | {r['images']} | {r['corners']} | {r['params']} | "
                 f"{r['solve_cpu_s']:.3f} ({r['solve_s']:.2f}) | {r['lm_cpu_s']:.3f} | "
