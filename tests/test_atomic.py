@@ -123,42 +123,43 @@ from pathlib import Path
 from slrigid.cli import write_json_atomic
 path = Path(sys.argv[1])
 payload = [[float(i) / 7.0] * 50 for i in range(5000)]
-write_json_atomic(path, {"generation": -1, "payload": payload})
-print("ready", flush=True)
 for k in itertools.count():
     write_json_atomic(path, {"generation": k, "payload": payload})
+    print(k, flush=True)
 """
 
 
-def _check_whole(path: Path, allowed=None) -> dict | None:
+def _check_whole(path: Path) -> dict | None:
     if not path.exists():
         return None
     text = path.read_text()
     d = json.loads(text)  # a truncated file fails here
     assert text.endswith("}\n")
-    if allowed is not None:
-        assert d in allowed
     return d
 
 
 def test_sigkill_during_rewrites_never_truncates(tmp_path):
-    """A writer rewriting a 4 MB JSON in a loop, killed at 4 random moments."""
+    """A writer rewriting a 4 MB JSON in a loop, killed with SIGKILL at a random moment of
+    its 2nd to 4th rewrite (4 times): the file is always a complete generation."""
     rng = np.random.default_rng(8)
     path = tmp_path / "calibration.json"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    seen = set()
     for _ in range(4):
         p = subprocess.Popen([sys.executable, "-c", _WRITER, str(path)], stdout=subprocess.PIPE,
                              text=True, env=env)
-        assert p.stdout.readline().strip() == "ready"
-        time.sleep(float(rng.uniform(0.05, 1.5)))
+        k = int(rng.integers(1, 4))
+        t_prev = None
+        for _ in range(k + 1):  # wait for generation k; time one rewrite
+            assert p.stdout.readline().strip() != ""
+            t_now = time.perf_counter()
+            duration = t_now - t_prev if t_prev is not None else None
+            t_prev = t_now
+        time.sleep(float(rng.uniform(0.0, 1.0)) * (duration or 0.1))  # inside rewrite k + 1
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         d = _check_whole(path)
-        if d is not None:
-            assert d["payload"][-1][0] == pytest.approx(4999 / 7.0)
-            seen.add(d["generation"])
-    assert path.exists() and len(seen) >= 2  # the kills fell in different rewrites
+        assert d is not None and d["generation"] >= k
+        assert d["payload"][-1][0] == pytest.approx(4999 / 7.0)
 
 
 @pytest.mark.slow
