@@ -166,11 +166,23 @@ def run_parallel(name: str, draws: int, noise_px: float = 0.3, seed0: int = 1000
                  rig_seed: int = 1, workers: int = 2):
     """``run`` split over ``workers`` processes (same draws, same order)."""
     import multiprocessing as mp
+    import os
 
     seeds = [seed0 + k for k in range(draws)]
     parts = [(name, seeds[i::workers], noise_px, rig_seed) for i in range(workers)]
-    with mp.get_context("spawn").Pool(workers) as pool:
-        chunks = pool.map(_chunk, parts)
+    # one BLAS thread per worker: the workers already fill the cores, and OpenBLAS's own
+    # threads oversubscribed (and on a loaded machine spin-waiting) cost up to 100x
+    saved = {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    os.environ.update({k: "1" for k in saved})
+    try:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            chunks = pool.map(_chunk, parts)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     out = [None] * draws
     for i, ch in enumerate(chunks):
         for j, r in enumerate(ch):
