@@ -99,7 +99,8 @@ def _perp_vs_base(c):
 
 
 def test_tilted_axes_perpendicular_model_significantly_worse():
-    s, o, init = _gantry(11, arm_tilt_deg=2.0, arm_offset=0.0)
+    """Axes at 92 deg: the angle between them is what the perpendicular model gets wrong."""
+    s, o, init = _gantry_axes_at(11, 2.0)
     c = compare(s, o, ["base", "perpendicular"], method="fast", initial=init, progress=False)
     assert _perp_vs_base(c)["z"] > 2.0
     assert c.best == "base" and c.recommended == "base"
@@ -122,13 +123,6 @@ def test_perpendicular_axes_simpler_model_recommended():
     c = compare(s, o, ["base", "perpendicular"], method="fast", initial=init, progress=False)
     assert _perp_vs_base(c)["z"] <= 2.0
     assert c.recommended == "perpendicular"
-
-
-def test_axes_at_exactly_92_deg_detected():
-    """The angle between the axes is what the perpendicular model gets wrong."""
-    s, o, init = _gantry_axes_at(5, 2.0)
-    c = compare(s, o, ["base", "perpendicular"], method="fast", initial=init, progress=False)
-    assert _perp_vs_base(c)["z"] > 2.0 and c.recommended == "base"
 
 
 @pytest.mark.slow
