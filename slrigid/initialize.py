@@ -166,7 +166,7 @@ class _Propagator:
         """Once every edge has an estimate: each image takes the PnP alternative closest to
         what the tree predicts for it (an image never used to estimate anything keeps its
         first alternative until now)."""
-        for n, (ref, chain, Q) in enumerate(self.items):
+        for n, (ref, chain, _) in enumerate(self.items):
             if len(self.alts[n]) < 2:
                 continue
             mats = self.mats(ref, chain)
@@ -386,9 +386,11 @@ class _Propagator:
                 )
                 groups[(ins[p], invs[p], rest)].append((inv_T(P) @ Qv, K))
         best = None
-        for (inst, inv, _), rows in groups.items():
+        for (inst, inv, _), rows in sorted(groups.items(), key=lambda kv: -len(kv[1])):
             if len(rows) < 2:
                 continue
+            if best is not None and best[1] == 0:
+                break  # a fully determined edge found; take it
             eqs = []
             for a in range(len(rows)):
                 for b in range(a + 1, len(rows)):
@@ -653,7 +655,8 @@ def _any_perpendicular(v: np.ndarray) -> np.ndarray:
     return w / np.linalg.norm(w)
 
 
-GOOD_FIT = 0.1  # RMS per image of (rotation [rad] + translation / L) a closed form is kept at
+GOOD_FIT = 0.25  # RMS per image of (rotation [rad] + translation / L) a closed form is kept at:
+# per-image PnP noise reaches ~0.13 on the shared two-arm gantry; a wrong basin is far above
 
 
 def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
