@@ -7,7 +7,9 @@
                                   matrices (run it with and without OPENBLAS_NUM_THREADS=1);
 ``python -m bench.micro solvers`` GTSAM LM linear solver x ordering on synthetic rigs;
 ``python -m bench.micro gauge``   analyse_gauge CPU seconds on many-camera rigs;
-``python -m bench.micro lm``      GTSAM LM damping variants on the shared datasets.
+``python -m bench.micro lm``      GTSAM LM damping variants on the shared datasets;
+``python -m bench.micro check``   solve CPU with ``slrigid.check``'s dense Cholesky test and
+                                  with a SuperLU LDL^T test swapped in (in process).
 """
 
 from __future__ import annotations
@@ -162,9 +164,67 @@ def lm():
         print(name, var or "base", " | ".join(out), flush=True)
 
 
+def splu_clearly_determined(Hn: np.ndarray, rel: float) -> bool:
+    """Every eigenvalue of ``Hn`` > ``rel * max(Gershgorin bound, 1)``, by SuperLU: for a
+    symmetric matrix, elimination without pivoting (``diag_pivot_thresh=0``) under a
+    symmetric fill-reducing ordering succeeds with positive pivots iff it is positive
+    definite (Sylvester). A drop-in for ``slrigid.check._clearly_determined``."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+
+    n = len(Hn)
+    if n == 0:
+        return True
+    g = float(np.max(np.sum(np.abs(Hn), axis=1)))
+    M = sp.csc_matrix(Hn - rel * max(g, 1.0) * np.eye(n))
+    try:
+        lu = sla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                      options={"SymmetricMode": True})
+    except RuntimeError:  # exactly singular
+        return False
+    if not np.array_equal(lu.perm_r, lu.perm_c):  # an off-diagonal pivot was taken
+        return False
+    return bool(np.all(lu.U.diagonal() > 0))
+
+
+def check():
+    import slrigid
+    import slrigid.check as chk
+    from slrigid.problem import Problem
+    from slrigid.truth import perturb, values_from_truth
+
+    from .rigs import load, rigid_rig
+
+    dense = chk._clearly_determined
+    for label, fn in (("numpy Cholesky", dense), ("SuperLU", splu_clearly_determined)):
+        chk._clearly_determined = fn
+        pts = []
+        try:
+            for a, b in [(2, 12), (4, 12), (8, 12), (16, 12), (2, 48), (2, 96), (2, 192)]:
+                rig = rigid_rig(a, b, seed=1)
+                s, o = load(rig)
+                p = Problem.build(s, o)
+                init = perturb(p, values_from_truth(p, rig["truth"]), np.random.default_rng(7),
+                               1.0, 0.01, 0.02, 3.0)
+                cs = []
+                for _ in range(3):
+                    c0 = time.process_time()
+                    slrigid.calibrate(s, o, initial=init)
+                    cs.append(time.process_time() - c0)
+                pts.append((a, b, o.n_points, float(np.median(cs))))
+                print(f"{label}: {a} cams x {b} boards, {o.n_points} corners: solve CPU "
+                      f"{pts[-1][3]:.3f} s", flush=True)
+        finally:
+            chk._clearly_determined = dense
+        for sel in ([x for x in pts if x[1] == 12], [x for x in pts if x[0] == 2]):
+            k = np.polyfit(np.log([x[2] for x in sel]), np.log([x[3] for x in sel]), 1)[0]
+            print(f"{label}: slope {k:.2f} over {[(x[0], x[1]) for x in sel]}")
+
+
 if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else ""
-    fns = {"factor": factor, "blas": blas, "solvers": solvers, "gauge": gauge, "lm": lm}
+    fns = {"factor": factor, "blas": blas, "solvers": solvers, "gauge": gauge, "lm": lm,
+           "check": check}
     if what not in fns:
         print(__doc__, file=sys.stderr)
         sys.exit(2)

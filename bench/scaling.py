@@ -180,9 +180,19 @@ def plot(data) -> str:
 
 def markdown(data, img) -> str:
     out = ["## Scaling on synthetic rigs", "",
-           f"Command: `python -m bench scaling --repeats {data['repeats']}`. "
-           + __doc__.split("\n\n", 2)[1].replace("\n", " ") + " "
-           + __doc__.split("\n\n", 4)[3].replace("\n", " "), "",
+           f"Command: `python -m bench scaling --repeats {data['repeats']}` (one subprocess per "
+           "point, so that `ru_maxrss` is that solve's peak resident memory: tracemalloc does "
+           "not see GTSAM's C++ allocations; the 128 x 100 point and the 2000-configuration "
+           "points are single runs). Rigs from `bench/rigs.py`: `cams` = N cameras on one "
+           "rigid mount and 12 board poses, `configs` = a stereo rig and M board poses, "
+           "`gantry` = one camera on a two-axis gantry chain around a rigid board (27 "
+           "parameters whatever M), `big` = 128 cameras x 100 board poses. Initial values: "
+           "the truth perturbed (poses 1 deg / 1 cm, focal lengths 2 %, centre 3 px, "
+           "distortion +-0.01) passed as `initial=`, so the figures are the solve's; the "
+           "initialiser (from the files' hints) is timed separately where it is quick. "
+           "`solve` is the whole `slrigid.calibrate` call (gauge analysis, rank check, LM, "
+           "residual statistics); `LM` is GTSAM's LM alone on the same graph, values and "
+           "parameters.", "",
            "| series | rig | images | corners | parameters | solve CPU s (wall) | LM CPU s |"
            " LM iters | CPU s per LM iteration | CPU ms per image per solve | peak RSS MB |"
            " init CPU s (hints) |",
@@ -206,7 +216,8 @@ def markdown(data, img) -> str:
         if name == "big":
             continue
         out.append(f"- {name}: {slope(rows):.2f} overall; {slope_upto(rows, 10000):.2f} up to "
-                   f"10 000 corners; LM CPU seconds {slope(rows, 'lm_cpu_s'):.2f}")
+                   f"10 000 corners; LM alone {slope(rows, 'lm_cpu_s'):.2f} overall, "
+                   f"{slope_upto(rows, 10000, 'lm_cpu_s'):.2f} up to 10 000 corners")
     if img:
         out += ["", f"![scaling]({img})"]
     return "\n".join(out)
