@@ -351,6 +351,14 @@ def finish(result, termination: str, *, deferred: UndeterminedError | None, L0: 
         if deferred is not None:
             raise UndeterminedError(str(deferred) + (". Degenerate data: " + "; ".join(geometry)
                                                      if geometry else "")) from None
+    elif deferred is not None and initial is None:
+        # our own initial values, rank-deficient, and LM did not settle: if the end point is
+        # rank-deficient too, the data leave it undetermined (no restarts: they cannot help)
+        try:
+            check_determined(result.problem, result.graph, result.gtsam_values, L0)
+        except UndeterminedError as err:
+            raise UndeterminedError(str(err) + (". Degenerate data: " + "; ".join(geometry)
+                                                if geometry else "")) from None
     result.warnings += geometry
     hard = hard_failure(result, termination, L0)
     soft = None if hard else residual_test(result)
