@@ -100,6 +100,10 @@ def blocks(u) -> list[tuple[str, str, object]]:
         out.append((f"{a}_T_{b}", "pose", (p.setup.camera(a).frame, p.setup.camera(b).frame, 0)))
     for jf, c in u.joint_frames():
         out.append((f"{jf}_T_{c}", "pose", (jf, p.setup.camera(c).frame, p.used_configs[jf][0])))
+    # a gauge-invariant pose through the whole chain: the first observation's camera_T_target
+    ref = p.refs[0]
+    out.append((f"{ref.camera}_T_{ref.target}@{p.obs.configurations[ref.config].id}", "pose",
+                (p.setup.camera(ref.camera).frame, p.setup.target(ref.target).frame, ref.config)))
     return out
 
 

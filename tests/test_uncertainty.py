@@ -9,8 +9,9 @@ determined, and at 0.05 px its intrinsics' NEES is already 7 % high (0.3 px: 7x)
 
 Statistical bands are the ones that hold for the number of draws:
 - mean NEES of a d-dim block over n draws: n * mean ~ chi2(n d); the 95 % band holds
-  for one block, and with 5 blocks (stereo: 2 intrinsics + camera1_T_camera2; gantry:
-  intrinsics + arm_rotation_T_camera) the family-wise 95 % band is the 99 % band per block
+  for one block, and with 7 blocks (stereo: 2 intrinsics, camera1_T_camera2,
+  camera1_T_board in c00; gantry: intrinsics, arm_rotation_T_camera, camera_T_board in
+  c00 through the whole chain) the family-wise 95 % band is the 99.3 % band per block
   (Bonferroni). The per-block 95 % figures are in docs/uncertainty.md;
 - 95 % coverage of one scalar over n draws: Binomial(n, 0.95), two-sided 99.9 % band
   (a band per scalar; many scalars are tested);
@@ -45,9 +46,9 @@ def _check(st: dict, proj_tol: float | None):
     hi_c = stats.binom.isf(0.0005, n, 0.95) / n
     pooled = []
     for name, b in st["blocks"].items():
-        # 95 % family-wise over the 5 blocks of the two rigs (Bonferroni): 99 % per block
-        k = n * b["dim"]
-        lo, hi = stats.chi2.ppf(0.005, k) / n, stats.chi2.isf(0.005, k) / n
+        # 95 % family-wise over the 7 blocks of the two rigs (Bonferroni)
+        k, a = n * b["dim"], 0.05 / 7
+        lo, hi = stats.chi2.ppf(a / 2, k) / n, stats.chi2.isf(a / 2, k) / n
         assert lo <= b["mean_nees"] <= hi, (name, b, (lo, hi))
         for label, c in b["coverage"].items():
             assert lo_c <= c <= hi_c, (name, label, c, (lo_c, hi_c))
