@@ -316,6 +316,31 @@ def hard_failure(result, termination: str, L0: float) -> str | None:
     return None
 
 
+def nonfinite_report(problem: Problem, specs, init: dict, iterations: int, initial_error: float,
+                     final_error: float) -> str:
+    """Why the graph error is not finite: the variables holding NaN/inf at the start, or the
+    views whose residuals are not finite there (e.g. a corner at zero depth)."""
+    from .factors.reprojection import reprojection_residual
+
+    bad_vars = [v.label(problem) for v in problem.variables
+                if not np.all(np.isfinite(np.asarray(init[v.key], dtype=float)))]
+    bad_views = []
+    if not bad_vars:
+        for ref, spec in zip(problem.refs, specs, strict=True):
+            with np.errstate(all="ignore"):
+                e, _ = reprojection_residual(spec, {k: init[k] for k in spec.keys}, want_jac=False)
+            if not np.all(np.isfinite(e)):
+                bad_views.append(_where(problem, ref))
+    if bad_vars:
+        why = f"non-finite initial values of {', '.join(bad_vars[:5])}"
+    elif bad_views:
+        why = f"non-finite residuals at the start in {', '.join(bad_views[:3])}"
+    else:
+        why = "the values became non-finite during the iterations"
+    return (f"NaN in the graph: {why}; last state: {iterations} iterations, error "
+            f"{initial_error:.6g} -> {final_error:.6g}")
+
+
 def _state(result) -> str:
     s, r = result.solver, result.residuals["all"]
     return (f"last state: {s['iterations']} iterations, {s['termination']}, error "

@@ -381,7 +381,10 @@ def calibrate(
     result, iters, final_error, lam, termination = _run_lm(graph, vals, opts, opts.diagonal_damping)
     t_lm = time.perf_counter() - t1
     if not np.isfinite(final_error):
-        raise SolveError("the solve produced a non-finite error", {"iterations": iters})
+        from .degeneracy import nonfinite_report
+
+        raise SolveError(nonfinite_report(problem, specs, init, iters, initial_error, final_error),
+                         {"iterations": iters, "initial_error": float(initial_error)})
     values = from_gtsam_values(problem, result)
     for k, x in values.items():
         if not np.all(np.isfinite(x)):

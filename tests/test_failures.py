@@ -59,8 +59,24 @@ def test_nan_in_the_graph_is_a_solve_error(stereo):
     T = init[v.key].copy()
     T[0, 3] = np.nan
     init[v.key] = T
-    with pytest.raises(SolveError, match="non-finite"):
+    with pytest.raises(SolveError, match="non-finite") as info:
         calibrate(s, o, initial=init)
+    assert "NaN in the graph" in str(info.value) and "casual board@c00" in str(info.value)
+    assert "last state" in str(info.value)
+
+
+def test_runaway_distance_is_diverged(stereo):
+    rig, s, o, p, tv = stereo
+    res = calibrate(s, o, initial=tv)
+    L = rig["truth"]["scene_size"]
+    assert degeneracy.hard_failure(res, "converged", L) is None
+    v = p.var("casual", "board", 2)
+    far = dict(res.values)
+    T = far[v.key].copy()
+    T[:3, 3] *= 1000.0
+    far[v.key] = T
+    res.values = far
+    assert "ran away" in degeneracy.hard_failure(res, "converged", L)
 
 
 def _single_camera(rig):
