@@ -19,7 +19,8 @@ observations, variables), without building anything:
 ``/proc/meminfo``, else the physical memory), or with the limit set by the environment
 variable :data:`ENV` (bytes, or with a suffix ``K``, ``M``, ``G``, ``T``; ``0`` or ``off``
 turns the check off), and raises :class:`MemoryLimitError` (an InputError: exit 2) with the
-estimate when it does not fit.
+estimate when it does not fit. :func:`check_file_memory` does the same for reading an input
+file (:data:`READ_FACTOR` x its size), before it is read.
 """
 
 from __future__ import annotations
@@ -104,6 +105,31 @@ def available_bytes() -> int | None:
         return None
 
 
+def memory_limit() -> tuple[int | None, str]:
+    """``(limit [bytes] or None for no limit, where it comes from)``: the environment
+    variable :data:`ENV` if set, else the memory available."""
+    env = os.environ.get(ENV)
+    if env is not None:
+        return parse_bytes(env), f"{ENV}={env}"
+    return available_bytes(), "the memory available"
+
+
+#: Reading a file takes about this many times its size at the peak (Python objects of the
+#: parsed JSON and the validated arrays; measured 5.0 on a 59 MB observations file).
+READ_FACTOR = 6
+
+
+def check_file_memory(file: str, size: int) -> None:
+    """Refuse to read a file whose parsed content would not fit (MemoryLimitError)."""
+    limit, source = memory_limit()
+    need = READ_FACTOR * int(size)
+    if limit is not None and need > limit:
+        raise MemoryLimitError(
+            f"{file}: reading this {_gb(int(size))} file would need about {_gb(need)} of memory "
+            f"({READ_FACTOR} x its size), more than {_gb(limit)} ({source}); refusing before "
+            f"reading it (set {ENV}=<bytes> to change the limit, 0 to turn the check off)")
+
+
 def _gb(n: int) -> str:
     return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.0f} MiB"
 
@@ -118,13 +144,7 @@ def check_memory(problem=None, *, counts: dict | None = None, limit: int | None 
     need = estimate_bytes(dense_limit=MAX_DENSE, **c)
     source = "the given limit"
     if limit is None:
-        env = os.environ.get(ENV)
-        if env is not None:
-            limit, source = parse_bytes(env), f"{ENV}={env}"
-            if limit is None:
-                return need
-        else:
-            limit, source = available_bytes(), "the memory available"
+        limit, source = memory_limit()
     if limit is not None and need > limit:
         where = f"{problem.obs.source}: " if problem is not None else ""
         raise MemoryLimitError(

@@ -40,6 +40,7 @@ from yaml.events import AliasEvent
 from yaml.nodes import MappingNode, ScalarNode
 
 from .errors import ConfigError, KinematicTreeError
+from .limits import check_file_memory
 from .model import (
     JOINT_TYPES,
     MODEL_PARAMS,
@@ -419,6 +420,7 @@ def _read_text(path: str | os.PathLike, cap: int) -> tuple[str, str]:
             if size > cap:
                 raise ConfigError(file, "", f"file is {size} bytes, larger than the limit of "
                                             f"{cap} bytes; refusing to read it")
+            check_file_memory(file, size)
             raw = fh.read(cap + 1)
     except FileNotFoundError:
         raise ConfigError(file, "", "cannot read the file: no such file") from None

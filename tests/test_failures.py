@@ -203,3 +203,17 @@ def test_memory_estimate_matches_the_problem_counts(stereo):
     assert c["jacobian_entries"] == sum(2 * len(sp.image_points) * (sum(dims[k] for k in sp.keys) + 1)
                                         for sp in specs)
     assert c["global_dim"] + sum(c["local_dims"]) == c["n_parameters"]
+
+
+def test_input_file_beyond_memory_refused_before_reading(tmp_path, capsys, monkeypatch):
+    from slrigid import limits
+
+    src = DATA / "stereo_pair"
+    monkeypatch.setenv(limits.ENV, "1G")  # reading 6 x a 600 MB file does not fit
+    big = tmp_path / "observations.json"
+    with open(big, "wb") as fh:  # a sparse 600 MB file: nothing is written or read
+        fh.truncate(600 * 10**6)
+    code = main(["calibrate", str(src / "setup.yaml"), str(big), "-o", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert str(big) in err and "refusing before reading it" in err and "GiB" in err
