@@ -24,9 +24,10 @@ def _header(m: dict) -> str:
     return ("Machine: " + common.machine_line(m) + ".\n\nEvery figure is a median over "
             "repeated runs (the number is in each command); where a peer exists (OpenCV), both "
             "are timed alternately in the same run and the ratio is of the medians. Both wall "
-            "and CPU seconds (of the process, all threads) are given: these runs shared 2 "
-            "cores with other jobs (load average 12-15), which stretched wall times 3-10x, so "
-            "the CPU seconds are the figures to read against the targets. Regenerate with "
+            "and CPU seconds (of the process, all threads) are given: the 2 cores were shared "
+            "with other jobs (load average 4-6 for the final runs, 12-15 earlier, when wall "
+            "times stretched 3-10x while CPU seconds did not), so CPU seconds are the steadier "
+            "figures to read against the targets. Regenerate with "
             "`python -m bench` (all; about an hour on this loaded machine) or "
             "`python -m bench NAME`; `--json F` saves the raw figures, `--from-json F` "
             "re-renders them.")
