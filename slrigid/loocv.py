@@ -480,7 +480,7 @@ def loocv(
         warm-started from the full solution.
     options : SolveOptions, optional
         For the full solve and the fold re-solves (folds get at least
-        ``FOLD_MAX_ITERATIONS`` iterations).
+        ``FOLD_MAX_ITERATIONS`` iterations; warm-started folds run without restarts).
     initial : dict or callable, optional
         Initial values of the full solve: ``key -> value`` as for ``calibrate``, or a
         function ``problem -> dict`` (e.g. ``lambda p: values_from_truth(p, truth)``, the
@@ -509,6 +509,10 @@ def loocv(
     # folds start at the full optimum, but LM with tight tolerances can crawl along a flat
     # valley (the spherical gantry needs up to ~250 iterations): allow more iterations
     fold_opts = dataclasses.replace(opts, max_iterations=max(opts.max_iterations, FOLD_MAX_ITERATIONS))
+    if not from_scratch and "restart" in {f.name for f in dataclasses.fields(SolveOptions)}:
+        # a warm start is the point: no multi-start restarts, and a fold of a poorly fitting
+        # model is kept (with the solver's warning) rather than refused as a local minimum
+        fold_opts = dataclasses.replace(fold_opts, restart=False)
     t0 = time.perf_counter()
     client = None
     if scheduler is not None and method == "exact":
