@@ -28,6 +28,7 @@ from .problem import Problem
 
 REL_TOL = 1e-10  # eigenvalue threshold, relative to max(largest eigenvalue, 1), scaled Hessian
 MAX_DENSE = 4000  # parameters; above this the rank check is skipped (dense eigendecomposition)
+EMPTY_COL = 1e-12  # a scaled Hessian diagonal this far below the largest carries no information
 
 
 @dataclass
@@ -119,7 +120,10 @@ def null_space(problem: Problem, graph, vals, L: float, max_dense: int = MAX_DEN
     H, _ = graph.linearize(vals).hessian(order)
     s = _scales(problem, vals, L)
     Hs = H * s[:, None] * s[None, :]
-    d = np.sqrt(np.maximum(np.diag(Hs), 1e-300))
+    # normalise by the diagonal, floored at EMPTY_COL of the largest: a column carrying no
+    # information must stay near zero, not be blown up into noise of unit size
+    dg = np.diag(Hs)
+    d = np.sqrt(np.maximum(dg, EMPTY_COL * max(float(dg.max(initial=0.0)), 1e-300)))
     Hn = Hs / d[:, None] / d[None, :]
     if _clearly_determined(Hn, REL_TOL):
         return np.zeros((n, 0))

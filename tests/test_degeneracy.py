@@ -163,9 +163,6 @@ def test_collinear_points_warning(stereo):
     assert "configurations[4].observations[1]" in hits[0]
 
 
-@pytest.mark.xfail(strict=True, reason="slrigid.check.null_space normalises the Hessian by its "
-                   "diagonal, so an exactly zero-information column (3.6e-24 against 1e5) turns "
-                   "into O(1) noise and the null direction is missed; reported to the lead")
 def test_collinear_single_view_of_a_casual_board_is_refused(stereo):
     """Both views of one configuration collinear: the board's roll about the line is free."""
     obs = copy.deepcopy(stereo["observations"])
