@@ -8,8 +8,8 @@
 ``python -m bench.micro solvers`` GTSAM LM linear solver x ordering on synthetic rigs;
 ``python -m bench.micro gauge``   analyse_gauge CPU seconds on many-camera rigs;
 ``python -m bench.micro lm``      GTSAM LM damping variants on the shared datasets;
-``python -m bench.micro check``   solve CPU with ``slrigid.check``'s dense Cholesky test and
-                                  with a SuperLU LDL^T test swapped in (in process).
+``python -m bench.micro check``   solve CPU with the old dense Cholesky rank pre-test and with
+                                  ``slrigid.check``'s SuperLU LDL^T one (in process).
 """
 
 from __future__ import annotations
@@ -164,27 +164,15 @@ def lm():
         print(name, var or "base", " | ".join(out), flush=True)
 
 
-def splu_clearly_determined(Hn: np.ndarray, rel: float) -> bool:
-    """Every eigenvalue of ``Hn`` > ``rel * max(Gershgorin bound, 1)``, by SuperLU: for a
-    symmetric matrix, elimination without pivoting (``diag_pivot_thresh=0``) under a
-    symmetric fill-reducing ordering succeeds with positive pivots iff it is positive
-    definite (Sylvester). A drop-in for ``slrigid.check._clearly_determined``."""
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as sla
-
-    n = len(Hn)
-    if n == 0:
-        return True
-    g = float(np.max(np.sum(np.abs(Hn), axis=1)))
-    M = sp.csc_matrix(Hn - rel * max(g, 1.0) * np.eye(n))
+def cholesky_clearly_determined(Hn: np.ndarray, rel: float) -> bool:
+    """The dense predecessor of ``slrigid.check._clearly_determined`` (numpy Cholesky of
+    ``Hn - tau I``), kept to measure against."""
+    g = float(np.max(np.sum(np.abs(Hn), axis=1))) if len(Hn) else 0.0
     try:
-        lu = sla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                      options={"SymmetricMode": True})
-    except RuntimeError:  # exactly singular
+        np.linalg.cholesky(Hn - rel * max(g, 1.0) * np.eye(len(Hn)))
+    except np.linalg.LinAlgError:
         return False
-    if not np.array_equal(lu.perm_r, lu.perm_c):  # an off-diagonal pivot was taken
-        return False
-    return bool(np.all(lu.U.diagonal() > 0))
+    return True
 
 
 def check():
@@ -195,8 +183,8 @@ def check():
 
     from .rigs import load, rigid_rig
 
-    dense = chk._clearly_determined
-    for label, fn in (("numpy Cholesky", dense), ("SuperLU", splu_clearly_determined)):
+    splu = chk._clearly_determined
+    for label, fn in (("numpy Cholesky", cholesky_clearly_determined), ("SuperLU", splu)):
         chk._clearly_determined = fn
         pts = []
         try:
@@ -215,7 +203,7 @@ def check():
                 print(f"{label}: {a} cams x {b} boards, {o.n_points} corners: solve CPU "
                       f"{pts[-1][3]:.3f} s", flush=True)
         finally:
-            chk._clearly_determined = dense
+            chk._clearly_determined = splu
         for sel in ([x for x in pts if x[1] == 12], [x for x in pts if x[0] == 2]):
             k = np.polyfit(np.log([x[2] for x in sel]), np.log([x[3] for x in sel]), 1)[0]
             print(f"{label}: slope {k:.2f} over {[(x[0], x[1]) for x in sel]}")

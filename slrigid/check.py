@@ -132,18 +132,29 @@ def null_space(problem: Problem, graph, vals, L: float, max_dense: int = MAX_DEN
 
 
 def _clearly_determined(Hn: np.ndarray, rel: float) -> bool:
-    """True when every eigenvalue of ``Hn`` exceeds ``rel * max(lambda_max, 1)``, without an
-    eigendecomposition: with ``tau = rel * max(g, 1)``, ``g`` the Gershgorin bound (>=
-    lambda_max), a Cholesky factorisation of ``Hn - tau I`` exists iff ``Hn > tau I``. False
-    leaves the decision (and the naming of the directions) to the dense eigendecomposition.
-    """
-    g = float(np.max(np.sum(np.abs(Hn), axis=1))) if len(Hn) else 0.0
-    tau = rel * max(g, 1.0)
+    """True when every eigenvalue of ``Hn`` exceeds ``rel * max(g, 1)``, ``g`` the Gershgorin
+    bound (>= lambda_max), without an eigendecomposition: for a symmetric matrix,
+    elimination without pivoting (``diag_pivot_thresh=0``) under a symmetric fill-reducing
+    ordering succeeds with positive pivots iff it is positive definite (Sylvester). SuperLU
+    keeps this near linear in the parameters on block-sparse rigs (a dense Cholesky is
+    O(n^3): bench/micro.py check). False leaves the decision, and the naming of the
+    directions, to the dense eigendecomposition."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+
+    n = len(Hn)
+    if n == 0:
+        return True
+    g = float(np.max(np.sum(np.abs(Hn), axis=1)))
+    M = sp.csc_matrix(Hn - rel * max(g, 1.0) * np.eye(n))
     try:
-        np.linalg.cholesky(Hn - tau * np.eye(len(Hn)))
-    except np.linalg.LinAlgError:
+        lu = sla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                      options={"SymmetricMode": True})
+    except RuntimeError:  # exactly singular
         return False
-    return True
+    if not np.array_equal(lu.perm_r, lu.perm_c):  # an off-diagonal pivot was taken
+        return False
+    return bool(np.all(lu.U.diagonal() > 0))
 
 
 def _vec(x) -> str:
