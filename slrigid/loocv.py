@@ -403,17 +403,21 @@ def _fast_folds(full: CalibrationResult, specs, names, progress, desc) -> list[d
                 Js[:, o:o + dim] += Jk
             Js *= d[None, :]
             W = sla.cho_solve(cho, Js.T)  # Hs^-1 Js^T  (n x m)
-            S = np.eye(m) - Js @ W  # I - J H^-1 J^T
+            S = np.eye(m) - Js @ W  # I - J H^-1 J^T: its eigenvalues are 1 - leverages
             S = 0.5 * (S + S.T)
-            w = np.linalg.eigvalsh(S)
-            if w.min() < 1e-9 * max(1.0, w.max()):
+            try:
+                cs = sla.cho_factor(S, lower=True)
+                gap = float(np.min(np.diag(cs[0]))) ** 2  # ~ smallest 1 - leverage
+            except np.linalg.LinAlgError:
+                cs, gap = None, 0.0
+            if cs is None or gap < 1e-9:
                 rec.update(status="unpredictable", iterations=None,
                            reason="reduced problem undetermined: the Hessian without this "
-                                  f"observation is singular (smallest leverage gap {w.min():.2g})")
+                                  f"observation is singular (leverage gap {gap:.2g})")
             else:
                 eta_i = (eta + Js.T @ e / d) * d  # scaled information vector (d * (eta + J^T e))
                 u = sla.cho_solve(cho, eta_i)
-                ds = u + W @ np.linalg.solve(S, Js @ u)  # Woodbury: (Hs - Js^T Js)^-1 eta_i
+                ds = u + W @ sla.cho_solve(cs, Js @ u)  # Woodbury: (Hs - Js^T Js)^-1 eta_i
                 delta = ds * d
                 vv = gtsam.VectorValues()
                 for k in sp.keys:
