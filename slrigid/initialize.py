@@ -391,11 +391,8 @@ class _Propagator:
                 continue
             if best is not None and best[1] == 0:
                 break  # a fully determined edge found; take it
-            eqs = []
-            for a in range(len(rows)):
-                for b in range(a + 1, len(rows)):
-                    (Ga, Ka), (Gb, Kb) = rows[a], rows[b]
-                    eqs.append((Ga @ inv_T(Gb), Ka @ inv_T(Kb)))
+            eqs = [(rows[a][0] @ inv_T(rows[b][0]), rows[a][1] @ inv_T(rows[b][1]))
+                   for a, b in _pairings(len(rows))]
             sol = solve_ax_xb(eqs, self.L)
             if sol is not None and (best is None or sol[1] < best[1]):
                 best = (inst, sol[1], inv_T(sol[0]) if inv else sol[0])
@@ -605,6 +602,14 @@ def robust_pick(groups: list[list[np.ndarray]], L: float, tol: float = 0.15) -> 
     best = int(np.lexsort((alt, -support))[0])
     return [int(k) for k in np.argmin(np.where(gid[None] == np.arange(len(groups))[:, None],
                                                  D[best][None], np.inf), axis=1) - starts]
+
+
+def _pairings(n: int, all_up_to: int = 12) -> list[tuple[int, int]]:
+    """Pairs of rows for relative motions: all pairs of up to ``all_up_to`` rows, else each
+    row with its next and with the one a third of the way round (O(n), not O(n^2))."""
+    if n <= all_up_to:
+        return list(itertools.combinations(range(n), 2))
+    return sorted({tuple(sorted((i, (i + k) % n))) for i in range(n) for k in (1, max(2, n // 3))})
 
 
 def solve_ax_xb(eqs, L: float, tol_rot: float = 1e-2):
