@@ -9,7 +9,7 @@ OpenCV: ``cv2.calibrateCamera`` for each camera (its own initialisation, no gues
 cameras' intrinsics, the rig transform and one board pose per view: the same parameters
 as slrigid's ``camera1 fixed, camera2 rigid, board casual`` tree), criteria (COUNT + EPS,
 100, 1e-12) for all three calls. slrigid: ``slrigid.calibrate`` in process (initialisation
-from the files' hints + LM + checks). Timed alternately in the same run (OpenCV also
+from the corners alone + LM + checks). Timed alternately in the same run (OpenCV also
 with ``cv2.setNumThreads(1)``: GTSAM's wheel is single-threaded); ratios are of medians.
 On a loaded machine OpenCV's worker threads inflate its wall time, so the single-thread
 CPU ratio is the fair figure. Corners are float64 on both sides (float32 corners move OpenCV's optimum by
@@ -133,6 +133,7 @@ def run(repeats: int = 7, quick: bool = False) -> dict:
 
     import slrigid
     from slrigid.readers import observations_from_dict, setup_from_dict
+    from slrigid.solve import SolveOptions
 
     rows = []
     for label, rig in cases(quick):
@@ -143,7 +144,8 @@ def run(repeats: int = 7, quick: bool = False) -> dict:
         size = tuple(setup.camera(cams[0]).image_size)
         objp, ip1, ip2 = _corners(rig["observations"], cams)
         opencv_solve(objp, ip1, ip2, size)  # warm-up
-        slrigid.calibrate(setup, obs)
+        corners = SolveOptions(init="corners")  # like OpenCV: no hints, start from the corners
+        slrigid.calibrate(setup, obs, options=corners)
         import cv2
 
         tcv, tsl, ccv, csl, tcv1, ccv1 = [], [], [], [], [], []
@@ -162,7 +164,7 @@ def run(repeats: int = 7, quick: bool = False) -> dict:
             finally:
                 cv2.setNumThreads(nthreads)
             c0, t0 = time.process_time(), time.perf_counter()
-            res = slrigid.calibrate(setup, obs)
+            res = slrigid.calibrate(setup, obs, options=corners)
             tsl.append(time.perf_counter() - t0)
             csl.append(time.process_time() - c0)
         rms_cv = float(cv[0])
@@ -235,8 +237,8 @@ def markdown(data, img: str | None) -> str:
             "started at OpenCV's result descends to its own, so the gap is OpenCV's looser "
             "termination in that flat valley (in a side run with float32 corners its result did "
             "not move for iteration caps from 30 to 3000, at EPS 1e-15; float32 corners alone "
-            "widen the gap to 1.4e-6). The slrigid time includes its initialisation from the "
-            "files' hints; OpenCV initialises from nothing (Zhang's method)."]
+            "widen the gap to 1.4e-6). Neither side uses hints: slrigid initialises from the "
+            "corners alone (`init=\"corners\"`), OpenCV with Zhang's method."]
     if img:
         out += ["", f"![OpenCV comparison]({img})"]
     return "\n".join(out)
