@@ -7,9 +7,6 @@ Python API::
     obs = slrigid.load_observations("data/stereo_pair/observations.json", setup)
     result = slrigid.calibrate(setup, obs)
     result.to_dict()            # the content of calibration.json
-    slrigid.check(setup, obs)   # identifiability report, before any solve
-    slrigid.loocv(setup, obs)   # leave-one-out cross-validation
-    slrigid.compare(setup, obs) # rigidity variants compared by LOOCV
 
 Conventions: docs/conventions.md.
 """
@@ -40,30 +37,6 @@ def calibrate(setup, observations, variant=None, **options):
     return _f(setup, observations, variant=variant, **options)
 
 
-def check(setup, observations, variant=None, **options):
-    """What the data determine, the gauge, and what is undetermined (``slrigid check``);
-    returns a :class:`slrigid.check.CheckReport`."""
-    from .check import check as _f
-
-    return _f(setup, observations, variant, **options)
-
-
-def loocv(setup, observations, variant=None, **options):
-    """Leave-one-out cross-validation (``slrigid loocv``); returns a
-    :class:`slrigid.loocv.LoocvResult`."""
-    from .loocv import loocv as _f
-
-    return _f(setup, observations, variant, **options)
-
-
-def compare(setup, observations, variants=None, **options):
-    """Compare rigidity variants by LOOCV (``slrigid compare``); returns a
-    :class:`slrigid.compare.Comparison`."""
-    from .compare import compare as _f
-
-    return _f(setup, observations, variants, **options)
-
-
 __all__ = [
     "ConfigError",
     "InputError",
@@ -71,9 +44,6 @@ __all__ = [
     "SolveError",
     "UndeterminedError",
     "calibrate",
-    "check",
-    "compare",
     "load_observations",
-    "loocv",
     "load_setup",
 ]
