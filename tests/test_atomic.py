@@ -169,14 +169,17 @@ def test_sigkill_real_calibrate_never_truncates(tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "slrigid.cli", "calibrate", str(DATA / "setup.yaml"),
            str(DATA / "observations.json"), "-o", str(out), "--force"]
-    subprocess.run(cmd, check=True, capture_output=True)
+    # cwd away from the checkout: there `-m slrigid.cli` would import the source tree, which
+    # has no slrigid/factors (pyproject maps it from factors/), not the installed package
+    run = dict(capture_output=True, cwd=tmp_path)
+    subprocess.run(cmd, check=True, **run)
     old = json.loads((out / "calibration.json").read_text())
     rng = np.random.default_rng(3)
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, capture_output=True)
+    subprocess.run(cmd, check=True, **run)
     full = time.perf_counter() - t0
     for _ in range(8):
-        p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
         time.sleep(float(rng.uniform(0.3, 1.1)) * full)
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
