@@ -56,8 +56,7 @@ import dataclasses
 import numpy as np
 
 from .errors import InputError, SolveError, UndeterminedError
-from .factors.chain import evaluate_chain
-from .problem import Problem
+from .problem import Problem, view_poses
 
 FRONTO_PARALLEL_DEG = 5.0  #: all views of a camera closer to square-on than this: warn
 EDGE_ON_DEG = 80.0  #: a board seen further than this from square-on: warn
@@ -83,17 +82,6 @@ def _plane_normal(pts: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
     s = np.concatenate([s, np.zeros(3 - len(s))])
     planar = s[0] > 0 and s[1] > COLLINEAR_REL * s[0] and s[2] <= 1e-6 * s[0]
     return (vt[2] if planar and len(vt) == 3 else None), s
-
-
-def view_poses(problem: Problem, values: dict) -> list[np.ndarray]:
-    """``camera_T_target`` of every observation (``problem.refs`` order) at ``values``."""
-    out = []
-    for ref in problem.refs:
-        terms = problem.chain(ref)
-        vals = {k: values[k] for t in terms for k in (t.key, t.scale_key) if k is not None}
-        T, _ = evaluate_chain(terms, vals, want_jac=False)
-        out.append(T)
-    return out
 
 
 def _views(problem: Problem, values: dict):

@@ -43,9 +43,9 @@ from .corners_init import (
     pose_candidates,
 )
 from .errors import InputError
-from .factors.chain import evaluate_chain, inv_T, joint_matrix
+from .factors.chain import inv_T, joint_matrix
 from .kinematics import make_T, project_rotation, rot_axis_angle
-from .problem import Problem
+from .problem import Problem, view_poses
 
 
 def cube_rotations() -> list[np.ndarray]:
@@ -706,12 +706,7 @@ def scene_size(problem: Problem, values: dict | None = None, poses: list | None 
     """Largest camera-target distance: from ``values`` (chains evaluated), else from the
     per-image ``poses``, else the hints; the target extent x 5 when none is available."""
     if values is not None:
-        d = []
-        for ref in problem.refs:
-            terms = problem.chain(ref)
-            vals = {k: values[k] for t in terms for k in (t.key, t.scale_key) if k is not None}
-            T, _ = evaluate_chain(terms, vals, want_jac=False)
-            d.append(np.linalg.norm(T[:3, 3]))
+        d = [np.linalg.norm(T[:3, 3]) for T in view_poses(problem, values)]
     else:
         if poses is None:
             poses = [ob.initial_pose for _, _, _, ob in problem.obs.iter_observations()]

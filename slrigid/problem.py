@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .factors.chain import Term, simplify
+from .factors.chain import Term, chain_keys, evaluate_chain, simplify
 from .factors.lens import get_model
 from .factors.reprojection import ReprojectionSpec
 from .factors.values import CAL3DS2, POSE, SCALAR, VECTOR
@@ -220,9 +220,19 @@ class Problem:
         return n
 
 
+def view_poses(problem: Problem, values: dict) -> list[np.ndarray]:
+    """``camera_T_target`` of every observation (``problem.refs`` order) at ``values``."""
+    out = []
+    for ref in problem.refs:
+        terms = problem.chain(ref)
+        T, _ = evaluate_chain(terms, {k: values[k] for k in chain_keys(terms)}, want_jac=False)
+        out.append(T)
+    return out
+
+
 def require(cond: bool, message: str) -> None:
     if not cond:
         raise InputError(message)
 
 
-__all__ = ["Problem", "Variable", "ObsRef", "WORLD"]
+__all__ = ["Problem", "Variable", "ObsRef", "WORLD", "view_poses"]

@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .factors.chain import Term, evaluate_chain, simplify
+from .factors.chain import Term, chain_keys, evaluate_chain, simplify
 from .factors.lens import get_model
 from .factors.reprojection import reprojection_residual
 from .model import WORLD
@@ -477,12 +477,7 @@ class Uncertainty:
         return np.vstack(blocks) if blocks else np.zeros((0, self.N.shape[1]))
 
     def _pose_from_chain(self, terms: list[Term], frame_a: str, frame_b: str) -> PoseUncertainty:
-        vals = {}
-        for t in terms:
-            for k in (t.key, t.scale_key):
-                if k is not None:
-                    vals[k] = self.values[k]
-        T, jac = evaluate_chain(terms, vals, want_jac=True)
+        T, jac = evaluate_chain(terms, {k: self.values[k] for k in chain_keys(terms)}, want_jac=True)
         keys = list(jac)
         if not keys:
             return PoseUncertainty(frame_a, frame_b, T, np.zeros((6, 6)))
@@ -705,12 +700,8 @@ class Uncertainty:
         dpc: dict[int, np.ndarray] = {}
         pc_acc = np.zeros((M, 3))
         for terms, pa in zip(chains, fixed, strict=True):
-            vals = {}
-            for t in terms:
-                for k in (t.key, t.scale_key):
-                    if k is not None:
-                        vals[k] = self.values[k]
-            T, jac = evaluate_chain(terms, vals, want_jac=True)
+            T, jac = evaluate_chain(terms, {k: self.values[k] for k in chain_keys(terms)},
+                                    want_jac=True)
             R = T[:3, :3]
             pc_acc += pa @ R.T + (0.0 if inf else T[:3, 3])
             # d (R Exp(w) (pa) + t + R v) = -R skew(pa) w + R v
