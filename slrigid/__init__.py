@@ -16,6 +16,23 @@ from .errors import ConfigError, InputError, SlrigidError, SolveError, Undetermi
 __version__ = "0.1.0"
 
 
+def _map_factors_in_a_checkout() -> None:
+    """Installed, ``slrigid.factors`` sits in the package (pyproject maps it from the
+    top-level ``factors/``). Imported straight from a source checkout (``python -m
+    slrigid.cli`` or ``python -m bench`` at the repository root), make the same mapping."""
+    import os
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    top = os.path.dirname(here)
+    if not os.path.isdir(os.path.join(here, "factors")) and os.path.isfile(
+        os.path.join(top, "factors", "__init__.py")
+    ):
+        __path__.append(top)
+
+
+_map_factors_in_a_checkout()
+
+
 def load_setup(path):
     """Read a ``setup.yaml`` (format ``slrigid-setup/1``)."""
     from .readers import load_setup as _f

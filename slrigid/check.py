@@ -28,7 +28,7 @@ from .problem import Problem
 
 REL_TOL = 1e-10  # eigenvalue threshold, relative to max(largest eigenvalue, 1), scaled Hessian
 MAX_DENSE = 4000  # parameters; above this the rank check is skipped (dense eigendecomposition)
-EMPTY_COL = 1e-12  # a scaled Hessian diagonal this far below the largest carries no information
+EMPTY_COL = 1e-20  # a scaled Hessian diagonal this far below the largest carries no information
 
 
 @dataclass
