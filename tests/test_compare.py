@@ -3,7 +3,6 @@ tilted and perpendicular axes, table/AIC/BIC, plot, the CLI and its bad input.""
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 from types import SimpleNamespace
@@ -68,30 +67,12 @@ def _gantry(seed, **kw):
 
 
 def _gantry_axes_at(seed, angle_deg, noise_px=0.5):
-    """Spherical gantry whose joint axes intersect at exactly 90 + angle_deg degrees: the
-    perpendicular rig's truth with ``arm = Ry(angle_deg)``, corners re-projected through the
-    tree at the truth plus noise. (``synth``'s ``arm_tilt_deg`` turns the arm about a random
-    axis; only its component about the axes' common perpendicular changes their angle.)"""
-    from slrigid.factors.reprojection import reprojection_residual
-    from slrigid.problem import Problem
+    """Spherical gantry whose joint axes intersect at exactly 90 + angle_deg degrees
+    (``bench.loocv.gantry_axes_at``)."""
+    from bench.loocv import gantry_axes_at
 
-    rig = synth.make_rig("spherical_gantry", seed=seed, noise_px=0.0, variant="perpendicular")
-    truth = rig["truth"]
-    c, s_ = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
-    truth["frames"]["arm"] = {"type": "rigid",
-                              "pose": {"R": [[c, 0, s_], [0, 1, 0], [-s_, 0, c]], "t": [0, 0, 0]}}
-    s = setup_from_dict(rig["setup"])
-    o = observations_from_dict(rig["observations"], s)
-    p = Problem.build(s, o)
-    vals = values_from_truth(p, truth)
-    rng = np.random.default_rng(10_000 + seed)
-    od = copy.deepcopy(rig["observations"])
-    for ref, spec in zip(p.refs, p.specs(), strict=True):
-        e, _ = reprojection_residual(spec, {k: vals[k] for k in spec.keys}, want_jac=False)
-        uv = spec.image_points + e.reshape(-1, 2)
-        od["configurations"][ref.config]["observations"][ref.index]["image_points"] = (
-            uv + noise_px * rng.standard_normal(uv.shape)).tolist()
-    return s, observations_from_dict(od, s), (lambda q: values_from_truth(q, truth))
+    s, o, truth = gantry_axes_at("spherical_gantry", seed, noise_px, angle_deg)
+    return s, o, (lambda q: values_from_truth(q, truth))
 
 
 def _perp_vs_base(c):
