@@ -1,0 +1,256 @@
+"""Pose solvers of the kinematic estimation (``slrigid.initialize``): averaging, the robust
+choice between PnP alternatives, AX = XB for one unknown edge and AX = ZB for two.
+
+All take and return 4x4 numpy transforms; ``L`` is the scene size that weighs translation
+against rotation (rotation [rad] + translation / L).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from .factors.chain import inv_T
+from .kinematics import make_T, project_rotation, rot_axis_angle
+
+
+def cube_rotations() -> list[np.ndarray]:
+    """The 24 rotations mapping the coordinate axes onto themselves (identity first)."""
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            R = np.zeros((3, 3))
+            for i, (p, s) in enumerate(zip(perm, signs, strict=True)):
+                R[i, p] = s
+            if np.linalg.det(R) > 0:
+                out.append(R)
+    out.sort(key=lambda R: -np.trace(R))
+    return out
+
+
+def average_poses(Ts: list[np.ndarray]) -> np.ndarray:
+    R = project_rotation(sum(T[:3, :3] for T in Ts))
+    t = np.mean([T[:3, 3] for T in Ts], axis=0)
+    return make_T(R, t)
+
+
+def rotvecs(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors of a stack of rotation matrices (n, 3, 3)."""
+    c = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(c)
+    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    s = np.sin(th)
+    f = np.where(th < 1e-8, 0.5, th / (2.0 * np.where(s == 0, 1.0, s)))
+    out = f[:, None] * w
+    for i in np.where(np.pi - th < 1e-4)[0]:  # near a half turn: axis from the symmetric part
+        A = (R[i] + np.eye(3)) / 2.0
+        k = int(np.argmax(np.diag(A)))
+        a = A[:, k] / np.sqrt(max(A[k, k], 1e-300))
+        out[i] = th[i] * a * (1.0 if a @ w[i] >= 0 else -1.0)
+    return out
+
+
+def _exp(xi: np.ndarray) -> np.ndarray:
+    w = xi[:3]
+    th = np.linalg.norm(w)
+    R = np.eye(3) if th < 1e-12 else rot_axis_angle(w / th, th)
+    return make_T(R, xi[3:])
+
+
+def _pair_residual(U, W, eqs, L) -> np.ndarray:
+    Binv, M = eqs
+    E = Binv @ (U @ M @ W)
+    return np.concatenate([rotvecs(E[:, :3, :3]), E[:, :3, 3] / L], axis=1).ravel()
+
+
+def _pair_refine(U, W, eqs, L, iterations: int = 20):
+    """Levenberg-Marquardt on ``B_o^-1 U M_o W = I`` (rotation [rad], translation / L);
+    returns ``(U, W, cost, J)`` with the Jacobian at the end point."""
+    lam = 1e-3
+    r = _pair_residual(U, W, eqs, L)
+    cost = float(r @ r)
+    h = 1e-6
+    steps = [_exp(h * np.eye(6)[i]) for i in range(6)]
+    for _ in range(iterations):
+        J = np.empty((len(r), 12))
+        for i in range(6):
+            J[:, i] = (_pair_residual(U @ steps[i], W, eqs, L) - r) / h
+            J[:, 6 + i] = (_pair_residual(U, W @ steps[i], eqs, L) - r) / h
+        H, g = J.T @ J, J.T @ r
+        done = False
+        while True:
+            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
+            Un, Wn = U @ _exp(step[:6]), W @ _exp(step[6:])
+            rn = _pair_residual(Un, Wn, eqs, L)
+            cn = float(rn @ rn)
+            if cn < cost:
+                done = cost - cn < 1e-10 * max(cost, 1e-300)
+                U, W, r, cost, lam = Un, Wn, rn, cn, max(lam / 10, 1e-9)
+                break
+            lam *= 10
+            if lam > 1e8:
+                return U, W, cost, J
+        if done:
+            break
+    return U, W, cost, J
+
+
+def _pair_translations(RU, RW, eqs):
+    # t_B = RU (RM t_W + t_M) + t_U, linear in (t_U, t_W)
+    Am, bm = [], []
+    for B, M in eqs:
+        Am.append(np.hstack([np.eye(3), RU @ M[:3, :3]]))
+        bm.append(B[:3, 3] - RU @ M[:3, 3])
+    sol, *_ = np.linalg.lstsq(np.vstack(Am), np.concatenate(bm), rcond=None)
+    return make_T(RU, sol[:3]), make_T(RW, sol[3:])
+
+
+def _pair_linear(eqs):
+    """Closed-form rotations (null space of ``X B_o - M_o Z = 0``), or None."""
+    rows = []
+    for B, M in eqs:
+        RB, RM = B[:3, :3], M[:3, :3]
+        rows.append(np.hstack([np.kron(RB.T, np.eye(3)), -np.kron(np.eye(3), RM)]))
+    A = np.vstack(rows)
+    w, V = np.linalg.eigh(A.T @ A)  # ascending: squared singular values of A
+    sv = np.sqrt(np.maximum(w, 0.0))
+    if sv[1] < 1e-3 * sv[-1]:
+        return None
+    x = V[:, 0]
+    X = x[:9].reshape(3, 3, order="F")
+    Z = x[9:].reshape(3, 3, order="F")
+    if np.linalg.det(X) < 0:
+        X, Z = -X, -Z
+    return project_rotation(X).T, project_rotation(Z)
+
+
+def invert_chain(chain: list, Q: np.ndarray):
+    return [(f, not inv) for f, inv in reversed(chain)], inv_T(Q)
+
+
+def pose_distance(A: np.ndarray, B: np.ndarray, L: float) -> float:
+    """Rotation angle [rad] + translation distance / L between two poses."""
+    D = inv_T(A) @ B
+    ang = np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))
+    return float(ang + np.linalg.norm(D[:3, 3]) / L)
+
+
+def robust_pick(groups: list[list[np.ndarray]], L: float, tol: float = 0.15) -> list[int]:
+    """For estimates of one transform from several images (each with one or more
+    alternatives), the alternative per image that agrees with most of the others: the
+    candidate with the most images having an alternative within ``tol`` (rad + length/L)
+    wins (ties: earlier alternatives, i.e. the better PnP fits), then each image takes its
+    alternative closest to it."""
+    if all(len(g) == 1 for g in groups) or len(groups) == 1:
+        return [0] * len(groups)
+    C = np.array([c for g in groups for c in g])
+    gid = np.repeat(np.arange(len(groups)), [len(g) for g in groups])
+    alt = np.concatenate([np.arange(len(g)) for g in groups])
+    R, t = C[:, :3, :3], C[:, :3, 3]
+    cos = (np.einsum("aij,bij->ab", R, R) - 1.0) / 2.0
+    D = np.arccos(np.clip(cos, -1.0, 1.0)) + np.linalg.norm(t[:, None] - t[None], axis=2) / L
+    starts = np.flatnonzero(np.r_[True, gid[1:] != gid[:-1]])
+    per_group = np.minimum.reduceat(D, starts, axis=1)  # (candidates, groups)
+    support = (per_group < tol).sum(axis=1) - 1  # minus the candidate's own group
+    best = int(np.lexsort((alt, -support))[0])
+    return [int(k) for k in np.argmin(np.where(gid[None] == np.arange(len(groups))[:, None],
+                                                 D[best][None], np.inf), axis=1) - starts]
+
+
+def pairings(n: int, all_up_to: int = 12) -> list[tuple[int, int]]:
+    """Pairs of rows for relative motions: all pairs of up to ``all_up_to`` rows, else each
+    row with its next and with the one a third of the way round (O(n), not O(n^2))."""
+    if n <= all_up_to:
+        return list(itertools.combinations(range(n), 2))
+    return sorted({tuple(sorted((i, (i + k) % n))) for i in range(n) for k in (1, max(2, n // 3))})
+
+
+def solve_ax_xb(eqs, L: float, tol_rot: float = 1e-2):
+    """``A_k X = X B_k`` for X: ``(X, dof)`` or None without rotational information.
+
+    Rotation: ``R_X beta_k = alpha_k`` for the rotation vectors of B_k and A_k (pairs whose
+    rotation is below ``tol_rot`` rad are dropped); Kabsch when the axes span two or more
+    directions (0 dof), else the smallest rotation taking the mean axis of B onto that of A
+    (coincident axes: a revolute joint, 1 dof of rotation about the axis left, plus the
+    translation along it). Translation: least squares on ``(R_A - I) t = R t_B - t_A``, the
+    minimum-norm solution when the axes leave it free (Caliber's and Chen's choice).
+    """
+    A = np.array([a for a, _ in eqs])
+    B = np.array([b for _, b in eqs])
+    al, be = rotvecs(A[:, :3, :3]), rotvecs(B[:, :3, :3])
+    na, nb = np.linalg.norm(al, axis=1), np.linalg.norm(be, axis=1)
+    ok = (na > tol_rot) & (nb > tol_rot) & (np.abs(na - nb) < 0.2 * np.maximum(nb, tol_rot))
+    if ok.sum() < 1:
+        return None
+    A, B, al, be = A[ok], B[ok], al[ok], be[ok]
+    bu = be / np.linalg.norm(be, axis=1, keepdims=True)
+    sv = np.linalg.svd(bu, compute_uv=False)
+    if len(sv) > 1 and sv[1] > 0.05 * sv[0]:
+        R = project_rotation(al.T @ be)  # argmin sum |alpha - R beta|^2
+        dof = 0
+    else:
+        ref = bu[0]
+        sgn = np.sign(bu @ ref)
+        b = (be * sgn[:, None]).sum(axis=0)
+        a = (al * sgn[:, None]).sum(axis=0)
+        b, a = b / np.linalg.norm(b), a / np.linalg.norm(a)
+        v, c = np.cross(b, a), float(b @ a)
+        if np.linalg.norm(v) < 1e-12:
+            R = np.eye(3) if c > 0 else rot_axis_angle(_any_perpendicular(b), np.pi)
+        else:
+            R = rot_axis_angle(v / np.linalg.norm(v), float(np.arctan2(np.linalg.norm(v), c)))
+        dof = 2
+    M = np.concatenate([A[:, :3, :3] - np.eye(3)])
+    rhs = np.einsum("ij,kj->ki", R, B[:, :3, 3]) - A[:, :3, 3]
+    t, *_ = np.linalg.lstsq(M.reshape(-1, 3), rhs.reshape(-1), rcond=1e-6)
+    return make_T(R, t), dof
+
+
+def _any_perpendicular(v: np.ndarray) -> np.ndarray:
+    w = np.cross(v, [1.0, 0.0, 0.0])
+    if np.linalg.norm(w) < 1e-6:
+        w = np.cross(v, [0.0, 1.0, 0.0])
+    return w / np.linalg.norm(w)
+
+
+GOOD_FIT = 0.25  # RMS per image of (rotation [rad] + translation / L) a closed form is kept at:
+# per-image PnP noise reaches ~0.13 on the shared two-arm gantry; a wrong basin is far above
+
+
+def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
+    """Solve ``B_o = U M_o W`` for constant poses U, W; None when degenerate.
+
+    The closed-form rotations (with translations by linear least squares) are refined by
+    Levenberg-Marquardt on rotations and translations together (so a middle motion that is
+    nearly a pure translation still fixes U through the translations). When that fit is poor
+    (RMS above ``GOOD_FIT`` per image) or the closed form is degenerate, and ``thorough``,
+    the 24 cube rotations are tried for U too (W by chordal averaging) and the three best
+    starts refined. None when the refined Jacobian is rank-deficient (the middle motion does
+    not determine U and W).
+    """
+    if len(eqs) < 2:
+        return None
+    stack = (np.array([inv_T(B) for B, _ in eqs]), np.array([M for _, M in eqs]))
+
+    def start(RU):
+        RW = project_rotation(sum(M[:3, :3].T @ RU.T @ B[:3, :3] for B, M in eqs))
+        U, W = _pair_translations(RU, RW, eqs)
+        r = _pair_residual(U, W, stack, L)
+        return float(r @ r), U, W
+
+    best = None
+    lin = _pair_linear(eqs)
+    if lin is not None:
+        _, U, W = start(lin[0])
+        best = _pair_refine(U, W, stack, L)
+    if best is None or (thorough and best[2] > GOOD_FIT**2 * len(eqs)):
+        for _, U, W in sorted((start(R) for R in cube_rotations()), key=lambda c: c[0])[:3]:
+            cand = _pair_refine(U, W, stack, L)
+            if best is None or cand[2] < best[2]:
+                best = cand
+    U, W, _, J = best
+    sv = np.linalg.svd(J, compute_uv=False)
+    if sv[-1] < 1e-6 * sv[0]:
+        return None
+    return U, W
