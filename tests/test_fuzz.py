@@ -32,6 +32,8 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_readers import OBS as READER_OBS
+from test_readers import SETUP as READER_SETUP
 
 from slrigid.cli import main
 from slrigid.errors import ConfigError, SlrigidError
@@ -65,61 +67,14 @@ def _trim_rig(name: str, n_configs: int, n_points: int | None) -> tuple[dict, di
     return rig["setup"], obs
 
 
-POSE = {"R": [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], "t": [1.0, 2.0, 3.0]}
-UV = [[10.0, 20.0], [30.5, 40.0], [50.0, 60.25], [70.0, 80.0]]
-XYZ = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1, 1, 0]]
-RICH_SETUP = {  # every joint type, options, groups, variants
-    "format": "slrigid-setup/1", "name": "rich", "unit": "mm",
-    "frames": [
-        {"name": "arm", "parent": "world", "joint": {"type": "revolute", "axis": [0, 0, 2],
-                                                     "angle": "measured", "offset": 90,
-                                                     "sigma_deg": 0.5}},
-        {"name": "cam1", "parent": "arm", "joint": "rigid"},
-        {"name": "cam2", "parent": "world", "joint": {"type": "fixed", "pose": POSE}},
-        {"name": "slide", "parent": "world", "joint": {"type": "prismatic", "axis": [3, 0, 4],
-                                                       "position": "measured", "scale": "unknown"}},
-        {"name": "board", "parent": "slide", "joint": "rigid"},
-        {"name": "hand", "parent": "world", "joint": "measured"},
-        {"name": "tag", "parent": "hand", "joint": {"type": "fixed"}},
-        {"name": "spin", "parent": "world", "joint": {"type": "revolute", "axis": [1, 0, 0],
-                                                      "angle": "unknown"}},
-        {"name": "held", "parent": "spin", "joint": "casual"},
-    ],
-    "cameras": [
-        {"name": "cam1", "frame": "cam1", "image_size": [640, 480], "fix": ["s", "u0"],
-         "intrinsics": "pair"},
-        {"name": "cam3", "frame": "cam1", "image_size": [640, 480], "fix": ["cx", "s"],
-         "intrinsics": "pair"},
-        {"name": "cam2", "frame": "cam2", "image_size": [800, 600], "model": "radial6",
-         "fix": ["s", "k3"]},
-    ],
-    "targets": [{"name": "board", "frame": "board"}, {"name": "tag", "frame": "tag"},
-                {"name": "held", "frame": "held"}],
-    "variants": {"stiff": {"arm": "fixed"},
-                 "loose": {"cam2": "rigid", "cam1": {"type": "revolute", "axis": [0, 1, 0],
-                                                     "angle": "measured"}}},
-}
-
-
-def _ob(camera, target, **extra):
-    return {"camera": camera, "target": target, "image_points": copy.deepcopy(UV),
-            "target_points": copy.deepcopy(XYZ), **extra}
-
-
-RICH_OBS = {
-    "format": "slrigid-observations/1",
-    "cameras": {"cam1": {"image_size": [640, 480], "initial": {"fx": 500.0, "fy": 501, "u0": 320.0}},
-                "cam3": {"image_size": [640, 480]},
-                "cam2": {"image_size": [800, 600], "initial": {"k3": 0.0}}},
-    "configurations": [
-        {"id": "c0", "measured": {"arm": 30.0, "slide": 5.0, "hand": POSE},
-         "observations": [_ob("cam1", "board", image="a.png", initial_pose=POSE),
-                          _ob("cam2", "tag")]},
-        {"id": "c1", "measured": {"arm": -45, "slide": 2.5, "hand": POSE},
-         "observations": [_ob("cam3", "tag"), _ob("cam1", "tag"), _ob("cam2", "held")]},
-        {"id": "c2", "observations": []},
-    ],
-}
+# every joint type, options, groups, variants: test_readers' valid pair, with the slide's
+# offset and sigma left out
+RICH_SETUP = copy.deepcopy(READER_SETUP)
+RICH_SETUP["name"] = "rich"
+for _f in RICH_SETUP["frames"]:
+    if _f["name"] == "slide":
+        del _f["joint"]["offset"], _f["joint"]["sigma"]
+RICH_OBS = copy.deepcopy(READER_OBS)
 
 BASES = {
     "rich": (RICH_SETUP, RICH_OBS),
