@@ -27,6 +27,17 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+def joint_twist(kind: str, axis) -> np.ndarray:
+    """Tangent direction ``[omega, v]`` moved by a unit change of a revolute (rotation about
+    ``axis``) or prismatic (translation along it) joint."""
+    g = np.zeros(6)
+    if kind == "revolute":
+        g[:3] = axis
+    else:
+        g[3:] = axis
+    return g
+
+
 def adjoint(T: np.ndarray) -> np.ndarray:
     """GTSAM Pose3 adjoint for tangent order [omega, v]: ``T Exp(xi) T^-1 = Exp(Ad xi)``."""
     R = T[:3, :3]
@@ -66,12 +77,7 @@ class Term:
     offset: float = 0.0
 
     def generator(self) -> np.ndarray:
-        g = np.zeros(6)
-        if self.kind == "revolute":
-            g[:3] = self.axis
-        else:
-            g[3:] = self.axis
-        return g
+        return joint_twist(self.kind, self.axis)
 
 
 def joint_matrix(kind: str, axis: np.ndarray, theta: float) -> np.ndarray:

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .factors.chain import adjoint, inv_T, joint_matrix
+from .factors.chain import adjoint, inv_T, joint_matrix, joint_twist
 from .model import WORLD
 from .problem import Problem
 
@@ -66,12 +66,7 @@ class GaugeReport:
 
 def joint_generator(joint) -> np.ndarray:
     """Tangent direction ``[omega, v]`` moved by a unit change of a revolute/prismatic joint."""
-    g = np.zeros(6)
-    if joint.type == "revolute":
-        g[:3] = joint.axis
-    else:
-        g[3:] = joint.axis
-    return g
+    return joint_twist(joint.type, joint.axis)
 
 
 def _describe_twists(W: np.ndarray, L: float) -> list[str]:
