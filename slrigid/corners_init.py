@@ -176,9 +176,3 @@ def pose_candidates(K: np.ndarray, dist, target_points, image_points) -> list[np
         if T[2, 3] > 0:
             out.append(T)
     return out
-
-
-def pose_from_corners(K: np.ndarray, dist, target_points, image_points) -> np.ndarray | None:
-    """The best ``camera_T_target`` by PnP; None when it fails or is behind the camera."""
-    c = pose_candidates(K, dist, target_points, image_points)
-    return c[0] if c else None

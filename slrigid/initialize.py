@@ -72,7 +72,7 @@ def joint_motion(joint, T: np.ndarray) -> float:
 MODES = ("auto", "hints", "corners")
 
 
-def _group_hint(problem: Problem, cams) -> dict | None:
+def group_hint(problem: Problem, cams) -> dict | None:
     for c in cams:
         info = problem.obs.cameras.get(c.name)
         if info is not None and info.initial:
@@ -86,7 +86,7 @@ def initial_intrinsics(problem: Problem, mode: str = "auto") -> tuple[dict[int, 
     out, notes = {}, []
     for group, cams in problem.setup.groups().items():
         var = problem.var("intrinsics", group)
-        hint = _group_hint(problem, cams)
+        hint = group_hint(problem, cams)
         names = cams[0].param_names
         if hint is not None and mode != "corners":
             for req in ("fx", "fy", "cx", "cy"):

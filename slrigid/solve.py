@@ -435,12 +435,12 @@ def _staged_start(problem: Problem, opts: SolveOptions):
     import dataclasses
 
     from .factors.lens import from_cal3ds2
-    from .initialize import _group_hint
+    from .initialize import group_hint
 
     setup, obs = problem.setup, problem.obs
     ds2 = set(MODEL_PARAMS["Cal3DS2"])
     staged = {g: cams for g, cams in setup.groups().items() if cams[0].model != "Cal3DS2"
-              and (opts.init == "corners" or _group_hint(problem, cams) is None)}
+              and (opts.init == "corners" or group_hint(problem, cams) is None)}
     if not staged or opts.init == "hints":
         return None
     cams = tuple(
@@ -458,7 +458,7 @@ def _staged_start(problem: Problem, opts: SolveOptions):
         if v.role == "intrinsics" and v.name in staged:
             cam = staged[v.name][0]
             x = from_cal3ds2(cam.model, x)
-            hint = _group_hint(problem, staged[v.name]) or {}
+            hint = group_hint(problem, staged[v.name]) or {}
             for i, n in enumerate(cam.param_names):
                 if n in cam.fix:
                     x[i] = float(hint.get(n, 0.0))
