@@ -450,7 +450,7 @@ def _staged_start(problem: Problem, opts: SolveOptions):
         for c in setup.cameras
     )
     first = calibrate(dataclasses.replace(setup, cameras=cams), obs,
-                      options=dataclasses.replace(opts, init=opts.init))
+                      options=opts)
     by_label = {(v.role, v.name, v.config): v.key for v in first.problem.variables}
     init = {}
     for v in problem.variables:
