@@ -61,16 +61,8 @@ def reprojection_residual(spec: ReprojectionSpec, vals: dict, want_jac: bool = T
     if not want_jac:
         return e, None
     n = len(P)
-    # d pts / d tau for the left tangent, Exp(tau) T: [-skew(pts), I]; a row a of Jx gives
-    # a^T (-skew(p)) = (p x a)^T. The chain Jacobians are left ones too (evaluate_chain_left).
-    du_dtau = np.empty((n, 2, 6))
-    du_dtau[:, :, 3:] = Jx
-    p0, p1, p2 = pts[:, 0, None], pts[:, 1, None], pts[:, 2, None]
-    a0, a1, a2 = Jx[:, :, 0], Jx[:, :, 1], Jx[:, :, 2]
-    du_dtau[:, :, 0] = p1 * a2 - p2 * a1
-    du_dtau[:, :, 1] = p2 * a0 - p0 * a2
-    du_dtau[:, :, 2] = p0 * a1 - p1 * a0
-    du_dtau = du_dtau.reshape(2 * n, 6)
+    # the chain Jacobians are left ones too (evaluate_chain_left)
+    du_dtau = _du_dtau(pts, Jx).reshape(2 * n, 6)
     jac = {}
     Jcal = Jp.reshape(2 * n, -1) * spec.free_mask
     jac[spec.calib_key] = Jcal
@@ -104,6 +96,86 @@ def _callback(spec: ReprojectionSpec, keys: list[int], this, values, H):
     return e
 
 
+def batch_residual(specs: list[ReprojectionSpec], keys: list[int], vals: dict, want_jac: bool = True):
+    """``reprojection_residual`` of several images of one camera (the same intrinsics key,
+    lens model and free mask) at once: the residuals stacked in ``specs`` order, and one
+    ``(2N, d)`` Jacobian per key of ``keys`` (zero rows for images that do not use it).
+
+    The projection and the chain-rule products run once over all the images' corners, so
+    the numpy call overhead is paid once per batch instead of once per image.
+    """
+    spec0 = specs[0]
+    if len(specs) == 1:
+        e, jac = reprojection_residual(spec0, vals, want_jac)
+        return e, None if jac is None else [jac[k] for k in keys]
+    chains = [evaluate_chain_left(sp.terms, vals, want_jac) for sp in specs]
+    pts = np.concatenate([sp.target_points @ T[:3, :3].T + T[:3, 3]
+                          for sp, (T, _) in zip(specs, chains, strict=True)])
+    uv, Jp, Jx = spec0.model.project(vals[spec0.calib_key], pts, want_jac)
+    e = (uv - np.concatenate([sp.image_points for sp in specs])).reshape(-1)
+    if not want_jac:
+        return e, None
+    n = len(pts)
+    du_dtau = _du_dtau(pts, Jx).reshape(2 * n, 6)
+    out = {spec0.calib_key: Jp.reshape(2 * n, -1) * spec0.free_mask}
+    r0 = 0
+    for sp, (_, chain_jac) in zip(specs, chains, strict=True):
+        r1 = r0 + 2 * len(sp.target_points)
+        rows = du_dtau[r0:r1]
+        for k, D in chain_jac.items():
+            if k not in out:
+                out[k] = np.zeros((2 * n, D.shape[1]))
+            out[k][r0:r1] += rows @ D
+        r0 = r1
+    return e, [out[k] for k in keys]
+
+
+def _du_dtau(pts: np.ndarray, Jx: np.ndarray) -> np.ndarray:
+    """d(u, v)/d tau (N, 2, 6) for the left tangent ``Exp(tau) T`` of camera_T_target:
+    ``Jx [-skew(p), I]``; a row a of Jx gives a^T (-skew(p)) = (p x a)^T."""
+    out = np.empty((len(pts), 2, 6))
+    out[:, :, 3:] = Jx
+    p0, p1, p2 = pts[:, 0, None], pts[:, 1, None], pts[:, 2, None]
+    a0, a1, a2 = Jx[:, :, 0], Jx[:, :, 1], Jx[:, :, 2]
+    out[:, :, 0] = p1 * a2 - p2 * a1
+    out[:, :, 1] = p2 * a0 - p0 * a2
+    out[:, :, 2] = p0 * a1 - p1 * a0
+    return out
+
+
+def batch_keys(specs: list[ReprojectionSpec]) -> list[int]:
+    """The keys of a batch: the intrinsics key, then every chain key in first-use order."""
+    keys: list[int] = []
+    for sp in specs:
+        for k in sp.keys:
+            if k not in keys:
+                keys.append(k)
+    return keys
+
+
+def _batch_callback(specs, keys, kinds, this, values, H):
+    vals = {k: read_value(values, k, kinds[k]) for k in keys}
+    e, jac = batch_residual(specs, keys, vals, H is not None)
+    if H is not None:
+        for i, J in enumerate(jac):
+            H[i] = J
+    return e
+
+
+def make_batch_factor(specs: list[ReprojectionSpec], gtsam=None):
+    """One ``gtsam.CustomFactor`` for several images of one camera (see ``batch_residual``):
+    the same least-squares terms as one ``make_reprojection_factor`` per image."""
+    if gtsam is None:
+        import gtsam
+    keys = batch_keys(specs)
+    kinds = {}
+    for sp in specs:
+        kinds.update(sp.key_kinds)
+    m = 2 * sum(len(sp.image_points) for sp in specs)
+    noise = gtsam.noiseModel.Isotropic.Sigma(m, 1.0)
+    return gtsam.CustomFactor(noise, keys, partial(_batch_callback, specs, keys, kinds))
+
+
 def make_reprojection_factor(spec: ReprojectionSpec, noise=None, gtsam=None):
     """Wrap a spec into a ``gtsam.CustomFactor`` (isotropic 1 px noise unless given)."""
     if gtsam is None:
@@ -114,4 +186,5 @@ def make_reprojection_factor(spec: ReprojectionSpec, noise=None, gtsam=None):
     return gtsam.CustomFactor(noise, keys, partial(_callback, spec, keys))
 
 
-__all__ = ["ReprojectionSpec", "make_reprojection_factor", "reprojection_residual", "skew"]
+__all__ = ["ReprojectionSpec", "batch_residual", "make_batch_factor", "make_reprojection_factor",
+           "reprojection_residual", "skew"]

@@ -45,7 +45,9 @@ the other LM damping, then the kinematic estimate from the corners alone (Zhang 
 ``init="corners"``; from the file's hints if the first start was that). A restart whose
 converged error is lower replaces the first result; two converged results that agree
 (relative error difference below :data:`AGREE_REL`) but still look suspicious are accepted
-with a warning (the excess is in the data: outliers, or a model that does not fit). When
+with a warning (the excess is in the data: outliers, or a model that does not fit); so is
+the lower of two suspicious optima from independent starts within :data:`NEAR_REL` of each
+other (a model that does not fit can have several nearby minima). When
 nothing converges to an acceptable optimum the reason and the last state are raised.
 """
 
@@ -69,6 +71,10 @@ VIEW_RATIO = 4.0  #: one view's RMS / robust sigma above this: local minimum sus
 SIGMA_FLOOR_PX = 0.01  #: the robust sigma is taken at least this [px] (noiseless data)
 RUNAWAY = 100.0  #: a camera-target distance above this x the initial scene size: diverged
 AGREE_REL = 1e-6  #: two final errors this close (relative) are the same optimum
+#: two suspect optima from independent starts whose errors are this close (relative) are
+#: minima of a model that does not fit, not a bad start (a bad start's local minimum is
+#: 2-10x the optimum's error): the lower is kept, with a warning
+NEAR_REL = 1e-2
 
 
 # --------------------------------------------------------------------------- geometry
@@ -413,11 +419,18 @@ def finish(result, termination: str, *, deferred: UndeterminedError | None, L0: 
         alt.warnings = [w for w in alt.warnings if not w.startswith("local minimum suspected")]
         for other in candidates if independent else []:  # agreement of independent starts
             e0, e1 = other.solver["final_error"], alt.solver["final_error"]
+            best = other if e0 <= e1 else alt
             if abs(e1 - e0) <= AGREE_REL * max(e0, e1) + 1e-12:  # the same optimum twice
-                best = other if e0 <= e1 else alt
                 best.warnings.append(f"{best.suspect}; two independent starts reach the same "
                                      "optimum, so the excess is in the data (outliers, or a "
                                      "model that does not fit the rig)")
+                return best
+            if abs(e1 - e0) <= NEAR_REL * max(e0, e1):
+                best.warnings.append(
+                    f"{best.suspect}; two independent starts reach different optima of nearly "
+                    f"equal error ({min(e0, e1):.6g} kept, {max(e0, e1):.6g}): several minima "
+                    "this far above the noise floor point to a model that does not fit the rig "
+                    "(or outliers), not to a bad start")
                 return best
         candidates.append(alt)
     first = hard or f"local minimum suspected: {soft}"

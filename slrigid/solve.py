@@ -19,7 +19,7 @@ import numpy as np
 from .errors import SolveError
 from .factors.chain import inv_T
 from .factors.priors import make_pin_factor
-from .factors.reprojection import make_reprojection_factor, reprojection_residual
+from .factors.reprojection import make_batch_factor, reprojection_residual
 from .factors.values import read_value
 from .gauge import GaugeReport, add_pins, analyse_gauge
 from .initialize import initial_values, insert_value, scene_size
@@ -38,7 +38,10 @@ class SolveOptions:
     max_iterations: int = 100
     relative_error_tol: float = 1e-10
     absolute_error_tol: float = 1e-12
-    diagonal_damping: bool = False
+    diagonal_damping: bool = True  # Marquardt scaling: damping proportional to diag(J^T J)
+    # GTSAM's lambda update: False = Nielsen's (shrinks lambda by how well the step was
+    # predicted; the default), True = the fixed factor-of-10 schedule
+    fixed_lambda_factor: bool = False
     pin_sigma: float = 1e-6
     check_rank: bool = True
     loss: str | None = None  # per-corner robust loss "huber:K" | "cauchy:K" [px] (slrigid.robust)
@@ -251,6 +254,19 @@ class CalibrationResult:
 
 
 # ---------------------------------------------------------------------- build
+BATCH = 4  # images per reprojection factor (bench/micro.py measures the choice)
+
+
+def batches(specs: list, size: int) -> list[list]:
+    """``specs`` in groups of up to ``size`` images of one camera (the same intrinsics key,
+    lens model and free mask), in their order: each group becomes one vectorised factor
+    (``factors.reprojection.make_batch_factor``)."""
+    groups: dict = {}
+    for sp in specs:
+        groups.setdefault((sp.calib_key, sp.model.name, sp.free_mask.tobytes()), []).append(sp)
+    return [g[i:i + size] for g in groups.values() for i in range(0, len(g), size)]
+
+
 def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_at: dict | None = None,
                 loss=None):
     """The factor graph: reprojection factors, fixed-intrinsics holds, encoder priors, pins."""
@@ -258,9 +274,12 @@ def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_at:
 
     graph = gtsam.NonlinearFactorGraph()
     specs = problem.specs()
-    for spec in specs:
-        graph.add(make_reprojection_factor(spec) if loss is None
-                  else make_robust_reprojection_factor(spec, loss))
+    if loss is None:
+        for batch in batches(specs, BATCH):
+            graph.add(make_batch_factor(batch))
+    else:
+        for spec in specs:
+            graph.add(make_robust_reprojection_factor(spec, loss))
     # hold fixed intrinsics entries exactly: their Jacobian columns are zero, so a unit
     # prior at the initial value gives them a zero step and no coupling.
     for group, cams in problem.setup.groups().items():
@@ -478,6 +497,7 @@ def _run_lm(graph, vals, opts: SolveOptions, diagonal_damping: bool):
     params.setRelativeErrorTol(opts.relative_error_tol)
     params.setAbsoluteErrorTol(opts.absolute_error_tol)
     params.setDiagonalDamping(diagonal_damping)
+    params.setUseFixedLambdaFactor(opts.fixed_lambda_factor)
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, vals, params)
     result = optimizer.optimize()
     iters, err, lam = optimizer.iterations(), optimizer.error(), optimizer.lambda_()

@@ -198,3 +198,44 @@ def test_pin_factor_jacobian():
         vm.insert(1, X.retract(-d))
         num = (f.unwhitenedError(vp) - f.unwhitenedError(vm)) / 2e-6
         assert np.allclose(A[:, i], num, atol=1e-7)
+
+
+def test_batch_factor_equals_one_factor_per_image():
+    """A batch factor (several images of one camera, different chains and corner counts) has
+    the per-image residuals stacked and their Jacobians in its keys' columns, zero rows where
+    an image does not use a key; the graph errors agree."""
+    from slrigid.factors.reprojection import batch_keys, batch_residual
+    from slrigid.problem import Problem
+    from slrigid.readers import observations_from_dict, setup_from_dict
+    from slrigid.solve import BATCH, batches, build_graph, to_gtsam_values
+    from slrigid.synth import make_rig
+    from slrigid.truth import values_from_truth
+
+    rig = make_rig("two_arm_gantry", seed=3, noise_px=0.3)  # chains through joints and scales
+    s = setup_from_dict(rig["setup"])
+    o = observations_from_dict(rig["observations"], s)
+    p = Problem.build(s, o)
+    vals = values_from_truth(p, rig["truth"])
+    specs = p.specs()
+    specs[1].image_points = specs[1].image_points[:-5]  # unequal corner counts in a batch
+    specs[1].target_points = specs[1].target_points[:-5]
+    groups = batches(specs, BATCH)
+    assert max(len(g) for g in groups) == BATCH and len(groups) < len(specs)
+    for g in groups:
+        keys = batch_keys(g)
+        e, jac = batch_residual(g, keys, vals, True)
+        r0 = 0
+        for sp in g:
+            e1, j1 = reprojection_residual(sp, vals, True)
+            r1 = r0 + len(e1)
+            np.testing.assert_allclose(e[r0:r1], e1, rtol=0, atol=1e-12)
+            for k, J in zip(keys, jac, strict=True):
+                want = j1[k] if k in j1 else np.zeros_like(J[r0:r1])
+                np.testing.assert_allclose(J[r0:r1], want, rtol=1e-12, atol=1e-9)
+            r0 = r1
+        assert r0 == len(e)
+    graph, full = build_graph(p, vals, None)  # the problem's own (untruncated) specs
+    err = sum(0.5 * np.sum(reprojection_residual(sp, vals, False)[0] ** 2) for sp in full)
+    n_rep = len(batches(full, BATCH))
+    gv = to_gtsam_values(p, vals)
+    assert sum(graph.at(i).error(gv) for i in range(n_rep)) == pytest.approx(err, rel=1e-12)

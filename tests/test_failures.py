@@ -9,6 +9,7 @@ when the restarts fail too).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 from pathlib import Path
 
@@ -118,7 +119,9 @@ def test_mirrored_solution_is_diverged(stereo):
 def _local_minimum_start(stereo):
     rig, s, o, p, tv = stereo
     L = rig["truth"]["scene_size"]
-    return perturb(p, tv, np.random.default_rng(0), rot_deg=10, trans=0.2 * L)
+    # seed 8: with the default LM (Marquardt diagonal damping, Nielsen's lambda update)
+    # this start ends in a local minimum (~22x the optimum); seed 0 did with the old one
+    return perturb(p, tv, np.random.default_rng(8), rot_deg=10, trans=0.2 * L)
 
 
 def test_local_minimum_recognised_without_the_truth(stereo):
@@ -217,3 +220,21 @@ def test_input_file_beyond_memory_refused_before_reading(tmp_path, capsys, monke
     err = capsys.readouterr().err
     assert code == 2, err
     assert str(big) in err and "refusing before reading it" in err and "GiB" in err
+
+
+def test_nearby_minima_of_a_wrong_model_keep_the_lower():
+    """A model that does not fit (gantry axes held perpendicular, truth at 92 deg; seed 5)
+    has two minima 0.06 % apart: the start at the truth ends in the higher, the restart
+    from the corners in the lower, both far above the noise floor. Not a bad start: the
+    lower is kept, with a warning that says so."""
+    from bench.loocv import gantry_axes_at
+
+    s, o, truth = gantry_axes_at("spherical_gantry", 5, 0.5, 2.0)
+    init = values_from_truth(Problem.build(s.with_variant("perpendicular"), o), truth)
+    opts = SolveOptions(max_iterations=1000)
+    first = calibrate(s, o, "perpendicular", initial=init,
+                      options=dataclasses.replace(opts, restart=False))
+    res = calibrate(s, o, "perpendicular", initial=init, options=opts)
+    assert first.suspect and res.solver["final_error"] < first.solver["final_error"] * (1 - 1e-4)
+    assert any("nearly equal error" in w for w in res.warnings), res.warnings
+    assert any("restarted" in n for n in res.notes)

@@ -22,7 +22,7 @@ from slrigid.model import (
     Target,
 )
 from slrigid.problem import Problem
-from slrigid.solve import build_graph, to_gtsam_values
+from slrigid.solve import BATCH, batches, build_graph, to_gtsam_values
 
 
 def pose(rng, rot=0.2, t=0.3):
@@ -94,13 +94,14 @@ def test_graph_jacobians_every_joint_type(model, exact):
             e, _ = reprojection_residual(spec, {k: vals[k] for k in spec.keys}, want_jac=False)
             spec.image_points[:] = spec.image_points + e.reshape(-1, 2)
     graph, _ = build_graph(problem, vals, None)
+    n_rep = len(batches(specs, BATCH))  # the reprojection factors come first
     gv = to_gtsam_values(problem, vals)
-    n_checked = 0
+    checked = set()
     for i in range(graph.size()):
         f = graph.at(i)
         keys = list(f.keys())
         A, b = f.linearize(gv).jacobian()
-        if exact and i < len(specs):
+        if exact and i < n_rep:
             assert np.max(np.abs(b)) < 1e-9
         col = 0
         for k in keys:
@@ -128,7 +129,7 @@ def test_graph_jacobians_every_joint_type(model, exact):
                     out.append(f.whitenedError(vv))
                 Jn[:, d] = (out[0] - out[1]) / (2 * h)
             Ja = A[:, col : col + dim]
-            if v.role == "intrinsics" and i < len(specs):  # fixed entries: held, zero columns
+            if v.role == "intrinsics" and i < n_rep:  # fixed entries: held, zero columns
                 fixed = [j for j, n in enumerate(problem.setup.cameras[0].param_names)
                          if n in problem.setup.cameras[0].fix]
                 assert np.all(Ja[:, fixed] == 0)
@@ -136,5 +137,5 @@ def test_graph_jacobians_every_joint_type(model, exact):
             scale = max(np.abs(Jn).max(), 1e-9)
             assert np.max(np.abs(Ja - Jn)) / scale < 1e-6, (i, v.label(problem))
             col += dim
-            n_checked += 1
-    assert n_checked >= 3 * 7
+            checked.add(k)
+    assert checked == set(problem.kinds)  # every variable's Jacobian was checked
