@@ -1,0 +1,78 @@
+"""The division-model start for wide lenses (slrigid.division)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slrigid.division import _moments, division_lambda, radial_from_division, undistort
+
+
+def _explicit(q, uv, c, S):
+    m = q.mean(axis=0)
+    s = np.sqrt(2.0) / np.mean(np.linalg.norm(q - m, axis=1))
+    Q = np.c_[(q - m) * s, np.ones(len(q))]
+    x = (uv - c) / S
+    r2 = np.sum(x * x, axis=1)[:, None]
+    Z = np.zeros_like(Q)
+    A = np.r_[np.c_[Z, -Q, x[:, 1, None] * Q], np.c_[Q, Z, -x[:, 0, None] * Q]]
+    B = np.r_[np.c_[Z, -r2 * Q, Z], np.c_[r2 * Q, Z, Z]]
+    return A.T @ A, A.T @ B + B.T @ A, B.T @ B
+
+
+def _views(lam, f=400.0, size=(800, 600), n_views=8, seed=0):
+    """Board corners seen by a pinhole camera, then distorted by the division model."""
+    rng = np.random.default_rng(seed)
+    w, h = size
+    c = np.array([(w - 1) / 2, (h - 1) / 2])
+    S = 0.5 * np.hypot(w, h)
+    g = np.stack(np.meshgrid(np.arange(9), np.arange(6)), -1).reshape(-1, 2) * 0.1 - [0.4, 0.25]
+    views = []
+    for _ in range(n_views):
+        a = rng.normal(0, 0.35, 3)
+        th = np.linalg.norm(a)
+        k = a / th
+        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        R = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+        P = np.c_[g, np.zeros(len(g))] @ R.T + [rng.normal(0, 0.1), rng.normal(0, 0.1), 1.0]
+        xu = f * P[:, :2] / P[:, 2:] / S  # undistorted, units of S
+        ru = np.linalg.norm(xu, axis=1)
+        # r_d with r_u = r_d / (1 + lam r_d^2): the root of lam r_u r_d^2 - r_d + r_u = 0 near r_u
+        rd = (1 - np.sqrt(1 - 4 * lam * ru * ru)) / (2 * lam * ru) if lam else ru
+        xd = xu * (rd / ru)[:, None]
+        views.append((g.copy(), c + S * xd))
+    return views, c, S
+
+
+def test_moments_equal_explicit_construction():
+    views, c, S = _views(-0.3)
+    views[2] = (views[2][0][:-7], views[2][1][:-7])  # unequal corner counts (padding)
+    M0, M1, M2 = _moments(views, c, S)
+    for i, (q, uv) in enumerate(views):
+        E0, E1, E2 = _explicit(q, uv, c, S)
+        np.testing.assert_allclose(M0[i], E0, atol=1e-10)
+        np.testing.assert_allclose(M1[i], E1, atol=1e-10)
+        np.testing.assert_allclose(M2[i], E2, atol=1e-10)
+
+
+@pytest.mark.parametrize("lam", [-0.45, -0.1, 0.0, 0.08])
+def test_noiseless_division_model_recovered(lam):
+    import cv2
+
+    views, c, S = _views(lam)
+    est = division_lambda(views, c, S)
+    assert est == pytest.approx(lam, abs=1e-3)
+    obj = [np.c_[q, np.zeros(len(q))].astype(np.float32) for q, _ in views]
+    img = [undistort(uv, est, c, S).astype(np.float32) for _, uv in views]
+    K = cv2.initCameraMatrix2D(obj, img, (800, 600), 1.0)
+    assert K[0, 0] == pytest.approx(400.0, rel=0.01)
+
+
+def test_radial_from_division():
+    rd = np.linspace(0.05, 0.9, 50)
+    assert np.allclose(radial_from_division(0.0, rd, 400.0, 500.0), 0.0)
+    k = radial_from_division(-0.3, rd, 400.0, 500.0)
+    assert k[0] < 0  # barrel distortion
+    ru = rd / (1 - 0.3 * rd**2)
+    rho2 = (ru * 500.0 / 400.0) ** 2
+    np.testing.assert_allclose(1 + k[0] * rho2 + k[1] * rho2**2, 1 - 0.3 * rd**2, atol=0.02)
