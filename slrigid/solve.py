@@ -410,6 +410,8 @@ def calibrate(
             raise SolveError(f"non-finite value for {problem.var_by_key(k).label(problem)}")
     solver = {
         "engine": "gtsam LevenbergMarquardt",
+        "damping": "Marquardt (diagonal of J^T J)" if opts.diagonal_damping else "identity",
+        "lambda_update": "fixed factor 10" if opts.fixed_lambda_factor else "Nielsen",
         "loss": str(loss) if loss is not None else "none",
         "iterations": int(iters),
         "initial_error": float(initial_error),
