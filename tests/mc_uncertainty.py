@@ -9,23 +9,30 @@ predicted covariance give the NEES and the 95 % coverage of each scalar; per cam
 the projection of fixed points (held as the uncertainty definition holds them) gives the
 Monte Carlo spread of the reprojected pixels.
 
-Run alone: ``cd tests && python mc_uncertainty.py RIG DRAWS [NOISE_PX [SEED0]]`` prints the
-statistics as JSON.
+Run alone: ``python tests/mc_uncertainty.py RIG DRAWS [NOISE_PX [SEED0]]`` prints the
+statistics as JSON (with the slrigid of this checkout); ``python tests/mc_uncertainty.py
+--linear RIG DRAWS [SEED0]`` the mean NEES of the linearised estimator on the same draws
+(``linear_replay``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import sys
+from pathlib import Path
 
-import numpy as np
+if __name__ == "__main__":  # pragma: no cover - as a script, import this checkout's slrigid
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # (not an installed one)
 
-from slrigid.factors.chain import evaluate_chain
-from slrigid.problem import Problem
-from slrigid.readers import observations_from_dict, setup_from_dict
-from slrigid.solve import SolveOptions, calibrate
-from slrigid.synth import make_rig
-from slrigid.truth import values_from_truth
+import numpy as np  # noqa: E402
+
+from slrigid.factors.chain import chain_keys, evaluate_chain  # noqa: E402
+from slrigid.problem import Problem  # noqa: E402
+from slrigid.readers import observations_from_dict, setup_from_dict  # noqa: E402
+from slrigid.solve import SolveOptions, calibrate  # noqa: E402
+from slrigid.synth import make_rig  # noqa: E402
+from slrigid.truth import values_from_truth  # noqa: E402
+from slrigid.uncertainty import POSE_COMPONENTS  # noqa: E402
 
 OPTS = SolveOptions(check_rank=False, diagonal_damping=True)
 GRID = (6, 4)
@@ -107,6 +114,44 @@ def blocks(u) -> list[tuple[str, str, object]]:
     return out
 
 
+def block_error(rig: Rig, u, kind: str, spec, values: dict):
+    """``(e, C, labels)`` of one block: the error of ``values`` against the truth (truth minus
+    estimate; ``pose_error`` for a pose) and its predicted covariance ``C`` from ``u``."""
+    if kind == "intrinsics":
+        cam = rig.setup.camera(spec)
+        key = rig.problem.var("intrinsics", cam.group).key
+        m = u.mask[key]
+        e = (rig.truth[key] - values[key])[m]
+        C = u.intrinsics_cov(spec)[np.ix_(m, m)]
+        return e, C, [n for n, f in zip(cam.param_names, m, strict=True) if f]
+    fa, fb, ci = spec
+    chain = u.relative_chain(fa, fb, ci)
+    T_true, _ = evaluate_chain(chain, rig.truth, want_jac=False)
+    T_est, _ = evaluate_chain(chain, values, want_jac=False)
+    return pose_error(T_est, T_true), u.relative_pose(fa, fb, ci).cov, list(POSE_COMPONENTS)
+
+
+def block_jacobian(u, kind: str, spec, values: dict) -> np.ndarray:
+    """First-order map from the free tangent columns of ``u`` (``u.n_cols``) to a block's
+    coordinates at ``values``: the reported intrinsics entries, or ``[dtheta, dt]`` of the
+    pose in its parent frame (the chain's right-tangent Jacobians rotated into that frame)."""
+    if kind == "intrinsics":
+        c = u._cols(u.problem.var("intrinsics", u.problem.setup.camera(spec).group).key)
+        c = c[c >= 0]
+        Jo = np.zeros((len(c), u.n_cols))
+        Jo[np.arange(len(c)), c] = 1.0
+        return Jo
+    terms = u.relative_chain(*spec)
+    T, jac = evaluate_chain(terms, {k: values[k] for k in chain_keys(terms)})
+    R = T[:3, :3]
+    Jo = np.zeros((6, u.n_cols))
+    for k, D in jac.items():
+        c = u._cols(k)
+        D = np.atleast_2d(D).reshape(6, -1)
+        Jo[:, c[c >= 0]] += np.vstack([R @ D[:3], R @ D[3:]])[:, c >= 0]
+    return Jo
+
+
 def one_draw(rig: Rig, seed: int, noise_px: float, grid_cache: dict):
     _memo_gauge()
     rng = np.random.default_rng(seed)
@@ -118,21 +163,7 @@ def one_draw(rig: Rig, seed: int, noise_px: float, grid_cache: dict):
     out = {"sigma": u.sigma, "dof": u.dof, "n_eff": u.n_eff, "two_n": 2 * u.n_points,
            "blocks": {}, "proj": {}}
     for name, kind, spec in blocks(u):
-        if kind == "intrinsics":
-            cam = rig.setup.camera(spec)
-            key = rig.problem.var("intrinsics", cam.group).key
-            m = u.mask[key]
-            e = (rig.truth[key] - res.values[key])[m]
-            C = u.intrinsics_cov(spec)[np.ix_(m, m)]
-            labels = [n for n, f in zip(cam.param_names, m, strict=True) if f]
-        else:
-            fa, fb, ci = spec
-            pu = u.relative_pose(fa, fb, ci)
-            T_true, _ = evaluate_chain(u.relative_chain(fa, fb, ci), rig.truth, want_jac=False)
-            e = pose_error(pu.T, T_true)
-            C = pu.cov
-            labels = ["rot_x", "rot_y", "rot_z", "t_x", "t_y", "t_z"]
-        out["blocks"][name] = (e, C, labels)
+        out["blocks"][name] = block_error(rig, u, kind, spec, res.values)
     for cam in rig.setup.cameras:
         for label in ("typical", "infinity"):
             ck = (cam.name, label)
@@ -194,6 +225,68 @@ def run_parallel(name: str, draws: int, noise_px: float = 0.3, seed0: int = 1000
     return out
 
 
+@dataclasses.dataclass
+class LinearModel:
+    """The first-order estimator of a rig at the truth: ``delta = -G r`` for the residuals
+    ``r`` at the truth, ``G = (J'J + P)^-1 J'`` (``P``: the gauge pins), in the free tangent
+    columns of ``u`` (an ``Uncertainty`` at the truth with sigma 1). ``Cx = G G'`` is its
+    exact covariance for unit noise, ``Jo[block]`` each block's first-order map."""
+
+    rig: Rig
+    u: object
+    G: np.ndarray
+    Cx: np.ndarray
+    Jo: dict
+    kinds: dict  # block -> (kind, spec)
+
+    @classmethod
+    def make(cls, rig: Rig) -> LinearModel:
+        res = calibrate(rig.setup, rig.obs, initial=rig.truth, gauge_at=rig.truth, options=OPTS)
+        u = res.uncertainty(sigma=1.0)
+        J = u.J[: u.n_res].toarray()
+        prec = np.zeros(u.n_cols)
+        for pn in res.gauge.pins:
+            c = u._cols(pn["key"])
+            for row, sg in zip(pn["rows"], pn["sigma"], strict=True):
+                prec[c[row]] += 1.0 / sg**2
+        G = np.linalg.solve(J.T @ J + np.diag(prec), J.T)
+        kinds = {name: (kind, spec) for name, kind, spec in blocks(u)}
+        Jo = {name: block_jacobian(u, kind, spec, rig.truth) for name, (kind, spec) in kinds.items()}
+        return cls(rig, u, G, G @ G.T, Jo, kinds)
+
+    def predicted(self, name: str) -> np.ndarray:
+        """The reported covariance of a block (sigma 1) at the truth."""
+        kind, spec = self.kinds[name]
+        return block_error(self.rig, self.u, kind, spec, self.rig.truth)[1]
+
+    def unit_noise(self, seed: int) -> np.ndarray:
+        """The noise of draw ``seed`` (as ``one_draw`` adds it), in residual order, sigma 1."""
+        obs = self.rig.noisy(np.random.default_rng(seed), 1.0)
+        p = self.rig.problem
+        return np.concatenate([
+            (obs.configurations[r.config].observations[r.index].image_points
+             - self.rig.obs.configurations[r.config].observations[r.index].image_points).ravel()
+            for r in p.refs])
+
+
+def linear_replay(name: str, draws: int, seed0: int = 1000, rig_seed: int = 1) -> dict:
+    """Mean NEES per block of the *linearised* estimator on the noise vectors of the draws
+    ``seed0 ..`` of ``run``, with its exact covariance (true sigma): chi2(d) by construction,
+    so it separates the draws' own fluctuation from anything the solve or the covariances
+    add (docs/uncertainty.md §7). Noise-level free (the noise scales out)."""
+    lm = LinearModel.make(Rig.make(name, rig_seed))
+    # r(truth) = -noise, so the block error (truth minus estimate) is -Jo delta = -Jo G noise
+    A = {b: lm.Jo[b] @ lm.G for b in lm.kinds}
+    Ci = {b: np.linalg.inv(a @ a.T) for b, a in A.items()}
+    nees = {b: [] for b in lm.kinds}
+    for s in range(seed0, seed0 + draws):
+        z = lm.unit_noise(s)
+        for b, a in A.items():
+            e = a @ z
+            nees[b].append(float(e @ Ci[b] @ e))
+    return {b: float(np.mean(v)) for b, v in nees.items()}
+
+
 def statistics(runs: list[dict]) -> dict:
     """Mean NEES and per-scalar coverage per block; projection sigma ratios per camera."""
     from scipy import stats
@@ -235,8 +328,11 @@ if __name__ == "__main__":  # pragma: no cover
     import time
 
     t = time.perf_counter()
-    noise = float(sys.argv[3]) if len(sys.argv) > 3 else 0.05
-    seed0 = int(sys.argv[4]) if len(sys.argv) > 4 else 1000
-    st = statistics(run_parallel(sys.argv[1], int(sys.argv[2]), noise, seed0=seed0))
+    if sys.argv[1] == "--linear":  # --linear RIG DRAWS [SEED0]: linear_replay
+        st = linear_replay(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]) if len(sys.argv) > 4 else 1000)
+    else:
+        noise = float(sys.argv[3]) if len(sys.argv) > 3 else 0.05
+        seed0 = int(sys.argv[4]) if len(sys.argv) > 4 else 1000
+        st = statistics(run_parallel(sys.argv[1], int(sys.argv[2]), noise, seed0=seed0))
     st["seconds"] = time.perf_counter() - t
     print(json.dumps(st, indent=1, default=str))

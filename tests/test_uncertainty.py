@@ -27,13 +27,13 @@ import json
 
 import numpy as np
 import pytest
-from mc_uncertainty import Rig, run_parallel, statistics
+from mc_uncertainty import OPTS, LinearModel, Rig, block_error, run_parallel, statistics
 from scipy import stats
 
 import slrigid
 from slrigid.cli import main
 from slrigid.factors.chain import evaluate_chain
-from slrigid.solve import calibrate
+from slrigid.solve import calibrate, to_gtsam_values
 from slrigid.synth import write_rig
 
 NOISE = 0.01
@@ -94,6 +94,46 @@ def test_monte_carlo_400_draws(rig):
     st = statistics(run_parallel(rig, 400, NOISE, seed0=50_000))
     pooled = _check(st, 0.15)
     assert 0.93 <= pooled <= 0.97
+
+
+@pytest.mark.parametrize("rig", RIGS)
+def test_monte_carlo_errors_are_first_order_exact(rig):
+    """What makes each Monte Carlo NEES exactly chi2(d) at NOISE, so that a mean outside its
+    band is the draws' own fluctuation (docs/uncertainty.md §7):
+
+    - every block's predicted covariance *is* the covariance of the linearised estimator
+      ``delta = -(J'J + P)^-1 J' n``, i.e. ``Jo H^-1 J'J H^-1 Jo'`` (``Jo``: the block's
+      first-order map, ``H = J'J + P``, ``P`` the gauge pins), up to the pins' own 1e-6;
+    - the solved error, formed as the Monte Carlo forms it (truth minus estimate,
+      ``pose_error`` in the parent frame), is ``-Jo delta`` with ``delta`` the Gauss-Newton
+      step from the truth: the right-tangent Jacobians, their rotation into the parent
+      frame and the error's definition agree, and the solve lands on the linear estimate.
+    """
+    r = Rig.make(rig)
+    lm = LinearModel.make(r)
+    for name in lm.kinds:  # measured: 1 within 5e-5 (the pins' share, gauge-dependent block)
+        C = lm.predicted(name)
+        w = np.linalg.eigvals(np.linalg.solve(C, lm.Jo[name] @ lm.Cx @ lm.Jo[name].T)).real
+        assert np.abs(w - 1).max() < 2e-4, (name, w)
+    tv = to_gtsam_values(r.problem, r.truth)
+    for seed in range(3):
+        res = calibrate(r.setup, r.noisy(np.random.default_rng(seed), NOISE), initial=r.truth,
+                        gauge_at=r.truth, options=OPTS)
+        u = res.uncertainty(sigma=NOISE)
+        step = res.graph.linearize(tv).optimize()  # Gauss-Newton from the truth
+        d = np.zeros(u.n_cols)
+        for v in r.problem.variables:
+            c = u._cols(v.key)
+            d[c[c >= 0]] = np.asarray(step.at(v.key))[c >= 0]
+        for name, (kind, spec) in lm.kinds.items():
+            e, C, _ = block_error(r, u, kind, spec, res.values)
+            x = e + lm.Jo[name] @ d
+            # second order in the noise, in the NEES metric relative to the error: measured
+            # <= 6e-6 on the gantry, <= 0.009 on the stereo pair (more nonlinear: its barely
+            # determined k2; 100x less at 0.001 px); a frame or sign error in the propagation
+            # would give O(1)
+            tol = 1e-4 if rig == "spherical_gantry" else 0.03
+            assert x @ np.linalg.solve(C, x) <= tol * max(1.0, e @ np.linalg.solve(C, e)), (seed, name)
 
 
 @pytest.mark.parametrize("rig", ["stereo_pair", "spherical_gantry", "two_arm_gantry"])
