@@ -3,7 +3,9 @@
 Residual (stacked per corner, x then y) ``e = project(K, camera_T_target * P_j) - uv_j``
 [px], whitened by an isotropic sigma (1 px by default, so the factor error is
 0.5 * sum of squared pixel residuals). One factor per image: the notes in
-GTSAM-NOTES.md measured this to be ~8x faster than one Python factor per corner.
+GTSAM-NOTES.md measured this to be ~8x faster than one Python factor per corner; and one
+factor per batch of images of one camera (``make_batch_factor``, what the solve uses) pays
+the numpy call overhead once per batch.
 """
 
 from __future__ import annotations
