@@ -89,6 +89,10 @@ def joint_matrix(kind: str, axis: np.ndarray, theta: float) -> np.ndarray:
     return T
 
 
+_EYE4 = np.eye(4)
+_EYE4.flags.writeable = False
+
+
 def simplify(terms: list[Term]) -> list[Term]:
     """Merge adjacent constant terms into one (identity constants are dropped)."""
     out: list[Term] = []
@@ -97,7 +101,7 @@ def simplify(terms: list[Term]) -> list[Term]:
             if out and out[-1].kind == "const":
                 out[-1] = Term("const", const=out[-1].const @ t.const)
                 continue
-            if np.allclose(t.const, np.eye(4), atol=0, rtol=0):
+            if (t.const == _EYE4).all():  # exactly the identity
                 continue
         out.append(t)
     return out

@@ -47,12 +47,15 @@ from .factors.chain import inv_T, joint_matrix
 from .kinematics import make_T
 from .pose_solvers import (
     average_poses,
+    ax_xb_axes,
+    ax_xb_finish,
     cube_rotations,
+    inv_T_stack,
     invert_chain,
     pairings,
     pose_distance,
     robust_pick,
-    solve_ax_xb,
+    rotvecs,
     solve_pair,
 )
 from .problem import Problem, view_poses
@@ -70,6 +73,20 @@ def joint_motion(joint, T: np.ndarray) -> float:
 
 
 MODES = ("auto", "hints", "corners")
+
+
+_EYE4 = np.eye(4)
+_EYE4.flags.writeable = False
+
+
+def _product(ms: list) -> np.ndarray:
+    """``ms[0] @ ms[1] @ ...`` (the identity for none; not to be modified in place)."""
+    if not ms:
+        return _EYE4
+    T = ms[0]
+    for M in ms[1:]:
+        T = T @ M
+    return T
 
 
 def group_hint(problem: Problem, cams) -> dict | None:
@@ -137,6 +154,10 @@ class _Propagator:
         self.est: dict = {}  # instance -> 4x4
         self._known: dict = {}
         self._inst: dict = {}
+        self._terms: dict = {}  # (frame, config, inverted) -> see _term
+        self._chains: dict = {}  # (config, chain) -> see _chain_terms
+        self._est_inv: dict = {}  # instance -> (estimate, its inverse)
+        self._bytes: dict = {}  # id(matrix) -> (matrix, its grouping key)
         self.items = []
         self._consts: dict[str, np.ndarray] = {}
         self.alts = []  # per item: its candidate camera_T_target (PnP may give two)
@@ -162,9 +183,7 @@ class _Propagator:
             mats = self.mats(ref, chain)
             if any(M is None for M in mats):
                 continue
-            T = np.eye(4)
-            for M in mats:
-                T = T @ M
+            T = _product(mats)
             self.pick(n, int(np.argmin([pose_distance(Qa, T, self.L) for Qa in self.alts[n]])))
 
     # instance of an edge in a configuration, or None if the edge is known
@@ -210,11 +229,45 @@ class _Propagator:
             return self.known(frame, ci)
         return est.get(inst)
 
+    def _term(self, frame: str, ci: int, inv: bool):
+        """``(instance, None)`` for an unknown edge, else ``(None, its known matrix)``
+        (inverted if ``inv``); memoised."""
+        key = (frame, ci, inv)
+        r = self._terms.get(key)
+        if r is None:
+            inst = self.instance(frame, ci)
+            if inst is not None:
+                r = (inst, None)
+            else:
+                M = self.known(frame, ci)
+                r = (None, inv_T(M) if inv else M)
+            self._terms[key] = r
+        return r
+
+    def _inverse(self, inst, X: np.ndarray) -> np.ndarray:
+        """``inv_T(X)`` of an estimate, memoised while ``X`` is the estimate."""
+        c = self._est_inv.get(inst)
+        if c is None or c[0] is not X:
+            c = self._est_inv[inst] = (X, inv_T(X))
+        return c[1]
+
+    def _chain_terms(self, ci: int, chain: list) -> list:
+        """``[(instance, known matrix, inverted)]`` of a chain (see _term); memoised."""
+        key = (ci, tuple(chain))
+        r = self._chains.get(key)
+        if r is None:
+            r = self._chains[key] = [(*self._term(f, ci, inv), inv) for f, inv in chain]
+        return r
+
     def mats(self, ref, chain, est=None):
+        est = self.est if est is None else est
         out = []
-        for f, inv in chain:
-            M = self.value(f, ref.config, est)
-            out.append(None if M is None else (inv_T(M) if inv else M))
+        for inst, M, inv in self._chain_terms(ref.config, chain):
+            if inst is not None:
+                M = est.get(inst)
+                if M is not None and inv:
+                    M = self._inverse(inst, M)
+            out.append(M)
         return out
 
     def set_estimate(self, inst, Ts):
@@ -235,13 +288,7 @@ class _Propagator:
                 if len(unk) != 1 or Q is None:
                     continue
                 i = unk[0]
-                A = np.eye(4)
-                for M in mats[:i]:
-                    A = A @ M
-                B = np.eye(4)
-                for M in mats[i + 1 :]:
-                    B = B @ M
-                Ai, Bi = inv_T(A), inv_T(B)
+                Ai, Bi = inv_T(_product(mats[:i])), inv_T(_product(mats[i + 1 :]))
                 f, inv = chain[i]
                 Us = [Ai @ Qa @ Bi for Qa in self.alts[n]]
                 cands[self.instance(f, ref.config)].append((n, [inv_T(U) if inv else U for U in Us]))
@@ -304,14 +351,8 @@ class _Propagator:
             if any(inst[1] is not None for inst in insts) or insts[0] == insts[1]:
                 continue
             i, k = unk
-            A, Mid, C = np.eye(4), np.eye(4), np.eye(4)
-            for M in mats[:i]:
-                A = A @ M
-            for M in mats[i + 1 : k]:
-                Mid = Mid @ M
-            for M in mats[k + 1 :]:
-                C = C @ M
-            Ai, Ci = inv_T(A), inv_T(C)
+            Mid = _product(mats[i + 1 : k])
+            Ai, Ci = inv_T(_product(mats[:i])), inv_T(_product(mats[k + 1 :]))
             alts = self.alts[n] if n < len(self.items) else [Q]
             Bos = [Ai @ Qa @ Ci for Qa in alts]
             k0 = next(k for k, Qa in enumerate(alts) if Qa is Q)
@@ -350,13 +391,11 @@ class _Propagator:
         for ref, chain, Q in self.items + self.composites():
             if Q is None:
                 continue
-            mats = self.mats(ref, chain)
             insts = [self.instance(f, ref.config) for f, _ in chain]
             for rev in (False, True):
-                ms = [None if M is None else inv_T(M) for M in reversed(mats)] if rev else mats
-                ins = list(reversed(insts)) if rev else insts
-                invs = [(not inv) if rev else inv for _, inv in (reversed(chain) if rev else chain)]
-                Qv = inv_T(Q) if rev else Q
+                ch = [(f, not inv) for f, inv in reversed(chain)] if rev else chain
+                ms = self.mats(ref, ch)
+                ins = insts[::-1] if rev else insts
                 unk = [i for i, M in enumerate(ms) if M is None]
                 if not unk:
                     continue
@@ -364,32 +403,49 @@ class _Propagator:
                 if ins[p][1] is not None:  # only constant (rigid) edges
                     continue
                 m = unk[1] if len(unk) > 1 else len(ms)
-                P = np.eye(4)
-                for M in ms[:p]:
-                    P = P @ M
-                K = np.eye(4)
-                for M in ms[p + 1 : m]:
-                    K = K @ M
                 rest = tuple(
-                    (ins[i], invs[i]) if ms[i] is None else np.round(ms[i], 9).tobytes()
+                    (ins[i], ch[i][1]) if ms[i] is None else self._key_bytes(ms[i])
                     for i in range(m, len(ms))
                 )
-                groups[(ins[p], invs[p], rest)].append((inv_T(P) @ Qv, K))
-        best = None
-        for (inst, inv, _), rows in sorted(groups.items(), key=lambda kv: -len(kv[1])):
-            if len(rows) < 2:
-                continue
+                Qv = inv_T(Q) if rev else Q
+                groups[(ins[p], ch[p][1], rest)].append((inv_T(_product(ms[:p])) @ Qv,
+                                                         _product(ms[p + 1 : m])))
+        todo = [(inst, inv, rows) for (inst, inv, _), rows in
+                sorted(groups.items(), key=lambda kv: -len(kv[1])) if len(rows) >= 2]
+        if not todo:
+            return False
+        # the relative motions of every group at once: A = G_a G_b^-1, B = K_a K_b^-1
+        G = np.array([g for _, _, rows in todo for g, _ in rows])
+        K = np.array([k for _, _, rows in todo for _, k in rows])
+        idx, start = [], 0
+        for _, _, rows in todo:
+            idx.append(np.array(pairings(len(rows))).T + start)
+            start += len(rows)
+        ia, ib = np.concatenate(idx, axis=1)
+        A, B = G[ia] @ inv_T_stack(G[ib]), K[ia] @ inv_T_stack(K[ib])
+        rv = rotvecs(np.concatenate([A[:, :3, :3], B[:, :3, :3]]))
+        best, n, lo = None, len(A), 0
+        for (inst, inv, _), pairs in zip(todo, idx, strict=True):
+            hi = lo + pairs.shape[1]
             if best is not None and best[1] == 0:
                 break  # a fully determined edge found; take it
-            eqs = [(rows[a][0] @ inv_T(rows[b][0]), rows[a][1] @ inv_T(rows[b][1]))
-                   for a, b in pairings(len(rows))]
-            sol = solve_ax_xb(eqs, self.L)
-            if sol is not None and (best is None or sol[1] < best[1]):
-                best = (inst, sol[1], inv_T(sol[0]) if inv else sol[0])
+            axes = ax_xb_axes(A[lo:hi], B[lo:hi], rv=(rv[lo:hi], rv[n + lo:n + hi]))
+            lo = hi
+            if axes is None or (best is not None and axes[0] >= best[1]):
+                continue  # no rotational information, or no better than the best so far
+            X = ax_xb_finish(axes)
+            best = (inst, axes[0], inv_T(X) if inv else X)
         if best is None:
             return False
         self.est[best[0]] = best[2]
         return True
+
+    def _key_bytes(self, M: np.ndarray) -> bytes:
+        """A known matrix as a grouping key (rounded to 1e-9), memoised per matrix object."""
+        c = self._bytes.get(id(M))
+        if c is None or c[0] is not M:
+            c = self._bytes[id(M)] = (M, np.round(M, 9).tobytes())
+        return c[1]
 
     def unknown_rigid(self) -> list:
         seen = []
@@ -410,9 +466,11 @@ class _Propagator:
         return out
 
     def complete(self) -> bool:
+        est = self.est
         for ref, chain, _ in self.items:
-            if any(M is None for M in self.mats(ref, chain)):
-                return False
+            for inst, _M, _inv in self._chain_terms(ref.config, chain):
+                if inst is not None and inst not in est:
+                    return False
         return True
 
     def run(self, depth: int = 0) -> bool:
@@ -461,10 +519,7 @@ class _Propagator:
                 tot += 10.0
                 n += 1
                 continue
-            T = np.eye(4)
-            for M in mats:
-                T = T @ M
-            D = inv_T(Q) @ T
+            D = inv_T(Q) @ _product(mats)
             ang = np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))
             tot += ang**2 + (np.linalg.norm(D[:3, 3]) / self.L) ** 2
             n += 1

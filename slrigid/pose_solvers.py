@@ -98,21 +98,24 @@ def _pair_refine(U, W, eqs, L, iterations: int = 20):
 
 def _pair_translations(RU, RW, eqs):
     # t_B = RU (RM t_W + t_M) + t_U, linear in (t_U, t_W)
-    Am, bm = [], []
-    for B, M in eqs:
-        Am.append(np.hstack([np.eye(3), RU @ M[:3, :3]]))
-        bm.append(B[:3, 3] - RU @ M[:3, 3])
-    sol, *_ = np.linalg.lstsq(np.vstack(Am), np.concatenate(bm), rcond=None)
+    B, M = eqs
+    Am = np.empty((len(B), 3, 6))
+    Am[:, :, :3] = np.eye(3)
+    Am[:, :, 3:] = np.einsum("ij,njk->nik", RU, M[:, :3, :3])
+    bm = B[:, :3, 3] - M[:, :3, 3] @ RU.T
+    sol, *_ = np.linalg.lstsq(Am.reshape(-1, 6), bm.reshape(-1), rcond=None)
     return make_T(RU, sol[:3]), make_T(RW, sol[3:])
 
 
 def _pair_linear(eqs):
     """Closed-form rotations (null space of ``X B_o - M_o Z = 0``), or None."""
-    rows = []
-    for B, M in eqs:
-        RB, RM = B[:3, :3], M[:3, :3]
-        rows.append(np.hstack([np.kron(RB.T, np.eye(3)), -np.kron(np.eye(3), RM)]))
-    A = np.vstack(rows)
+    B, M = eqs
+    n, eye = len(B), np.eye(3)
+    # row blocks [kron(RB^T, I), -kron(I, RM)] per equation
+    A = np.empty((n, 9, 18))
+    A[:, :, :9] = np.einsum("nji,kl->nikjl", B[:, :3, :3], eye).reshape(n, 9, 9)
+    A[:, :, 9:] = -np.einsum("ij,nkl->nikjl", eye, M[:, :3, :3]).reshape(n, 9, 9)
+    A = A.reshape(9 * n, 18)
     w, V = np.linalg.eigh(A.T @ A)  # ascending: squared singular values of A
     sv = np.sqrt(np.maximum(w, 0.0))
     if sv[1] < 1e-3 * sv[-1]:
@@ -123,6 +126,16 @@ def _pair_linear(eqs):
     if np.linalg.det(X) < 0:
         X, Z = -X, -Z
     return project_rotation(X).T, project_rotation(Z)
+
+
+def inv_T_stack(T: np.ndarray) -> np.ndarray:
+    """``inv_T`` of each of a stack of rigid transforms (n, 4, 4)."""
+    Rt = T[:, :3, :3].transpose(0, 2, 1)
+    out = np.zeros_like(T)
+    out[:, :3, :3] = Rt
+    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
 
 
 def invert_chain(chain: list, Q: np.ndarray):
@@ -178,17 +191,38 @@ def solve_ax_xb(eqs, L: float, tol_rot: float = 1e-2):
     """
     A = np.array([a for a, _ in eqs])
     B = np.array([b for _, b in eqs])
-    al, be = rotvecs(A[:, :3, :3]), rotvecs(B[:, :3, :3])
+    axes = ax_xb_axes(A, B, tol_rot)
+    if axes is None:
+        return None
+    return ax_xb_finish(axes), axes[0]
+
+
+def ax_xb_axes(A: np.ndarray, B: np.ndarray, tol_rot: float = 1e-2, rv=None):
+    """The cheap first half of :func:`solve_ax_xb` on stacks ``A``, ``B`` (n, 4, 4): None
+    without rotational information, else ``(dof, state)`` for :func:`ax_xb_finish`.
+    ``rv``: their rotation vectors ``(alpha, beta)`` if already computed."""
+    if rv is None:
+        n = len(A)
+        ab = rotvecs(np.concatenate([A[:, :3, :3], B[:, :3, :3]]))
+        rv = ab[:n], ab[n:]
+    al, be = rv
     na, nb = np.linalg.norm(al, axis=1), np.linalg.norm(be, axis=1)
     ok = (na > tol_rot) & (nb > tol_rot) & (np.abs(na - nb) < 0.2 * np.maximum(nb, tol_rot))
-    if ok.sum() < 1:
+    if not ok.any():
         return None
-    A, B, al, be = A[ok], B[ok], al[ok], be[ok]
-    bu = be / np.linalg.norm(be, axis=1, keepdims=True)
+    if not ok.all():
+        A, B, al, be, nb = A[ok], B[ok], al[ok], be[ok], nb[ok]
+    bu = be / nb[:, None]
     sv = np.linalg.svd(bu, compute_uv=False)
-    if len(sv) > 1 and sv[1] > 0.05 * sv[0]:
+    dof = 0 if len(sv) > 1 and sv[1] > 0.05 * sv[0] else 2
+    return dof, (A, B, al, be, bu)
+
+
+def ax_xb_finish(axes) -> np.ndarray:
+    """X from :func:`ax_xb_axes`' ``(dof, state)``."""
+    dof, (A, B, al, be, bu) = axes
+    if dof == 0:
         R = project_rotation(al.T @ be)  # argmin sum |alpha - R beta|^2
-        dof = 0
     else:
         ref = bu[0]
         sgn = np.sign(bu @ ref)
@@ -200,11 +234,10 @@ def solve_ax_xb(eqs, L: float, tol_rot: float = 1e-2):
             R = np.eye(3) if c > 0 else rot_axis_angle(_any_perpendicular(b), np.pi)
         else:
             R = rot_axis_angle(v / np.linalg.norm(v), float(np.arctan2(np.linalg.norm(v), c)))
-        dof = 2
-    M = np.concatenate([A[:, :3, :3] - np.eye(3)])
+    M = A[:, :3, :3] - np.eye(3)
     rhs = np.einsum("ij,kj->ki", R, B[:, :3, 3]) - A[:, :3, 3]
     t, *_ = np.linalg.lstsq(M.reshape(-1, 3), rhs.reshape(-1), rcond=1e-6)
-    return make_T(R, t), dof
+    return make_T(R, t)
 
 
 def _any_perpendicular(v: np.ndarray) -> np.ndarray:
@@ -231,16 +264,18 @@ def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
     """
     if len(eqs) < 2:
         return None
-    stack = (np.array([inv_T(B) for B, _ in eqs]), np.array([M for _, M in eqs]))
+    arrays = np.array([B for B, _ in eqs]), np.array([M for _, M in eqs])
+    stack = (inv_T_stack(arrays[0]), arrays[1])
 
     def start(RU):
-        RW = project_rotation(sum(M[:3, :3].T @ RU.T @ B[:3, :3] for B, M in eqs))
-        U, W = _pair_translations(RU, RW, eqs)
+        RW = project_rotation(np.einsum("nji,jk,nkl->il", arrays[1][:, :3, :3], RU.T,
+                                        arrays[0][:, :3, :3]))
+        U, W = _pair_translations(RU, RW, arrays)
         r = _pair_residual(U, W, stack, L)
         return float(r @ r), U, W
 
     best = None
-    lin = _pair_linear(eqs)
+    lin = _pair_linear(arrays)
     if lin is not None:
         _, U, W = start(lin[0])
         best = _pair_refine(U, W, stack, L)

@@ -73,6 +73,7 @@ class Problem:
     notes: list[str] = field(default_factory=list)  # modelling choices said in the output
     _by: dict = field(default_factory=dict)
     _next: dict = field(default_factory=dict)
+    _chains: dict = field(default_factory=dict, repr=False)  # chain() memo (see there)
 
     # ------------------------------------------------------------------ keys
     def _new_key(self, ch: str) -> int:
@@ -85,6 +86,7 @@ class Problem:
     def add_variable(self, kind, role, name, config=None, dim=6) -> Variable:
         ch = {"rigid": "x", "casual": "c", "value": "q", "scale": "g", "intrinsics": "k"}[role]
         v = Variable(self._new_key(ch), kind, role, name, config, dim)
+        self._chains.clear()  # chains name variables' keys
         self.variables.append(v)
         self._by[(role, name, config)] = v
         return v
@@ -182,10 +184,17 @@ class Problem:
         )
 
     def chain(self, ref: ObsRef) -> list[Term]:
-        """``camera_T_target`` of an observation as a list of terms."""
-        terms = [self.edge_term(f, ref.config, True) for f in reversed(ref.cam_path)]
-        terms += [self.edge_term(f, ref.config, False) for f in ref.tgt_path]
-        return simplify(terms)
+        """``camera_T_target`` of an observation as a list of terms.
+
+        Memoised per (configuration, path): a new list each call, of shared (unmodified)
+        terms."""
+        key = (ref.config, tuple(ref.cam_path), tuple(ref.tgt_path))
+        terms = self._chains.get(key)
+        if terms is None:
+            terms = [self.edge_term(f, ref.config, True) for f in reversed(ref.cam_path)]
+            terms += [self.edge_term(f, ref.config, False) for f in ref.tgt_path]
+            terms = self._chains[key] = simplify(terms)
+        return list(terms)
 
     def spec(self, ref: ObsRef) -> ReprojectionSpec:
         ob = self.obs.configurations[ref.config].observations[ref.index]
