@@ -591,36 +591,14 @@ def initial_values(problem: Problem, L: float | None = None, mode: str = "auto")
 
 
 def refine_poses(problem: Problem, init: dict, L: float, poses: list) -> dict:
-    """Least-squares fit of all pose/joint variables to the per-image ``camera_T_target``."""
-    import gtsam
+    """Least-squares fit of all pose/joint variables to the per-image ``camera_T_target``
+    (the residual of ``factors.pose_residual``; Levenberg-Marquardt, at most 20 iterations,
+    relative tolerance 1e-3: a start for the real solve, not an estimate)."""
+    from .factors.pose_residual import PoseFit
 
-    from .factors.pose_residual import make_pose_factor
-
-    graph = gtsam.NonlinearFactorGraph()
-    vals = gtsam.Values()
-    kinds = problem.kinds
-    keys = set()
-    for ref, Q in zip(problem.refs, poses, strict=True):
-        if Q is None:
-            continue
-        terms = problem.chain(ref)
-        f = make_pose_factor(terms, Q, L, kinds)
-        if f is None:
-            continue
-        graph.add(f)
-        keys.update(f.keys())
-    for k in keys:
-        insert_value(vals, k, kinds[k], init[k])
-    params = gtsam.LevenbergMarquardtParams()
-    params.setDiagonalDamping(True)
-    params.setMaxIterations(20)  # a start for the real solve, not an estimate
-    params.setRelativeErrorTol(1e-3)
-    res = gtsam.LevenbergMarquardtOptimizer(graph, vals, params).optimize()
+    fit = PoseFit([problem.chain(ref) for ref in problem.refs], poses, L, problem.kinds)
     out = dict(init)
-    from .factors.values import read_value
-
-    for k in keys:
-        out[k] = read_value(res, k, kinds[k])
+    out.update(fit.fit(init, max_iterations=20, relative_tol=1e-3))
     return out
 
 

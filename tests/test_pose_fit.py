@@ -1,0 +1,100 @@
+"""The batched pose residuals of the initialisation's pose-level fit (``PoseFit``) against the
+per-chain ``pose_residual`` (GTSAM's Logmap), and the numpy SE(3) maps against GTSAM's."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from slrigid.factors.chain import Term, evaluate_chain
+from slrigid.factors.pose_residual import (
+    PoseFit,
+    make_pose_factor,
+    pose_residual,
+    se3_exp,
+    se3_log,
+    se3_log_derivative,
+)
+from slrigid.factors.values import read_value
+from slrigid.initialize import insert_value
+from tests.test_factors import make_chain, rand_pose
+
+
+@pytest.mark.parametrize("scale", [1e-7, 1e-4, 0.3, 2.0, 3.1])
+def test_se3_maps_match_gtsam(scale):
+    rng = np.random.default_rng(11)
+    xis = rng.normal(size=(20, 6))
+    xis[:, :3] *= scale / np.linalg.norm(xis[:, :3], axis=1, keepdims=True)
+    T = se3_exp(xis)
+    logs, H = se3_log(T), se3_log_derivative(se3_log(T))
+    for x, Ti, li, Hi in zip(xis, T, logs, H, strict=True):
+        assert np.allclose(Ti, gtsam.Pose3.Expmap(x).matrix(), atol=1e-12)
+        Hg = np.zeros((6, 6), order="F")
+        lg = gtsam.Pose3.Logmap(gtsam.Pose3(Ti), Hg)
+        assert np.allclose(li, lg, atol=1e-9)
+        assert np.allclose(Hi, Hg, atol=1e-7)
+
+
+def test_batched_residuals_match_pose_residual():
+    rng = np.random.default_rng(12)
+    base, vals, kinds = make_chain(rng)
+    chains, poses = [], []
+    for i in range(7):  # same structure, other constants, known values and keys
+        terms = [Term(t.kind, t.inverse, t.const, t.key, t.value, t.scale_key, t.axis, t.offset)
+                 for t in base]
+        terms[0] = Term("const", const=rand_pose(rng).matrix())
+        terms[6] = Term("revolute", inverse=True, value=0.1 * i, scale_key=7, axis=base[6].axis)
+        if i % 2:
+            terms[3] = Term("pose", key=10 + i)
+            vals[10 + i], kinds[10 + i] = rand_pose(rng).matrix(), "pose"
+        chains.append(terms)
+        poses.append(rand_pose(rng).matrix())
+    chains.append(base[1:4])  # another structure
+    poses.append(rand_pose(rng).matrix())
+    L = 1.7
+    fit = PoseFit(chains, poses, L, kinds)
+    e, J = fit.residuals(fit.pack(vals), True)
+    J = fit.dense(J)
+    col = {k: 6 * i for i, k in enumerate(fit.pose_keys)}
+    col.update({k: 6 * len(fit.pose_keys) + i for i, k in enumerate(fit.scalar_keys)})
+    for i, (terms, Q) in enumerate(zip(chains, poses, strict=True)):
+        e1, jac = pose_residual(terms, Q, L, vals, True, gtsam)
+        assert np.allclose(e[i], e1, atol=1e-10)
+        Ji = np.zeros((6, fit.dim))
+        for k, D in jac.items():
+            Ji[:, col[k]:col[k] + D.shape[1]] += D
+        assert np.allclose(J[i], Ji, atol=1e-8)
+
+
+def test_fit_matches_gtsam_lm():
+    """Converged, the numpy fit and GTSAM's LM on the CustomFactors agree."""
+
+    rng = np.random.default_rng(13)
+    terms, vals, kinds = make_chain(rng)
+    chains, poses = [], []
+    truth = dict(vals)
+    for i in range(12):
+        t = list(terms)
+        t[6] = Term("revolute", inverse=True, value=0.2 * i, scale_key=7, axis=terms[6].axis)
+        t[4] = Term("prismatic", key=20 + i, axis=terms[4].axis)
+        truth[20 + i], kinds[20 + i] = 0.01 * i, "scalar"
+        chains.append(t)
+    for t in chains:
+        T, _ = evaluate_chain(t, truth, False)
+        poses.append(T @ gtsam.Pose3.Expmap(rng.normal(0, 0.01, 6)).matrix())
+    start = {k: (v @ gtsam.Pose3.Expmap(rng.normal(0, 0.05, 6)).matrix() if kinds[k] == "pose"
+                 else v + 0.02) for k, v in truth.items()}
+    fit = PoseFit(chains, poses, 1.0, kinds).fit(start, relative_tol=1e-10, absolute_tol=0)
+    graph, v0 = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for t, Q in zip(chains, poses, strict=True):
+        graph.add(make_pose_factor(t, Q, 1.0, kinds))
+    for k in fit:
+        insert_value(v0, k, kinds[k], start[k])
+    p = gtsam.LevenbergMarquardtParams()
+    p.setDiagonalDamping(True)
+    p.setRelativeErrorTol(1e-10)
+    p.setAbsoluteErrorTol(0)
+    res = gtsam.LevenbergMarquardtOptimizer(graph, v0, p).optimize()
+    for k, x in fit.items():
+        assert np.allclose(x, read_value(res, k, kinds[k]), atol=1e-6)
