@@ -8,7 +8,10 @@ Intrinsics, per intrinsics group (the views of every camera of the group are poo
 - **planar targets** (all target points within 1e-4 of the target's extent of a plane):
   Zhang's closed form as OpenCV implements it in ``cv2.initCameraMatrix2D`` (one
   homography per view; principal point at the image centre, square pixels, no skew,
-  no distortion). It needs views that are not all parallel to each other.
+  no distortion). It needs views that are not all parallel to each other. Computed in
+  numpy for all views at once (:func:`homographies`, :func:`zhang_focal`): the same
+  homographies as ``cv2.findHomography`` (normalised DLT, then the reprojection error
+  minimised) and the same closed form.
 - **non-planar targets** (>= 6 points per view): the direct linear transform of each view
   (``P = K [R | t]``, RQ decomposition); the median focal length over views, principal point
   at the image centre.
@@ -42,6 +45,11 @@ def plane_frame(points: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
     ``plane_points`` have z = 0 and ``target_T_plane @ [p, 1]`` gives the target points.
     """
     P = np.asarray(points, float)
+    if len(P) and (P[:, 2] == P[0, 2]).all():  # the usual board: the same result, sooner
+        T = make_T(np.eye(3), np.array([0.0, 0.0, P[0, 2]]))
+        Q = P - T[:3, 3]
+        Q[:, 2] = 0.0
+        return T, Q
     c = P.mean(axis=0)
     _, s, vt = np.linalg.svd(P - c)
     extent = max(float(s[0]), 1e-300)
@@ -94,10 +102,120 @@ def _dlt_focal(target_points: np.ndarray, image_points: np.ndarray) -> float | N
     return float(f) if np.isfinite(f) and f > 0 else None
 
 
-def intrinsics_from_corners(problem, group: str, cams, hint: dict | None) -> tuple[np.ndarray, str]:
-    """Initial intrinsics vector of one group; and a note saying how it was found."""
-    import cv2
+def homographies(objs: list, imgs: list, iterations: int = 10) -> np.ndarray:
+    """``image ~ H [X, Y, 1]`` per view (``objs``: (n, 2) plane points, ``imgs``: (n, 2)
+    pixels; n >= 4), stacked (V, 3, 3) with ``H[2, 2] = 1``; NaN for a degenerate view.
 
+    As ``cv2.findHomography`` with all points: the DLT on coordinates normalised per axis
+    (centroid, mean absolute deviation), then the reprojection error minimised (Gauss-Newton
+    here, at most ``iterations`` steps; OpenCV: Levenberg-Marquardt, 10).
+    """
+    V, nmax = len(objs), max(len(q) for q in objs)
+    Q, X, m = np.zeros((V, nmax, 2)), np.zeros((V, nmax, 2)), np.zeros((V, nmax))
+    for i, (q, x) in enumerate(zip(objs, imgs, strict=True)):
+        Q[i, : len(q)], X[i, : len(q)], m[i, : len(q)] = q, x, 1.0
+    cnt = m.sum(axis=1)[:, None]
+    with np.errstate(all="ignore"):  # a degenerate view gives inf / nan: dropped below
+        cq, cx = (Q * m[..., None]).sum(1) / cnt, (X * m[..., None]).sum(1) / cnt
+        sq = cnt / (np.abs(Q - cq[:, None]) * m[..., None]).sum(1)
+        sx = cnt / (np.abs(X - cx[:, None]) * m[..., None]).sum(1)
+        q, y = (Q - cq[:, None]) * sq[:, None], (X - cx[:, None]) * sx[:, None]
+        L = np.zeros((V, nmax, 2, 9))
+        L[:, :, 0, 0:2], L[:, :, 0, 2] = q, 1.0
+        L[:, :, 1, 3:5], L[:, :, 1, 5] = q, 1.0
+        L[:, :, 0, 6:8], L[:, :, 0, 8] = -y[..., :1] * q, -y[..., 0]
+        L[:, :, 1, 6:8], L[:, :, 1, 8] = -y[..., 1:] * q, -y[..., 1]
+        L = (L * m[..., None, None]).reshape(V, -1, 9)
+        bad = ~(np.isfinite(L).all(axis=(1, 2)) & np.isfinite(sq).all(1) & np.isfinite(sx).all(1))
+        L[bad] = 0.0
+        _, E = np.linalg.eigh(L.transpose(0, 2, 1) @ L)
+        Hn = E[:, :, 0].reshape(V, 3, 3)
+        Tq = np.zeros((V, 3, 3))
+        Tq[:, 0, 0], Tq[:, 1, 1], Tq[:, 2, 2] = sq[:, 0], sq[:, 1], 1.0
+        Tq[:, :2, 2] = -cq * sq
+        Tx = np.zeros((V, 3, 3))
+        Tx[:, 0, 0], Tx[:, 1, 1], Tx[:, 2, 2] = 1.0 / sx[:, 0], 1.0 / sx[:, 1], 1.0
+        Tx[:, :2, 2] = cx
+        H = Tx @ Hn @ Tq
+        H = H / H[:, 2:, 2:]
+    bad |= ~np.isfinite(H).all(axis=(1, 2))
+    H[bad] = np.eye(3)
+
+    def residual(H):
+        w = H[:, None, 2, 0] * Q[..., 0] + H[:, None, 2, 1] * Q[..., 1] + H[:, None, 2, 2]
+        u = (H[:, None, 0, 0] * Q[..., 0] + H[:, None, 0, 1] * Q[..., 1] + H[:, None, 0, 2]) / w
+        v = (H[:, None, 1, 0] * Q[..., 0] + H[:, None, 1, 1] * Q[..., 1] + H[:, None, 1, 2]) / w
+        return np.stack([u - X[..., 0], v - X[..., 1]], axis=-1) * m[..., None], u, v, w
+
+    with np.errstate(all="ignore"):  # a poor view may project to infinity: not taken
+        r, u, v, w = residual(H)
+        cost = np.einsum("vnk,vnk->v", r, r)
+        for _ in range(iterations):
+            J = np.zeros((V, nmax, 2, 8))
+            qw = Q / w[..., None]
+            J[:, :, 0, 0:2], J[:, :, 0, 2] = qw, 1.0 / w
+            J[:, :, 1, 3:5], J[:, :, 1, 5] = qw, 1.0 / w
+            J[:, :, 0, 6:8], J[:, :, 1, 6:8] = -u[..., None] * qw, -v[..., None] * qw
+            J = (J * m[..., None, None]).reshape(V, -1, 8)
+            Jt = J.transpose(0, 2, 1)
+            A, g = Jt @ J, (Jt @ r.reshape(V, -1, 1))[..., 0]
+            A[bad] = np.eye(8)
+            try:
+                dh = -np.linalg.solve(A + 1e-12 * np.eye(8) * np.trace(A, axis1=1, axis2=2)[:, None, None],
+                                      g[..., None])[..., 0]
+            except np.linalg.LinAlgError:
+                break
+            Hn = H.reshape(V, 9).copy()
+            Hn[:, :8] += dh
+            Hn = Hn.reshape(V, 3, 3)
+            rn, un, vn, wn = residual(Hn)
+            cn = np.einsum("vnk,vnk->v", rn, rn)
+            better = (cn < cost) & ~bad
+            if not better.any():
+                break
+            gain = (cost - cn) / np.maximum(cost, 1e-300)
+            H[better], cost[better] = Hn[better], cn[better]
+            r[better], u[better], v[better], w[better] = rn[better], un[better], vn[better], wn[better]
+            if not (gain[better] > 1e-10).any():
+                break
+    H[bad] = np.nan
+    return H
+
+
+def zhang_focal(H: np.ndarray, image_size) -> float:
+    """OpenCV's ``initCameraMatrix2D`` (aspect ratio 1) from homographies (V, 3, 3): the
+    principal point at the image centre, ``1 / f^2`` by least squares from the orthogonality
+    of each view's (h1, h2) and of its diagonals; ``f`` the mean of the x and y focal lengths."""
+    w, h = image_size
+    c = np.array([(w - 1) * 0.5 if w else 0.5, (h - 1) * 0.5 if h else 0.5])
+    H = np.array(H, float)
+    H[:, :2, :] -= c[None, :, None] * H[:, 2:3, :]
+    a, b = H[:, :, 0], H[:, :, 1]
+    d1, d2 = (a + b) * 0.5, (a - b) * 0.5
+    a, b, d1, d2 = (x / np.linalg.norm(x, axis=1, keepdims=True) for x in (a, b, d1, d2))
+    A = np.stack([a[:, 0] * b[:, 0], a[:, 1] * b[:, 1], d1[:, 0] * d2[:, 0], d1[:, 1] * d2[:, 1]],
+                 axis=1).reshape(-1, 2)
+    rhs = np.stack([-a[:, 2] * b[:, 2], -d1[:, 2] * d2[:, 2]], axis=1).reshape(-1)
+    f, *_ = np.linalg.lstsq(A, rhs, rcond=None)
+    with np.errstate(divide="ignore"):
+        fx, fy = np.sqrt(np.abs(1.0 / f))
+    return float((fx + fy) / 2.0)
+
+
+class PlaneFrames(dict):
+    """:func:`plane_frame` of each observation's target points, memoised by
+    ``(configuration, index)`` (the intrinsics and the PnP both need it)."""
+
+    def get_frame(self, ci: int, oi: int, ob):
+        r = self.get((ci, oi))
+        if r is None:
+            r = self[(ci, oi)] = plane_frame(ob.target_points)
+        return r
+
+
+def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
+                            planes: PlaneFrames | None = None) -> tuple[np.ndarray, str]:
+    """Initial intrinsics vector of one group; and a note saying how it was found."""
     names = cams[0].param_names
     fixed = set(cams[0].fix)
     hint = hint or {}
@@ -110,10 +228,11 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None) -> tup
     cam_names = {c.name for c in cams}
     w, h = cams[0].image_size
     planar_obj, planar_img, focals = [], [], []
-    for _, _, _, ob in problem.obs.iter_observations():
+    planes = PlaneFrames() if planes is None else planes
+    for ci, oi, _, ob in problem.obs.iter_observations():
         if ob.camera not in cam_names or len(ob.image_points) < 4:
             continue
-        T, Q = plane_frame(ob.target_points)
+        T, Q = planes.get_frame(ci, oi, ob)
         if T is not None:
             planar_obj.append(Q.astype(np.float64))
             planar_img.append(np.asarray(ob.image_points, np.float64))
@@ -126,9 +245,11 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None) -> tup
     f = None
     how = ""
     if len(planar_obj) >= 2:
-        K = cv2.initCameraMatrix2D(planar_obj, planar_img, (int(w), int(h)), 1.0)
-        if np.all(np.isfinite(K)) and K[0, 0] > 0:
-            f = float(K[0, 0])
+        H = homographies([q[:, :2] for q in planar_obj], planar_img)
+        H = H[np.isfinite(H).all(axis=(1, 2))]
+        fz = zhang_focal(H, (int(w), int(h))) if len(H) >= 2 else np.nan
+        if np.isfinite(fz) and fz > 0:
+            f = fz
             how = f"Zhang's closed form over {len(planar_obj)} planar views"
     if f is None and focals:
         f = float(np.median(focals))
@@ -145,15 +266,17 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None) -> tup
     return vec, f"{label}: {how} (f = {f:.6g} px)"
 
 
-def pose_candidates(K: np.ndarray, dist, target_points, image_points) -> list[np.ndarray]:
+def pose_candidates(K: np.ndarray, dist, target_points, image_points,
+                    plane=None) -> list[np.ndarray]:
     """``camera_T_target`` candidates by PnP, best reprojection first; [] when PnP fails.
 
     A planar target gives IPPE's two solutions (a small or distant board is often ambiguous
     between a pose and its mirror tilt; the tree's consistency picks between them).
+    ``plane``: :func:`plane_frame` of the target points, if already known.
     """
     import cv2
 
-    T_tp, Q = plane_frame(target_points)
+    T_tp, Q = plane_frame(target_points) if plane is None else plane
     img = np.asarray(image_points, np.float64).reshape(-1, 1, 2)
     if T_tp is not None:
         if len(Q) < 4:
@@ -168,11 +291,14 @@ def pose_candidates(K: np.ndarray, dist, target_points, image_points) -> list[np
     except cv2.error:
         return []
     out = []
+    plane_T_target = inv_T(T_tp)
     for rvec, tvec in zip(rvecs[:n], tvecs[:n], strict=True):
-        if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+        if not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
             continue
-        R, _ = cv2.Rodrigues(rvec)
-        T = make_T(R, np.asarray(tvec, float).ravel()) @ inv_T(T_tp)
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T[:3, 3] = tvec.ravel()
+        T = T @ plane_T_target
         if T[2, 3] > 0:
             out.append(T)
     return out

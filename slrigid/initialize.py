@@ -37,6 +37,7 @@ from collections import defaultdict
 import numpy as np
 
 from .corners_init import (
+    PlaneFrames,
     camera_matrix,
     intrinsics_from_corners,
     opencv_distortion,
@@ -97,9 +98,11 @@ def group_hint(problem: Problem, cams) -> dict | None:
     return None
 
 
-def initial_intrinsics(problem: Problem, mode: str = "auto") -> tuple[dict[int, np.ndarray], list[str]]:
+def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames | None = None,
+                       ) -> tuple[dict[int, np.ndarray], list[str]]:
     """Intrinsics vector per group: from ``cameras.<name>.initial`` (first camera of the group
-    that has it) or from the corners, as ``mode`` says; and notes on how."""
+    that has it) or from the corners, as ``mode`` says; and notes on how. ``planes``: a
+    memo of the targets' plane frames, shared with :func:`observation_poses`."""
     out, notes = {}, []
     for group, cams in problem.setup.groups().items():
         var = problem.var("intrinsics", group)
@@ -120,15 +123,18 @@ def initial_intrinsics(problem: Problem, mode: str = "auto") -> tuple[dict[int, 
                 f"camera(s) {', '.join(c.name for c in cams)} (initialisation mode `hints`; use "
                 "`auto` or `corners` to estimate them from the corners)"
             )
-        out[var.key], note = intrinsics_from_corners(problem, group, cams, hint)
+        out[var.key], note = intrinsics_from_corners(problem, group, cams, hint, planes)
         notes.append(f"initial {note}")
     return out, notes
 
 
-def observation_poses(problem: Problem, intr: dict, mode: str = "auto") -> tuple[list, int]:
+def observation_poses(problem: Problem, intr: dict, mode: str = "auto",
+                      planes: PlaneFrames | None = None) -> tuple[list, int]:
     """Candidate ``camera_T_target`` per ``problem.refs`` entry (the hint, or PnP's solutions,
     best first; [] if neither works), and the number of images posed by PnP."""
     out, n_pnp = [], 0
+    planes = PlaneFrames() if planes is None else planes
+    lens = {}  # camera -> (K, OpenCV distortion)
     for ref in problem.refs:
         ob = problem.obs.configurations[ref.config].observations[ref.index]
         if ob.initial_pose is not None and mode != "corners":
@@ -137,11 +143,14 @@ def observation_poses(problem: Problem, intr: dict, mode: str = "auto") -> tuple
         if mode == "hints":
             out.append([])
             continue
-        cam = problem.setup.camera(ref.camera)
-        vec = intr[problem.var("intrinsics", cam.group).key]
-        K = camera_matrix(vec, cam.param_names)
-        cands = pose_candidates(K, opencv_distortion(vec, cam.param_names), ob.target_points,
-                                ob.image_points)
+        if ref.camera not in lens:
+            cam = problem.setup.camera(ref.camera)
+            vec = intr[problem.var("intrinsics", cam.group).key]
+            lens[ref.camera] = (camera_matrix(vec, cam.param_names),
+                                opencv_distortion(vec, cam.param_names))
+        K, dist = lens[ref.camera]
+        cands = pose_candidates(K, dist, ob.target_points, ob.image_points,
+                                planes.get_frame(ref.config, ref.index, ob))
         n_pnp += bool(cands)
         out.append(cands)
     return out, n_pnp
@@ -546,8 +555,9 @@ def initial_values(problem: Problem, L: float | None = None, mode: str = "auto")
     """Initial numpy values of every variable (see the module text); and notes on how."""
     if mode not in MODES:
         raise InputError(f"initialisation mode {mode!r}: expected one of {', '.join(MODES)}")
-    init, notes = initial_intrinsics(problem, mode)
-    poses, n_pnp = observation_poses(problem, init, mode)
+    planes = PlaneFrames()
+    init, notes = initial_intrinsics(problem, mode, planes)
+    poses, n_pnp = observation_poses(problem, init, mode, planes)
     if n_pnp:
         notes.append(f"initial camera_T_target of {n_pnp} image(s) by PnP from the corners")
     L = scene_size(problem, poses=[c[0] if c else None for c in poses]) if L is None else L

@@ -1,0 +1,58 @@
+"""The numpy homographies and Zhang closed form of ``slrigid.corners_init`` against OpenCV's
+``findHomography`` / ``initCameraMatrix2D``, and the plane frame's fast path."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from slrigid.corners_init import homographies, plane_frame, zhang_focal
+
+
+def _views(rng, n_views=8, f=900.0, size=(1280, 960), noise=0.3):
+    gx, gy = np.meshgrid(np.arange(8) * 30.0, np.arange(6) * 30.0)
+    board = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
+    K = np.array([[f, 0, (size[0] - 1) / 2], [0, f, (size[1] - 1) / 2], [0, 0, 1.0]])
+    objs, imgs = [], []
+    for i in range(n_views):
+        rvec = rng.normal(0, 0.4, 3)
+        tvec = np.array([-100.0, -80.0, 600.0 + 50 * i])
+        x, _ = cv2.projectPoints(board, rvec, tvec, K, None)
+        x = x.reshape(-1, 2) + rng.normal(0, noise, (len(board), 2))
+        keep = slice(None) if i % 3 else slice(0, 40)  # views with fewer points too
+        objs.append(board[keep, :2].copy())
+        imgs.append(x[keep])
+    return objs, imgs, size
+
+
+def test_homographies_and_focal_match_opencv():
+    rng = np.random.default_rng(21)
+    objs, imgs, size = _views(rng)
+    H = homographies(objs, imgs)
+    for Hi, q, x in zip(H, objs, imgs, strict=True):
+        Hcv, _ = cv2.findHomography(q, x)
+        assert np.allclose(Hi, Hcv, rtol=1e-4, atol=1e-6 * np.abs(Hcv).max())
+    K = cv2.initCameraMatrix2D([np.c_[q, np.zeros(len(q))] for q in objs], imgs, size, 1.0)
+    assert abs(zhang_focal(H, size) / K[0, 0] - 1) < 1e-5
+    Hcv = np.array([cv2.findHomography(q, x)[0] for q, x in zip(objs, imgs, strict=True)])
+    assert np.isclose(zhang_focal(Hcv, size), K[0, 0], rtol=1e-10)
+
+
+def test_degenerate_view_is_nan():
+    rng = np.random.default_rng(22)
+    objs, imgs, _ = _views(rng, n_views=3)
+    objs[1] = np.zeros_like(objs[1])  # all points at one place
+    H = homographies(objs, imgs)
+    assert np.isnan(H[1]).all() and np.isfinite(H[[0, 2]]).all()
+
+
+def test_plane_frame_fast_path_is_the_general_result():
+    rng = np.random.default_rng(23)
+    P = np.c_[rng.normal(size=(30, 2)) * 50, np.full(30, 7.0)]
+    T, Q = plane_frame(P)
+    assert np.allclose(T[:3, :3], np.eye(3)) and np.allclose(T[:3, 3], [0, 0, 7.0])
+    assert np.allclose(Q[:, :2], P[:, :2]) and not Q[:, 2].any()
+    P2 = P.copy()
+    P2[0, 2] += 1e-9  # not exactly constant: the general path, the same frame
+    T2, Q2 = plane_frame(P2)
+    assert np.allclose(T2, T) and np.allclose(Q2, Q, atol=1e-6)
