@@ -49,12 +49,14 @@ from .kinematics import make_T
 from .pose_solvers import (
     average_poses,
     ax_xb_axes,
+    ax_xb_dofs,
     ax_xb_finish,
     cube_rotations,
     inv_T_stack,
     invert_chain,
     pairings,
     pose_distance,
+    pose_distances,
     robust_pick,
     rotvecs,
     solve_pair,
@@ -165,6 +167,7 @@ class _Propagator:
         self._inst: dict = {}
         self._terms: dict = {}  # (frame, config, inverted) -> see _term
         self._chains: dict = {}  # (config, chain) -> see _chain_terms
+        self._batched: set = set()  # frames whose known matrices are done (_scalar_joints)
         self._est_inv: dict = {}  # instance -> (estimate, its inverse)
         self._bytes: dict = {}  # id(matrix) -> (matrix, its grouping key)
         self.items = []
@@ -186,6 +189,7 @@ class _Propagator:
         """Once every edge has an estimate: each image takes the PnP alternative closest to
         what the tree predicts for it (an image never used to estimate anything keeps its
         first alternative until now)."""
+        which, alts, preds = [], [], []
         for n, (ref, chain, _) in enumerate(self.items):
             if len(self.alts[n]) < 2:
                 continue
@@ -193,7 +197,17 @@ class _Propagator:
             if any(M is None for M in mats):
                 continue
             T = _product(mats)
-            self.pick(n, int(np.argmin([pose_distance(Qa, T, self.L) for Qa in self.alts[n]])))
+            which.append(n)
+            alts += self.alts[n]
+            preds += [T] * len(self.alts[n])
+        if not which:
+            return
+        dist = pose_distances(np.array(alts), np.array(preds), self.L)  # pose_distance each
+        k = 0
+        for n in which:
+            m = len(self.alts[n])
+            self.pick(n, int(np.argmin(dist[k:k + m])))
+            k += m
 
     # instance of an edge in a configuration, or None if the edge is known
     def instance(self, frame: str, ci: int):
@@ -243,6 +257,8 @@ class _Propagator:
         (inverted if ``inv``); memoised."""
         key = (frame, ci, inv)
         r = self._terms.get(key)
+        if r is None and self._scalar_joints(frame):
+            r = self._terms.get(key)
         if r is None:
             inst = self.instance(frame, ci)
             if inst is not None:
@@ -252,6 +268,41 @@ class _Propagator:
                 r = (None, inv_T(M) if inv else M)
             self._terms[key] = r
         return r
+
+    def _scalar_joints(self, frame: str) -> bool:
+        """For a revolute / prismatic joint of measured value: its matrix (and inverse) in
+        every configuration measuring it, all at once (as :meth:`_known_T`); False if
+        ``frame`` is no such joint or has been done."""
+        if frame.startswith("#") or frame in self._batched:
+            return False
+        self._batched.add(frame)
+        j = self.p.setup.frame(frame).joint
+        if not j.is_scalar_joint or j.value == "unknown":
+            return False
+        cis = [ci for ci, cfg in enumerate(self.p.obs.configurations) if frame in cfg.measured]
+        if not cis:
+            return False
+        th = np.array([float(self.p.obs.configurations[ci].measured[frame]) for ci in cis]) + j.offset
+        a = np.asarray(j.axis, float)
+        T = np.zeros((len(cis), 4, 4))
+        T[:, 3, 3] = 1.0
+        if j.type == "revolute":
+            k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+            T[:, :3, :3] = (np.eye(3) + np.sin(th)[:, None, None] * k
+                            + (1.0 - np.cos(th))[:, None, None] * (k @ k))
+        else:
+            T[:, :3, :3] = np.eye(3)
+            T[:, :3, 3] = th[:, None] * a
+        Ti = inv_T_stack(T)
+        for ci, M, Mi in zip(cis, T, Ti, strict=True):
+            self._known[(frame, ci)] = M
+            self._terms[(frame, ci, False)] = (None, M)
+            self._terms[(frame, ci, True)] = (None, Mi)
+        return True
+
+    def _n_unknown(self, ci: int, chain: list) -> int:
+        est = self.est
+        return sum(inst is not None and inst not in est for inst, _, _ in self._chain_terms(ci, chain))
 
     def _inverse(self, inst, X: np.ndarray) -> np.ndarray:
         """``inv_T(X)`` of an estimate, memoised while ``X`` is the estimate."""
@@ -292,10 +343,10 @@ class _Propagator:
         while True:
             cands = defaultdict(list)  # instance -> [(item, [estimate per alternative])]
             for n, (ref, chain, Q) in enumerate(self.items):
+                if Q is None or self._n_unknown(ref.config, chain) != 1:
+                    continue
                 mats = self.mats(ref, chain)
                 unk = [i for i, M in enumerate(mats) if M is None]
-                if len(unk) != 1 or Q is None:
-                    continue
                 i = unk[0]
                 Ai, Bi = inv_T(_product(mats[:i])), inv_T(_product(mats[i + 1 :]))
                 f, inv = chain[i]
@@ -350,7 +401,7 @@ class _Propagator:
         groups = defaultdict(list)
         extra = self.composites()
         for n, (ref, chain, Q) in enumerate(self.items + extra):
-            if Q is None:
+            if Q is None or self._n_unknown(ref.config, chain) != 2:
                 continue
             mats = self.mats(ref, chain)
             unk = [i for i, M in enumerate(mats) if M is None]
@@ -433,17 +484,20 @@ class _Propagator:
         ia, ib = np.concatenate(idx, axis=1)
         A, B = G[ia] @ inv_T_stack(G[ib]), K[ia] @ inv_T_stack(K[ib])
         rv = rotvecs(np.concatenate([A[:, :3, :3], B[:, :3, :3]]))
-        best, n, lo = None, len(A), 0
-        for (inst, inv, _), pairs in zip(todo, idx, strict=True):
+        n = len(A)
+        starts = np.cumsum([0] + [pairs.shape[1] for pairs in idx[:-1]])
+        dofs = ax_xb_dofs(rv[:n], rv[n:], starts)
+        best, lo = None, 0
+        for (inst, inv, _), pairs, dof in zip(todo, idx, dofs, strict=True):
             hi = lo + pairs.shape[1]
             if best is not None and best[1] == 0:
                 break  # a fully determined edge found; take it
-            axes = ax_xb_axes(A[lo:hi], B[lo:hi], rv=(rv[lo:hi], rv[n + lo:n + hi]))
-            lo = hi
-            if axes is None or (best is not None and axes[0] >= best[1]):
+            sl, lo = slice(lo, hi), hi
+            if dof is None or (best is not None and dof >= best[1]):
                 continue  # no rotational information, or no better than the best so far
-            X = ax_xb_finish(axes)
-            best = (inst, axes[0], inv_T(X) if inv else X)
+            axes = ax_xb_axes(A[sl], B[sl], rv=(rv[:n][sl], rv[n:][sl]))
+            X = ax_xb_finish((dof, axes[1]))
+            best = (inst, dof, inv_T(X) if inv else X)
         if best is None:
             return False
         self.est[best[0]] = best[2]

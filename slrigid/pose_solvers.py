@@ -64,6 +64,15 @@ def _pair_residual(U, W, eqs, L) -> np.ndarray:
     return np.concatenate([rotvecs(E[:, :3, :3]), E[:, :3, 3] / L], axis=1).ravel()
 
 
+def _pair_residuals(Us, Ws, eqs, L) -> np.ndarray:
+    """:func:`_pair_residual` for stacks of ``(U, W)`` (k, 4, 4) -> (k, 6 n)."""
+    Binv, M = eqs
+    E = Binv[None] @ (Us[:, None] @ M[None] @ Ws[:, None])
+    k, n = E.shape[:2]
+    rv = rotvecs(E[..., :3, :3].reshape(-1, 3, 3)).reshape(k, n, 3)
+    return np.concatenate([rv, E[..., :3, 3] / L], axis=2).reshape(k, -1)
+
+
 def _pair_refine(U, W, eqs, L, iterations: int = 20):
     """Levenberg-Marquardt on ``B_o^-1 U M_o W = I`` (rotation [rad], translation / L);
     returns ``(U, W, cost, J)`` with the Jacobian at the end point."""
@@ -71,12 +80,11 @@ def _pair_refine(U, W, eqs, L, iterations: int = 20):
     r = _pair_residual(U, W, eqs, L)
     cost = float(r @ r)
     h = 1e-6
-    steps = [_exp(h * np.eye(6)[i]) for i in range(6)]
+    steps = np.array([_exp(h * np.eye(6)[i]) for i in range(6)])
     for _ in range(iterations):
-        J = np.empty((len(r), 12))
-        for i in range(6):
-            J[:, i] = (_pair_residual(U @ steps[i], W, eqs, L) - r) / h
-            J[:, 6 + i] = (_pair_residual(U, W @ steps[i], eqs, L) - r) / h
+        Us = np.concatenate([U @ steps, np.broadcast_to(U, (6, 4, 4))])
+        Ws = np.concatenate([np.broadcast_to(W, (6, 4, 4)), W @ steps])
+        J = ((_pair_residuals(Us, Ws, eqs, L) - r) / h).T
         H, g = J.T @ J, J.T @ r
         done = False
         while True:
@@ -149,6 +157,13 @@ def pose_distance(A: np.ndarray, B: np.ndarray, L: float) -> float:
     return float(ang + np.linalg.norm(D[:3, 3]) / L)
 
 
+def pose_distances(A: np.ndarray, B: np.ndarray, L: float) -> np.ndarray:
+    """:func:`pose_distance` of each pair of two stacks (n, 4, 4)."""
+    D = inv_T_stack(A) @ B
+    ang = np.arccos(np.clip((np.trace(D[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1))
+    return ang + np.linalg.norm(D[:, :3, 3], axis=1) / L
+
+
 def robust_pick(groups: list[list[np.ndarray]], L: float, tol: float = 0.15) -> list[int]:
     """For estimates of one transform from several images (each with one or more
     alternatives), the alternative per image that agrees with most of the others: the
@@ -216,6 +231,22 @@ def ax_xb_axes(A: np.ndarray, B: np.ndarray, tol_rot: float = 1e-2, rv=None):
     sv = np.linalg.svd(bu, compute_uv=False)
     dof = 0 if len(sv) > 1 and sv[1] > 0.05 * sv[0] else 2
     return dof, (A, B, al, be, bu)
+
+
+def ax_xb_dofs(al: np.ndarray, be: np.ndarray, starts: np.ndarray, tol_rot: float = 1e-2) -> list:
+    """The dof :func:`ax_xb_axes` finds (None: no rotational information) for many groups
+    of rotation vectors at once: ``al``, ``be`` (n, 3), group ``g`` the rows from
+    ``starts[g]`` to the next start. The singular values of the unit axes are taken as the
+    square roots of the eigenvalues of their Gram matrix (the same up to rounding)."""
+    na, nb = np.linalg.norm(al, axis=1), np.linalg.norm(be, axis=1)
+    ok = (na > tol_rot) & (nb > tol_rot) & (np.abs(na - nb) < 0.2 * np.maximum(nb, tol_rot))
+    bu = be / np.where(ok, nb, 1.0)[:, None] * ok[:, None]
+    gram = np.add.reduceat((bu[:, :, None] * bu[:, None, :]).reshape(-1, 9), starts, axis=0)
+    cnt = np.add.reduceat(ok.astype(int), starts)
+    ev = np.linalg.eigvalsh(gram.reshape(-1, 3, 3))
+    sv = np.sqrt(np.maximum(ev[:, ::-1], 0.0))
+    spread = (cnt >= 2) & (sv[:, 1] > 0.05 * sv[:, 0])
+    return [None if c == 0 else (0 if sp else 2) for c, sp in zip(cnt, spread, strict=True)]
 
 
 def ax_xb_finish(axes) -> np.ndarray:
