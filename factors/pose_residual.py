@@ -236,6 +236,8 @@ class PoseFit:
                     sp["scol"] = None if no_scale else np.array([col[t.scale_key] for t in ts])
                 specs.append(sp)
             self.groups.append((np.array(members), Qinv, specs))
+        self.order = (np.concatenate([g[0] for g in self.groups]) if self.groups
+                      else np.zeros(0, int))
 
     def pack(self, vals: dict):
         P = np.array([vals[k] for k in self.pose_keys], float).reshape(-1, 4, 4)
@@ -253,9 +255,8 @@ class PoseFit:
         group ``(rows, Jc (m, 6, c), cols (m, c))``: the Jacobian of those residual rows
         over the columns ``cols`` of the variable vector (repeated columns add up)."""
         P, S = x
-        e = np.empty((self.n, 6))
-        J = [] if want_jac else None
-        for rows, Qinv, specs in self.groups:
+        state, rel = [], []  # per group: (suffix products, joint values); Q^-1 T
+        for _rows, Qinv, specs in self.groups:
             Ms, joint = [], []
             for sp in specs:
                 kind = sp["kind"]
@@ -280,11 +281,17 @@ class PoseFit:
             suf = [None] * (m + 1)  # suf[j] = M_j ... M_{m-1}; None: the identity
             for j in range(m - 1, -1, -1):
                 suf[j] = Ms[j] if suf[j + 1] is None else Ms[j] @ suf[j + 1]
-            xi = se3_log(Qinv @ suf[0])
-            e[rows] = self.w * xi
-            if not want_jac:
-                continue
-            Hl = self.w[:, None] * se3_log_derivative(xi)
+            rel.append(Qinv @ suf[0])
+            state.append((suf, joint))
+        xi = np.empty((self.n, 6))
+        xi[self.order] = se3_log(np.concatenate(rel))  # all groups at once
+        e = self.w * xi
+        if not want_jac:
+            return e, None
+        Hall = self.w[:, None] * se3_log_derivative(xi)
+        J = []
+        for (rows, _Qinv, specs), (suf, joint) in zip(self.groups, state, strict=True):
+            Hl = Hall[rows]
             blocks, cols = [], []
             jq = 0
             for j, sp in enumerate(specs):

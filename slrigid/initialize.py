@@ -447,36 +447,38 @@ class _Propagator:
         beyond X up to known terms, ``P_i X K_i S = Q_i``, give ``A X = X B`` with
         ``A = P_i^-1 Q_i Q_j^-1 P_j`` and ``B = K_i K_j^-1`` (the common rest S cancels); the
         same from the other end of the chain. Solved by :func:`solve_ax_xb`."""
-        groups = defaultdict(list)
+        groups = defaultdict(list)  # -> rows (P, Q, K): P X K S = Q
+        est = self.est
         for ref, chain, Q in self.items + self.composites():
             if Q is None:
                 continue
-            insts = [self.instance(f, ref.config) for f, _ in chain]
+            terms = self._chain_terms(ref.config, chain)
+            insts = [inst for inst, _, _ in terms]
+            unk = [i for i, inst in enumerate(insts) if inst is not None and inst not in est]
+            if not unk:
+                continue
             for rev in (False, True):
+                if insts[unk[-1] if rev else unk[0]][1] is not None:
+                    continue  # only constant (rigid) edges
                 ch = [(f, not inv) for f, inv in reversed(chain)] if rev else chain
                 ms = self.mats(ref, ch)
                 ins = insts[::-1] if rev else insts
-                unk = [i for i, M in enumerate(ms) if M is None]
-                if not unk:
-                    continue
-                p = unk[0]
-                if ins[p][1] is not None:  # only constant (rigid) edges
-                    continue
-                m = unk[1] if len(unk) > 1 else len(ms)
+                p = len(ms) - 1 - unk[-1] if rev else unk[0]
+                m = (len(ms) - 1 - unk[-2] if rev else unk[1]) if len(unk) > 1 else len(ms)
                 rest = tuple(
                     (ins[i], ch[i][1]) if ms[i] is None else self._key_bytes(ms[i])
                     for i in range(m, len(ms))
                 )
-                Qv = inv_T(Q) if rev else Q
-                groups[(ins[p], ch[p][1], rest)].append((inv_T(_product(ms[:p])) @ Qv,
-                                                         _product(ms[p + 1 : m])))
+                groups[(ins[p], ch[p][1], rest)].append(
+                    (_product(ms[:p]), self._q_inverse(Q) if rev else Q, _product(ms[p + 1 : m])))
         todo = [(inst, inv, rows) for (inst, inv, _), rows in
                 sorted(groups.items(), key=lambda kv: -len(kv[1])) if len(rows) >= 2]
         if not todo:
             return False
         # the relative motions of every group at once: A = G_a G_b^-1, B = K_a K_b^-1
-        G = np.array([g for _, _, rows in todo for g, _ in rows])
-        K = np.array([k for _, _, rows in todo for _, k in rows])
+        G = (inv_T_stack(np.array([P for _, _, rows in todo for P, _, _ in rows]))
+             @ np.array([Q for _, _, rows in todo for _, Q, _ in rows]))
+        K = np.array([k for _, _, rows in todo for _, _, k in rows])
         idx, start = [], 0
         for _, _, rows in todo:
             idx.append(np.array(pairings(len(rows))).T + start)
@@ -502,6 +504,13 @@ class _Propagator:
             return False
         self.est[best[0]] = best[2]
         return True
+
+    def _q_inverse(self, Q: np.ndarray) -> np.ndarray:
+        """``inv_T(Q)`` of a hint, memoised per matrix object."""
+        c = self._bytes.get(("inv", id(Q)))
+        if c is None or c[0] is not Q:
+            c = self._bytes[("inv", id(Q))] = (Q, inv_T(Q))
+        return c[1]
 
     def _key_bytes(self, M: np.ndarray) -> bytes:
         """A known matrix as a grouping key (rounded to 1e-9), memoised per matrix object."""
