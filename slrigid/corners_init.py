@@ -204,13 +204,37 @@ def zhang_focal(H: np.ndarray, image_size) -> float:
 
 class PlaneFrames(dict):
     """:func:`plane_frame` of each observation's target points, memoised by
-    ``(configuration, index)`` (the intrinsics and the PnP both need it)."""
+    ``(configuration, index)`` (the intrinsics and the PnP both need it); and the planar
+    views' :func:`homographies`."""
+
+    def __init__(self):
+        super().__init__()
+        self.H: dict = {}
 
     def get_frame(self, ci: int, oi: int, ob):
         r = self.get((ci, oi))
         if r is None:
             r = self[(ci, oi)] = plane_frame(ob.target_points)
         return r
+
+    def homographies(self, problem, keys: list) -> np.ndarray:
+        """Homographies (V, 3, 3) of the planar views ``keys`` (``(configuration, index)``),
+        those not known yet computed together."""
+        missing = [k for k in keys if k not in self.H]
+        if missing:
+            obs = problem.obs.configurations
+            objs = [self.get_frame(ci, oi, obs[ci].observations[oi])[1][:, :2] for ci, oi in missing]
+            imgs = [np.asarray(obs[ci].observations[oi].image_points, np.float64)
+                    for ci, oi in missing]
+            self.H.update(zip(missing, homographies(objs, imgs), strict=True))
+        return np.array([self.H[k] for k in keys]).reshape(-1, 3, 3)
+
+    def planar_views(self, problem, cam_names) -> list:
+        """``(configuration, index)`` of the views of those cameras with >= 4 points of a
+        planar target."""
+        return [(ci, oi) for ci, oi, _, ob in problem.obs.iter_observations()
+                if ob.camera in cam_names and len(ob.image_points) >= 4
+                and self.get_frame(ci, oi, ob)[0] is not None]
 
 
 def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
@@ -227,15 +251,14 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
             )
     cam_names = {c.name for c in cams}
     w, h = cams[0].image_size
-    planar_obj, planar_img, focals = [], [], []
+    planar, focals = [], []
     planes = PlaneFrames() if planes is None else planes
     for ci, oi, _, ob in problem.obs.iter_observations():
         if ob.camera not in cam_names or len(ob.image_points) < 4:
             continue
-        T, Q = planes.get_frame(ci, oi, ob)
+        T, _Q = planes.get_frame(ci, oi, ob)
         if T is not None:
-            planar_obj.append(Q.astype(np.float64))
-            planar_img.append(np.asarray(ob.image_points, np.float64))
+            planar.append((ci, oi))
         else:
             f = _dlt_focal(ob.target_points, ob.image_points)
             if f is not None:
@@ -244,13 +267,13 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
         f"camera {cams[0].name!r}")
     f = None
     how = ""
-    if len(planar_obj) >= 2:
-        H = homographies([q[:, :2] for q in planar_obj], planar_img)
+    if len(planar) >= 2:
+        H = planes.homographies(problem, planar)
         H = H[np.isfinite(H).all(axis=(1, 2))]
         fz = zhang_focal(H, (int(w), int(h))) if len(H) >= 2 else np.nan
         if np.isfinite(fz) and fz > 0:
             f = fz
-            how = f"Zhang's closed form over {len(planar_obj)} planar views"
+            how = f"Zhang's closed form over {len(planar)} planar views"
     if f is None and focals:
         f = float(np.median(focals))
         how = f"DLT over {len(focals)} non-planar views"
@@ -258,7 +281,7 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
         raise InputError(
             f"{problem.obs.source}: cannot estimate the intrinsics of {label} from the corners: "
             f"it needs >= 2 views of a planar target (or >= 1 of a non-planar one with >= 6 "
-            f"points); it has {len(planar_obj)} planar and {len(focals)} usable non-planar views. "
+            f"points); it has {len(planar)} planar and {len(focals)} usable non-planar views. "
             f"Give cameras.{cams[0].name}.initial or more views"
         )
     start = {"fx": f, "fy": f, "cx": (w - 1) / 2.0, "cy": (h - 1) / 2.0}

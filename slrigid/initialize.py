@@ -106,6 +106,13 @@ def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames
     that has it) or from the corners, as ``mode`` says; and notes on how. ``planes``: a
     memo of the targets' plane frames, shared with :func:`observation_poses`."""
     out, notes = {}, []
+    if mode != "hints":  # the homographies of every group's planar views, together
+        planes = PlaneFrames() if planes is None else planes
+        names = {c.name for cams in problem.setup.groups().values()
+                 if mode == "corners" or group_hint(problem, cams) is None for c in cams}
+        keys = planes.planar_views(problem, names)
+        if len(keys) >= 2:
+            planes.homographies(problem, keys)
     for group, cams in problem.setup.groups().items():
         var = problem.var("intrinsics", group)
         hint = group_hint(problem, cams)
