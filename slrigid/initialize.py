@@ -175,6 +175,7 @@ class _Propagator:
         self._terms: dict = {}  # (frame, config, inverted) -> see _term
         self._chains: dict = {}  # (config, chain) -> see _chain_terms
         self._batched: set = set()  # frames whose known matrices are done (_scalar_joints)
+        self._by_id: dict = {}  # id(chain list) -> (the list, config, memo): see _chain_terms
         self._est_inv: dict = {}  # instance -> (estimate, its inverse)
         self._bytes: dict = {}  # id(matrix) -> (matrix, its grouping key)
         self.items = []
@@ -309,7 +310,15 @@ class _Propagator:
 
     def _n_unknown(self, ci: int, chain: list) -> int:
         est = self.est
-        return sum(inst is not None and inst not in est for inst, _, _ in self._chain_terms(ci, chain))
+        return sum(inst not in est for inst in self._chain_insts(ci, chain))
+
+    def _chain_insts(self, ci: int, chain: list) -> list:
+        """The instances (unknown edges) of a chain's terms, in order."""
+        c = self._by_id.get(("insts", id(chain)))
+        if c is None or c[0] is not chain or c[1] != ci:
+            insts = [inst for inst, _, _ in self._chain_terms(ci, chain) if inst is not None]
+            c = self._by_id[("insts", id(chain))] = (chain, ci, insts)
+        return c[2]
 
     def _inverse(self, inst, X: np.ndarray) -> np.ndarray:
         """``inv_T(X)`` of an estimate, memoised while ``X`` is the estimate."""
@@ -320,10 +329,14 @@ class _Propagator:
 
     def _chain_terms(self, ci: int, chain: list) -> list:
         """``[(instance, known matrix, inverted)]`` of a chain (see _term); memoised."""
+        c = self._by_id.get(id(chain))  # the same list object: no need to hash it
+        if c is not None and c[0] is chain and c[1] == ci:
+            return c[2]
         key = (ci, tuple(chain))
         r = self._chains.get(key)
         if r is None:
             r = self._chains[key] = [(*self._term(f, ci, inv), inv) for f, inv in chain]
+        self._by_id[id(chain)] = (chain, ci, r)
         return r
 
     def mats(self, ref, chain, est=None):
