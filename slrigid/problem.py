@@ -74,6 +74,7 @@ class Problem:
     _by: dict = field(default_factory=dict)
     _next: dict = field(default_factory=dict)
     _chains: dict = field(default_factory=dict, repr=False)  # chain() memo (see there)
+    _edges: dict = field(default_factory=dict, repr=False)  # edge_term() memo
 
     # ------------------------------------------------------------------ keys
     def _new_key(self, ch: str) -> int:
@@ -87,6 +88,7 @@ class Problem:
         ch = {"rigid": "x", "casual": "c", "value": "q", "scale": "g", "intrinsics": "k"}[role]
         v = Variable(self._new_key(ch), kind, role, name, config, dim)
         self._chains.clear()  # chains name variables' keys
+        self._edges.clear()
         self.variables.append(v)
         self._by[(role, name, config)] = v
         return v
@@ -157,7 +159,15 @@ class Problem:
 
     # ------------------------------------------------------------------ chains
     def edge_term(self, frame: str, ci: int, inverse: bool) -> Term:
-        """The chain term of ``parent_T_frame`` in configuration ``ci``."""
+        """The chain term of ``parent_T_frame`` in configuration ``ci`` (memoised: a shared
+        term, not to be modified)."""
+        key = (frame, ci, inverse)
+        t = self._edges.get(key)
+        if t is None:
+            t = self._edges[key] = self._edge_term(frame, ci, inverse)
+        return t
+
+    def _edge_term(self, frame: str, ci: int, inverse: bool) -> Term:
         j = self.setup.frame(frame).joint
         cfg = self.obs.configurations[ci]
         if j.type in ("fixed", "measured"):
