@@ -15,7 +15,7 @@ edge or an unknown joint value in one configuration) are found in this order:
 3. **Guess**: if still stuck, one rigid edge is guessed from the 24 rotations of the cube
    (zero translation), steps 1-2 are re-run for each guess, and the guess with the
    smallest pose residual is kept. Then all edges are refined together by a pose-level
-   least-squares fit (GTSAM LM) to the hints.
+   least-squares fit (Levenberg-Marquardt, ``factors.pose_residual.PoseFit``) to the hints.
 
 Unknown joint values are projected from their estimated transform; unknown gains start at 1.
 
