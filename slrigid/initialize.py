@@ -15,7 +15,7 @@ edge or an unknown joint value in one configuration) are found in this order:
 3. **Guess**: if still stuck, one rigid edge is guessed from the 24 rotations of the cube
    (zero translation), steps 1-2 are re-run for each guess, and the guess with the
    smallest pose residual is kept. Then all edges are refined together by a pose-level
-   least-squares fit (GTSAM LM) to the hints.
+   least-squares fit (Levenberg-Marquardt, ``factors.pose_residual.PoseFit``) to the hints.
 
 Unknown joint values are projected from their estimated transform; unknown gains start at 1.
 
@@ -37,6 +37,7 @@ from collections import defaultdict
 import numpy as np
 
 from .corners_init import (
+    PlaneFrames,
     camera_matrix,
     intrinsics_from_corners,
     opencv_distortion,
@@ -47,12 +48,17 @@ from .factors.chain import inv_T, joint_matrix
 from .kinematics import make_T
 from .pose_solvers import (
     average_poses,
+    ax_xb_axes,
+    ax_xb_dofs,
+    ax_xb_finish,
     cube_rotations,
+    inv_T_stack,
     invert_chain,
     pairings,
     pose_distance,
+    pose_distances,
     robust_pick,
-    solve_ax_xb,
+    rotvecs,
     solve_pair,
 )
 from .problem import Problem, view_poses
@@ -72,6 +78,20 @@ def joint_motion(joint, T: np.ndarray) -> float:
 MODES = ("auto", "hints", "corners")
 
 
+_EYE4 = np.eye(4)
+_EYE4.flags.writeable = False
+
+
+def _product(ms: list) -> np.ndarray:
+    """``ms[0] @ ms[1] @ ...`` (the identity for none; not to be modified in place)."""
+    if not ms:
+        return _EYE4
+    T = ms[0]
+    for M in ms[1:]:
+        T = T @ M
+    return T
+
+
 def group_hint(problem: Problem, cams) -> dict | None:
     for c in cams:
         info = problem.obs.cameras.get(c.name)
@@ -80,10 +100,19 @@ def group_hint(problem: Problem, cams) -> dict | None:
     return None
 
 
-def initial_intrinsics(problem: Problem, mode: str = "auto") -> tuple[dict[int, np.ndarray], list[str]]:
+def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames | None = None,
+                       ) -> tuple[dict[int, np.ndarray], list[str]]:
     """Intrinsics vector per group: from ``cameras.<name>.initial`` (first camera of the group
-    that has it) or from the corners, as ``mode`` says; and notes on how."""
+    that has it) or from the corners, as ``mode`` says; and notes on how. ``planes``: a
+    memo of the targets' plane frames, shared with :func:`observation_poses`."""
     out, notes = {}, []
+    if mode != "hints":  # the homographies of every group's planar views, together
+        planes = PlaneFrames() if planes is None else planes
+        names = {c.name for cams in problem.setup.groups().values()
+                 if mode == "corners" or group_hint(problem, cams) is None for c in cams}
+        keys = planes.planar_views(problem, names)
+        if len(keys) >= 2:
+            planes.homographies(problem, keys)
     for group, cams in problem.setup.groups().items():
         var = problem.var("intrinsics", group)
         hint = group_hint(problem, cams)
@@ -103,15 +132,18 @@ def initial_intrinsics(problem: Problem, mode: str = "auto") -> tuple[dict[int, 
                 f"camera(s) {', '.join(c.name for c in cams)} (initialisation mode `hints`; use "
                 "`auto` or `corners` to estimate them from the corners)"
             )
-        out[var.key], note = intrinsics_from_corners(problem, group, cams, hint)
+        out[var.key], note = intrinsics_from_corners(problem, group, cams, hint, planes)
         notes.append(f"initial {note}")
     return out, notes
 
 
-def observation_poses(problem: Problem, intr: dict, mode: str = "auto") -> tuple[list, int]:
+def observation_poses(problem: Problem, intr: dict, mode: str = "auto",
+                      planes: PlaneFrames | None = None) -> tuple[list, int]:
     """Candidate ``camera_T_target`` per ``problem.refs`` entry (the hint, or PnP's solutions,
     best first; [] if neither works), and the number of images posed by PnP."""
     out, n_pnp = [], 0
+    planes = PlaneFrames() if planes is None else planes
+    lens = {}  # camera -> (K, OpenCV distortion)
     for ref in problem.refs:
         ob = problem.obs.configurations[ref.config].observations[ref.index]
         if ob.initial_pose is not None and mode != "corners":
@@ -120,11 +152,14 @@ def observation_poses(problem: Problem, intr: dict, mode: str = "auto") -> tuple
         if mode == "hints":
             out.append([])
             continue
-        cam = problem.setup.camera(ref.camera)
-        vec = intr[problem.var("intrinsics", cam.group).key]
-        K = camera_matrix(vec, cam.param_names)
-        cands = pose_candidates(K, opencv_distortion(vec, cam.param_names), ob.target_points,
-                                ob.image_points)
+        if ref.camera not in lens:
+            cam = problem.setup.camera(ref.camera)
+            vec = intr[problem.var("intrinsics", cam.group).key]
+            lens[ref.camera] = (camera_matrix(vec, cam.param_names),
+                                opencv_distortion(vec, cam.param_names))
+        K, dist = lens[ref.camera]
+        cands = pose_candidates(K, dist, ob.target_points, ob.image_points,
+                                planes.get_frame(ref.config, ref.index, ob))
         n_pnp += bool(cands)
         out.append(cands)
     return out, n_pnp
@@ -137,6 +172,12 @@ class _Propagator:
         self.est: dict = {}  # instance -> 4x4
         self._known: dict = {}
         self._inst: dict = {}
+        self._terms: dict = {}  # (frame, config, inverted) -> see _term
+        self._chains: dict = {}  # (config, chain) -> see _chain_terms
+        self._batched: set = set()  # frames whose known matrices are done (_scalar_joints)
+        self._by_id: dict = {}  # id(chain list) -> (the list, config, memo): see _chain_terms
+        self._est_inv: dict = {}  # instance -> (estimate, its inverse)
+        self._bytes: dict = {}  # id(matrix) -> (matrix, its grouping key)
         self.items = []
         self._consts: dict[str, np.ndarray] = {}
         self.alts = []  # per item: its candidate camera_T_target (PnP may give two)
@@ -156,16 +197,25 @@ class _Propagator:
         """Once every edge has an estimate: each image takes the PnP alternative closest to
         what the tree predicts for it (an image never used to estimate anything keeps its
         first alternative until now)."""
+        which, alts, preds = [], [], []
         for n, (ref, chain, _) in enumerate(self.items):
             if len(self.alts[n]) < 2:
                 continue
             mats = self.mats(ref, chain)
             if any(M is None for M in mats):
                 continue
-            T = np.eye(4)
-            for M in mats:
-                T = T @ M
-            self.pick(n, int(np.argmin([pose_distance(Qa, T, self.L) for Qa in self.alts[n]])))
+            T = _product(mats)
+            which.append(n)
+            alts += self.alts[n]
+            preds += [T] * len(self.alts[n])
+        if not which:
+            return
+        dist = pose_distances(np.array(alts), np.array(preds), self.L)  # pose_distance each
+        k = 0
+        for n in which:
+            m = len(self.alts[n])
+            self.pick(n, int(np.argmin(dist[k:k + m])))
+            k += m
 
     # instance of an edge in a configuration, or None if the edge is known
     def instance(self, frame: str, ci: int):
@@ -210,11 +260,94 @@ class _Propagator:
             return self.known(frame, ci)
         return est.get(inst)
 
+    def _term(self, frame: str, ci: int, inv: bool):
+        """``(instance, None)`` for an unknown edge, else ``(None, its known matrix)``
+        (inverted if ``inv``); memoised."""
+        key = (frame, ci, inv)
+        r = self._terms.get(key)
+        if r is None and self._scalar_joints(frame):
+            r = self._terms.get(key)
+        if r is None:
+            inst = self.instance(frame, ci)
+            if inst is not None:
+                r = (inst, None)
+            else:
+                M = self.known(frame, ci)
+                r = (None, inv_T(M) if inv else M)
+            self._terms[key] = r
+        return r
+
+    def _scalar_joints(self, frame: str) -> bool:
+        """For a revolute / prismatic joint of measured value: its matrix (and inverse) in
+        every configuration measuring it, all at once (as :meth:`_known_T`); False if
+        ``frame`` is no such joint or has been done."""
+        if frame.startswith("#") or frame in self._batched:
+            return False
+        self._batched.add(frame)
+        j = self.p.setup.frame(frame).joint
+        if not j.is_scalar_joint or j.value == "unknown":
+            return False
+        cis = [ci for ci, cfg in enumerate(self.p.obs.configurations) if frame in cfg.measured]
+        if not cis:
+            return False
+        th = np.array([float(self.p.obs.configurations[ci].measured[frame]) for ci in cis]) + j.offset
+        a = np.asarray(j.axis, float)
+        T = np.zeros((len(cis), 4, 4))
+        T[:, 3, 3] = 1.0
+        if j.type == "revolute":
+            k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+            T[:, :3, :3] = (np.eye(3) + np.sin(th)[:, None, None] * k
+                            + (1.0 - np.cos(th))[:, None, None] * (k @ k))
+        else:
+            T[:, :3, :3] = np.eye(3)
+            T[:, :3, 3] = th[:, None] * a
+        Ti = inv_T_stack(T)
+        for ci, M, Mi in zip(cis, T, Ti, strict=True):
+            self._known[(frame, ci)] = M
+            self._terms[(frame, ci, False)] = (None, M)
+            self._terms[(frame, ci, True)] = (None, Mi)
+        return True
+
+    def _n_unknown(self, ci: int, chain: list) -> int:
+        est = self.est
+        return sum(inst not in est for inst in self._chain_insts(ci, chain))
+
+    def _chain_insts(self, ci: int, chain: list) -> list:
+        """The instances (unknown edges) of a chain's terms, in order."""
+        c = self._by_id.get(("insts", id(chain)))
+        if c is None or c[0] is not chain or c[1] != ci:
+            insts = [inst for inst, _, _ in self._chain_terms(ci, chain) if inst is not None]
+            c = self._by_id[("insts", id(chain))] = (chain, ci, insts)
+        return c[2]
+
+    def _inverse(self, inst, X: np.ndarray) -> np.ndarray:
+        """``inv_T(X)`` of an estimate, memoised while ``X`` is the estimate."""
+        c = self._est_inv.get(inst)
+        if c is None or c[0] is not X:
+            c = self._est_inv[inst] = (X, inv_T(X))
+        return c[1]
+
+    def _chain_terms(self, ci: int, chain: list) -> list:
+        """``[(instance, known matrix, inverted)]`` of a chain (see _term); memoised."""
+        c = self._by_id.get(id(chain))  # the same list object: no need to hash it
+        if c is not None and c[0] is chain and c[1] == ci:
+            return c[2]
+        key = (ci, tuple(chain))
+        r = self._chains.get(key)
+        if r is None:
+            r = self._chains[key] = [(*self._term(f, ci, inv), inv) for f, inv in chain]
+        self._by_id[id(chain)] = (chain, ci, r)
+        return r
+
     def mats(self, ref, chain, est=None):
+        est = self.est if est is None else est
         out = []
-        for f, inv in chain:
-            M = self.value(f, ref.config, est)
-            out.append(None if M is None else (inv_T(M) if inv else M))
+        for inst, M, inv in self._chain_terms(ref.config, chain):
+            if inst is not None:
+                M = est.get(inst)
+                if M is not None and inv:
+                    M = self._inverse(inst, M)
+            out.append(M)
         return out
 
     def set_estimate(self, inst, Ts):
@@ -230,18 +363,12 @@ class _Propagator:
         while True:
             cands = defaultdict(list)  # instance -> [(item, [estimate per alternative])]
             for n, (ref, chain, Q) in enumerate(self.items):
+                if Q is None or self._n_unknown(ref.config, chain) != 1:
+                    continue
                 mats = self.mats(ref, chain)
                 unk = [i for i, M in enumerate(mats) if M is None]
-                if len(unk) != 1 or Q is None:
-                    continue
                 i = unk[0]
-                A = np.eye(4)
-                for M in mats[:i]:
-                    A = A @ M
-                B = np.eye(4)
-                for M in mats[i + 1 :]:
-                    B = B @ M
-                Ai, Bi = inv_T(A), inv_T(B)
+                Ai, Bi = inv_T(_product(mats[:i])), inv_T(_product(mats[i + 1 :]))
                 f, inv = chain[i]
                 Us = [Ai @ Qa @ Bi for Qa in self.alts[n]]
                 cands[self.instance(f, ref.config)].append((n, [inv_T(U) if inv else U for U in Us]))
@@ -294,7 +421,7 @@ class _Propagator:
         groups = defaultdict(list)
         extra = self.composites()
         for n, (ref, chain, Q) in enumerate(self.items + extra):
-            if Q is None:
+            if Q is None or self._n_unknown(ref.config, chain) != 2:
                 continue
             mats = self.mats(ref, chain)
             unk = [i for i, M in enumerate(mats) if M is None]
@@ -304,14 +431,8 @@ class _Propagator:
             if any(inst[1] is not None for inst in insts) or insts[0] == insts[1]:
                 continue
             i, k = unk
-            A, Mid, C = np.eye(4), np.eye(4), np.eye(4)
-            for M in mats[:i]:
-                A = A @ M
-            for M in mats[i + 1 : k]:
-                Mid = Mid @ M
-            for M in mats[k + 1 :]:
-                C = C @ M
-            Ai, Ci = inv_T(A), inv_T(C)
+            Mid = _product(mats[i + 1 : k])
+            Ai, Ci = inv_T(_product(mats[:i])), inv_T(_product(mats[k + 1 :]))
             alts = self.alts[n] if n < len(self.items) else [Q]
             Bos = [Ai @ Qa @ Ci for Qa in alts]
             k0 = next(k for k, Qa in enumerate(alts) if Qa is Q)
@@ -346,50 +467,77 @@ class _Propagator:
         beyond X up to known terms, ``P_i X K_i S = Q_i``, give ``A X = X B`` with
         ``A = P_i^-1 Q_i Q_j^-1 P_j`` and ``B = K_i K_j^-1`` (the common rest S cancels); the
         same from the other end of the chain. Solved by :func:`solve_ax_xb`."""
-        groups = defaultdict(list)
+        groups = defaultdict(list)  # -> rows (P, Q, K): P X K S = Q
+        est = self.est
         for ref, chain, Q in self.items + self.composites():
             if Q is None:
                 continue
-            mats = self.mats(ref, chain)
-            insts = [self.instance(f, ref.config) for f, _ in chain]
+            terms = self._chain_terms(ref.config, chain)
+            insts = [inst for inst, _, _ in terms]
+            unk = [i for i, inst in enumerate(insts) if inst is not None and inst not in est]
+            if not unk:
+                continue
             for rev in (False, True):
-                ms = [None if M is None else inv_T(M) for M in reversed(mats)] if rev else mats
-                ins = list(reversed(insts)) if rev else insts
-                invs = [(not inv) if rev else inv for _, inv in (reversed(chain) if rev else chain)]
-                Qv = inv_T(Q) if rev else Q
-                unk = [i for i, M in enumerate(ms) if M is None]
-                if not unk:
-                    continue
-                p = unk[0]
-                if ins[p][1] is not None:  # only constant (rigid) edges
-                    continue
-                m = unk[1] if len(unk) > 1 else len(ms)
-                P = np.eye(4)
-                for M in ms[:p]:
-                    P = P @ M
-                K = np.eye(4)
-                for M in ms[p + 1 : m]:
-                    K = K @ M
+                if insts[unk[-1] if rev else unk[0]][1] is not None:
+                    continue  # only constant (rigid) edges
+                ch = [(f, not inv) for f, inv in reversed(chain)] if rev else chain
+                ms = self.mats(ref, ch)
+                ins = insts[::-1] if rev else insts
+                p = len(ms) - 1 - unk[-1] if rev else unk[0]
+                m = (len(ms) - 1 - unk[-2] if rev else unk[1]) if len(unk) > 1 else len(ms)
                 rest = tuple(
-                    (ins[i], invs[i]) if ms[i] is None else np.round(ms[i], 9).tobytes()
+                    (ins[i], ch[i][1]) if ms[i] is None else self._key_bytes(ms[i])
                     for i in range(m, len(ms))
                 )
-                groups[(ins[p], invs[p], rest)].append((inv_T(P) @ Qv, K))
-        best = None
-        for (inst, inv, _), rows in sorted(groups.items(), key=lambda kv: -len(kv[1])):
-            if len(rows) < 2:
-                continue
+                groups[(ins[p], ch[p][1], rest)].append(
+                    (_product(ms[:p]), self._q_inverse(Q) if rev else Q, _product(ms[p + 1 : m])))
+        todo = [(inst, inv, rows) for (inst, inv, _), rows in
+                sorted(groups.items(), key=lambda kv: -len(kv[1])) if len(rows) >= 2]
+        if not todo:
+            return False
+        # the relative motions of every group at once: A = G_a G_b^-1, B = K_a K_b^-1
+        G = (inv_T_stack(np.array([P for _, _, rows in todo for P, _, _ in rows]))
+             @ np.array([Q for _, _, rows in todo for _, Q, _ in rows]))
+        K = np.array([k for _, _, rows in todo for _, _, k in rows])
+        idx, start = [], 0
+        for _, _, rows in todo:
+            idx.append(np.array(pairings(len(rows))).T + start)
+            start += len(rows)
+        ia, ib = np.concatenate(idx, axis=1)
+        A, B = G[ia] @ inv_T_stack(G[ib]), K[ia] @ inv_T_stack(K[ib])
+        rv = rotvecs(np.concatenate([A[:, :3, :3], B[:, :3, :3]]))
+        n = len(A)
+        starts = np.cumsum([0] + [pairs.shape[1] for pairs in idx[:-1]])
+        dofs = ax_xb_dofs(rv[:n], rv[n:], starts)
+        best, lo = None, 0
+        for (inst, inv, _), pairs, dof in zip(todo, idx, dofs, strict=True):
+            hi = lo + pairs.shape[1]
             if best is not None and best[1] == 0:
                 break  # a fully determined edge found; take it
-            eqs = [(rows[a][0] @ inv_T(rows[b][0]), rows[a][1] @ inv_T(rows[b][1]))
-                   for a, b in pairings(len(rows))]
-            sol = solve_ax_xb(eqs, self.L)
-            if sol is not None and (best is None or sol[1] < best[1]):
-                best = (inst, sol[1], inv_T(sol[0]) if inv else sol[0])
+            sl, lo = slice(lo, hi), hi
+            if dof is None or (best is not None and dof >= best[1]):
+                continue  # no rotational information, or no better than the best so far
+            axes = ax_xb_axes(A[sl], B[sl], rv=(rv[:n][sl], rv[n:][sl]))
+            X = ax_xb_finish((dof, axes[1]))
+            best = (inst, dof, inv_T(X) if inv else X)
         if best is None:
             return False
         self.est[best[0]] = best[2]
         return True
+
+    def _q_inverse(self, Q: np.ndarray) -> np.ndarray:
+        """``inv_T(Q)`` of a hint, memoised per matrix object."""
+        c = self._bytes.get(("inv", id(Q)))
+        if c is None or c[0] is not Q:
+            c = self._bytes[("inv", id(Q))] = (Q, inv_T(Q))
+        return c[1]
+
+    def _key_bytes(self, M: np.ndarray) -> bytes:
+        """A known matrix as a grouping key (rounded to 1e-9), memoised per matrix object."""
+        c = self._bytes.get(id(M))
+        if c is None or c[0] is not M:
+            c = self._bytes[id(M)] = (M, np.round(M, 9).tobytes())
+        return c[1]
 
     def unknown_rigid(self) -> list:
         seen = []
@@ -410,9 +558,11 @@ class _Propagator:
         return out
 
     def complete(self) -> bool:
+        est = self.est
         for ref, chain, _ in self.items:
-            if any(M is None for M in self.mats(ref, chain)):
-                return False
+            for inst, _M, _inv in self._chain_terms(ref.config, chain):
+                if inst is not None and inst not in est:
+                    return False
         return True
 
     def run(self, depth: int = 0) -> bool:
@@ -461,10 +611,7 @@ class _Propagator:
                 tot += 10.0
                 n += 1
                 continue
-            T = np.eye(4)
-            for M in mats:
-                T = T @ M
-            D = inv_T(Q) @ T
+            D = inv_T(Q) @ _product(mats)
             ang = np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))
             tot += ang**2 + (np.linalg.norm(D[:3, 3]) / self.L) ** 2
             n += 1
@@ -491,8 +638,9 @@ def initial_values(problem: Problem, L: float | None = None, mode: str = "auto")
     """Initial numpy values of every variable (see the module text); and notes on how."""
     if mode not in MODES:
         raise InputError(f"initialisation mode {mode!r}: expected one of {', '.join(MODES)}")
-    init, notes = initial_intrinsics(problem, mode)
-    poses, n_pnp = observation_poses(problem, init, mode)
+    planes = PlaneFrames()
+    init, notes = initial_intrinsics(problem, mode, planes)
+    poses, n_pnp = observation_poses(problem, init, mode, planes)
     if n_pnp:
         notes.append(f"initial camera_T_target of {n_pnp} image(s) by PnP from the corners")
     L = scene_size(problem, poses=[c[0] if c else None for c in poses]) if L is None else L
@@ -536,36 +684,14 @@ def initial_values(problem: Problem, L: float | None = None, mode: str = "auto")
 
 
 def refine_poses(problem: Problem, init: dict, L: float, poses: list) -> dict:
-    """Least-squares fit of all pose/joint variables to the per-image ``camera_T_target``."""
-    import gtsam
+    """Least-squares fit of all pose/joint variables to the per-image ``camera_T_target``
+    (the residual of ``factors.pose_residual``; Levenberg-Marquardt, at most 20 iterations,
+    relative tolerance 1e-3: a start for the real solve, not an estimate)."""
+    from .factors.pose_residual import PoseFit
 
-    from .factors.pose_residual import make_pose_factor
-
-    graph = gtsam.NonlinearFactorGraph()
-    vals = gtsam.Values()
-    kinds = problem.kinds
-    keys = set()
-    for ref, Q in zip(problem.refs, poses, strict=True):
-        if Q is None:
-            continue
-        terms = problem.chain(ref)
-        f = make_pose_factor(terms, Q, L, kinds)
-        if f is None:
-            continue
-        graph.add(f)
-        keys.update(f.keys())
-    for k in keys:
-        insert_value(vals, k, kinds[k], init[k])
-    params = gtsam.LevenbergMarquardtParams()
-    params.setDiagonalDamping(True)
-    params.setMaxIterations(20)  # a start for the real solve, not an estimate
-    params.setRelativeErrorTol(1e-3)
-    res = gtsam.LevenbergMarquardtOptimizer(graph, vals, params).optimize()
+    fit = PoseFit([problem.chain(ref) for ref in problem.refs], poses, L, problem.kinds)
     out = dict(init)
-    from .factors.values import read_value
-
-    for k in keys:
-        out[k] = read_value(res, k, kinds[k])
+    out.update(fit.fit(init, max_iterations=20, relative_tol=1e-3))
     return out
 
 

@@ -64,6 +64,15 @@ def _pair_residual(U, W, eqs, L) -> np.ndarray:
     return np.concatenate([rotvecs(E[:, :3, :3]), E[:, :3, 3] / L], axis=1).ravel()
 
 
+def _pair_residuals(Us, Ws, eqs, L) -> np.ndarray:
+    """:func:`_pair_residual` for stacks of ``(U, W)`` (k, 4, 4) -> (k, 6 n)."""
+    Binv, M = eqs
+    E = Binv[None] @ (Us[:, None] @ M[None] @ Ws[:, None])
+    k, n = E.shape[:2]
+    rv = rotvecs(E[..., :3, :3].reshape(-1, 3, 3)).reshape(k, n, 3)
+    return np.concatenate([rv, E[..., :3, 3] / L], axis=2).reshape(k, -1)
+
+
 def _pair_refine(U, W, eqs, L, iterations: int = 20):
     """Levenberg-Marquardt on ``B_o^-1 U M_o W = I`` (rotation [rad], translation / L);
     returns ``(U, W, cost, J)`` with the Jacobian at the end point."""
@@ -71,12 +80,11 @@ def _pair_refine(U, W, eqs, L, iterations: int = 20):
     r = _pair_residual(U, W, eqs, L)
     cost = float(r @ r)
     h = 1e-6
-    steps = [_exp(h * np.eye(6)[i]) for i in range(6)]
+    steps = np.array([_exp(h * np.eye(6)[i]) for i in range(6)])
     for _ in range(iterations):
-        J = np.empty((len(r), 12))
-        for i in range(6):
-            J[:, i] = (_pair_residual(U @ steps[i], W, eqs, L) - r) / h
-            J[:, 6 + i] = (_pair_residual(U, W @ steps[i], eqs, L) - r) / h
+        Us = np.concatenate([U @ steps, np.broadcast_to(U, (6, 4, 4))])
+        Ws = np.concatenate([np.broadcast_to(W, (6, 4, 4)), W @ steps])
+        J = ((_pair_residuals(Us, Ws, eqs, L) - r) / h).T
         H, g = J.T @ J, J.T @ r
         done = False
         while True:
@@ -98,21 +106,24 @@ def _pair_refine(U, W, eqs, L, iterations: int = 20):
 
 def _pair_translations(RU, RW, eqs):
     # t_B = RU (RM t_W + t_M) + t_U, linear in (t_U, t_W)
-    Am, bm = [], []
-    for B, M in eqs:
-        Am.append(np.hstack([np.eye(3), RU @ M[:3, :3]]))
-        bm.append(B[:3, 3] - RU @ M[:3, 3])
-    sol, *_ = np.linalg.lstsq(np.vstack(Am), np.concatenate(bm), rcond=None)
+    B, M = eqs
+    Am = np.empty((len(B), 3, 6))
+    Am[:, :, :3] = np.eye(3)
+    Am[:, :, 3:] = np.einsum("ij,njk->nik", RU, M[:, :3, :3])
+    bm = B[:, :3, 3] - M[:, :3, 3] @ RU.T
+    sol, *_ = np.linalg.lstsq(Am.reshape(-1, 6), bm.reshape(-1), rcond=None)
     return make_T(RU, sol[:3]), make_T(RW, sol[3:])
 
 
 def _pair_linear(eqs):
     """Closed-form rotations (null space of ``X B_o - M_o Z = 0``), or None."""
-    rows = []
-    for B, M in eqs:
-        RB, RM = B[:3, :3], M[:3, :3]
-        rows.append(np.hstack([np.kron(RB.T, np.eye(3)), -np.kron(np.eye(3), RM)]))
-    A = np.vstack(rows)
+    B, M = eqs
+    n, eye = len(B), np.eye(3)
+    # row blocks [kron(RB^T, I), -kron(I, RM)] per equation
+    A = np.empty((n, 9, 18))
+    A[:, :, :9] = np.einsum("nji,kl->nikjl", B[:, :3, :3], eye).reshape(n, 9, 9)
+    A[:, :, 9:] = -np.einsum("ij,nkl->nikjl", eye, M[:, :3, :3]).reshape(n, 9, 9)
+    A = A.reshape(9 * n, 18)
     w, V = np.linalg.eigh(A.T @ A)  # ascending: squared singular values of A
     sv = np.sqrt(np.maximum(w, 0.0))
     if sv[1] < 1e-3 * sv[-1]:
@@ -125,6 +136,16 @@ def _pair_linear(eqs):
     return project_rotation(X).T, project_rotation(Z)
 
 
+def inv_T_stack(T: np.ndarray) -> np.ndarray:
+    """``inv_T`` of each of a stack of rigid transforms (n, 4, 4)."""
+    Rt = T[:, :3, :3].transpose(0, 2, 1)
+    out = np.zeros_like(T)
+    out[:, :3, :3] = Rt
+    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
+
+
 def invert_chain(chain: list, Q: np.ndarray):
     return [(f, not inv) for f, inv in reversed(chain)], inv_T(Q)
 
@@ -134,6 +155,13 @@ def pose_distance(A: np.ndarray, B: np.ndarray, L: float) -> float:
     D = inv_T(A) @ B
     ang = np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))
     return float(ang + np.linalg.norm(D[:3, 3]) / L)
+
+
+def pose_distances(A: np.ndarray, B: np.ndarray, L: float) -> np.ndarray:
+    """:func:`pose_distance` of each pair of two stacks (n, 4, 4)."""
+    D = inv_T_stack(A) @ B
+    ang = np.arccos(np.clip((np.trace(D[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1))
+    return ang + np.linalg.norm(D[:, :3, 3], axis=1) / L
 
 
 def robust_pick(groups: list[list[np.ndarray]], L: float, tol: float = 0.15) -> list[int]:
@@ -178,17 +206,54 @@ def solve_ax_xb(eqs, L: float, tol_rot: float = 1e-2):
     """
     A = np.array([a for a, _ in eqs])
     B = np.array([b for _, b in eqs])
-    al, be = rotvecs(A[:, :3, :3]), rotvecs(B[:, :3, :3])
+    axes = ax_xb_axes(A, B, tol_rot)
+    if axes is None:
+        return None
+    return ax_xb_finish(axes), axes[0]
+
+
+def ax_xb_axes(A: np.ndarray, B: np.ndarray, tol_rot: float = 1e-2, rv=None):
+    """The cheap first half of :func:`solve_ax_xb` on stacks ``A``, ``B`` (n, 4, 4): None
+    without rotational information, else ``(dof, state)`` for :func:`ax_xb_finish`.
+    ``rv``: their rotation vectors ``(alpha, beta)`` if already computed."""
+    if rv is None:
+        n = len(A)
+        ab = rotvecs(np.concatenate([A[:, :3, :3], B[:, :3, :3]]))
+        rv = ab[:n], ab[n:]
+    al, be = rv
     na, nb = np.linalg.norm(al, axis=1), np.linalg.norm(be, axis=1)
     ok = (na > tol_rot) & (nb > tol_rot) & (np.abs(na - nb) < 0.2 * np.maximum(nb, tol_rot))
-    if ok.sum() < 1:
+    if not ok.any():
         return None
-    A, B, al, be = A[ok], B[ok], al[ok], be[ok]
-    bu = be / np.linalg.norm(be, axis=1, keepdims=True)
+    if not ok.all():
+        A, B, al, be, nb = A[ok], B[ok], al[ok], be[ok], nb[ok]
+    bu = be / nb[:, None]
     sv = np.linalg.svd(bu, compute_uv=False)
-    if len(sv) > 1 and sv[1] > 0.05 * sv[0]:
+    dof = 0 if len(sv) > 1 and sv[1] > 0.05 * sv[0] else 2
+    return dof, (A, B, al, be, bu)
+
+
+def ax_xb_dofs(al: np.ndarray, be: np.ndarray, starts: np.ndarray, tol_rot: float = 1e-2) -> list:
+    """The dof :func:`ax_xb_axes` finds (None: no rotational information) for many groups
+    of rotation vectors at once: ``al``, ``be`` (n, 3), group ``g`` the rows from
+    ``starts[g]`` to the next start. The singular values of the unit axes are taken as the
+    square roots of the eigenvalues of their Gram matrix (the same up to rounding)."""
+    na, nb = np.linalg.norm(al, axis=1), np.linalg.norm(be, axis=1)
+    ok = (na > tol_rot) & (nb > tol_rot) & (np.abs(na - nb) < 0.2 * np.maximum(nb, tol_rot))
+    bu = be / np.where(ok, nb, 1.0)[:, None] * ok[:, None]
+    gram = np.add.reduceat((bu[:, :, None] * bu[:, None, :]).reshape(-1, 9), starts, axis=0)
+    cnt = np.add.reduceat(ok.astype(int), starts)
+    ev = np.linalg.eigvalsh(gram.reshape(-1, 3, 3))
+    sv = np.sqrt(np.maximum(ev[:, ::-1], 0.0))
+    spread = (cnt >= 2) & (sv[:, 1] > 0.05 * sv[:, 0])
+    return [None if c == 0 else (0 if sp else 2) for c, sp in zip(cnt, spread, strict=True)]
+
+
+def ax_xb_finish(axes) -> np.ndarray:
+    """X from :func:`ax_xb_axes`' ``(dof, state)``."""
+    dof, (A, B, al, be, bu) = axes
+    if dof == 0:
         R = project_rotation(al.T @ be)  # argmin sum |alpha - R beta|^2
-        dof = 0
     else:
         ref = bu[0]
         sgn = np.sign(bu @ ref)
@@ -200,11 +265,10 @@ def solve_ax_xb(eqs, L: float, tol_rot: float = 1e-2):
             R = np.eye(3) if c > 0 else rot_axis_angle(_any_perpendicular(b), np.pi)
         else:
             R = rot_axis_angle(v / np.linalg.norm(v), float(np.arctan2(np.linalg.norm(v), c)))
-        dof = 2
-    M = np.concatenate([A[:, :3, :3] - np.eye(3)])
+    M = A[:, :3, :3] - np.eye(3)
     rhs = np.einsum("ij,kj->ki", R, B[:, :3, 3]) - A[:, :3, 3]
     t, *_ = np.linalg.lstsq(M.reshape(-1, 3), rhs.reshape(-1), rcond=1e-6)
-    return make_T(R, t), dof
+    return make_T(R, t)
 
 
 def _any_perpendicular(v: np.ndarray) -> np.ndarray:
@@ -231,16 +295,18 @@ def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
     """
     if len(eqs) < 2:
         return None
-    stack = (np.array([inv_T(B) for B, _ in eqs]), np.array([M for _, M in eqs]))
+    arrays = np.array([B for B, _ in eqs]), np.array([M for _, M in eqs])
+    stack = (inv_T_stack(arrays[0]), arrays[1])
 
     def start(RU):
-        RW = project_rotation(sum(M[:3, :3].T @ RU.T @ B[:3, :3] for B, M in eqs))
-        U, W = _pair_translations(RU, RW, eqs)
+        RW = project_rotation(np.einsum("nji,jk,nkl->il", arrays[1][:, :3, :3], RU.T,
+                                        arrays[0][:, :3, :3]))
+        U, W = _pair_translations(RU, RW, arrays)
         r = _pair_residual(U, W, stack, L)
         return float(r @ r), U, W
 
     best = None
-    lin = _pair_linear(eqs)
+    lin = _pair_linear(arrays)
     if lin is not None:
         _, U, W = start(lin[0])
         best = _pair_refine(U, W, stack, L)
