@@ -238,8 +238,11 @@ class PlaneFrames(dict):
 
 
 def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
-                            planes: PlaneFrames | None = None) -> tuple[np.ndarray, str]:
-    """Initial intrinsics vector of one group; and a note saying how it was found."""
+                            planes: PlaneFrames | None = None, distortion: bool = True,
+                            ) -> tuple[np.ndarray, str]:
+    """Initial intrinsics vector of one group; and a note saying how it was found.
+    ``distortion``: estimate ``k1`` (``k2``) and undistort before Zhang's closed form
+    (:func:`_division_start`); False: a pinhole estimate, distortion 0."""
     names = cams[0].param_names
     fixed = set(cams[0].fix)
     hint = hint or {}
@@ -265,7 +268,7 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
                 focals.append(f)
     label = f"intrinsics group {group!r}" if len(cams) > 1 or group != cams[0].name else (
         f"camera {cams[0].name!r}")
-    f = None
+    f, wide = None, None
     how = ""
     if len(planar) >= 2:
         H = planes.homographies(problem, planar)
@@ -274,6 +277,12 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
         if np.isfinite(fz) and fz > 0:
             f = fz
             how = f"Zhang's closed form over {len(planar)} planar views"
+            wide = _division_start(problem, planes, planar, cams[0]) if distortion else None
+            if wide is not None:
+                f, radial, lam = wide
+                ks = ", ".join(f"{n} {x:.3g}" for n, x in radial.items())
+                how += (f", the corners undistorted by Fitzgibbon's division model (lambda "
+                        f"{lam:.3g} per half-diagonal squared; {ks})")
     if f is None and focals:
         f = float(np.median(focals))
         how = f"DLT over {len(focals)} non-planar views"
@@ -285,8 +294,44 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
             f"Give cameras.{cams[0].name}.initial or more views"
         )
     start = {"fx": f, "fy": f, "cx": (w - 1) / 2.0, "cy": (h - 1) / 2.0}
+    if wide is not None:
+        start.update(radial)
     vec = np.array([float(hint[n]) if n in fixed and n in hint else start.get(n, 0.0) for n in names])
     return vec, f"{label}: {how} (f = {f:.6g} px)"
+
+
+def _division_start(problem, planes: PlaneFrames, planar: list, cam):
+    """For a lens with a free ``k1`` in a radial-polynomial model: the division-model lambda
+    of its planar views (:mod:`slrigid.division`), Zhang's f from the undistorted corners,
+    and the free ``k1`` (``k2``) matching the division model. ``(f, {name: value},
+    lambda)``, or None (a fixed or absent ``k1``, or an estimate that fails). Zhang's f
+    from the distorted corners is biased long by barrel distortion (the shared ladybug:
+    781 px against 378; a synthetic 694 px phone camera: 823), and the bias hides the lens's
+    width, so this runs for every such lens, narrow ones included."""
+    from .division import division_lambda, radial_from_division, undistort
+
+    names = cam.param_names
+    ks = [n for n in ("k1", "k2") if n in names and n not in cam.fix]
+    w, h = cam.image_size
+    S = 0.5 * float(np.hypot(w, h))
+    if cam.model not in ("Cal3DS2", "radial6") or "k1" not in ks:
+        return None
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    obs = problem.obs.configurations
+    objs = [planes.get_frame(ci, oi, obs[ci].observations[oi])[1][:, :2] for ci, oi in planar]
+    imgs = [np.asarray(obs[ci].observations[oi].image_points, np.float64) for ci, oi in planar]
+    lam = division_lambda(list(zip(objs, imgs, strict=True)), c, S)
+    und = [undistort(x, lam, c, S) for x in imgs]
+    H = homographies(objs, und)
+    H = H[np.isfinite(H).all(axis=(1, 2))]
+    fd = zhang_focal(H, (int(w), int(h))) if len(H) >= 2 else np.nan
+    if not (np.isfinite(fd) and fd > 0):
+        return None
+    radii = np.concatenate([np.linalg.norm((x - c) / S, axis=1) for x in imgs])
+    k = radial_from_division(lam, radii, fd, S, n_terms=len(ks))
+    if not np.all(np.isfinite(k)):
+        return None
+    return float(fd), dict(zip(ks, map(float, k), strict=True)), lam
 
 
 def pose_candidates(K: np.ndarray, dist, target_points, image_points,

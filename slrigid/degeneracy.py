@@ -343,7 +343,9 @@ def _state(result) -> str:
 
 
 def _has_hints(observations) -> bool:
-    return any(ob.initial_pose is not None for _, _, _, ob in observations.iter_observations())
+    """Any initial value in the file: a camera's intrinsics or an image's pose."""
+    return (any(c.initial for c in observations.cameras.values())
+            or any(ob.initial_pose is not None for _, _, _, ob in observations.iter_observations()))
 
 
 def finish(result, termination: str, *, deferred: UndeterminedError | None, L0: float,
@@ -394,12 +396,19 @@ def finish(result, termination: str, *, deferred: UndeterminedError | None, L0: 
     # (label, calibrate keywords, option changes, independent of the first start?)
     plans = [("the same start with the other LM damping", dict(initial=result.initial),
               dict(diagonal_damping=not options.diagonal_damping), False)]
-    if initial is not None or options.init != "corners":
+    # (with no hints in the file, `auto` was the corners start itself: not a second one)
+    if initial is not None or options.init == "hints" or (
+            options.init == "auto" and _has_hints(observations)):
         plans.append(("the initial values from the corners alone", dict(initial=None),
                       dict(init="corners"), True))
     elif _has_hints(observations):
         plans.append(("the initial values from the file's hints", dict(initial=None),
                       dict(init="hints"), True))
+    if getattr(options, "distortion_start", False):
+        # a different closed-form start: Zhang's pinhole estimate (a model that does not fit
+        # can have minima close to each other; which one a start falls into is chance)
+        plans.append(("the corners alone with a pinhole start (no distortion estimate)",
+                      dict(initial=None), dict(init="corners", distortion_start=False), True))
     why_first = f"failed: {hard}" if hard else f"looked like a local minimum: {soft}"
     candidates = [] if hard else [result]  # converged, not diverged, but suspicious
     failures = []

@@ -25,8 +25,8 @@ from __future__ import annotations
 import numpy as np
 
 LAM_BOUND = 1.5  #: |lam| searched [1 / half-diagonal^2]; -1 folds the image corner to 0
-GRID = 13  #: coarse grid points over [-LAM_BOUND, LAM_BOUND]
-MAX_VIEWS = 12  #: views used (evenly spread over the list): lam is a property of the lens
+GRID = 9  #: coarse grid points over [-LAM_BOUND, LAM_BOUND]
+MAX_VIEWS = 8  #: views used (evenly spread over the list): lam is a property of the lens
 
 
 def _moments(views: list[tuple[np.ndarray, np.ndarray]], c: np.ndarray, S: float):
@@ -86,7 +86,7 @@ def division_lambda(views: list[tuple[np.ndarray, np.ndarray]], c, S: float) -> 
     vals = [cost(g) for g in grid]
     i = int(np.argmin(vals))
     lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, GRID - 1)]
-    r = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 1e-4})
+    r = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
     lam = float(r.x) if r.success and cost(r.x) <= vals[i] else float(grid[i])
     return lam
 

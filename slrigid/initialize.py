@@ -101,10 +101,11 @@ def group_hint(problem: Problem, cams) -> dict | None:
 
 
 def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames | None = None,
-                       ) -> tuple[dict[int, np.ndarray], list[str]]:
+                       distortion: bool = True) -> tuple[dict[int, np.ndarray], list[str]]:
     """Intrinsics vector per group: from ``cameras.<name>.initial`` (first camera of the group
     that has it) or from the corners, as ``mode`` says; and notes on how. ``planes``: a
-    memo of the targets' plane frames, shared with :func:`observation_poses`."""
+    memo of the targets' plane frames, shared with :func:`observation_poses`. ``distortion``
+    False: the corners' estimate is a pinhole one (no division-model distortion start)."""
     out, notes = {}, []
     if mode != "hints":  # the homographies of every group's planar views, together
         planes = PlaneFrames() if planes is None else planes
@@ -132,7 +133,8 @@ def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames
                 f"camera(s) {', '.join(c.name for c in cams)} (initialisation mode `hints`; use "
                 "`auto` or `corners` to estimate them from the corners)"
             )
-        out[var.key], note = intrinsics_from_corners(problem, group, cams, hint, planes)
+        out[var.key], note = intrinsics_from_corners(problem, group, cams, hint, planes,
+                                                     distortion=distortion)
         notes.append(f"initial {note}")
     return out, notes
 
@@ -634,12 +636,14 @@ def scene_size(problem: Problem, values: dict | None = None, poses: list | None 
     return float(max(ext) * 5 if ext else 1.0)
 
 
-def initial_values(problem: Problem, L: float | None = None, mode: str = "auto") -> tuple[dict, list[str]]:
-    """Initial numpy values of every variable (see the module text); and notes on how."""
+def initial_values(problem: Problem, L: float | None = None, mode: str = "auto",
+                   distortion: bool = True) -> tuple[dict, list[str]]:
+    """Initial numpy values of every variable (see the module text); and notes on how.
+    ``distortion``: see :func:`initial_intrinsics`."""
     if mode not in MODES:
         raise InputError(f"initialisation mode {mode!r}: expected one of {', '.join(MODES)}")
     planes = PlaneFrames()
-    init, notes = initial_intrinsics(problem, mode, planes)
+    init, notes = initial_intrinsics(problem, mode, planes, distortion)
     poses, n_pnp = observation_poses(problem, init, mode, planes)
     if n_pnp:
         notes.append(f"initial camera_T_target of {n_pnp} image(s) by PnP from the corners")

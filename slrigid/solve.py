@@ -47,6 +47,9 @@ class SolveOptions:
     loss: str | None = None  # per-corner robust loss "huber:K" | "cauchy:K" [px] (slrigid.robust)
     reject: float | None = None  # iterative outlier rejection at this many sigmas (slrigid.robust)
     init: str = "auto"  # initial values: "auto" | "hints" | "corners" (slrigid.initialize)
+    # corners start: radial distortion from the division model (slrigid.division) before
+    # Zhang's closed form; False: a pinhole start (what a restart tries, degeneracy.finish)
+    distortion_start: bool = True
     restart: bool = True  # restart a failed / local-minimum solve (slrigid.degeneracy.finish)
 
 
@@ -383,7 +386,8 @@ def calibrate(
     problem = Problem.build(s, observations)
     check_memory(problem)  # refuse up front what would not fit (slrigid.limits)
     if initial is None:
-        init, init_notes = _staged_start(problem, opts) or initial_values(problem, mode=opts.init)
+        init, init_notes = _staged_start(problem, opts) or initial_values(
+            problem, mode=opts.init, distortion=opts.distortion_start)
     else:
         init, init_notes = dict(initial), ["initial values given by the caller"]
     L = scene_size(problem, init)

@@ -76,3 +76,24 @@ def test_radial_from_division():
     ru = rd / (1 - 0.3 * rd**2)
     rho2 = (ru * 500.0 / 400.0) ** 2
     np.testing.assert_allclose(1 + k[0] * rho2 + k[1] * rho2**2, 1 - 0.3 * rd**2, atol=0.02)
+
+
+def test_wide_lens_start_from_the_corners():
+    """Synthetic ladybug (f 378 px, k1 -0.26 on 808 x 616): Zhang's pinhole f is biased long by
+    the barrel distortion; undistorted by the division model it is within 2 %, with k1 near."""
+    from slrigid.initialize import initial_intrinsics
+    from slrigid.problem import Problem
+    from slrigid.readers import observations_from_dict, setup_from_dict
+    from slrigid.synth import make_rig
+
+    rig = make_rig("ladybug", seed=0, noise_px=0.1)
+    s = setup_from_dict(rig["setup"])
+    p = Problem.build(s, observations_from_dict(rig["observations"], s))
+    key = p.var("intrinsics", "ladybug").key
+    truth = rig["truth"]["intrinsics"]["ladybug"]
+    wide, notes = initial_intrinsics(p, "corners")
+    pinhole, _ = initial_intrinsics(p, "corners", distortion=False)
+    assert wide[key][0] == pytest.approx(truth["fx"], rel=0.02)
+    assert wide[key][5] == pytest.approx(truth["k1"], abs=0.05)  # -0.224 (8 of 65 views)
+    assert pinhole[key][0] > 1.2 * truth["fx"] and pinhole[key][5] == 0.0
+    assert "division model" in notes[0]

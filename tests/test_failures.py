@@ -238,3 +238,17 @@ def test_nearby_minima_of_a_wrong_model_keep_the_lower():
     assert first.suspect and res.solver["final_error"] < first.solver["final_error"] * (1 - 1e-4)
     assert any("nearly equal error" in w for w in res.warnings), res.warnings
     assert any("restarted" in n for n in res.notes)
+
+
+def test_has_hints_counts_intrinsics_and_poses(stereo):
+    """A file with intrinsics hints only still has hints (so `auto` differs from `corners`
+    and the corners restart is a second, independent start)."""
+    _, s, o, _, _ = stereo
+    no_poses = dataclasses.replace(o, configurations=tuple(
+        dataclasses.replace(c, observations=tuple(dataclasses.replace(ob, initial_pose=None)
+                                                  for ob in c.observations))
+        for c in o.configurations))
+    bare = dataclasses.replace(no_poses, cameras={n: dataclasses.replace(c, initial=None)
+                                                  for n, c in o.cameras.items()})
+    assert degeneracy._has_hints(o) and degeneracy._has_hints(no_poses)
+    assert not degeneracy._has_hints(bare)
