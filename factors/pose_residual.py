@@ -77,7 +77,7 @@ def _adjoint(T: np.ndarray) -> np.ndarray:
     return A
 
 
-def _so3_log(R: np.ndarray) -> np.ndarray:
+def so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation vectors of a stack of rotations (n, 3, 3)."""
     c = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
     th = np.arccos(c)
@@ -95,7 +95,7 @@ def _so3_log(R: np.ndarray) -> np.ndarray:
 
 def se3_log(T: np.ndarray) -> np.ndarray:
     """``gtsam.Pose3.Logmap`` of a stack (n, 4, 4) -> (n, 6) ``[omega, v]``."""
-    w = _so3_log(T[:, :3, :3])
+    w = so3_log(T[:, :3, :3])
     t = T[:, :3, 3]
     th = np.linalg.norm(w, axis=1)
     big = th >= 1e-10

@@ -12,6 +12,7 @@ import itertools
 import numpy as np
 
 from .factors.chain import inv_T
+from .factors.pose_residual import so3_log as rotvecs  # rotation vectors of a stack (n, 3, 3)
 from .kinematics import make_T, project_rotation, rot_axis_angle
 
 
@@ -33,22 +34,6 @@ def average_poses(Ts: list[np.ndarray]) -> np.ndarray:
     R = project_rotation(sum(T[:3, :3] for T in Ts))
     t = np.mean([T[:3, 3] for T in Ts], axis=0)
     return make_T(R, t)
-
-
-def rotvecs(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors of a stack of rotation matrices (n, 3, 3)."""
-    c = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    th = np.arccos(c)
-    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
-    s = np.sin(th)
-    f = np.where(th < 1e-8, 0.5, th / (2.0 * np.where(s == 0, 1.0, s)))
-    out = f[:, None] * w
-    for i in np.where(np.pi - th < 1e-4)[0]:  # near a half turn: axis from the symmetric part
-        A = (R[i] + np.eye(3)) / 2.0
-        k = int(np.argmax(np.diag(A)))
-        a = A[:, k] / np.sqrt(max(A[k, k], 1e-300))
-        out[i] = th[i] * a * (1.0 if a @ w[i] >= 0 else -1.0)
-    return out
 
 
 def _exp(xi: np.ndarray) -> np.ndarray:
