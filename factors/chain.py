@@ -58,6 +58,16 @@ def inv_T(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def inv_T_stack(T: np.ndarray) -> np.ndarray:
+    """``inv_T`` of each of a stack of rigid transforms (n, 4, 4)."""
+    Rt = T[:, :3, :3].transpose(0, 2, 1)
+    out = np.zeros_like(T)
+    out[:, :3, :3] = Rt
+    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
+
+
 def rot_axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
     k = skew(axis)
     return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)

@@ -10,7 +10,7 @@ from functools import partial
 
 import numpy as np
 
-from .chain import chain_keys, evaluate_chain
+from .chain import chain_keys, evaluate_chain, inv_T_stack
 from .values import read_value
 
 
@@ -56,15 +56,6 @@ def _skew(v: np.ndarray) -> np.ndarray:
     S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
     S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
     return S
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    Rt = T[:, :3, :3].transpose(0, 2, 1)
-    out = np.zeros_like(T)
-    out[:, :3, :3] = Rt
-    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
-    out[:, 3, 3] = 1.0
-    return out
 
 
 def _adjoint(T: np.ndarray) -> np.ndarray:
@@ -210,7 +201,7 @@ class PoseFit:
             groups.setdefault(sig, []).append(i)
         self.groups = []
         for sig, members in groups.items():
-            Qinv = _inv(np.array([use[i][1] for i in members], float))
+            Qinv = inv_T_stack(np.array([use[i][1] for i in members], float))
             specs = []
             for j, (kind, inverse, no_key, no_scale) in enumerate(sig):
                 ts = [use[i][0][j] for i in members]
@@ -275,7 +266,7 @@ class PoseFit:
                                       for a, t in zip(sp["axis"], th, strict=True)])
                     joint.append((q, s))
                 if sp["inverse"]:
-                    M = _inv(M)
+                    M = inv_T_stack(M)
                 Ms.append(M)
             m = len(Ms)
             suf = [None] * (m + 1)  # suf[j] = M_j ... M_{m-1}; None: the identity
@@ -300,9 +291,9 @@ class PoseFit:
                     continue
                 # right tangent of the chain per unit tangent of the term's variable
                 if sp["inverse"]:
-                    D = -(Hl @ _adjoint(_inv(suf[j])))
+                    D = -(Hl @ _adjoint(inv_T_stack(suf[j])))
                 else:
-                    D = Hl @ _adjoint(_inv(suf[j + 1])) if suf[j + 1] is not None else Hl
+                    D = Hl @ _adjoint(inv_T_stack(suf[j + 1])) if suf[j + 1] is not None else Hl
                 if kind == "pose":
                     blocks.append(D)
                     cols.append(sp["col"][:, None] + np.arange(6))

@@ -11,7 +11,7 @@ import itertools
 
 import numpy as np
 
-from .factors.chain import inv_T
+from .factors.chain import inv_T, inv_T_stack
 from .factors.pose_residual import so3_log as rotvecs  # rotation vectors of a stack (n, 3, 3)
 from .kinematics import make_T, project_rotation, rot_axis_angle
 
@@ -119,16 +119,6 @@ def _pair_linear(eqs):
     if np.linalg.det(X) < 0:
         X, Z = -X, -Z
     return project_rotation(X).T, project_rotation(Z)
-
-
-def inv_T_stack(T: np.ndarray) -> np.ndarray:
-    """``inv_T`` of each of a stack of rigid transforms (n, 4, 4)."""
-    Rt = T[:, :3, :3].transpose(0, 2, 1)
-    out = np.zeros_like(T)
-    out[:, :3, :3] = Rt
-    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
-    out[:, 3, 3] = 1.0
-    return out
 
 
 def invert_chain(chain: list, Q: np.ndarray):
