@@ -277,7 +277,7 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
         if np.isfinite(fz) and fz > 0:
             f = fz
             how = f"Zhang's closed form over {len(planar)} planar views"
-            wide = _division_start(problem, planes, planar, cams[0]) if distortion else None
+            wide = _division_start(problem, planes, planar, cams[0], f) if distortion else None
             if wide is not None:
                 f, radial, lam = wide
                 ks = ", ".join(f"{n} {x:.3g}" for n, x in radial.items())
@@ -300,21 +300,27 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
     return vec, f"{label}: {how} (f = {f:.6g} px)"
 
 
-def _division_start(problem, planes: PlaneFrames, planar: list, cam):
+#: half-diagonal / Zhang's pinhole f below which a lens is too narrow for its distortion to
+#: bias f (half field of view under 17 deg: k1 r^2 < 0.09 k1 at the image corner)
+NARROW = 0.3
+
+
+def _division_start(problem, planes: PlaneFrames, planar: list, cam, f: float):
     """For a lens with a free ``k1`` in a radial-polynomial model: the division-model lambda
     of its planar views (:mod:`slrigid.division`), Zhang's f from the undistorted corners,
     and the free ``k1`` (``k2``) matching the division model. ``(f, {name: value},
-    lambda)``, or None (a fixed or absent ``k1``, or an estimate that fails). Zhang's f
-    from the distorted corners is biased long by barrel distortion (the shared ladybug:
-    781 px against 378; a synthetic 694 px phone camera: 823), and the bias hides the lens's
-    width, so this runs for every such lens, narrow ones included."""
+    lambda)``, or None (a fixed or absent ``k1``, a narrow lens, or an estimate that fails).
+    Zhang's f from the distorted corners (``f``) is biased long by barrel distortion (the
+    shared ladybug: 781 px against 378; a synthetic 694 px phone camera: 823), and the bias
+    hides the lens's width, so only lenses that look narrower than :data:`NARROW` even so
+    are left out (the shared stereo pair, 0.11 and 0.23; the gantry, 0.20)."""
     from .division import division_lambda, radial_from_division, undistort
 
     names = cam.param_names
     ks = [n for n in ("k1", "k2") if n in names and n not in cam.fix]
     w, h = cam.image_size
     S = 0.5 * float(np.hypot(w, h))
-    if cam.model not in ("Cal3DS2", "radial6") or "k1" not in ks:
+    if cam.model not in ("Cal3DS2", "radial6") or "k1" not in ks or S / f < NARROW:
         return None
     c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
     obs = problem.obs.configurations
