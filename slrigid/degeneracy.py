@@ -42,7 +42,8 @@ minima of the synthetic rigs give 2.4-3.7 and 5.5-17.
 
 When a solve fails, :func:`finish` restarts it (at most once per kind): the same start with
 the other LM damping, then the kinematic estimate from the corners alone (Zhang + PnP,
-``init="corners"``; from the file's hints if the first start was that). A restart whose
+``init="corners"``; from the file's hints if the first start was that), then the corners
+with a pinhole start (``distortion_start=False``: no division-model distortion). A restart whose
 converged error is lower replaces the first result; two converged results that agree
 (relative error difference below :data:`AGREE_REL`) but still look suspicious are accepted
 with a warning (the excess is in the data: outliers, or a model that does not fit); so is

@@ -257,7 +257,7 @@ class CalibrationResult:
 
 
 # ---------------------------------------------------------------------- build
-BATCH = 4  # images per reprojection factor (bench/micro.py measures the choice)
+BATCH = 4  # images per reprojection factor (1, 4, 8, 16 compared: BENCHMARKS.md speed notes)
 
 
 def batches(specs: list, size: int) -> list[list]:
