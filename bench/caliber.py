@@ -42,19 +42,11 @@ def _init_only(setup, obs, variant):
 
 def _lm_only(result):
     """LM alone from the same initial values, graph (pins included) and parameters."""
-    import gtsam
+    from slrigid.solve import SolveOptions, _run_lm, to_gtsam_values
 
-    from slrigid.solve import SolveOptions, to_gtsam_values
-
-    o = SolveOptions()
-    prm = gtsam.LevenbergMarquardtParams()
-    prm.setMaxIterations(o.max_iterations)
-    prm.setRelativeErrorTol(o.relative_error_tol)
-    prm.setAbsoluteErrorTol(o.absolute_error_tol)
-    opt = gtsam.LevenbergMarquardtOptimizer(result.graph, to_gtsam_values(result.problem,
-                                                                          result.initial), prm)
-    opt.optimize()
-    return opt.iterations()
+    o = SolveOptions()  # calibrate's LM settings (damping, lambda update, tolerances)
+    vals = to_gtsam_values(result.problem, result.initial)
+    return _run_lm(result.graph, vals, o, o.diagonal_damping)[1]
 
 
 def run(repeats: int = 5, datasets=None) -> dict:

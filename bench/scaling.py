@@ -72,22 +72,15 @@ def one(kind: str, a: int, b: int, repeats: int, init_hints: bool, timeout_init:
                rms=r.residuals["all"]["rms_px_per_coordinate"])
     out["per_iteration_s"] = out["lm_s"] / max(out["iterations"], 1)
     # LM alone, CPU-timed: the same graph (pins included), values and parameters as calibrate
-    import gtsam
+    from slrigid.solve import SolveOptions, _run_lm, to_gtsam_values
 
-    from slrigid.solve import SolveOptions, to_gtsam_values
-
-    o = SolveOptions()
-    prm = gtsam.LevenbergMarquardtParams()
-    prm.setMaxIterations(o.max_iterations)
-    prm.setRelativeErrorTol(o.relative_error_tol)
-    prm.setAbsoluteErrorTol(o.absolute_error_tol)
+    o = SolveOptions()  # calibrate's LM settings (damping, lambda update, tolerances)
     vals = to_gtsam_values(r.problem, init)
     c0 = time.process_time()
-    opt = gtsam.LevenbergMarquardtOptimizer(r.graph, vals, prm)
-    opt.optimize()
+    _, lm_iterations, *_ = _run_lm(r.graph, vals, o, o.diagonal_damping)
     out["lm_cpu_s"] = time.process_time() - c0
-    out["lm_cpu_iterations"] = int(opt.iterations())
-    out["per_iteration_cpu_s"] = out["lm_cpu_s"] / max(opt.iterations(), 1)
+    out["lm_cpu_iterations"] = int(lm_iterations)
+    out["per_iteration_cpu_s"] = out["lm_cpu_s"] / max(lm_iterations, 1)
     out["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(json.dumps(out), flush=True)  # the solve's figures, in case the initialiser is slow
     if init_hints:
