@@ -37,6 +37,21 @@ from __future__ import annotations
 import numpy as np
 
 
+def _param_jacobian(dim: int, params, xd, yd, dxd_dk, dyd_dk) -> np.ndarray:
+    """d(u, v)/d params (N, 2, dim) of ``u = fx xd + s yd + cx, v = fy yd + cy`` with the
+    distortion parameters' derivatives ``dxd_dk``, ``dyd_dk`` (N, dim - 5)."""
+    fx, fy, s = params[0], params[1], params[2]
+    Jp = np.zeros((len(xd), 2, dim))
+    Jp[:, 0, 0] = xd
+    Jp[:, 0, 2] = yd
+    Jp[:, 0, 3] = 1.0
+    Jp[:, 1, 1] = yd
+    Jp[:, 1, 4] = 1.0
+    Jp[:, 0, 5:] = fx * dxd_dk + s * dyd_dk
+    Jp[:, 1, 5:] = fy * dyd_dk
+    return Jp
+
+
 class LensModel:
     """A projection model: ``project(params, pts_in_cam) -> (uv, J_params, J_pts)``."""
 
@@ -78,14 +93,7 @@ class LensModel:
             return uv, None, None
         dxd_dx, dxd_dy, dyd_dx, dyd_dy, dxd_dk, dyd_dk = jd
         n = len(X)
-        Jp = np.zeros((n, 2, self.dim))
-        Jp[:, 0, 0] = xd
-        Jp[:, 0, 2] = yd
-        Jp[:, 0, 3] = 1.0
-        Jp[:, 1, 1] = yd
-        Jp[:, 1, 4] = 1.0
-        Jp[:, 0, 5:] = fx * dxd_dk + s * dyd_dk
-        Jp[:, 1, 5:] = fy * dyd_dk
+        Jp = _param_jacobian(self.dim, params, xd, yd, dxd_dk, dyd_dk)
         # d(u, v)/d(x, y)
         du_dx = fx * dxd_dx + s * dyd_dx
         du_dy = fx * dxd_dy + s * dyd_dy
@@ -170,14 +178,7 @@ class SphericalLensModel(LensModel):
             return uv, None, None
         Dp, Dk = jd
         n = len(xd)
-        Jp = np.zeros((n, 2, self.dim))
-        Jp[:, 0, 0] = xd
-        Jp[:, 0, 2] = yd
-        Jp[:, 0, 3] = 1.0
-        Jp[:, 1, 1] = yd
-        Jp[:, 1, 4] = 1.0
-        Jp[:, 0, 5:] = fx * Dk[:, 0] + s * Dk[:, 1]
-        Jp[:, 1, 5:] = fy * Dk[:, 1]
+        Jp = _param_jacobian(self.dim, params, xd, yd, Dk[:, 0], Dk[:, 1])
         Jx = np.empty((n, 2, 3))
         Jx[:, 0] = fx * Dp[:, 0] + s * Dp[:, 1]
         Jx[:, 1] = fy * Dp[:, 1]
