@@ -98,8 +98,11 @@ def cmd_synth(args) -> int:
 
 
 def _loocv_kwargs(args) -> dict:
+    from .solve import SolveOptions
+
     return {"method": args.method, "jobs": args.jobs, "scheduler": args.scheduler,
-            "from_scratch": args.from_scratch, "progress": False if args.quiet else None}
+            "from_scratch": args.from_scratch, "progress": False if args.quiet else None,
+            "options": SolveOptions(max_iterations=args.max_iterations)}
 
 
 def cmd_loocv(args) -> int:
@@ -225,6 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
         x.add_argument("--scheduler", default=None, help="Dask scheduler address, tcp://host:port")
         x.add_argument("--from-scratch", action="store_true",
                        help="exact folds re-run the whole pipeline instead of a warm start")
+        x.add_argument("--max-iterations", type=_positive_int, default=100,
+                       help="LM iteration cap of every solve, full and per fold (default 100)")
         x.add_argument("--quiet", action="store_true", help="no progress bar")
         x.add_argument("--force", action="store_true", help="overwrite existing output files")
         x.set_defaults(func=cmd_loocv if name == "loocv" else cmd_compare)

@@ -185,6 +185,8 @@ def test_cli_loocv_writes_json(stereo_files, tmp_path, capsys):
         (["--method", "fast", "--from-scratch"], "--from-scratch"),
         (["--scheduler", "tcp://127.0.0.1:9"], "cannot connect"),
         (["--scheduler", "127.0.0.1:9"], "expected an address"),
+        (["--max-iterations", "0"], "--max-iterations"),
+        (["--max-iterations", "x"], "--max-iterations"),
     ],
 )
 def test_cli_loocv_bad_input_exit_2(stereo_files, tmp_path, capsys, extra, words):
@@ -288,3 +290,15 @@ def test_fold_that_fixes_a_gauge_freedom_is_unpredictable():
         assert len(lo.predicted) == o.n_observations - 1
     assert "gauge" in exact.unpredictable[0].reason
     assert fast.rms == pytest.approx(exact.rms, rel=0.05)
+
+
+def test_cli_loocv_max_iterations_reaches_the_solves(stereo_files, tmp_path, capsys):
+    """--max-iterations caps the full solve too: at 1 iteration it does not converge (exit 1,
+    saying so); the default cap solves."""
+    d = stereo_files
+    args = ["loocv", str(d / "setup.yaml"), str(d / "observations.json"), "--method", "fast",
+            "--quiet"]
+    assert main([*args, "-o", str(tmp_path / "a"), "--max-iterations", "1"]) == 1
+    err = capsys.readouterr().err
+    assert "did not converge" in err and "Traceback" not in err
+    assert main([*args, "-o", str(tmp_path / "b"), "--max-iterations", "200"]) == 0
