@@ -79,23 +79,24 @@ def gantry_axes_at(rig_name: str, seed: int, noise_px: float, angle_deg: float):
     return setup, observations_from_dict(od, setup), truth
 
 
-def load(name: str):
-    d = SHARED / name
+def load(name: str, shared: Path = SHARED):
+    d = shared / name
     s = slrigid.load_setup(d / "setup.yaml")
     o = slrigid.load_observations(d / "observations.json", s)
     ref = json.loads((d / "reference.json").read_text())["variants"]
     return s, o, ref
 
 
-def ladybug_radial6(tmp: Path):
-    """The Ladybug setup with every camera on Caliber's radial6 lens (p1, p2 hints dropped)."""
-    s, _, ref = load("ladybug")
+def ladybug_radial6(tmp: Path, shared: Path = SHARED):
+    """The Ladybug setup with every camera on Caliber's radial6 lens (p1, p2 hints dropped),
+    written to ``tmp``: ``(setup, observations, reference.json's "base+radial6")``."""
+    s, _, ref = load("ladybug", shared)
     sd = setup_to_dict(s)
     for c in sd["cameras"]:
         c["model"] = "radial6"
     write_setup(sd, tmp / "setup.yaml")
     s6 = slrigid.load_setup(tmp / "setup.yaml")
-    od = json.loads((SHARED / "ladybug" / "observations.json").read_text())
+    od = json.loads((shared / "ladybug" / "observations.json").read_text())
     for cam in od["cameras"].values():
         cam["initial"] = {k: v for k, v in (cam.get("initial") or {}).items() if k not in ("p1", "p2")}
     return s6, observations_from_dict(od, s6), ref["base+radial6"]

@@ -207,13 +207,9 @@ def test_cli_loocv_missing_file_exit_2(tmp_path, capsys):
 
 # ---------------------------------------------------------------------- real datasets
 def _load(shared_dir, name):
-    import slrigid
+    from bench.loocv import load
 
-    d = shared_dir / name
-    s = slrigid.load_setup(d / "setup.yaml")
-    o = slrigid.load_observations(d / "observations.json", s)
-    ref = json.loads((d / "reference.json").read_text())["variants"]
-    return s, o, ref
+    return load(name, shared_dir)
 
 
 @pytest.mark.slow
@@ -235,23 +231,12 @@ def test_real_exact_loocv_matches_reference(shared_dir, name):
 @pytest.mark.slow
 def test_real_ladybug_radial6_loocv(shared_dir, tmp_path):
     """Caliber's 6-radial-term lens on the Ladybug, as a modified setup in a temp dir."""
-    import slrigid
-    from slrigid.readers import setup_to_dict
+    from bench.loocv import ladybug_radial6
 
-    s, o, ref = _load(shared_dir, "ladybug")
-    sd = setup_to_dict(s)
-    for c in sd["cameras"]:
-        c["model"] = "radial6"
-    write_setup(sd, tmp_path / "setup.yaml")
-    s6 = slrigid.load_setup(tmp_path / "setup.yaml")
-    od = json.loads((shared_dir / "ladybug" / "observations.json").read_text())
-    for cam in od["cameras"].values():
-        init = cam.get("initial") or {}
-        cam["initial"] = {k: v for k, v in init.items() if k not in ("p1", "p2")}
-    o6 = observations_from_dict(od, s6)
+    s6, o6, ref6 = ladybug_radial6(tmp_path, shared_dir)
     lo = loocv(s6, o6, jobs=2, progress=False)
     assert lo.failed == [] and lo.unpredictable == []
-    assert lo.rms == pytest.approx(ref["base+radial6"]["loocv_exact_rms_px_per_coordinate"], rel=2e-3)
+    assert lo.rms == pytest.approx(ref6["loocv_exact_rms_px_per_coordinate"], rel=2e-3)
     assert round(lo.rms, 4) <= CALIBER_LOOCV["ladybug"] + 1e-12
 
 
