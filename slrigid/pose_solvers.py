@@ -58,18 +58,28 @@ def _pair_residuals(Us, Ws, eqs, L) -> np.ndarray:
     return np.concatenate([rv, E[..., :3, 3] / L], axis=2).reshape(k, -1)
 
 
+_H = 1e-6  # forward-difference step of _pair_jacobian
+_STEPS = np.array([_exp(_H * np.eye(6)[i]) for i in range(6)])
+
+
+def _pair_jacobian(U, W, eqs, L, r=None) -> np.ndarray:
+    """Forward-difference Jacobian (6 n, 12) of :func:`_pair_residual` in the right
+    perturbations of U and W (``r``: the residual at (U, W), if known)."""
+    if r is None:
+        r = _pair_residual(U, W, eqs, L)
+    Us = np.concatenate([U @ _STEPS, np.broadcast_to(U, (6, 4, 4))])
+    Ws = np.concatenate([np.broadcast_to(W, (6, 4, 4)), W @ _STEPS])
+    return ((_pair_residuals(Us, Ws, eqs, L) - r) / _H).T
+
+
 def _pair_refine(U, W, eqs, L, iterations: int = 20):
     """Levenberg-Marquardt on ``B_o^-1 U M_o W = I`` (rotation [rad], translation / L);
     returns ``(U, W, cost, J)`` with the Jacobian at the end point."""
     lam = 1e-3
     r = _pair_residual(U, W, eqs, L)
     cost = float(r @ r)
-    h = 1e-6
-    steps = np.array([_exp(h * np.eye(6)[i]) for i in range(6)])
     for _ in range(iterations):
-        Us = np.concatenate([U @ steps, np.broadcast_to(U, (6, 4, 4))])
-        Ws = np.concatenate([np.broadcast_to(W, (6, 4, 4)), W @ steps])
-        J = ((_pair_residuals(Us, Ws, eqs, L) - r) / h).T
+        J = _pair_jacobian(U, W, eqs, L, r)
         H, g = J.T @ J, J.T @ r
         done = False
         while True:
@@ -159,6 +169,59 @@ def robust_pick(groups: list[list[np.ndarray]], L: float, tol: float = 0.15) -> 
     best = int(np.lexsort((alt, -support))[0])
     return [int(k) for k in np.argmin(np.where(gid[None] == np.arange(len(groups))[:, None],
                                                  D[best][None], np.inf), axis=1) - starts]
+
+
+def robust_picks(problems: list[list[list[np.ndarray]]], L: float, tol: float = 0.15) -> list:
+    """:func:`robust_pick` of many independent problems at once (each a list of images'
+    alternatives): the problems of one shape (images x alternatives, padded) are stacked and
+    solved together. Returns the choices of each problem."""
+    out = [None] * len(problems)
+    shapes: dict = {}
+    for i, groups in enumerate(problems):
+        shapes.setdefault((len(groups), max(len(g) for g in groups)), []).append(i)
+    for (G, A), which in shapes.items():
+        if G == 1 or A == 1:
+            for i in which:
+                out[i] = [0] * G
+            continue
+        n = len(which)
+        C = np.tile(np.eye(4), (n, G, A, 1, 1))
+        valid = np.zeros((n, G, A), bool)
+        for b, i in enumerate(which):
+            for g, alts in enumerate(problems[i]):
+                C[b, g, : len(alts)] = alts
+                valid[b, g, : len(alts)] = True
+        C, valid = C.reshape(n, G * A, 4, 4), valid.reshape(n, G * A)
+        R, t = C[..., :3, :3], C[..., :3, 3]
+        cos = (np.einsum("naij,nbij->nab", R, R) - 1.0) / 2.0
+        D = (np.arccos(np.clip(cos, -1.0, 1.0))
+             + np.linalg.norm(t[:, :, None] - t[:, None], axis=3) / L)
+        D = np.where(valid[:, None, :] & valid[:, :, None], D, np.inf)
+        per_group = D.reshape(n, G * A, G, A).min(axis=3)  # (problem, candidate, group)
+        support = (per_group < tol).sum(axis=2) - 1  # minus the candidate's own group
+        alt = np.tile(np.arange(A), G)
+        idx = np.arange(G * A)
+        # robust_pick's order: most support, then the earlier alternative, then the earlier image
+        rank = (-support * A + alt[None]) * (G * A) + idx[None]
+        best = np.argmin(np.where(valid, rank, np.iinfo(np.int64).max), axis=1)
+        Db = D[np.arange(n), best].reshape(n, G, A)
+        for b, i in enumerate(which):
+            out[i] = [int(k) for k in np.argmin(Db[b], axis=1)]
+    return out
+
+
+def average_pose_stacks(stacks: list[np.ndarray]) -> np.ndarray:
+    """:func:`average_poses` of each of several stacks (n_i, 4, 4) -> (len, 4, 4)."""
+    S = np.array([T[:, :3, :3].sum(axis=0) for T in stacks])
+    t = np.array([T[:, :3, 3].mean(axis=0) for T in stacks])
+    U, _, Vt = np.linalg.svd(S)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[:, :, 2] *= d[:, None]
+    out = np.zeros((len(stacks), 4, 4))
+    out[:, :3, :3] = U @ Vt
+    out[:, :3, 3] = t
+    out[:, 3, 3] = 1.0
+    return out
 
 
 def pairings(n: int, all_up_to: int = 12) -> list[tuple[int, int]]:
@@ -284,6 +347,8 @@ def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
     lin = _pair_linear(arrays)
     if lin is not None:
         _, U, W = start(lin[0])
+        if _rank_deficient(_pair_jacobian(U, W, stack, L), DEGENERATE_AT_START):
+            return None  # a structural freedom (e.g. one middle axis): at every point
         best = _pair_refine(U, W, stack, L)
     if best is None or (thorough and best[2] > GOOD_FIT**2 * len(eqs)):
         for _, U, W in sorted((start(R) for R in cube_rotations()), key=lambda c: c[0])[:3]:
@@ -291,7 +356,17 @@ def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
             if best is None or cand[2] < best[2]:
                 best = cand
     U, W, _, J = best
-    sv = np.linalg.svd(J, compute_uv=False)
-    if sv[-1] < 1e-6 * sv[0]:
+    if _rank_deficient(J, 1e-6):
         return None
     return U, W
+
+
+#: relative singular value below which the Jacobian at the closed-form start already shows
+#: a freedom the data leave (the degenerate cases measured: 1e-11; a well-posed pair at its
+#: end point: 1e-5 and above), so the refinement and the cube starts are skipped
+DEGENERATE_AT_START = 1e-8
+
+
+def _rank_deficient(J: np.ndarray, rel: float) -> bool:
+    sv = np.linalg.svd(J, compute_uv=False)
+    return bool(sv[-1] < rel * sv[0])

@@ -1,0 +1,144 @@
+"""The tree propagation (``slrigid.propagate``) and the batched pose solvers it uses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slrigid.factors.chain import inv_T
+from slrigid.kinematics import make_T, rot_axis_angle
+from slrigid.pose_solvers import (
+    average_pose_stacks,
+    average_poses,
+    robust_pick,
+    robust_picks,
+    solve_pair,
+)
+from slrigid.problem import Problem, view_poses
+from slrigid.propagate import Propagator
+from slrigid.readers import observations_from_dict, setup_from_dict
+from slrigid.synth import RIGS, make_rig
+from slrigid.truth import values_from_truth
+
+
+def _rand_pose(rng, deg=180.0, dist=1.0):
+    ax = rng.normal(size=3)
+    return make_T(rot_axis_angle(ax / np.linalg.norm(ax), np.radians(deg) * rng.uniform(-1, 1)),
+                  rng.normal(size=3) * dist)
+
+
+def _near(rng, T, deg, dist):
+    ax = rng.normal(size=3)
+    return T @ make_T(rot_axis_angle(ax / np.linalg.norm(ax), np.radians(deg)),
+                      rng.normal(size=3) * dist)
+
+
+def _problem_set(rng):
+    """Robust-pick problems of mixed shapes: a true pose seen by several images, each with
+    one or two alternatives (the second a mirror-like wrong one or a near duplicate), and
+    some outlier images."""
+    out = []
+    for _ in range(60):
+        T = _rand_pose(rng)
+        n = int(rng.integers(1, 7))
+        groups = []
+        for _ in range(n):
+            good = _near(rng, T, rng.uniform(0, 4), 0.02)
+            alts = [good]
+            r = rng.uniform()
+            if r < 0.5:
+                alts.append(_rand_pose(rng))  # a wrong alternative
+            elif r < 0.7:
+                alts.append(_near(rng, good, 0.5, 0.001))  # nearly the same
+            if rng.uniform() < 0.4:
+                alts.reverse()
+            if rng.uniform() < 0.15:
+                alts = [_rand_pose(rng) for _ in alts]  # an outlier image
+            groups.append(alts)
+        out.append(groups)
+    return out
+
+
+def test_robust_picks_equal_robust_pick_one_by_one():
+    rng = np.random.default_rng(3)
+    problems = _problem_set(rng)
+    got = robust_picks(problems, L=1.0)
+    want = [robust_pick(g, 1.0) for g in problems]
+    assert got == want
+    # not a vacuous comparison: some problems pick a second alternative
+    assert any(k == 1 for choice in want for k in choice)
+
+
+def test_average_pose_stacks_equal_average_poses():
+    rng = np.random.default_rng(4)
+    stacks = [np.array([_near(rng, T, 10.0, 0.1) for _ in range(int(rng.integers(1, 6)))])
+              for T in (_rand_pose(rng) for _ in range(20))]
+    got = average_pose_stacks(stacks)
+    for g, Ts in zip(got, stacks, strict=True):
+        assert np.allclose(g, average_poses(list(Ts)), atol=1e-12)
+        assert np.allclose(g[:3, :3] @ g[:3, :3].T, np.eye(3), atol=1e-12)
+
+
+def test_solve_pair_refuses_a_middle_motion_about_one_axis():
+    """``B_o = U M_o W`` with every M_o a rotation about one axis leaves U's rotation about
+    it free (W takes the opposite): refused (None), also by the check at the start."""
+    rng = np.random.default_rng(5)
+    U, W = _rand_pose(rng), _rand_pose(rng)
+    a = np.array([0.0, 0.0, 1.0])
+    eqs_one = [(U @ make_T(rot_axis_angle(a, th), np.zeros(3)) @ W,
+                make_T(rot_axis_angle(a, th), np.zeros(3))) for th in np.linspace(0, 2, 9)]
+    assert solve_pair(eqs_one, 1.0) is None
+    b = np.array([1.0, 0.0, 0.0])
+    eqs_two = eqs_one + [(U @ make_T(rot_axis_angle(b, th), np.zeros(3)) @ W,
+                          make_T(rot_axis_angle(b, th), np.zeros(3))) for th in (0.5, 1.0)]
+    sol = solve_pair(eqs_two, 1.0)
+    assert sol is not None
+    assert np.allclose(sol[0], U, atol=1e-6) and np.allclose(sol[1], W, atol=1e-6)
+
+
+def _truth_problem(name, seed):
+    rig = make_rig(name, seed=seed, noise_px=0.0)
+    s = setup_from_dict(rig["setup"], "setup")
+    o = observations_from_dict(rig["observations"], s, "observations")
+    p = Problem.build(s, o)
+    return p, view_poses(p, values_from_truth(p, rig["truth"]))
+
+
+@pytest.mark.parametrize("name", RIGS)
+def test_propagation_reproduces_every_exact_pose(name):
+    """From exact per-image poses, the propagated tree predicts every image's
+    ``camera_T_target`` exactly (a gauge-free check: the chains, not the edges, are compared)."""
+    p, Qs = _truth_problem(name, seed=1)
+    L = max(np.linalg.norm(Q[:3, 3]) for Q in Qs)
+    prop = Propagator(p, L, [[Q] for Q in Qs])
+    prop.run()
+    assert prop.complete()
+    for G in prop.groups:
+        T = prop._prod(G, 0, len(G.pos), np.arange(len(G)))
+        for r, n in enumerate(G.items):
+            D = inv_T(Qs[n]) @ T[r]
+            assert np.abs(D - np.eye(4)).max() < 1e-7, (name, n)
+
+
+@pytest.mark.parametrize("name, wrong_first", [("facing_devices", 0.0), ("ladybug", 0.0),
+                                               ("two_arm_gantry", 0.5), ("spherical_gantry", 0.5)])
+def test_propagation_takes_the_consistent_pnp_alternative(name, wrong_first):
+    """Each image offered its true pose and a wrong one (first in a fraction ``wrong_first``
+    of the images): the propagation (robust choice, pair re-picks, final repick) ends on the
+    true one for every image. Where every image's edge estimate also rests on images that
+    see only it (a casual board in one view), a wrong first alternative is not recovered
+    from, so those rigs are run with the true pose first (PnP's better fit, as usual)."""
+    p, Qs = _truth_problem(name, seed=2)
+    rng = np.random.default_rng(7)
+    L = max(np.linalg.norm(Q[:3, 3]) for Q in Qs)
+    alts, truth_at = [], []
+    for Q in Qs:
+        wrong = _near(rng, Q, 40.0, 0.3 * L)
+        k = int(rng.uniform() < wrong_first)
+        alts.append([Q, wrong] if k == 0 else [wrong, Q])
+        truth_at.append(k)
+    assert wrong_first == 0 or 0 < sum(truth_at) < len(truth_at)
+    prop = Propagator(p, L, alts)
+    prop.run()
+    prop.repick()
+    assert [int(k) for k in prop.choice] == truth_at
