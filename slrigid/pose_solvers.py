@@ -58,18 +58,47 @@ def _pair_residuals(Us, Ws, eqs, L) -> np.ndarray:
     return np.concatenate([rv, E[..., :3, 3] / L], axis=2).reshape(k, -1)
 
 
-_H = 1e-6  # forward-difference step of _pair_jacobian
-_STEPS = np.array([_exp(_H * np.eye(6)[i]) for i in range(6)])
+def _so3_jr_inv(phi: np.ndarray) -> np.ndarray:
+    """Inverse right Jacobians of SO(3) at rotation vectors (n, 3): ``log(R exp(d)) ~
+    log(R) + Jr^-1 d``."""
+    th = np.linalg.norm(phi, axis=1)
+    K = np.zeros((len(phi), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
+    small = th < 1e-4
+    ts = np.where(small, 1.0, th)
+    with np.errstate(all="ignore"):
+        c = np.where(small, 1.0 / 12.0 + th**2 / 720.0,
+                     1.0 / ts**2 - (1.0 + np.cos(ts)) / (2.0 * ts * np.sin(ts)))
+    return np.eye(3) + 0.5 * K + c[:, None, None] * (K @ K)
 
 
 def _pair_jacobian(U, W, eqs, L, r=None) -> np.ndarray:
-    """Forward-difference Jacobian (6 n, 12) of :func:`_pair_residual` in the right
-    perturbations of U and W (``r``: the residual at (U, W), if known)."""
-    if r is None:
-        r = _pair_residual(U, W, eqs, L)
-    Us = np.concatenate([U @ _STEPS, np.broadcast_to(U, (6, 4, 4))])
-    Ws = np.concatenate([np.broadcast_to(W, (6, 4, 4)), W @ _STEPS])
-    return ((_pair_residuals(Us, Ws, eqs, L) - r) / _H).T
+    """Jacobian (6 n, 12) of :func:`_pair_residual` in the right perturbations
+    ``U [exp(w), v]`` and ``W [exp(w), v]`` (``r``: unused, for the caller's convenience).
+
+    With ``E = B^-1 U M W``: a perturbation of W moves E on the right by itself, one of U
+    by its adjoint through ``C = M W``; the residual ``(log R_E, t_E / L)`` changes by
+    ``Jr^-1(log R_E)`` in rotation and ``R_E / L`` in translation."""
+    Binv, M = eqs
+    C = M @ W
+    E = Binv @ (U @ C)
+    n = len(E)
+    R = E[:, :3, :3]
+    Jd = np.zeros((n, 6, 6))
+    Jd[:, :3, :3] = _so3_jr_inv(rotvecs(R))
+    Jd[:, 3:, 3:] = R / L
+    RcT = C[:, :3, :3].transpose(0, 2, 1)
+    tc = C[:, :3, 3]
+    S = np.zeros((n, 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -tc[:, 2], tc[:, 1], -tc[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = tc[:, 2], -tc[:, 1], tc[:, 0]
+    Ad = np.zeros((n, 6, 6))  # of C^-1: [[Rc^T, 0], [-Rc^T [t_c]x, Rc^T]]
+    Ad[:, :3, :3] = RcT
+    Ad[:, 3:, 3:] = RcT
+    Ad[:, 3:, :3] = -RcT @ S
+    J = np.concatenate([Jd @ Ad, Jd], axis=2)
+    return J.reshape(6 * n, 12)
 
 
 def _pair_refine(U, W, eqs, L, iterations: int = 20):

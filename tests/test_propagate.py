@@ -142,3 +142,29 @@ def test_propagation_takes_the_consistent_pnp_alternative(name, wrong_first):
     prop.run()
     prop.repick()
     assert [int(k) for k in prop.choice] == truth_at
+
+
+def test_pair_jacobian_matches_central_differences():
+    from slrigid.pose_solvers import _exp, _pair_jacobian, _pair_residual
+
+    rng = np.random.default_rng(11)
+    U, W = _rand_pose(rng, dist=50.0), _rand_pose(rng, dist=50.0)
+    Ms = [_rand_pose(rng, dist=30.0) for _ in range(6)]
+    # equations near a solution (small residuals), and one far from it (a large angle)
+    Bs = [_near(rng, U @ M @ W, 2.0, 0.5) for M in Ms[:5]] + [_rand_pose(rng, dist=50.0)]
+    eqs = (np.array([inv_T(B) for B in Bs]), np.array(Ms))
+    L = 80.0
+    J = _pair_jacobian(U, W, eqs, L)
+    h = 1e-6
+    num = np.zeros_like(J)
+    for i in range(12):
+        d = np.zeros(6)
+        d[i % 6] = h
+        if i < 6:
+            rp = _pair_residual(U @ _exp(d), W, eqs, L)
+            rm = _pair_residual(U @ _exp(-d), W, eqs, L)
+        else:
+            rp = _pair_residual(U, W @ _exp(d), eqs, L)
+            rm = _pair_residual(U, W @ _exp(-d), eqs, L)
+        num[:, i] = (rp - rm) / (2 * h)
+    assert np.abs(J - num).max() < 1e-6 * max(1.0, np.abs(num).max()), np.abs(J - num).max()
