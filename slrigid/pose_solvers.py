@@ -363,6 +363,8 @@ def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
     if len(eqs) < 2:
         return None
     arrays = np.array([B for B, _ in eqs]), np.array([M for _, M in eqs])
+    if one_screw_axis(arrays[1], L):
+        return None  # U and W are free to turn about that axis in opposite senses
     stack = (inv_T_stack(arrays[0]), arrays[1])
 
     def start(RU):
@@ -388,6 +390,20 @@ def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
     if _rank_deficient(J, 1e-6):
         return None
     return U, W
+
+
+def one_screw_axis(M: np.ndarray, L: float, tol: float = 1e-9) -> bool:
+    """True when the motions ``M`` (n, 4, 4) are all screws about one line (a single revolute
+    or prismatic joint, or none): they commute with the one that turns the most. Then
+    ``B = U M W`` is also solved by ``U S(phi)`` and ``S(-phi) W`` for every screw S about
+    that line, so the pair is not determined (``solve_pair`` would find its Jacobian
+    rank-deficient at the end)."""
+    rv = rotvecs(M[:, :3, :3])
+    r = int(np.argmax(np.linalg.norm(rv, axis=1)))
+    if np.linalg.norm(rv[r]) < 1e-6:
+        return False  # translations only: not this case (two unknowns may still be free)
+    C = M @ M[r] - M[r] @ M
+    return bool(np.abs(C[:, :3, :3]).max() < tol and np.abs(C[:, :3, 3]).max() < tol * L)
 
 
 #: relative singular value below which the Jacobian at the closed-form start already shows

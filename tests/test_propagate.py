@@ -168,3 +168,20 @@ def test_pair_jacobian_matches_central_differences():
             rm = _pair_residual(U, W @ _exp(-d), eqs, L)
         num[:, i] = (rp - rm) / (2 * h)
     assert np.abs(J - num).max() < 1e-6 * max(1.0, np.abs(num).max()), np.abs(J - num).max()
+
+
+def test_one_screw_axis():
+    from slrigid.pose_solvers import one_screw_axis
+
+    rng = np.random.default_rng(12)
+    X = _rand_pose(rng, dist=5.0)  # the joint's frame: its axis a line of any place
+    a = np.array([0.3, -0.2, 0.9]) / np.linalg.norm([0.3, -0.2, 0.9])
+    screws = np.array([X @ make_T(rot_axis_angle(a, th), d * a) @ inv_T(X)
+                       for th, d in zip(np.linspace(-1, 2, 7), np.linspace(0, 3, 7), strict=True)])
+    assert one_screw_axis(screws, 10.0)
+    other = X @ make_T(rot_axis_angle(np.array([1.0, 0, 0]), 0.3), np.zeros(3)) @ inv_T(X)
+    assert not one_screw_axis(np.concatenate([screws, other[None]]), 10.0)
+    shifted = screws.copy()
+    shifted[2, :3, 3] += 0.01 * np.cross(a, [0, 0, 1.0])  # one rotation about a parallel line
+    assert not one_screw_axis(shifted, 10.0)
+    assert not one_screw_axis(np.array([make_T(np.eye(3), rng.normal(size=3)) for _ in range(4)]), 1.0)
