@@ -12,6 +12,7 @@ import itertools
 import numpy as np
 
 from .factors.chain import inv_T, inv_T_stack
+from .factors.pose_residual import _adjoint, _skew
 from .factors.pose_residual import so3_log as rotvecs  # rotation vectors of a stack (n, 3, 3)
 from .kinematics import make_T, project_rotation, rot_axis_angle
 
@@ -28,12 +29,6 @@ def cube_rotations() -> list[np.ndarray]:
                 out.append(R)
     out.sort(key=lambda R: -np.trace(R))
     return out
-
-
-def average_poses(Ts: list[np.ndarray]) -> np.ndarray:
-    R = project_rotation(sum(T[:3, :3] for T in Ts))
-    t = np.mean([T[:3, 3] for T in Ts], axis=0)
-    return make_T(R, t)
 
 
 def _exp(xi: np.ndarray) -> np.ndarray:
@@ -62,9 +57,7 @@ def _so3_jr_inv(phi: np.ndarray) -> np.ndarray:
     """Inverse right Jacobians of SO(3) at rotation vectors (n, 3): ``log(R exp(d)) ~
     log(R) + Jr^-1 d``."""
     th = np.linalg.norm(phi, axis=1)
-    K = np.zeros((len(phi), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
+    K = _skew(phi)
     small = th < 1e-4
     ts = np.where(small, 1.0, th)
     with np.errstate(all="ignore"):
@@ -88,16 +81,7 @@ def _pair_jacobian(U, W, eqs, L, r=None) -> np.ndarray:
     Jd = np.zeros((n, 6, 6))
     Jd[:, :3, :3] = _so3_jr_inv(rotvecs(R))
     Jd[:, 3:, 3:] = R / L
-    RcT = C[:, :3, :3].transpose(0, 2, 1)
-    tc = C[:, :3, 3]
-    S = np.zeros((n, 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -tc[:, 2], tc[:, 1], -tc[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = tc[:, 2], -tc[:, 1], tc[:, 0]
-    Ad = np.zeros((n, 6, 6))  # of C^-1: [[Rc^T, 0], [-Rc^T [t_c]x, Rc^T]]
-    Ad[:, :3, :3] = RcT
-    Ad[:, 3:, 3:] = RcT
-    Ad[:, 3:, :3] = -RcT @ S
-    J = np.concatenate([Jd @ Ad, Jd], axis=2)
+    J = np.concatenate([Jd @ _adjoint(inv_T_stack(C)), Jd], axis=2)
     return J.reshape(6 * n, 12)
 
 
@@ -178,32 +162,14 @@ def pose_distances(A: np.ndarray, B: np.ndarray, L: float) -> np.ndarray:
     return ang + np.linalg.norm(D[:, :3, 3], axis=1) / L
 
 
-def robust_pick(groups: list[list[np.ndarray]], L: float, tol: float = 0.15) -> list[int]:
+def robust_picks(problems: list[list[list[np.ndarray]]], L: float, tol: float = 0.15) -> list:
     """For estimates of one transform from several images (each with one or more
     alternatives), the alternative per image that agrees with most of the others: the
     candidate with the most images having an alternative within ``tol`` (rad + length/L)
-    wins (ties: earlier alternatives, i.e. the better PnP fits), then each image takes its
-    alternative closest to it."""
-    if all(len(g) == 1 for g in groups) or len(groups) == 1:
-        return [0] * len(groups)
-    C = np.array([c for g in groups for c in g])
-    gid = np.repeat(np.arange(len(groups)), [len(g) for g in groups])
-    alt = np.concatenate([np.arange(len(g)) for g in groups])
-    R, t = C[:, :3, :3], C[:, :3, 3]
-    cos = (np.einsum("aij,bij->ab", R, R) - 1.0) / 2.0
-    D = np.arccos(np.clip(cos, -1.0, 1.0)) + np.linalg.norm(t[:, None] - t[None], axis=2) / L
-    starts = np.flatnonzero(np.r_[True, gid[1:] != gid[:-1]])
-    per_group = np.minimum.reduceat(D, starts, axis=1)  # (candidates, groups)
-    support = (per_group < tol).sum(axis=1) - 1  # minus the candidate's own group
-    best = int(np.lexsort((alt, -support))[0])
-    return [int(k) for k in np.argmin(np.where(gid[None] == np.arange(len(groups))[:, None],
-                                                 D[best][None], np.inf), axis=1) - starts]
-
-
-def robust_picks(problems: list[list[list[np.ndarray]]], L: float, tol: float = 0.15) -> list:
-    """:func:`robust_pick` of many independent problems at once (each a list of images'
-    alternatives): the problems of one shape (images x alternatives, padded) are stacked and
-    solved together. Returns the choices of each problem."""
+    wins (ties: earlier alternatives, i.e. the better PnP fits, then earlier images), then
+    each image takes its alternative closest to it. ``problems``: many such lists of images'
+    alternatives, solved independently; those of one shape (images x alternatives, padded)
+    are stacked and solved together. Returns the choice per image of each problem."""
     out = [None] * len(problems)
     shapes: dict = {}
     for i, groups in enumerate(problems):
@@ -230,7 +196,7 @@ def robust_picks(problems: list[list[list[np.ndarray]]], L: float, tol: float = 
         support = (per_group < tol).sum(axis=2) - 1  # minus the candidate's own group
         alt = np.tile(np.arange(A), G)
         idx = np.arange(G * A)
-        # robust_pick's order: most support, then the earlier alternative, then the earlier image
+        # most support, then the earlier alternative, then the earlier image
         rank = (-support * A + alt[None]) * (G * A) + idx[None]
         best = np.argmin(np.where(valid, rank, np.iinfo(np.int64).max), axis=1)
         Db = D[np.arange(n), best].reshape(n, G, A)
@@ -240,7 +206,8 @@ def robust_picks(problems: list[list[list[np.ndarray]]], L: float, tol: float = 
 
 
 def average_pose_stacks(stacks: list[np.ndarray]) -> np.ndarray:
-    """:func:`average_poses` of each of several stacks (n_i, 4, 4) -> (len, 4, 4)."""
+    """The average of each of several stacks of poses (n_i, 4, 4) -> (len, 4, 4): the
+    chordal mean of the rotations (the rotation nearest their sum), the mean translation."""
     S = np.array([T[:, :3, :3].sum(axis=0) for T in stacks])
     t = np.array([T[:, :3, 3].mean(axis=0) for T in stacks])
     U, _, Vt = np.linalg.svd(S)

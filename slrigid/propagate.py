@@ -311,7 +311,7 @@ class Propagator:
     def direct(self) -> bool:
         """An image whose chain has exactly one unknown instance gives it,
         ``U = A^-1 Q B^-1``; the estimates of an instance from all such images are averaged
-        (the PnP alternative of each chosen by :func:`robust_pick`). Repeated."""
+        (the PnP alternative of each chosen by :func:`robust_picks`). Repeated."""
         any_progress = False
         while True:
             cands = defaultdict(list)  # instance -> [(item, [estimate per alternative])]

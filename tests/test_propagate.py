@@ -6,14 +6,8 @@ import numpy as np
 import pytest
 
 from slrigid.factors.chain import inv_T
-from slrigid.kinematics import make_T, rot_axis_angle
-from slrigid.pose_solvers import (
-    average_pose_stacks,
-    average_poses,
-    robust_pick,
-    robust_picks,
-    solve_pair,
-)
+from slrigid.kinematics import make_T, project_rotation, rot_axis_angle
+from slrigid.pose_solvers import average_pose_stacks, robust_picks, solve_pair
 from slrigid.problem import Problem, view_poses
 from slrigid.propagate import Propagator
 from slrigid.readers import observations_from_dict, setup_from_dict
@@ -31,6 +25,31 @@ def _near(rng, T, deg, dist):
     ax = rng.normal(size=3)
     return T @ make_T(rot_axis_angle(ax / np.linalg.norm(ax), np.radians(deg)),
                       rng.normal(size=3) * dist)
+
+
+def robust_pick(groups, L, tol=0.15):
+    """The image-by-image reference of :func:`robust_picks` (one problem, loops)."""
+    if all(len(g) == 1 for g in groups) or len(groups) == 1:
+        return [0] * len(groups)
+
+    def dist(A, B):
+        cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1.0) / 2.0
+        return np.arccos(np.clip(cos, -1.0, 1.0)) + np.linalg.norm(A[:3, 3] - B[:3, 3]) / L
+
+    best = None  # (-support, alternative, image) of the winning candidate
+    for gi, g in enumerate(groups):
+        for ai, C in enumerate(g):
+            support = sum(min(dist(C, D) for D in h) < tol for hi, h in enumerate(groups) if hi != gi)
+            key = (-support, ai, gi)
+            if best is None or key < best[0]:
+                best = (key, C)
+    C = best[1]
+    return [int(np.argmin([dist(C, D) for D in g])) for g in groups]
+
+
+def average_poses(Ts):
+    R = project_rotation(sum(T[:3, :3] for T in Ts))
+    return make_T(R, np.mean([T[:3, 3] for T in Ts], axis=0))
 
 
 def _problem_set(rng):
