@@ -38,19 +38,18 @@ def _exp(xi: np.ndarray) -> np.ndarray:
     return make_T(R, xi[3:])
 
 
+def _pair_eval(U, W, eqs, L):
+    """``(residual, E, C, rotation vectors of E)`` of ``E_o = B_o^-1 U M_o W``, ``C = M W``."""
+    Binv, M = eqs
+    C = M @ W
+    E = Binv @ (U @ C)
+    rv = rotvecs(E[:, :3, :3])
+    return np.concatenate([rv, E[:, :3, 3] / L], axis=1).ravel(), E, C, rv
+
+
 def _pair_residual(U, W, eqs, L) -> np.ndarray:
-    Binv, M = eqs
-    E = Binv @ (U @ M @ W)
-    return np.concatenate([rotvecs(E[:, :3, :3]), E[:, :3, 3] / L], axis=1).ravel()
-
-
-def _pair_residuals(Us, Ws, eqs, L) -> np.ndarray:
-    """:func:`_pair_residual` for stacks of ``(U, W)`` (k, 4, 4) -> (k, 6 n)."""
-    Binv, M = eqs
-    E = Binv[None] @ (Us[:, None] @ M[None] @ Ws[:, None])
-    k, n = E.shape[:2]
-    rv = rotvecs(E[..., :3, :3].reshape(-1, 3, 3)).reshape(k, n, 3)
-    return np.concatenate([rv, E[..., :3, 3] / L], axis=2).reshape(k, -1)
+    """Per equation ``(log R_E, t_E / L)`` of ``E_o = B_o^-1 U M_o W``, flattened (6 n)."""
+    return _pair_eval(U, W, eqs, L)[0]
 
 
 def _so3_jr_inv(phi: np.ndarray) -> np.ndarray:
@@ -66,43 +65,47 @@ def _so3_jr_inv(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) + 0.5 * K + c[:, None, None] * (K @ K)
 
 
-def _pair_jacobian(U, W, eqs, L, r=None) -> np.ndarray:
+def _pair_jacobian(U, W, eqs, L, ev=None) -> np.ndarray:
     """Jacobian (6 n, 12) of :func:`_pair_residual` in the right perturbations
-    ``U [exp(w), v]`` and ``W [exp(w), v]`` (``r``: unused, for the caller's convenience).
+    ``U [exp(w), v]`` and ``W [exp(w), v]`` (``ev``: :func:`_pair_eval` at (U, W), if known).
 
     With ``E = B^-1 U M W``: a perturbation of W moves E on the right by itself, one of U
     by its adjoint through ``C = M W``; the residual ``(log R_E, t_E / L)`` changes by
     ``Jr^-1(log R_E)`` in rotation and ``R_E / L`` in translation."""
-    Binv, M = eqs
-    C = M @ W
-    E = Binv @ (U @ C)
+    _, E, C, rv = _pair_eval(U, W, eqs, L) if ev is None else ev
     n = len(E)
-    R = E[:, :3, :3]
     Jd = np.zeros((n, 6, 6))
-    Jd[:, :3, :3] = _so3_jr_inv(rotvecs(R))
-    Jd[:, 3:, 3:] = R / L
+    Jd[:, :3, :3] = _so3_jr_inv(rv)
+    Jd[:, 3:, 3:] = E[:, :3, :3] / L
     J = np.concatenate([Jd @ _adjoint(inv_T_stack(C)), Jd], axis=2)
     return J.reshape(6 * n, 12)
+
+
+#: relative decrease of the hand-eye cost below which its refinement stops: it only starts
+#: the pose-level fit and the solve (the shared facing phones: 3 iterations instead of 5;
+#: the ladybug: 9 instead of 14; the cost then within 1e-6 of its minimum)
+PAIR_TOL = 1e-6
 
 
 def _pair_refine(U, W, eqs, L, iterations: int = 20):
     """Levenberg-Marquardt on ``B_o^-1 U M_o W = I`` (rotation [rad], translation / L);
     returns ``(U, W, cost, J)`` with the Jacobian at the end point."""
     lam = 1e-3
-    r = _pair_residual(U, W, eqs, L)
+    ev = _pair_eval(U, W, eqs, L)
+    r = ev[0]
     cost = float(r @ r)
     for _ in range(iterations):
-        J = _pair_jacobian(U, W, eqs, L, r)
+        J = _pair_jacobian(U, W, eqs, L, ev)
         H, g = J.T @ J, J.T @ r
         done = False
         while True:
             step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
             Un, Wn = U @ _exp(step[:6]), W @ _exp(step[6:])
-            rn = _pair_residual(Un, Wn, eqs, L)
-            cn = float(rn @ rn)
+            evn = _pair_eval(Un, Wn, eqs, L)
+            cn = float(evn[0] @ evn[0])
             if cn < cost:
-                done = cost - cn < 1e-10 * max(cost, 1e-300)
-                U, W, r, cost, lam = Un, Wn, rn, cn, max(lam / 10, 1e-9)
+                done = cost - cn < PAIR_TOL * max(cost, 1e-300)
+                U, W, ev, r, cost, lam = Un, Wn, evn, evn[0], cn, max(lam / 10, 1e-9)
                 break
             lam *= 10
             if lam > 1e8:
