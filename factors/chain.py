@@ -198,3 +198,235 @@ def evaluate_chain(terms: list[Term], vals: dict, want_jac: bool = True):
         return T, jac
     A = adjoint(inv_T(T))  # right tangent = Ad(T^-1) left tangent
     return T, {k: A @ D for k, D in jac.items()}
+
+
+# ----------------------------------------------------------------------------------------
+# Many chains at once
+
+
+def adjoint_stack(T: np.ndarray) -> np.ndarray:
+    """:func:`adjoint` of each of a stack of rigid transforms (n, 4, 4) -> (n, 6, 6)."""
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    S = np.zeros((len(T), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    A = np.zeros((len(T), 6, 6))
+    A[:, :3, :3] = R
+    A[:, 3:, 3:] = R
+    A[:, 3:, :3] = S @ R
+    return A
+
+
+_POOL_I, _POOL_C, _POOL_P, _POOL_PI, _POOL_G, _POOL_GI = range(6)
+
+
+class ChainStack:
+    """``camera_T_target`` of many chains (lists of :class:`Term`) evaluated together, with
+    the Jacobians of :func:`evaluate_chain` (right tangent).
+
+    Every chain is padded with identities to the longest one's length ``m``. At position
+    ``j`` each chain's term matrix is taken (one gather) from a pool ``[I, constants, poses,
+    pose inverses, joint matrices, their inverses]`` rebuilt per evaluation, and the
+    products are formed left to right as in :func:`evaluate_chain`: an evaluation is ``m``
+    gathers and ``m - 1`` batched 4x4 products whatever the chains' structures.
+
+    Variables are packed as ``x = (P, S)``: ``P`` (V, 4, 4) the poses of :attr:`pose_keys`,
+    ``S`` (nS,) the scalars of :attr:`scalar_keys` (both in order of first appearance over
+    the chains, as :func:`chain_keys`). The tangent vector of ``x`` (:attr:`dim`) is
+    ``[xi of each pose (6 each), each scalar]``.
+
+    The Jacobian of chain ``i`` is given over its *slots* (its variable terms, padded to
+    the same number per chain): ``J`` (n, 6, K), the right tangent of ``T_i`` per unit of
+    the variable-vector entries ``cols`` (n, K); padding columns are the index ``dim`` and
+    hold zeros; a repeated column adds up.
+    """
+
+    def __init__(self, chains: list):
+        self.chains = chains
+        n = self.n = len(chains)
+        m = self.m = max(map(len, chains), default=0)
+        consts, cid = [], {}
+        pkeys, pidx = [], {}
+        skeys, sidx = [], {}
+        joints, jid = [], {}  # joint Term objects, indexed by id
+        code = []  # per chain and position: (pool part (_POOL_*), index inside the part)
+        pslots, jslots = [], []  # per chain: [(position, inverse, pose index)], [(.., joint)]
+        pad = [(_POOL_I, 0)] * m
+        for terms in chains:
+            cs, ps, js = [], [], []
+            for j, t in enumerate(terms):
+                kind = t.kind
+                if kind == "const":
+                    k = cid.get(id(t.const))
+                    if k is None:
+                        k = cid[id(t.const)] = len(consts)
+                        consts.append(t.const)
+                    cs.append((_POOL_C, k))
+                elif kind == "pose":
+                    k = pidx.get(t.key)
+                    if k is None:
+                        k = pidx[t.key] = len(pkeys)
+                        pkeys.append(t.key)
+                    cs.append((_POOL_PI if t.inverse else _POOL_P, k))
+                    ps.append((j, t.inverse, k))
+                else:
+                    for key in (t.key, t.scale_key):
+                        if key is not None and key not in sidx:
+                            sidx[key] = len(skeys)
+                            skeys.append(key)
+                    k = jid.get(id(t))
+                    if k is None:
+                        k = jid[id(t)] = len(joints)
+                        joints.append(t)
+                    cs.append((_POOL_GI if t.inverse else _POOL_G, k))
+                    if t.key is not None or t.scale_key is not None:
+                        js.append((j, t.inverse, k))
+            code += cs
+            code += pad[len(cs):]
+            pslots.append(ps)
+            jslots.append(js)
+        self.pose_keys, self.scalar_keys = pkeys, skeys
+        V, nS, nj = len(pkeys), len(skeys), len(joints)
+        dim = self.dim = 6 * V + nS
+        head = np.zeros((1 + len(consts), 4, 4))
+        head[0] = np.eye(4)
+        if consts:
+            head[1:] = consts
+        self._head = head
+        offset = np.cumsum([0, 1, len(consts), V, V, nj])
+        code = np.array(code, np.int64).reshape(n, m, 2)
+        self._pos = np.ascontiguousarray((offset[code[:, :, 0]] + code[:, :, 1]).T)  # (m, n)
+        # joints: theta = s * q + offset, q = S[jq] or the known value, s = S[js] or 1
+        self._nj = nj
+        if nj:
+            self._jq = np.array([sidx.get(t.key, -1) for t in joints])
+            self._js = np.array([sidx.get(t.scale_key, -1) for t in joints])
+            self._jval = np.array([t.value for t in joints], float)
+            self._joff = np.array([t.offset for t in joints], float)
+            axis = np.array([t.axis for t in joints], float).reshape(nj, 3)
+            rev = np.array([t.kind == "revolute" for t in joints])
+            K = np.zeros((nj, 3, 3))
+            K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+            K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = axis[:, 2], -axis[:, 1], axis[:, 0]
+            self._jrev = rev
+            self._jK, self._jKK = K[rev], (K @ K)[rev]
+            self._jaxis = axis[~rev]
+            g = np.zeros((nj, 6))
+            g[rev, :3] = axis[rev]
+            g[~rev, 3:] = axis[~rev]
+            self._jg = g
+        # slots: per chain sp pose slots then sj joint slots (padding: the identity, sign 0,
+        # columns dim)
+        self.n_vars = np.array([len(a) + len(b) for a, b in zip(pslots, jslots, strict=True)], int)
+        sp = max(map(len, pslots), default=0)
+        sj = max(map(len, jslots), default=0)
+        self._sp, self._sj = sp, sj
+        ns = sp + sj
+        pp = [(0, 0.0, dim)] * sp  # padding (prefix index, sign, pose column)
+        jp = [(0, 0.0, 0, dim, dim)] * sj  # (prefix index, sign, joint, q column, s column)
+        prow, jrow = [], []
+        for i, (ps, js) in enumerate(zip(pslots, jslots, strict=True)):
+            prow += [((j if inv else j + 1) * n + i, -1.0 if inv else 1.0, 6 * k)
+                     for j, inv, k in ps]
+            prow += pp[len(ps):]
+            for j, inv, k in js:
+                t = joints[k]
+                jrow.append(((j if inv else j + 1) * n + i, -1.0 if inv else 1.0, k,
+                             dim if t.key is None else 6 * V + sidx[t.key],
+                             dim if t.scale_key is None else 6 * V + sidx[t.scale_key]))
+            jrow += jp[len(js):]
+        prow = np.array(prow, float).reshape(n, sp, 3)
+        jrow = np.array(jrow, float).reshape(n, sj, 5)
+        self._sel = np.concatenate([prow[:, :, 0], jrow[:, :, 0]], axis=1).astype(np.int64).ravel()
+        self._sign = np.concatenate([prow[:, :, 1], jrow[:, :, 1]], axis=1).ravel()
+        pc = prow[:, :, 2].astype(np.int64)
+        pc = np.where((pc < dim)[:, :, None], pc[:, :, None] + np.arange(6), dim).reshape(n, 6 * sp)
+        self.cols = np.concatenate([pc, jrow[:, :, 3:].astype(np.int64).reshape(n, 2 * sj)], axis=1)
+        self._jsl = jrow[:, :, 2].astype(np.int64)
+        self._slot_chain = np.repeat(np.arange(n), ns)
+        self._has_q = jrow[:, :, 3] < dim
+        self._has_s = jrow[:, :, 4] < dim
+
+    # ------------------------------------------------------------------ values
+    def pack(self, vals: dict):
+        P = np.array([vals[k] for k in self.pose_keys], float).reshape(-1, 4, 4)
+        S = np.array([vals[k] for k in self.scalar_keys], float)
+        return P, S
+
+    def unpack(self, x) -> dict:
+        P, S = x
+        out = {k: P[i].copy() for i, k in enumerate(self.pose_keys)}
+        out.update({k: float(S[i]) for i, k in enumerate(self.scalar_keys)})
+        return out
+
+    def _joint_values(self, S):
+        """``(q, s)`` of every joint."""
+        q, s = self._jval.copy(), np.ones(self._nj)
+        m = self._jq >= 0
+        q[m] = S[self._jq[m]]
+        m = self._js >= 0
+        s[m] = S[self._js[m]]
+        return q, s
+
+    def _pool(self, P, S) -> tuple:
+        parts = [self._head]
+        if len(P):
+            parts += [P, inv_T_stack(P)]
+        q = s = None
+        if self._nj:
+            q, s = self._joint_values(S)
+            th = s * q + self._joff
+            G = np.zeros((self._nj, 4, 4))
+            G[:, 3, 3] = 1.0
+            rev = self._jrev
+            c = th[rev][:, None, None]
+            G[rev, :3, :3] = np.eye(3) + np.sin(c) * self._jK + (1.0 - np.cos(c)) * self._jKK
+            G[~rev, :3, :3] = np.eye(3)
+            G[~rev, :3, 3] = th[~rev][:, None] * self._jaxis
+            parts += [G, inv_T_stack(G)]
+        return (np.concatenate(parts) if len(parts) > 1 else parts[0]), q, s
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, x):
+        """``(T (n, 4, 4), state)``: every chain's ``camera_T_target`` at ``x``; ``state``
+        for :meth:`jacobian`."""
+        F, q, s = self._pool(*x)
+        n, m = self.n, self.m
+        pre = np.empty((m + 1, n, 4, 4))  # pre[j] = M_0 ... M_{j-1}
+        pre[0] = np.eye(4)
+        if m:
+            pos = self._pos
+            pre[1] = F[pos[0]]
+            for j in range(1, m):
+                np.matmul(pre[j], F[pos[j]], out=pre[j + 1])
+        return pre[m], (pre, q, s)
+
+    def jacobian(self, state) -> np.ndarray:
+        """``J`` (n, 6, K) over :attr:`cols` (see the class text) from an evaluation's state."""
+        pre, q, s = state
+        n, sp, sj = self.n, self._sp, self._sj
+        if sp + sj == 0:
+            return np.zeros((n, 6, 0))
+        T = pre[-1]
+        # term j of a chain moves T = A M_j B by T Exp(Ad(B^-1) tau), B^-1 = T^-1 A M_j;
+        # an inverted term by -Ad(B^-1) tau with B^-1 = T^-1 A
+        Binv = inv_T_stack(T)[self._slot_chain] @ pre.reshape(-1, 4, 4)[self._sel]
+        A = adjoint_stack(Binv) * self._sign[:, None, None]
+        A = A.reshape(n, sp + sj, 6, 6)
+        parts = []
+        if sp:
+            parts.append(A[:, :sp].transpose(0, 2, 1, 3).reshape(n, 6, 6 * sp))
+        if sj:
+            jl = self._jsl
+            dg = A[:, sp:] @ self._jg[jl][..., None]  # (n, sj, 6, 1): per unit theta
+            Jj = np.concatenate([dg * np.where(self._has_q, s[jl], 0.0)[:, :, None, None],
+                                 dg * np.where(self._has_s, q[jl], 0.0)[:, :, None, None]], axis=3)
+            parts.append(Jj.transpose(0, 2, 1, 3).reshape(n, 6, 2 * sj))
+        return np.concatenate(parts, axis=2) if len(parts) > 1 else parts[0]
+
+    def dense(self, J: np.ndarray) -> np.ndarray:
+        """``J`` of :meth:`jacobian` as one (n, 6, dim) array."""
+        out = np.zeros((self.n, 6, self.dim + 1))
+        for c in range(self.cols.shape[1]):
+            np.add.at(out, (np.arange(self.n), slice(None), self.cols[:, c]), J[:, :, c])
+        return out[:, :, :self.dim]

@@ -624,7 +624,12 @@ def scene_size(problem: Problem, values: dict | None = None, poses: list | None 
     """Largest camera-target distance: from ``values`` (chains evaluated), else from the
     per-image ``poses``, else the hints; the target extent x 5 when none is available."""
     if values is not None:
-        d = [np.linalg.norm(T[:3, 3]) for T in view_poses(problem, values)]
+        T = np.array(view_poses(problem, values)).reshape(-1, 4, 4)  # batched (ChainStack)
+        d = np.linalg.norm(T[:, :3, 3], axis=1)
+        ok = np.isfinite(d) & (d > 0)
+        if ok.any():  # the largest, as np.linalg.norm of the vector itself
+            return float(np.linalg.norm(T[np.flatnonzero(ok)[np.argmax(d[ok])], :3, 3]))
+        d = []
     else:
         if poses is None:
             poses = [ob.initial_pose for _, _, _, ob in problem.obs.iter_observations()]
@@ -693,7 +698,7 @@ def refine_poses(problem: Problem, init: dict, L: float, poses: list) -> dict:
     relative tolerance 1e-3: a start for the real solve, not an estimate)."""
     from .factors.pose_residual import PoseFit
 
-    fit = PoseFit([problem.chain(ref) for ref in problem.refs], poses, L, problem.kinds)
+    fit = PoseFit(problem.chain_stack(), poses, L)
     out = dict(init)
     out.update(fit.fit(init, max_iterations=20, relative_tol=1e-3))
     return out

@@ -22,12 +22,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .factors.chain import Term, chain_keys, evaluate_chain, simplify
+from .factors.chain import ChainStack, Term
 from .factors.lens import get_model
 from .factors.reprojection import ReprojectionSpec
 from .factors.values import CAL3DS2, POSE, SCALAR, VECTOR
 from .kinematics import scalar_joint_T
 from .model import WORLD, Observations, Setup
+
+_EYE4 = np.eye(4)
 
 
 @dataclass
@@ -198,13 +200,85 @@ class Problem:
 
         Memoised per (configuration, path): a new list each call, of shared (unmodified)
         terms."""
+        return list(self._chain(ref))
+
+    def _chain(self, ref: ObsRef) -> list[Term]:
+        """:meth:`chain`'s memoised list itself (not to be modified)."""
         key = (ref.config, tuple(ref.cam_path), tuple(ref.tgt_path))
         terms = self._chains.get(key)
         if terms is None:
+            for path, inverse in ((ref.cam_path, True), (ref.tgt_path, False)):
+                for f in path:
+                    if ("batched", f, inverse) not in self._edges:
+                        self._batch_edges(f, inverse)
             terms = [self.edge_term(f, ref.config, True) for f in reversed(ref.cam_path)]
             terms += [self.edge_term(f, ref.config, False) for f in ref.tgt_path]
-            terms = self._chains[key] = simplify(terms)
-        return list(terms)
+            terms = self._chains[key] = self._simplify(terms)
+        return terms
+
+    def _simplify(self, terms: list[Term]) -> list[Term]:
+        """``factors.chain.simplify`` (the same terms), its identity test of an edge's
+        constant memoised (``_batch_edges`` makes those of a joint's in one go)."""
+        out: list[Term] = []
+        for t in terms:
+            if t.kind == "const":
+                if out and out[-1].kind == "const":
+                    out[-1] = Term("const", const=out[-1].const @ t.const)
+                    continue
+                eye = self._edges.get(("eye", id(t)))
+                if eye is None:
+                    eye = self._edges[("eye", id(t))] = bool((t.const == _EYE4).all())
+                if eye:
+                    continue
+            out.append(t)
+        return out
+
+    def _batch_edges(self, frame: str, inverse: bool) -> None:
+        """Fill the :meth:`edge_term` memo of ``(frame, inverse)`` in every configuration
+        using the frame at once where that is cheaper: one shared term for a fixed or rigid
+        edge; for a revolute / prismatic joint that is a constant (measured value, no sigma,
+        known scale), the matrices of all configurations together with ``_edge_term``'s
+        arithmetic, and their identity tests (see :meth:`_simplify`)."""
+        edges = self._edges  # add_variable clears the marks with the memo
+        edges[("batched", frame, inverse)] = True
+        j = self.setup.frame(frame).joint
+        cis = self._used.get(frame, [])
+        if j.type in ("fixed", "rigid"):
+            t = self._edge_term(frame, cis[0], inverse) if cis else None
+            for ci in cis:
+                edges[(frame, ci, inverse)] = t
+            return
+        if (not j.is_scalar_joint or j.value == "unknown" or j.sigma is not None
+                or self.var("scale", frame) is not None):
+            return
+        cfgs = self.obs.configurations
+        cis = [ci for ci in cis if frame in cfgs[ci].measured]
+        if not cis:
+            return
+        q = 1.0 * np.array([float(cfgs[ci].measured[frame]) for ci in cis]) + j.offset
+        a = np.asarray(j.axis, dtype=float)
+        T = np.zeros((len(cis), 4, 4))
+        T[:] = _EYE4
+        if j.type == "revolute":  # kinematics.scalar_joint_T
+            k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+            T[:, :3, :3] = (np.eye(3) + np.sin(q)[:, None, None] * k
+                            + (1 - np.cos(q))[:, None, None] * (k @ k))
+        else:
+            T[:, :3, 3] = q[:, None] * a
+        if inverse:
+            T = np.linalg.inv(T)
+        eye = (T.reshape(-1, 16) == _EYE4.ravel()).all(axis=1).tolist()
+        for ci, M, e in zip(cis, T, eye, strict=True):
+            t = edges[(frame, ci, inverse)] = Term("const", const=M)
+            edges[("eye", id(t))] = e
+
+    def chain_stack(self) -> ChainStack:
+        """The chains of all observations (``refs`` order) as one ``ChainStack`` (batched
+        evaluation); memoised with the chains."""
+        st = self._chains.get("stack")  # add_variable clears it with the chains
+        if st is None or st.n != len(self.refs):
+            st = self._chains["stack"] = ChainStack([self._chain(r) for r in self.refs])
+        return st
 
     def spec(self, ref: ObsRef) -> ReprojectionSpec:
         ob = self.obs.configurations[ref.config].observations[ref.index]
@@ -241,12 +315,9 @@ class Problem:
 
 def view_poses(problem: Problem, values: dict) -> list[np.ndarray]:
     """``camera_T_target`` of every observation (``problem.refs`` order) at ``values``."""
-    out = []
-    for ref in problem.refs:
-        terms = problem.chain(ref)
-        T, _ = evaluate_chain(terms, {k: values[k] for k in chain_keys(terms)}, want_jac=False)
-        out.append(T)
-    return out
+    st = problem.chain_stack()
+    T, _ = st.evaluate(st.pack(values))
+    return list(T)
 
 
 def require(cond: bool, message: str) -> None:
