@@ -204,6 +204,16 @@ def evaluate_chain(terms: list[Term], vals: dict, want_jac: bool = True):
 # Many chains at once
 
 
+def inv_rigid_stack(T: np.ndarray) -> np.ndarray:
+    """:func:`inv_T_stack` with a batched matrix product (faster on small stacks)."""
+    out = np.empty_like(T)
+    Rt = T[:, :3, :3].transpose(0, 2, 1)
+    out[:, :3, :3] = Rt
+    out[:, :3, 3:] = -(Rt @ T[:, :3, 3:])
+    out[:, 3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
 def adjoint_stack(T: np.ndarray) -> np.ndarray:
     """:func:`adjoint` of each of a stack of rigid transforms (n, 4, 4) -> (n, 6, 6)."""
     R, t = T[:, :3, :3], T[:, :3, 3]
@@ -249,42 +259,35 @@ class ChainStack:
         pkeys, pidx = [], {}
         skeys, sidx = [], {}
         joints, jid = [], {}  # joint Term objects, indexed by id
-        code = []  # per chain and position: (pool part (_POOL_*), index inside the part)
-        pslots, jslots = [], []  # per chain: [(position, inverse, pose index)], [(.., joint)]
-        pad = [(_POOL_I, 0)] * m
+        # each position: 8 * (index inside its pool part) + the part (_POOL_*)
+        code: list[int] = []
+        pad = [_POOL_I] * m
         for terms in chains:
-            cs, ps, js = [], [], []
-            for j, t in enumerate(terms):
+            for t in terms:
                 kind = t.kind
-                if kind == "const":
-                    k = cid.get(id(t.const))
-                    if k is None:
-                        k = cid[id(t.const)] = len(consts)
-                        consts.append(t.const)
-                    cs.append((_POOL_C, k))
-                elif kind == "pose":
+                if kind == "pose":
                     k = pidx.get(t.key)
                     if k is None:
                         k = pidx[t.key] = len(pkeys)
                         pkeys.append(t.key)
-                    cs.append((_POOL_PI if t.inverse else _POOL_P, k))
-                    ps.append((j, t.inverse, k))
+                    code.append(8 * k + (_POOL_PI if t.inverse else _POOL_P))
+                elif kind == "const":
+                    k = cid.get(id(t.const))
+                    if k is None:
+                        k = cid[id(t.const)] = len(consts)
+                        consts.append(t.const)
+                    code.append(8 * k + _POOL_C)
                 else:
-                    for key in (t.key, t.scale_key):
-                        if key is not None and key not in sidx:
-                            sidx[key] = len(skeys)
-                            skeys.append(key)
                     k = jid.get(id(t))
                     if k is None:
+                        for key in (t.key, t.scale_key):
+                            if key is not None and key not in sidx:
+                                sidx[key] = len(skeys)
+                                skeys.append(key)
                         k = jid[id(t)] = len(joints)
                         joints.append(t)
-                    cs.append((_POOL_GI if t.inverse else _POOL_G, k))
-                    if t.key is not None or t.scale_key is not None:
-                        js.append((j, t.inverse, k))
-            code += cs
-            code += pad[len(cs):]
-            pslots.append(ps)
-            jslots.append(js)
+                    code.append(8 * k + (_POOL_GI if t.inverse else _POOL_G))
+            code += pad[len(terms):]
         self.pose_keys, self.scalar_keys = pkeys, skeys
         V, nS, nj = len(pkeys), len(skeys), len(joints)
         dim = self.dim = 6 * V + nS
@@ -293,14 +296,17 @@ class ChainStack:
         if consts:
             head[1:] = consts
         self._head = head
+        self._eye = np.broadcast_to(np.eye(4), (n, 4, 4))
+        code = np.array(code, np.int64).reshape(n, m)
+        part, local = code & 7, code >> 3
         offset = np.cumsum([0, 1, len(consts), V, V, nj])
-        code = np.array(code, np.int64).reshape(n, m, 2)
-        self._pos = np.ascontiguousarray((offset[code[:, :, 0]] + code[:, :, 1]).T)  # (m, n)
+        self._pos = np.ascontiguousarray((offset[part] + local).T)  # (m, n)
         # joints: theta = s * q + offset, q = S[jq] or the known value, s = S[js] or 1
         self._nj = nj
+        jq = np.array([sidx.get(t.key, -1) for t in joints], np.int64)
+        js = np.array([sidx.get(t.scale_key, -1) for t in joints], np.int64)
         if nj:
-            self._jq = np.array([sidx.get(t.key, -1) for t in joints])
-            self._js = np.array([sidx.get(t.scale_key, -1) for t in joints])
+            self._jq, self._js = jq, js
             self._jval = np.array([t.value for t in joints], float)
             self._joff = np.array([t.offset for t in joints], float)
             axis = np.array([t.axis for t in joints], float).reshape(nj, 3)
@@ -315,37 +321,36 @@ class ChainStack:
             g[rev, :3] = axis[rev]
             g[~rev, 3:] = axis[~rev]
             self._jg = g
-        # slots: per chain sp pose slots then sj joint slots (padding: the identity, sign 0,
-        # columns dim)
-        self.n_vars = np.array([len(a) + len(b) for a, b in zip(pslots, jslots, strict=True)], int)
-        sp = max(map(len, pslots), default=0)
-        sj = max(map(len, jslots), default=0)
+        # slots, the variable terms of each chain in order: sp pose slots, then sj joint
+        # slots (padding: the identity, sign 0, columns dim)
+        is_p = (part == _POOL_P) | (part == _POOL_PI)
+        jvar = np.zeros(nj + 1, bool)
+        jvar[:nj] = (jq >= 0) | (js >= 0)
+        is_j = ((part == _POOL_G) | (part == _POOL_GI)) & jvar[np.where(part >= _POOL_G, local, nj)]
+        self.n_vars = is_p.sum(axis=1) + is_j.sum(axis=1)
+        sp = int(is_p.sum(axis=1).max(initial=0))
+        sj = int(is_j.sum(axis=1).max(initial=0))
         self._sp, self._sj = sp, sj
-        ns = sp + sj
-        pp = [(0, 0.0, dim)] * sp  # padding (prefix index, sign, pose column)
-        jp = [(0, 0.0, 0, dim, dim)] * sj  # (prefix index, sign, joint, q column, s column)
-        prow, jrow = [], []
-        for i, (ps, js) in enumerate(zip(pslots, jslots, strict=True)):
-            prow += [((j if inv else j + 1) * n + i, -1.0 if inv else 1.0, 6 * k)
-                     for j, inv, k in ps]
-            prow += pp[len(ps):]
-            for j, inv, k in js:
-                t = joints[k]
-                jrow.append(((j if inv else j + 1) * n + i, -1.0 if inv else 1.0, k,
-                             dim if t.key is None else 6 * V + sidx[t.key],
-                             dim if t.scale_key is None else 6 * V + sidx[t.scale_key]))
-            jrow += jp[len(js):]
-        prow = np.array(prow, float).reshape(n, sp, 3)
-        jrow = np.array(jrow, float).reshape(n, sj, 5)
-        self._sel = np.concatenate([prow[:, :, 0], jrow[:, :, 0]], axis=1).astype(np.int64).ravel()
-        self._sign = np.concatenate([prow[:, :, 1], jrow[:, :, 1]], axis=1).ravel()
-        pc = prow[:, :, 2].astype(np.int64)
-        pc = np.where((pc < dim)[:, :, None], pc[:, :, None] + np.arange(6), dim).reshape(n, 6 * sp)
-        self.cols = np.concatenate([pc, jrow[:, :, 3:].astype(np.int64).reshape(n, 2 * sj)], axis=1)
-        self._jsl = jrow[:, :, 2].astype(np.int64)
-        self._slot_chain = np.repeat(np.arange(n), ns)
-        self._has_q = jrow[:, :, 3] < dim
-        self._has_s = jrow[:, :, 4] < dim
+        rows = np.arange(n)[:, None]
+        slot_parts = []
+        for mask, k in ((is_p, sp), (is_j, sj)):
+            j = np.argsort(~mask, axis=1, kind="stable")[:, :k]  # the slots' positions
+            ok = mask[rows, j]
+            inv = (part[rows, j] == _POOL_PI) | (part[rows, j] == _POOL_GI)
+            sel = np.where(ok, np.where(inv, j, j + 1) * n + rows, 0)
+            sign = np.where(ok, np.where(inv, -1.0, 1.0), 0.0)
+            slot_parts.append((sel, sign, ok, local[rows, j]))
+        (psel, psign, pok, pl), (jsel, jsign, jok, jl) = slot_parts
+        self._sel = np.concatenate([psel, jsel], axis=1).ravel()
+        self._sign = np.concatenate([psign, jsign], axis=1).ravel()
+        pc = np.where(pok[:, :, None], 6 * pl[:, :, None] + np.arange(6), dim).reshape(n, 6 * sp)
+        jl = np.where(jok, jl, 0)
+        self._jsl = jl
+        qc = np.where(jok & (jq[jl] >= 0), 6 * V + jq[jl], dim) if nj else jl
+        sc = np.where(jok & (js[jl] >= 0), 6 * V + js[jl], dim) if nj else jl
+        self._has_q, self._has_s = qc < dim, sc < dim
+        self.cols = np.concatenate([pc, np.stack([qc, sc], axis=2).reshape(n, 2 * sj)], axis=1)
+        self._slot_chain = np.repeat(np.arange(n), sp + sj)
 
     # ------------------------------------------------------------------ values
     def pack(self, vals: dict):
@@ -371,7 +376,7 @@ class ChainStack:
     def _pool(self, P, S) -> tuple:
         parts = [self._head]
         if len(P):
-            parts += [P, inv_T_stack(P)]
+            parts += [P, inv_rigid_stack(P)]
         q = s = None
         if self._nj:
             q, s = self._joint_values(S)
@@ -383,7 +388,7 @@ class ChainStack:
             G[rev, :3, :3] = np.eye(3) + np.sin(c) * self._jK + (1.0 - np.cos(c)) * self._jKK
             G[~rev, :3, :3] = np.eye(3)
             G[~rev, :3, 3] = th[~rev][:, None] * self._jaxis
-            parts += [G, inv_T_stack(G)]
+            parts += [G, inv_rigid_stack(G)]
         return (np.concatenate(parts) if len(parts) > 1 else parts[0]), q, s
 
     # ------------------------------------------------------------------ evaluation
@@ -393,7 +398,7 @@ class ChainStack:
         F, q, s = self._pool(*x)
         n, m = self.n, self.m
         pre = np.empty((m + 1, n, 4, 4))  # pre[j] = M_0 ... M_{j-1}
-        pre[0] = np.eye(4)
+        pre[0] = self._eye
         if m:
             pos = self._pos
             pre[1] = F[pos[0]]
@@ -410,7 +415,7 @@ class ChainStack:
         T = pre[-1]
         # term j of a chain moves T = A M_j B by T Exp(Ad(B^-1) tau), B^-1 = T^-1 A M_j;
         # an inverted term by -Ad(B^-1) tau with B^-1 = T^-1 A
-        Binv = inv_T_stack(T)[self._slot_chain] @ pre.reshape(-1, 4, 4)[self._sel]
+        Binv = inv_rigid_stack(T)[self._slot_chain] @ pre.reshape(-1, 4, 4)[self._sel]
         A = adjoint_stack(Binv) * self._sign[:, None, None]
         A = A.reshape(n, sp + sj, 6, 6)
         parts = []

@@ -70,7 +70,7 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 def so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation vectors of a stack of rotations (n, 3, 3)."""
-    c = np.minimum(np.maximum((np.trace(R, axis1=1, axis2=2) - 1.0) * 0.5, -1.0), 1.0)
+    c = np.minimum(np.maximum((R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0) * 0.5, -1.0), 1.0)
     th = np.arccos(c)
     w = R[:, _B, _A] - R[:, _A, _B]
     s = np.sin(th)
@@ -78,7 +78,8 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     f = th / (2.0 * s)
     f[th < 1e-8] = 0.5
     out = f[:, None] * w
-    for i in np.flatnonzero(th > np.pi - 1e-4):  # near a half turn: axis from the symmetric part
+    half = th > np.pi - 1e-4
+    for i in np.flatnonzero(half) if half.any() else ():  # near a half turn: axis from R + R^T
         A = (R[i] + np.eye(3)) / 2.0
         k = int(np.argmax(np.diag(A)))
         a = A[:, k] / np.sqrt(max(A[k, k], 1e-300))
@@ -289,12 +290,11 @@ class PoseFit:
                 break
             J = self._jacobian(state)
             H, g = self.normal_equations(e, J)
-            d = np.clip(np.diag(H), 1e-6, 1e32)
+            d = np.minimum(np.maximum(np.diag(H), 1e-6), 1e32)  # np.clip, faster
             new = None
-            step = np.arange(0, self.dim * self.dim, self.dim + 1)  # the diagonal of H.flat
             while lam < 1e5:
                 A = H.copy()
-                A.flat[step] += lam * d
+                A.flat[::self.dim + 1] += lam * d
                 delta = _cho_solve(A, g)
                 if delta is None:
                     lam *= 10.0
