@@ -7,7 +7,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from slrigid.factors.chain import Term, evaluate_chain
+from slrigid.factors.chain import ChainStack, Term, chain_keys, evaluate_chain
 from slrigid.factors.pose_residual import (
     PoseFit,
     make_pose_factor,
@@ -34,6 +34,76 @@ def test_se3_maps_match_gtsam(scale):
         lg = gtsam.Pose3.Logmap(gtsam.Pose3(Ti), Hg)
         assert np.allclose(li, lg, atol=1e-9)
         assert np.allclose(Hi, Hg, atol=1e-7)
+
+
+def _stack_chains(rng):
+    """Chains of many structures: every term kind, inverted or not, joints of unknown value
+    and / or scale, per-chain (casual) poses, a key twice in one chain, an empty chain."""
+    base, vals, kinds = make_chain(rng)
+    chains = []
+    for i in range(14):
+        terms = [Term(t.kind, t.inverse, t.const, t.key, t.value, t.scale_key, t.axis, t.offset)
+                 for t in base]
+        terms[0] = Term("const", const=rand_pose(rng).matrix())
+        if i % 2:  # a casual edge: its own pose per chain
+            terms[3] = Term("pose", inverse=bool(i % 4 == 1), key=100 + i)
+            vals[100 + i], kinds[100 + i] = rand_pose(rng).matrix(), "pose"
+        if i % 3 == 0:  # a joint of unknown value per chain, no scale
+            terms[4] = Term("prismatic", inverse=True, key=200 + i, axis=base[4].axis)
+            vals[200 + i], kinds[200 + i] = 0.1 * i, "scalar"
+        if i % 3 == 1:  # a known value of unknown scale; the value's key moved
+            terms[2] = Term("revolute", value=0.2 * i, scale_key=3, axis=base[2].axis, offset=0.05)
+        drop = rng.permutation(len(terms))[: i % 4]
+        chains.append([t for k, t in enumerate(terms) if k not in drop])
+    chains.append([base[1], base[3], Term("pose", key=1)])  # X1^-1 X4 X1: key 1 twice
+    chains.append([])
+    chains.append([Term("const", const=rand_pose(rng).matrix())])
+    return chains, vals, kinds
+
+
+def test_chain_stack_matches_evaluate_chain():
+    rng = np.random.default_rng(21)
+    chains, vals, kinds = _stack_chains(rng)
+    st = ChainStack(chains)
+    keys = {k for c in chains for k in chain_keys(c)}
+    assert set(st.pose_keys) == {k for k in keys if kinds[k] == "pose"}
+    assert set(st.scalar_keys) == {k for k in keys if kinds[k] != "pose"}
+    T, state = st.evaluate(st.pack(vals))
+    J = st.dense(st.jacobian(state))
+    col = {k: 6 * i for i, k in enumerate(st.pose_keys)}
+    col.update({k: 6 * len(st.pose_keys) + i for i, k in enumerate(st.scalar_keys)})
+    assert [n > 0 for n in st.n_vars] == [bool(chain_keys(c)) for c in chains]
+    for i, terms in enumerate(chains):
+        T1, jac = evaluate_chain(terms, vals, True)
+        assert np.allclose(T[i], T1, atol=1e-12)
+        Ji = np.zeros((6, st.dim))
+        for k, D in jac.items():
+            Ji[:, col[k]:col[k] + D.shape[1]] += D
+        assert np.allclose(J[i], Ji, atol=1e-10), i
+    assert st.unpack(st.pack(vals)).keys() == keys
+
+
+@pytest.mark.parametrize("missing", [False, True])
+def test_pose_fit_of_a_stack(missing):
+    """A PoseFit built on a ChainStack (as refine_poses does) equals one built on the lists,
+    chains without a pose or without a variable left out, and matches pose_residual."""
+    rng = np.random.default_rng(22)
+    chains, vals, kinds = _stack_chains(rng)
+    if not missing:  # every chain used: the fit takes the stack itself
+        chains = [c for c in chains if chain_keys(c)]
+    poses = [rand_pose(rng).matrix() for _ in chains]
+    if missing:
+        poses[2] = poses[5] = None
+    st = ChainStack(chains)
+    a, b = PoseFit(st, poses, 1.3), PoseFit(chains, poses, 1.3, kinds)
+    assert (a.stack is st) == (not missing)
+    used = [i for i, (c, Q) in enumerate(zip(chains, poses, strict=True)) if Q is not None and chain_keys(c)]
+    assert a.n == b.n == len(used) and a.keys == b.keys
+    x = a.pack(vals)
+    (ea, Ja), (eb, Jb) = a.residuals(x, True), b.residuals(x, True)
+    assert np.array_equal(ea, eb) and np.array_equal(a.dense(Ja), b.dense(Jb))
+    for r, i in enumerate(used):
+        assert np.allclose(ea[r], pose_residual(chains[i], poses[i], 1.3, vals, False, gtsam)[0], atol=1e-10)
 
 
 def test_batched_residuals_match_pose_residual():
