@@ -217,9 +217,7 @@ def inv_rigid_stack(T: np.ndarray) -> np.ndarray:
 def adjoint_stack(T: np.ndarray) -> np.ndarray:
     """:func:`adjoint` of each of a stack of rigid transforms (n, 4, 4) -> (n, 6, 6)."""
     R, t = T[:, :3, :3], T[:, :3, 3]
-    S = np.zeros((len(T), 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    S = (t @ _SKEW9).reshape(-1, 3, 3)
     A = np.zeros((len(T), 6, 6))
     A[:, :3, :3] = R
     A[:, 3:, 3:] = R
@@ -227,6 +225,8 @@ def adjoint_stack(T: np.ndarray) -> np.ndarray:
     return A
 
 
+_SKEW9 = np.zeros((3, 9))  # skew(t).ravel() = t @ _SKEW9
+_SKEW9[2, 1], _SKEW9[1, 2], _SKEW9[2, 3], _SKEW9[0, 5], _SKEW9[1, 6], _SKEW9[0, 7] = -1, 1, 1, -1, -1, 1
 _POOL_I, _POOL_C, _POOL_P, _POOL_PI, _POOL_G, _POOL_GI = range(6)
 
 

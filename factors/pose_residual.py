@@ -52,20 +52,10 @@ def make_pose_factor(terms, Q, L, kinds, gtsam=None):
 
 _A = np.array([1, 2, 0])
 _B = np.array([2, 0, 1])
-_D = np.arange(3)  # a 3x3 diagonal
-
-
-def _cross(a, b):
-    """Row-wise cross products of (n, 3) stacks."""
-    return a[:, _A] * b[:, _B] - a[:, _B] * b[:, _A]
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """Skew matrices of a stack of 3-vectors (..., 3) -> (..., 3, 3)."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return S
+# flat 3x3s: skew(u).ravel() = u @ _SKEW9 (one product, not six assignments); the identity
+_SKEW9 = np.zeros((3, 9))
+_SKEW9[2, 1], _SKEW9[1, 2], _SKEW9[2, 3], _SKEW9[0, 5], _SKEW9[1, 6], _SKEW9[0, 7] = -1, 1, 1, -1, -1, 1
+_EYE9 = np.eye(3).ravel()
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
@@ -96,12 +86,12 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     small = th < 1e-10
     ths = th.copy()
     ths[small] = 1.0
-    a = w / ths[:, None]
-    Wt = _cross(a, t)
+    W = ((w / ths[:, None]) @ _SKEW9).reshape(-1, 3, 3)
+    Wt = W @ t[:, :, None]
     coef = 1.0 - ths / (2.0 * np.tan(0.5 * ths))
     h = 0.5 * th
     coef[small] = h[small] = 0.0
-    out[:, 3:] = t - h[:, None] * Wt + coef[:, None] * _cross(a, Wt)
+    out[:, 3:] = t - h[:, None] * Wt[:, :, 0] + coef[:, None] * (W @ Wt)[:, :, 0]
     return out
 
 
@@ -119,37 +109,37 @@ def se3_log_derivative(xi: np.ndarray, scale: float = 1.0) -> np.ndarray:
     d = np.einsum("ni,ni->n", w, v)
     th = np.sqrt(th2)
     small = th < 1e-3
-    ths = np.where(small, 1.0, th)
+    any_small = small.any()
+    ths = np.where(small, 1.0, th) if any_small else th
     s, c = np.sin(ths), np.cos(ths)
-    # Jw = I + W / 2 + a W^2, W^2 = w w^T - th^2 I
-    a = 1.0 / ths**2 - (1.0 + c) / (2.0 * ths * s)
-    a[small] = (1.0 / 12.0 + th2 / 720.0)[small]
-    near = th <= 1e-5
-    phi = np.where(near, 1.0, th)  # = ths where not near
-    if small.any():  # s, c are those of ths, not phi
+    a = 1.0 / (ths * ths) - (1.0 + c) / (2.0 * ths * s)
+    if any_small:
+        a[small] = (1.0 / 12.0 + th2 / 720.0)[small]
+        near = th <= 1e-5
+        phi = np.where(near, 1.0, th)
         s, c = np.sin(phi), np.cos(phi)
+    else:
+        near, phi = None, th
     p2 = phi * phi
     p3 = p2 * phi
     c1 = (phi - s) / p3
     c2 = (1.0 - p2 / 2.0 - c) / (p2 * p2)
     c3 = 0.5 * (c2 - 3.0 * (phi - s - p3 / 6.0) / (p3 * p2))
-    if near.any():
+    if near is not None and near.any():
         c1[near], c2[near], c3[near] = 1.0 / 6.0, 1.0 / 24.0, 0.5 * (1.0 / 24.0 + 3.0 / 120.0)
-    ww = w[:, :, None] * w[:, None, :]
+    ww = (w[:, :, None] * w[:, None, :]).reshape(n, 9)
     vw = v[:, :, None] * w[:, None, :]
-    pq = np.empty((n, 2, 3))  # the vectors of the skew parts of Jw and Q
-    pq[:, 0] = 0.5 * w
-    pq[:, 1] = (-0.5 * v + ((c1 + 2.0 * c2) * d)[:, None] * w - (c2 * th2)[:, None] * v)
-    S = _skew(pq)
-    Jw = S[:, 0] + a[:, None, None] * ww
-    Jw[:, _D, _D] += (1.0 - a * th2)[:, None]
-    Q = S[:, 1] + c1[:, None, None] * (vw + vw.transpose(0, 2, 1)) + (2.0 * c3 * d)[:, None, None] * ww
-    Q[:, _D, _D] -= (2.0 * d * (c1 + c3 * th2))[:, None]
+    # Jw = (1 - a th^2) I + [w / 2]x + a w w^T
+    Jw = a[:, None] * ww + (0.5 * w) @ _SKEW9 + (1.0 - a * th2)[:, None] * _EYE9
+    p = ((c1 + 2.0 * c2) * d)[:, None] * w - (0.5 + c2 * th2)[:, None] * v
+    Q = (c1[:, None] * (vw + vw.transpose(0, 2, 1)).reshape(n, 9) + (2.0 * c3 * d)[:, None] * ww
+         + p @ _SKEW9 - (2.0 * d * (c1 + c3 * th2))[:, None] * _EYE9)
+    Jw = Jw.reshape(n, 3, 3)
     J = np.zeros((n, 6, 6))
     J[:, :3, :3] = Jw
-    Jw *= scale
-    J[:, 3:, 3:] = Jw
-    J[:, 3:, :3] = -Jw @ Q @ J[:, :3, :3]
+    sJw = Jw * scale
+    J[:, 3:, 3:] = sJw
+    J[:, 3:, :3] = -(sJw @ Q.reshape(n, 3, 3)) @ Jw
     return J
 
 
@@ -169,13 +159,14 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
         A[small] = (1.0 - th2 / 6.0)[small]
         B[small] = (0.5 - th2 / 24.0)[small]
         C[small] = (1.0 / 6.0 - th2 / 120.0)[small]
+    # R = I + A W + B W^2, t = (I + B W + C W^2) v; W = [w]x, W^2 = w w^T - th^2 I
+    W = (w @ _SKEW9).reshape(n, 3, 3)
     T = np.zeros((n, 4, 4))
-    W = _skew(w)
-    W2 = W @ W
-    T[:, :3, :3] = A[:, None, None] * W + B[:, None, None] * W2
-    T[:, _D, _D] += 1.0
-    wv = _cross(w, v)
-    T[:, :3, 3] = v + B[:, None] * wv + C[:, None] * _cross(w, wv)
+    T[:, :3, :3] = (A[:, None] * W.reshape(n, 9) + B[:, None] * (w[:, :, None] * w[:, None, :]).reshape(n, 9)
+                    + (1.0 - B * th2)[:, None] * _EYE9).reshape(n, 3, 3)
+    wv = (W @ v[:, :, None])[:, :, 0]
+    wwv = w * np.einsum("ni,ni->n", w, v)[:, None] - th2[:, None] * v
+    T[:, :3, 3] = v + B[:, None] * wv + C[:, None] * wwv
     T[:, 3, 3] = 1.0
     return T
 
