@@ -213,8 +213,16 @@ class PoseFit:
         self.Qinv = inv_T_stack(np.array([poses[i] for i in use], float).reshape(-1, 4, 4))
         d1 = self.dim + 1  # the Jacobian's padding column is dim: dropped here
         cols = stack.cols
-        self._hidx = (cols[:, :, None] * d1 + cols[:, None, :]).ravel()
-        self._gidx = cols.ravel()
+        n, K = cols.shape
+        # J^T J as a dense product when the variables are few against a residual's columns
+        # (cheaper than adding up the n (K, K) products), else by column
+        self._dense = d1 * d1 < 5 * K * K
+        if self._dense:
+            rows = np.arange(6 * n).reshape(n, 6, 1)
+            self._jidx = (rows * d1 + cols[:, None, :]).ravel()
+        else:
+            self._hidx = (cols[:, :, None] * d1 + cols[:, None, :]).ravel()
+            self._gidx = cols.ravel()
         self._d1 = d1
 
     def pack(self, vals: dict):
@@ -246,8 +254,12 @@ class PoseFit:
         return self.stack.dense(J)
 
     def normal_equations(self, e, J):
-        """``(J^T J, J^T e)`` (per residual products, added up by column)."""
+        """``(J^T J, J^T e)``: per residual products added up by column, or (few variables)
+        one dense product."""
         d1 = self._d1
+        if self._dense:
+            Jd = np.bincount(self._jidx, J.ravel(), minlength=6 * self.n * d1).reshape(-1, d1)[:, :-1]
+            return Jd.T @ Jd, Jd.T @ e.ravel()
         Jt = np.ascontiguousarray(J.transpose(0, 2, 1))  # contiguous: a faster product
         H = np.bincount(self._hidx, (Jt @ J).ravel(), minlength=d1 * d1).reshape(d1, d1)
         g = np.bincount(self._gidx, (Jt @ e[:, :, None]).ravel(), minlength=d1)

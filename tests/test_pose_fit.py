@@ -168,3 +168,22 @@ def test_fit_matches_gtsam_lm():
     res = gtsam.LevenbergMarquardtOptimizer(graph, v0, p).optimize()
     for k, x in fit.items():
         assert np.allclose(x, read_value(res, k, kinds[k]), atol=1e-6)
+
+
+def test_normal_equations_both_ways():
+    """J^T J and J^T e, by column (many variables) or dense (few), equal the dense Jacobian's."""
+    rng = np.random.default_rng(23)
+    chains, vals, kinds = _stack_chains(rng)
+    many = [[Term("pose", inverse=True, key=300 + i), Term("const", const=rand_pose(rng).matrix()),
+             Term("pose", key=4)] for i in range(30)]  # a casual edge per chain
+    for i in range(30):
+        vals[300 + i], kinds[300 + i] = rand_pose(rng).matrix(), "pose"
+    modes = set()
+    for cs in (chains, many):
+        fit = PoseFit(cs, [rand_pose(rng).matrix() for _ in cs], 0.7, kinds)
+        e, J = fit.residuals(fit.pack(vals), True)
+        H, g = fit.normal_equations(e, J)
+        D = fit.dense(J).reshape(-1, fit.dim)
+        assert np.allclose(H, D.T @ D, atol=1e-10) and np.allclose(g, D.T @ e.ravel(), atol=1e-10)
+        modes.add(fit._dense)
+    assert modes == {False, True}
