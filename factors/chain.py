@@ -258,35 +258,37 @@ class ChainStack:
         consts, cid = [], {}
         pkeys, pidx = [], {}
         skeys, sidx = [], {}
-        joints, jid = [], {}  # joint Term objects, indexed by id
+        joints = []  # joint Term objects
         # each position: 8 * (index inside its pool part) + the part (_POOL_*)
         code: list[int] = []
         pad = [_POOL_I] * m
+        tcode: dict = {}  # id(term) -> its code (chains share terms)
         for terms in chains:
             for t in terms:
-                kind = t.kind
-                if kind == "pose":
-                    k = pidx.get(t.key)
-                    if k is None:
-                        k = pidx[t.key] = len(pkeys)
-                        pkeys.append(t.key)
-                    code.append(8 * k + (_POOL_PI if t.inverse else _POOL_P))
-                elif kind == "const":
-                    k = cid.get(id(t.const))
-                    if k is None:
-                        k = cid[id(t.const)] = len(consts)
-                        consts.append(t.const)
-                    code.append(8 * k + _POOL_C)
-                else:
-                    k = jid.get(id(t))
-                    if k is None:
+                c = tcode.get(id(t))
+                if c is None:
+                    kind = t.kind
+                    if kind == "pose":
+                        k = pidx.get(t.key)
+                        if k is None:
+                            k = pidx[t.key] = len(pkeys)
+                            pkeys.append(t.key)
+                        c = 8 * k + (_POOL_PI if t.inverse else _POOL_P)
+                    elif kind == "const":
+                        k = cid.get(id(t.const))
+                        if k is None:
+                            k = cid[id(t.const)] = len(consts)
+                            consts.append(t.const)
+                        c = 8 * k + _POOL_C
+                    else:
                         for key in (t.key, t.scale_key):
                             if key is not None and key not in sidx:
                                 sidx[key] = len(skeys)
                                 skeys.append(key)
-                        k = jid[id(t)] = len(joints)
+                        c = 8 * len(joints) + (_POOL_GI if t.inverse else _POOL_G)
                         joints.append(t)
-                    code.append(8 * k + (_POOL_GI if t.inverse else _POOL_G))
+                    tcode[id(t)] = c
+                code.append(c)
             code += pad[len(terms):]
         self.pose_keys, self.scalar_keys = pkeys, skeys
         V, nS, nj = len(pkeys), len(skeys), len(joints)
