@@ -10,7 +10,7 @@ from functools import partial
 
 import numpy as np
 
-from .chain import ChainStack, chain_keys, evaluate_chain, inv_T_stack
+from .chain import ChainStack, chain_keys, evaluate_chain, inv_rigid_stack
 from .values import read_value
 
 
@@ -210,7 +210,7 @@ class PoseFit:
         self.n, self.dim = stack.n, stack.dim
         self.pose_keys, self.scalar_keys = stack.pose_keys, stack.scalar_keys
         self.keys = stack.pose_keys + stack.scalar_keys
-        self.Qinv = inv_T_stack(np.array([poses[i] for i in use], float).reshape(-1, 4, 4))
+        self.Qinv = inv_rigid_stack(np.array([poses[i] for i in use], float).reshape(-1, 4, 4))
         d1 = self.dim + 1  # the Jacobian's padding column is dim: dropped here
         cols = stack.cols
         n, K = cols.shape
@@ -239,8 +239,7 @@ class PoseFit:
 
     def _jacobian(self, state):
         st, xi = state
-        Hw = self.w[:, None] * se3_log_derivative(xi)
-        return Hw @ self.stack.jacobian(st)
+        return se3_log_derivative(xi, self.w[3]) @ self.stack.jacobian(st)  # w * H
 
     def residuals(self, x, want_jac: bool = False):
         """``(e (n, 6), J)`` at packed values ``x``; ``J`` (None unless ``want_jac``), (n, 6,
