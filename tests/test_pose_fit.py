@@ -7,7 +7,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from slrigid.factors.chain import ChainStack, Term, chain_keys, evaluate_chain
+from slrigid.factors.chain import ChainStack, Term, chain_keys, evaluate_chain, simplify
 from slrigid.factors.pose_residual import (
     PoseFit,
     make_pose_factor,
@@ -187,3 +187,35 @@ def test_normal_equations_both_ways():
         assert np.allclose(H, D.T @ D, atol=1e-10) and np.allclose(g, D.T @ e.ravel(), atol=1e-10)
         modes.add(fit._dense)
     assert modes == {False, True}
+
+
+@pytest.mark.parametrize("rig", ["joints", "two_arm_gantry", "spherical_gantry"])
+def test_problem_chains_as_edge_terms(rig):
+    """Problem.chain (edges of a frame made for all configurations at once, identity tests
+    memoised) gives the terms of simplify(_edge_term ...), value for value; chain_stack and
+    view_poses evaluate them as evaluate_chain."""
+    from slrigid.problem import Problem, view_poses
+    from slrigid.readers import observations_from_dict, setup_from_dict
+    from slrigid.synth import make_rig
+    from tests.test_joint_types import make_problem, random_values
+
+    rng = np.random.default_rng(24)
+    if rig == "joints":
+        p = make_problem(rng)
+    else:
+        r = make_rig(rig, seed=2, noise_px=0.5)
+        s = setup_from_dict(r["setup"])
+        p = Problem.build(s, observations_from_dict(r["observations"], s))
+    for ref in p.refs:
+        want = simplify([p._edge_term(f, ref.config, True) for f in reversed(ref.cam_path)]
+                        + [p._edge_term(f, ref.config, False) for f in ref.tgt_path])
+        got = p.chain(ref)
+        assert len(got) == len(want)
+        for a, b in zip(got, want, strict=True):
+            assert (a.kind, a.inverse, a.key, a.value, a.scale_key, a.offset) == (
+                b.kind, b.inverse, b.key, b.value, b.scale_key, b.offset)
+            assert (a.const is None and b.const is None) or np.array_equal(a.const, b.const)
+    vals = random_values(p, rng) if rig == "joints" else None
+    if vals is not None:
+        for ref, T in zip(p.refs, view_poses(p, vals), strict=True):
+            assert np.allclose(T, evaluate_chain(p.chain(ref), vals, False)[0], atol=1e-12)
