@@ -22,6 +22,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+SKEW9 = np.zeros((3, 9))  # skew(t).ravel() = t @ SKEW9 (one product, not six assignments)
+SKEW9[2, 1], SKEW9[1, 2], SKEW9[2, 3], SKEW9[0, 5], SKEW9[1, 6], SKEW9[0, 7] = -1, 1, 1, -1, -1, 1
+SKEW9.flags.writeable = False
+
+
+def skew_stack(v: np.ndarray) -> np.ndarray:
+    """Skew matrices of a stack of 3-vectors (n, 3) -> (n, 3, 3)."""
+    return (v @ SKEW9).reshape(-1, 3, 3)
+
 
 def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
@@ -60,11 +69,11 @@ def inv_T(T: np.ndarray) -> np.ndarray:
 
 def inv_T_stack(T: np.ndarray) -> np.ndarray:
     """``inv_T`` of each of a stack of rigid transforms (n, 4, 4)."""
+    out = np.empty_like(T)
     Rt = T[:, :3, :3].transpose(0, 2, 1)
-    out = np.zeros_like(T)
     out[:, :3, :3] = Rt
-    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
-    out[:, 3, 3] = 1.0
+    out[:, :3, 3:] = -(Rt @ T[:, :3, 3:])
+    out[:, 3] = (0.0, 0.0, 0.0, 1.0)
     return out
 
 
@@ -204,20 +213,10 @@ def evaluate_chain(terms: list[Term], vals: dict, want_jac: bool = True):
 # Many chains at once
 
 
-def inv_rigid_stack(T: np.ndarray) -> np.ndarray:
-    """:func:`inv_T_stack` with a batched matrix product (faster on small stacks)."""
-    out = np.empty_like(T)
-    Rt = T[:, :3, :3].transpose(0, 2, 1)
-    out[:, :3, :3] = Rt
-    out[:, :3, 3:] = -(Rt @ T[:, :3, 3:])
-    out[:, 3] = (0.0, 0.0, 0.0, 1.0)
-    return out
-
-
 def adjoint_stack(T: np.ndarray) -> np.ndarray:
     """:func:`adjoint` of each of a stack of rigid transforms (n, 4, 4) -> (n, 6, 6)."""
     R, t = T[:, :3, :3], T[:, :3, 3]
-    S = (t @ _SKEW9).reshape(-1, 3, 3)
+    S = skew_stack(t)
     A = np.zeros((len(T), 6, 6))
     A[:, :3, :3] = R
     A[:, 3:, 3:] = R
@@ -225,8 +224,6 @@ def adjoint_stack(T: np.ndarray) -> np.ndarray:
     return A
 
 
-_SKEW9 = np.zeros((3, 9))  # skew(t).ravel() = t @ _SKEW9
-_SKEW9[2, 1], _SKEW9[1, 2], _SKEW9[2, 3], _SKEW9[0, 5], _SKEW9[1, 6], _SKEW9[0, 7] = -1, 1, 1, -1, -1, 1
 _POOL_I, _POOL_C, _POOL_P, _POOL_PI, _POOL_G, _POOL_GI = range(6)
 
 
@@ -378,7 +375,7 @@ class ChainStack:
     def _pool(self, P, S) -> tuple:
         parts = [self._head]
         if len(P):
-            parts += [P, inv_rigid_stack(P)]
+            parts += [P, inv_T_stack(P)]
         q = s = None
         if self._nj:
             q, s = self._joint_values(S)
@@ -390,7 +387,7 @@ class ChainStack:
             G[rev, :3, :3] = np.eye(3) + np.sin(c) * self._jK + (1.0 - np.cos(c)) * self._jKK
             G[~rev, :3, :3] = np.eye(3)
             G[~rev, :3, 3] = th[~rev][:, None] * self._jaxis
-            parts += [G, inv_rigid_stack(G)]
+            parts += [G, inv_T_stack(G)]
         return (np.concatenate(parts) if len(parts) > 1 else parts[0]), q, s
 
     # ------------------------------------------------------------------ evaluation
@@ -417,7 +414,7 @@ class ChainStack:
         T = pre[-1]
         # term j of a chain moves T = A M_j B by T Exp(Ad(B^-1) tau), B^-1 = T^-1 A M_j;
         # an inverted term by -Ad(B^-1) tau with B^-1 = T^-1 A
-        Binv = inv_rigid_stack(T)[self._slot_chain] @ pre.reshape(-1, 4, 4)[self._sel]
+        Binv = inv_T_stack(T)[self._slot_chain] @ pre.reshape(-1, 4, 4)[self._sel]
         A = adjoint_stack(Binv) * self._sign[:, None, None]
         A = A.reshape(n, sp + sj, 6, 6)
         parts = []

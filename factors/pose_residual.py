@@ -10,7 +10,8 @@ from functools import partial
 
 import numpy as np
 
-from .chain import ChainStack, chain_keys, evaluate_chain, inv_rigid_stack
+from .chain import SKEW9 as _SKEW9
+from .chain import ChainStack, chain_keys, evaluate_chain, inv_T_stack
 from .values import read_value
 
 
@@ -52,9 +53,7 @@ def make_pose_factor(terms, Q, L, kinds, gtsam=None):
 
 _A = np.array([1, 2, 0])
 _B = np.array([2, 0, 1])
-# flat 3x3s: skew(u).ravel() = u @ _SKEW9 (one product, not six assignments); the identity
-_SKEW9 = np.zeros((3, 9))
-_SKEW9[2, 1], _SKEW9[1, 2], _SKEW9[2, 3], _SKEW9[0, 5], _SKEW9[1, 6], _SKEW9[0, 7] = -1, 1, 1, -1, -1, 1
+# flat 3x3s: skew(u).ravel() = u @ _SKEW9 (chain.SKEW9); the identity
 _EYE9 = np.eye(3).ravel()
 
 
@@ -210,7 +209,7 @@ class PoseFit:
         self.n, self.dim = stack.n, stack.dim
         self.pose_keys, self.scalar_keys = stack.pose_keys, stack.scalar_keys
         self.keys = stack.pose_keys + stack.scalar_keys
-        self.Qinv = inv_rigid_stack(np.array([poses[i] for i in use], float).reshape(-1, 4, 4))
+        self.Qinv = inv_T_stack(np.array([poses[i] for i in use], float).reshape(-1, 4, 4))
         d1 = self.dim + 1  # the Jacobian's padding column is dim: dropped here
         cols = stack.cols
         n, K = cols.shape

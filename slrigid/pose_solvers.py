@@ -11,8 +11,7 @@ import itertools
 
 import numpy as np
 
-from .factors.chain import inv_T, inv_T_stack
-from .factors.pose_residual import _adjoint, _skew
+from .factors.chain import adjoint_stack, inv_T, inv_T_stack, skew_stack
 from .factors.pose_residual import so3_log as rotvecs  # rotation vectors of a stack (n, 3, 3)
 from .kinematics import make_T, project_rotation, rot_axis_angle
 
@@ -56,7 +55,7 @@ def _so3_jr_inv(phi: np.ndarray) -> np.ndarray:
     """Inverse right Jacobians of SO(3) at rotation vectors (n, 3): ``log(R exp(d)) ~
     log(R) + Jr^-1 d``."""
     th = np.linalg.norm(phi, axis=1)
-    K = _skew(phi)
+    K = skew_stack(phi)
     small = th < 1e-4
     ts = np.where(small, 1.0, th)
     with np.errstate(all="ignore"):
@@ -77,7 +76,7 @@ def _pair_jacobian(U, W, eqs, L, ev=None) -> np.ndarray:
     Jd = np.zeros((n, 6, 6))
     Jd[:, :3, :3] = _so3_jr_inv(rv)
     Jd[:, 3:, 3:] = E[:, :3, :3] / L
-    J = np.concatenate([Jd @ _adjoint(inv_T_stack(C)), Jd], axis=2)
+    J = np.concatenate([Jd @ adjoint_stack(inv_T_stack(C)), Jd], axis=2)
     return J.reshape(6 * n, 12)
 
 
