@@ -45,6 +45,22 @@ def scalar_joint_T(joint: Joint, value: float, scale: float = 1.0) -> np.ndarray
     raise ValueError(f"{joint.type=} is not a scalar joint")
 
 
+def scalar_joint_stack(joint: Joint, q: np.ndarray) -> np.ndarray:
+    """``parent_T_child`` of a revolute / prismatic joint at each motion ``q`` (offset
+    included) (n, 4, 4), with :func:`scalar_joint_T`'s arithmetic."""
+    q = np.asarray(q, dtype=float)
+    a = np.asarray(joint.axis, dtype=float)
+    T = np.zeros((len(q), 4, 4))
+    T[:] = np.eye(4)
+    if joint.type == "revolute":
+        k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+        T[:, :3, :3] = (np.eye(3) + np.sin(q)[:, None, None] * k
+                        + (1 - np.cos(q))[:, None, None] * (k @ k))
+    else:
+        T[:, :3, 3] = q[:, None] * a
+    return T
+
+
 def project_rotation(M: np.ndarray) -> np.ndarray:
     """Nearest rotation matrix (Frobenius) to a 3x3 matrix."""
     U, _, Vt = np.linalg.svd(M)

@@ -26,7 +26,7 @@ from .factors.chain import ChainStack, Term
 from .factors.lens import get_model
 from .factors.reprojection import ReprojectionSpec
 from .factors.values import CAL3DS2, POSE, SCALAR, VECTOR
-from .kinematics import scalar_joint_T
+from .kinematics import scalar_joint_stack, scalar_joint_T
 from .model import WORLD, Observations, Setup
 
 _EYE4 = np.eye(4)
@@ -256,15 +256,7 @@ class Problem:
         if not cis:
             return
         q = 1.0 * np.array([float(cfgs[ci].measured[frame]) for ci in cis]) + j.offset
-        a = np.asarray(j.axis, dtype=float)
-        T = np.zeros((len(cis), 4, 4))
-        T[:] = _EYE4
-        if j.type == "revolute":  # kinematics.scalar_joint_T
-            k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-            T[:, :3, :3] = (np.eye(3) + np.sin(q)[:, None, None] * k
-                            + (1 - np.cos(q))[:, None, None] * (k @ k))
-        else:
-            T[:, :3, 3] = q[:, None] * a
+        T = scalar_joint_stack(j, q)
         if inverse:
             T = np.linalg.inv(T)
         eye = (T.reshape(-1, 16) == _EYE4.ravel()).all(axis=1).tolist()

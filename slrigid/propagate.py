@@ -22,7 +22,7 @@ from collections import defaultdict
 import numpy as np
 
 from .factors.chain import inv_T, inv_T_stack, joint_matrix
-from .kinematics import make_T
+from .kinematics import make_T, scalar_joint_stack
 from .pose_solvers import (
     average_pose_stacks,
     ax_xb_axes,
@@ -167,13 +167,7 @@ class Propagator:
         else:  # a revolute / prismatic joint of measured value
             cis = [ci for ci, cfg in enumerate(cfgs) if frame in cfg.measured]
             th = np.array([float(cfgs[ci].measured[frame]) for ci in cis]) + j.offset
-            a = np.asarray(j.axis, float)
-            if j.type == "revolute":
-                k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-                T[cis, :3, :3] = (np.eye(3) + np.sin(th)[:, None, None] * k
-                                  + (1.0 - np.cos(th))[:, None, None] * (k @ k))
-            else:
-                T[cis, :3, 3] = th[:, None] * a
+            T[cis] = scalar_joint_stack(j, th)
         r = self._stacks[frame] = (T, inv_T_stack(T))
         return r
 
