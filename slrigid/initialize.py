@@ -142,10 +142,26 @@ def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames
 def observation_poses(problem: Problem, intr: dict, mode: str = "auto",
                       planes: PlaneFrames | None = None) -> tuple[list, int]:
     """Candidate ``camera_T_target`` per ``problem.refs`` entry (the hint, or PnP's solutions,
-    best first; [] if neither works), and the number of images posed by PnP."""
-    out, n_pnp = [], 0
+    best first; [] if neither works), and the number of images posed by PnP.
+
+    The planar views (>= 4 points) of all cameras are posed in one batch by
+    :func:`slrigid.ippe.pose_candidates_cameras` (``SOLVEPNP_IPPE``'s answer, vectorised);
+    the others one by one by :func:`pose_candidates` (``SOLVEPNP_SQPNP``)."""
+    from .ippe import pose_candidates_cameras
+
+    out: list = []
+    n_pnp = 0
     planes = PlaneFrames() if planes is None else planes
     lens = {}  # camera -> (K, OpenCV distortion)
+    planar: dict = {}  # camera -> ([index in out], [plane frame], [image points])
+
+    def lens_of(camera):
+        if camera not in lens:
+            cam = problem.setup.camera(camera)
+            vec = intr[problem.var("intrinsics", cam.group).key]
+            lens[camera] = (camera_matrix(vec, cam.param_names), opencv_distortion(vec, cam.param_names))
+        return lens[camera]
+
     for ref in problem.refs:
         ob = problem.obs.configurations[ref.config].observations[ref.index]
         if ob.initial_pose is not None and mode != "corners":
@@ -154,16 +170,24 @@ def observation_poses(problem: Problem, intr: dict, mode: str = "auto",
         if mode == "hints":
             out.append([])
             continue
-        if ref.camera not in lens:
-            cam = problem.setup.camera(ref.camera)
-            vec = intr[problem.var("intrinsics", cam.group).key]
-            lens[ref.camera] = (camera_matrix(vec, cam.param_names),
-                                opencv_distortion(vec, cam.param_names))
-        K, dist = lens[ref.camera]
-        cands = pose_candidates(K, dist, ob.target_points, ob.image_points,
-                                planes.get_frame(ref.config, ref.index, ob))
+        frame = planes.get_frame(ref.config, ref.index, ob)
+        if frame[0] is not None and len(frame[1]) >= 4:
+            views = planar.setdefault(ref.camera, ([], [], []))
+            views[0].append(len(out))
+            views[1].append(frame)
+            views[2].append(ob.image_points)
+            out.append([])
+            continue
+        K, dist = lens_of(ref.camera)
+        cands = pose_candidates(K, dist, ob.target_points, ob.image_points, frame)
         n_pnp += bool(cands)
         out.append(cands)
+    if planar:
+        groups = [(*lens_of(cam), fr, imgs) for cam, (_, fr, imgs) in planar.items()]
+        where = [i for idx, _, _ in planar.values() for i in idx]
+        for i, cands in zip(where, pose_candidates_cameras(groups), strict=True):
+            out[i] = cands
+            n_pnp += bool(cands)
     return out, n_pnp
 
 
