@@ -31,7 +31,8 @@ Deliberate differences, only on degenerate input:
 
 - a view whose plane points or normalised image points are collinear (the smaller
   eigenvalue of their normalised 2x2 scatter below ``DEGENERATE`` of the larger) gives no
-  solution (OpenCV divides by a rounding-level determinant and returns garbage poses);
+  solution (OpenCV divides by that determinant: NaN, so no candidate, when it is exactly 0;
+  meaningless poses when it is rounding-level);
 - ``sqrt(1 - |column|^2)`` of ``computeRotations`` is clamped at 0 (OpenCV gives NaN when
   rounding makes the argument -1e-16, on an exactly fronto-parallel noise-free view).
 
@@ -94,88 +95,80 @@ def normalized_points(K: np.ndarray, dist, image_points: list) -> list:
     return np.split(und, np.cumsum([len(x) for x in image_points])[:-1])
 
 
-def _normalize_isotropic(P: np.ndarray, m, n: np.ndarray):
-    """``HomographyHO::normalizeDataIsotropic`` per view (``P``: (V, 2, n)): ``(Pn, centroid,
-    beta)``, ``Pn = (P - centroid) * beta`` (0 at padding), of mean squared norm 2."""
-    c = P.sum(axis=2) / n[:, None]  # padding is 0
-    d = P - c[:, :, None]
-    if m is not None:
-        d *= m[:, None]
-    beta = np.sqrt(2 * n / (d * d).sum(axis=(1, 2)))
-    return d * beta[:, None, None], c, beta
+_ADJ2 = np.array([[1.0, -1.0], [-1.0, 1.0]])  # adj(X) = X[::-1, ::-1].T * _ADJ2 for 2x2 X
 
 
-def _smallest_eigenvectors(G: np.ndarray) -> np.ndarray:
-    """Unit eigenvector (V, 3) of each symmetric 3x3 ``G`` for its smallest eigenvalue: the
-    eigenvalue in closed form (trigonometric solution of the characteristic cubic), the
-    vector as the largest column of the adjugate of ``G - lambda I``."""
-    g00, g11, g22 = G[:, 0, 0], G[:, 1, 1], G[:, 2, 2]
-    g01, g02, g12 = G[:, 0, 1], G[:, 0, 2], G[:, 1, 2]
-    q = (g00 + g11 + g22) / 3.0
-    p1 = g01 * g01 + g02 * g02 + g12 * g12
-    a, b, c = g00 - q, g11 - q, g22 - q
-    p = np.sqrt((a * a + b * b + c * c + 2.0 * p1) / 6.0)
-    # det((G - q I) / p) / 2, in [-1, 1] up to rounding (NaN for G = q I: a failed view)
-    r = (a * (b * c - g12 * g12) - g01 * (g01 * c - g12 * g02) + g02 * (g01 * g12 - b * g02)) / (
-        2.0 * p * p * p)
-    lam = q + 2.0 * p * np.cos(np.arccos(np.minimum(np.maximum(r, -1.0), 1.0)) / 3.0 + 2.0 * np.pi / 3.0)
-    a, b, c = g00 - lam, g11 - lam, g22 - lam
-    adj = np.empty((len(G), 3, 3))  # adjugate of G - lam I (symmetric, rank 1: ~ v v^T)
-    adj[:, 0, 0], adj[:, 1, 1], adj[:, 2, 2] = b * c - g12 * g12, a * c - g02 * g02, a * b - g01 * g01
-    adj[:, 0, 1] = adj[:, 1, 0] = g02 * g12 - g01 * c
-    adj[:, 0, 2] = adj[:, 2, 0] = g01 * g12 - g02 * b
-    adj[:, 1, 2] = adj[:, 2, 1] = g01 * g02 - a * g12
-    v = adj[np.arange(len(G)), np.abs(adj.reshape(-1, 9)[:, ::4]).argmax(axis=1)]
-    return v / np.sqrt((v * v).sum(axis=1))[:, None]
+def _psum(P: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Sums over the last (points) axis of ``P`` (V, k, n), weighted by ``w``: (n,) ones,
+    or the (V, n) mask (a matrix product: much cheaper than ``sum(axis=-1)`` on short rows)."""
+    return P @ w if w.ndim == 1 else (P @ w[:, :, None])[..., 0]
 
 
-def _homographies(A: np.ndarray, B: np.ndarray, m, n: np.ndarray):
-    """``HomographyHO::homographyHO`` per view (``A``, ``B``: (V, 2, n)): H (V, 3, 3),
-    ``B ~ H [A, 1]``, H[2, 2] = 1; and a per-view flag, False where the plane or the image
-    points are collinear."""
-    An, ca, ba = _normalize_isotropic(A, m, n)
-    Bn, cb, bb = _normalize_isotropic(B, m, n)
-    AAT = An @ np.swapaxes(An, 1, 2)
-    BBT = Bn @ np.swapaxes(Bn, 1, 2)
-    dt = AAT[:, 0, 0] * AAT[:, 1, 1] - AAT[:, 0, 1] * AAT[:, 1, 0]
+_BLOCKS = np.array([[4, 5, 2], [6, 7, 3]])  # rows of _homographies' R forming OpenCV's Mx, My
+
+
+def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
+    """``HomographyHO::homographyHO`` per view (``A``, ``B``: (V, 2, n), 0 at padding; ``w``:
+    see :func:`_psum`): H (V, 3, 3), ``B ~ H [A, 1]``, H[2, 2] = 1; and a per-view flag,
+    False where the plane or the image points are collinear.
+
+    OpenCV builds ``Mx = [C1 - mC1, C2 - mC2, -bx]`` and ``My`` (n x 3; ``C1 = -bx ax`` etc.
+    of the isotropically normalised points), projects them off the span of the plane points
+    (``D = M - A^T inv(A A^T) A M``) and takes the smallest right singular vector of ``D``.
+    Here ``D^T D = M^T M - (A M)^T inv(A A^T) (A M)`` comes from one Gram matrix of the rows
+    ``ax, ay, bx, by, bx ax, bx ay, by ax, by ay, 1`` (the normalisation applied to it
+    afterwards), and the vector is the eigenvector of ``D^T D`` (the same, up to rounding:
+    ``|M^T M| / lambda_2(D^T D)`` is at most ~10 on the shared datasets)."""
+    V, N = len(A), A.shape[2]
+    R = np.empty((V, 9, N))
+    P = R[:, :4]
+    P[:, :2], P[:, 2:] = A, B
+    c = _psum(P, w) / n[:, None]  # centroids (A's is ~0: the plane points come centred)
+    P -= c[:, :, None]
+    if w.ndim == 2:
+        P *= w[:, None]
+    np.multiply(P[:, 2:, None], P[:, None, :2], out=R[:, 4:8].reshape(V, 2, 2, N))  # bx ax, bx ay, ...
+    R[:, 8] = w
+    Gm = R @ np.swapaxes(R, 1, 2)  # (V, 9, 9)
+    beta = np.sqrt(2 * n[:, None] / (Gm[:, (0, 2), (0, 2)] + Gm[:, (1, 3), (1, 3)]))  # (V, 2): A's, B's
+    sc = np.ones((V, 9))  # the normalisation's scale of each row
+    sc[:, :2], sc[:, 2:4], sc[:, 4:8] = beta[:, :1], beta[:, 1:], beta[:, :1] * beta[:, 1:]
+    Gm *= sc[:, :, None] * sc[:, None, :]
+    AAT = Gm[:, :2, :2]
+    dA = AAT[:, 0, 0] * AAT[:, 1, 1] - AAT[:, 0, 1] * AAT[:, 1, 0]
+    dB = Gm[:, 2, 2] * Gm[:, 3, 3] - Gm[:, 2, 3] * Gm[:, 3, 2]
     # both scatters have trace 2n: det / n^2 ~ 4 * (smaller / larger eigenvalue) when small
-    ok = (dt > 4 * DEGENERATE * n * n) & (
-        BBT[:, 0, 0] * BBT[:, 1, 1] - BBT[:, 0, 1] * BBT[:, 1, 0] > 4 * DEGENERATE * n * n)
-    # rows: C1..C4 = -(bx ax, bx ay, by ax, by ay) centred, and -bx, -by: Mx = [C1, C2, -bx] etc.
-    Mxy = np.empty((len(A), 6, A.shape[2]))
-    Mxy[:, 0:2] = Bn[:, 0:1] * An
-    Mxy[:, 3:5] = Bn[:, 1:2] * An
-    Mxy[:, 2], Mxy[:, 5] = Bn[:, 0], Bn[:, 1]
-    Mxy *= -1.0
-    mC = Mxy.sum(axis=2) / n[:, None]
-    mC[:, (2, 5)] = 0.0
-    Mxy -= mC[:, :, None]
-    if m is not None:
-        Mxy *= m[:, None]
-    AATi = np.empty((len(A), 2, 2))
-    AATi[:, 0, 0], AATi[:, 1, 1] = AAT[:, 1, 1], AAT[:, 0, 0]
-    AATi[:, 0, 1], AATi[:, 1, 0] = -AAT[:, 0, 1], -AAT[:, 1, 0]
-    AATi /= dt[:, None, None]
-    Bxy = np.swapaxes(AATi @ (An @ np.swapaxes(Mxy, 1, 2)), 1, 2)  # (V, 6, 2): [Bx; By]^T, Bx = Pp Mx
-    D = Mxy - Bxy @ An  # (V, 6, n): OpenCV's D = [Mx - A^T Bx; My - A^T By], transposed by blocks
-    G6 = D @ np.swapaxes(D, 1, 2)
-    G = G6[:, :3, :3] + G6[:, 3:, 3:]
+    tol = (4 * DEGENERATE) * n * n
+    ok = (dA > tol) & (dB > tol)
+    s = Gm[:, 8, _BLOCKS]  # (V, 2, 3): sums of the rows of Mx, My before centring and sign
+    mu = s / n[:, None, None]
+    mu[:, :, 2] = 0.0  # -bx, -by are not centred
+    # M^T M and A M of the x and y blocks (the minus signs of M cancel in M^T M)
+    MM = Gm[:, _BLOCKS[:, :, None], _BLOCKS[:, None, :]]  # (V, 2, 3, 3)
+    MM -= mu[..., :, None] * s[..., None, :] + s[..., :, None] * mu[..., None, :]
+    MM += n[:, None, None, None] * (mu[..., :, None] * mu[..., None, :])
+    AM = np.swapaxes(Gm[:, :2][:, :, _BLOCKS], 1, 2)  # (V, 2 blocks, 2, 3)
+    AM -= Gm[:, None, :2, 8, None] * mu[:, :, None, :]
+    AM *= -1.0
+    AATi = np.swapaxes(AAT[:, ::-1, ::-1], 1, 2) * (_ADJ2 / dA[:, None, None])
+    Bxy = AATi[:, None] @ AM  # (V, 2, 2, 3): Bx, By = Pp Mx, Pp My; Pp = inv(A A^T) A
+    G = (MM - np.swapaxes(AM, 2, 3) @ Bxy).sum(axis=1)
     G[~ok] = np.eye(3)
-    h = _smallest_eigenvectors(G)  # h7, h8, h9: D's right singular vector of its smallest singular value
-    Hn = np.empty((len(A), 3, 3))
-    Hn[:, 0, :2] = -(Bxy[:, :3].transpose(0, 2, 1) @ h[:, :, None])[..., 0]
-    Hn[:, 1, :2] = -(Bxy[:, 3:].transpose(0, 2, 1) @ h[:, :, None])[..., 0]
-    Hn[:, 0, 2] = -(mC[:, 0] * h[:, 0] + mC[:, 1] * h[:, 1])
-    Hn[:, 1, 2] = -(mC[:, 3] * h[:, 0] + mC[:, 4] * h[:, 1])
-    Hn[:, 2] = h
-    TB = np.zeros((len(A), 3, 3))
-    TB[:, 0, 0] = TB[:, 1, 1] = 1.0 / bb
-    TB[:, :2, 2], TB[:, 2, 2] = cb, 1.0
-    TAi = np.zeros((len(A), 3, 3))
-    TAi[:, 0, 0] = TAi[:, 1, 1] = ba
-    TAi[:, :2, 2], TAi[:, 2, 2] = -ba[:, None] * ca, 1.0
-    H = TB @ Hn @ TAi
-    return H / H[:, 2:, 2:], ok
+    h = np.linalg.eigh(G)[1][:, :, 0]  # h7, h8, h9: D's right singular vector of its smallest singular value
+    # Hn = [[-Bx h, -(mC1 h7 + mC2 h8)], [-By h, ...], [h]] (mC1 = -mu of bx ax); then H = TB Hn TAi
+    # (TAi: A's normalisation, TB: B's undone); h1, h2, h4, h5, h7, h8 scaled by beta_A at once
+    Hn = np.empty((V, 3, 3))
+    Hn[:, :2, :2] = (Bxy @ (h * -beta[:, :1])[:, None, :, None])[..., 0]
+    Hn[:, :2, 2] = (mu[:, :, :2] @ h[:, :2, None])[..., 0]
+    Hn[:, 2, :2] = h[:, :2] * beta[:, :1]
+    Hn[:, 2, 2] = h[:, 2]
+    Hn[:, :, 2] -= (Hn[:, :, :2] @ c[:, :2, None])[..., 0]
+    Hn[:, :2] /= beta[:, 1:, None]
+    Hn[:, :2] += c[:, 2:, None] * Hn[:, 2:]
+    return Hn / Hn[:, 2:, 2:], ok
+
+
+_SOLUTION_SIGNS = np.array([np.ones((3, 3)), [[1, 1, -1], [1, 1, -1], [-1, -1, 1]]])
 
 
 def _rotations(H: np.ndarray):
@@ -183,81 +176,87 @@ def _rotations(H: np.ndarray):
     Jacobian of H at (0, 0), and a per-view flag (False: OpenCV throws, "gamma is zero")."""
     V = len(H)
     J = H[:, :2, :2] - H[:, :2, 2:] * H[:, 2:, :2]  # j_ik = H_ik - H_i2 H_2k
-    pq = H[:, :2, 2]
-    # Rv = rotateVec2ZAxis((p, q, 1))^T (az > 0: never its 180-degree branch)
-    nrm = np.sqrt(1.0 + (pq * pq).sum(axis=1))
-    w = pq / nrm[:, None]
+    pq = H[:, :2, 2:]  # (V, 2, 1): (p, q), where the plane origin maps
+    # Rv = rotateVec2ZAxis((p, q, 1))^T (az > 0: never its 180-degree branch); w = (ax, ay)
+    w2 = H[:, 0, 2] * H[:, 0, 2] + H[:, 1, 2] * H[:, 1, 2]
+    nrm = np.sqrt(1.0 + w2)
+    w = pq / nrm[:, None, None]
     d = 1.0 / (1.0 + 1.0 / nrm)
     Rv = np.empty((V, 3, 3))
-    Rv[:, :2, :2] = np.eye(2) - d[:, None, None] * (w[:, :, None] * w[:, None, :])
-    Rv[:, :2, 2], Rv[:, 2, :2] = w, -w
-    Rv[:, 2, 2] = 1.0 - (w * w).sum(axis=1) * d
-    Bm = Rv[:, :2, :2] - pq[:, :, None] * Rv[:, 2:, :2]  # b_ij = rv_ij - (p, q)_i rv_2j
-    Bi = np.empty((V, 2, 2))
-    Bi[:, 0, 0], Bi[:, 1, 1] = Bm[:, 1, 1], Bm[:, 0, 0]
-    Bi[:, 0, 1], Bi[:, 1, 0] = -Bm[:, 0, 1], -Bm[:, 1, 0]
-    Bi /= (Bm[:, 0, 0] * Bm[:, 1, 1] - Bm[:, 0, 1] * Bm[:, 1, 0])[:, None, None]
-    A = Bi @ J
+    np.subtract(np.eye(2), d[:, None, None] * (w * np.swapaxes(w, 1, 2)), out=Rv[:, :2, :2])
+    Rv[:, :2, 2:] = w
+    np.negative(np.swapaxes(w, 1, 2), out=Rv[:, 2:, :2])
+    Rv[:, 2, 2] = 1.0 - (w2 / (nrm * nrm)) * d
+    Bm = Rv[:, :2, :2] - pq * Rv[:, 2:, :2]  # b_ij = rv_ij - (p, q)_i rv_2j
+    det = Bm[:, 0, 0] * Bm[:, 1, 1] - Bm[:, 0, 1] * Bm[:, 1, 0]
+    A = (np.swapaxes(Bm[:, ::-1, ::-1], 1, 2) * (_ADJ2 / det[:, None, None])) @ J  # inv(B) J
     ata = A @ np.swapaxes(A, 1, 2)
     ata00, ata01, ata11 = ata[:, 0, 0], ata[:, 0, 1], ata[:, 1, 1]
     gamma2 = 0.5 * (ata00 + ata11 + np.sqrt((ata00 - ata11) * (ata00 - ata11) + 4.0 * ata01 * ata01))
     gamma = np.sqrt(np.maximum(gamma2, 0.0))
     ok = (gamma2 >= 0) & (gamma >= _FLT_EPS)
-    rt = A / np.where(ok, gamma, 1.0)[:, None, None]
-    b = np.sqrt(np.maximum(1.0 - (rt * rt).sum(axis=1), 0.0))  # per column: sqrt(1 - rt0j^2 - rt1j^2)
-    b[:, 1] = np.where(rt[:, 0, 0] * rt[:, 0, 1] + rt[:, 1, 0] * rt[:, 1, 1] > 0, -b[:, 1], b[:, 1])
-    Rt = np.empty((V, 2, 3, 3))
-    Rt[:, :, :2, :2] = rt[:, None]
-    Rt[:, 0, 2, :2], Rt[:, 1, 2, :2] = b, -b
-    e0 = b[:, 1] * rt[:, 1, 0] - b[:, 0] * rt[:, 1, 1]
-    e1 = b[:, 0] * rt[:, 0, 1] - b[:, 1] * rt[:, 0, 0]
-    Rt[:, 0, 0, 2], Rt[:, 0, 1, 2], Rt[:, 1, 0, 2], Rt[:, 1, 1, 2] = e0, e1, -e0, -e1
-    Rt[:, :, 2, 2] = (rt[:, 0, 0] * rt[:, 1, 1] - rt[:, 0, 1] * rt[:, 1, 0])[:, None]
-    return Rv[:, None] @ Rt, ok
+    # the first solution [[rt, e], [b, det rt]]; the second has the signs of _SOLUTION_SIGNS
+    Rt = np.empty((V, 3, 3))
+    rt = Rt[:, :2, :2]
+    np.divide(A, np.where(ok, gamma, 1.0)[:, None, None], out=rt)
+    r00, r01, r10, r11 = rt[:, 0, 0], rt[:, 0, 1], rt[:, 1, 0], rt[:, 1, 1]
+    b0 = np.sqrt(np.maximum(1.0 - r00 * r00 - r10 * r10, 0.0))  # per column: sqrt(1 - rt0j^2 - rt1j^2)
+    b1 = np.sqrt(np.maximum(1.0 - r01 * r01 - r11 * r11, 0.0))
+    b1 = np.where(r00 * r01 + r10 * r11 > 0, -b1, b1)
+    Rt[:, 2, 0], Rt[:, 2, 1] = b0, b1
+    Rt[:, 0, 2] = b1 * r10 - b0 * r11
+    Rt[:, 1, 2] = b0 * r01 - b1 * r00
+    Rt[:, 2, 2] = r00 * r11 - r01 * r10
+    return Rv[:, None] @ (Rt[:, None] * _SOLUTION_SIGNS), ok
 
 
-def _translations(R: np.ndarray, Qc: np.ndarray, x: np.ndarray, m, n: np.ndarray):
+def _translations(R: np.ndarray, Qc: np.ndarray, x: np.ndarray, w: np.ndarray, n: np.ndarray):
     """``computeTranslation`` for every view and both rotations: t (V, 2, 3) minimising the
-    algebraic error of ``x ~ R [Qc, 0] + t`` (``Qc``: (V, 2, n) centred plane points; ``x``:
-    (V, 2, n) normalised points). OpenCV's sums over points are taken as moments of the
-    points (the same sums, in another order)."""
-    V = len(R)
-    u, v = x[:, 0], x[:, 1]
-    W = np.empty((V, x.shape[2], 4))
-    W[..., 0] = 1.0 if m is None else m
-    W[..., 1], W[..., 2] = u, v
-    W[..., 3] = u * u + v * v
-    mom = Qc @ W  # (V, 2, 4): sums of [X, Y] * [1, u, v, u^2 + v^2]
-    sx, su, sv, sw = (mom[..., k] for k in range(4))  # (V, 2): [X sum, Y sum] each
-    # ATb = Rflat @ C, Rflat = (R00, R01, R10, R11, R20, R21); bx = u rz - rx, ATb2 = -sum(u bx + v by)
-    C = np.zeros((V, 6, 3))
-    C[:, 0:2, 0], C[:, 4:6, 0] = -sx, su
-    C[:, 2:4, 1], C[:, 4:6, 1] = -sx, sv
-    C[:, 0:2, 2], C[:, 2:4, 2], C[:, 4:6, 2] = su, sv, -sw
-    atb = R[:, :, :, :2].reshape(V, 2, 6) @ C  # (V, 2, 3)
-    a02, a12, a22 = -W[..., 1].sum(axis=1), -W[..., 2].sum(axis=1), W[..., 3].sum(axis=1)
-    if m is not None:
-        a02, a12, a22 = -(u * m).sum(axis=1), -(v * m).sum(axis=1), (W[..., 3] * m).sum(axis=1)
-    S = np.empty((V, 3, 3))  # inv(A^T A) * det(A^T A), as OpenCV's S
-    S[:, 0, 0], S[:, 0, 1], S[:, 0, 2] = n * a22 - a12 * a12, a02 * a12, -a02 * n
-    S[:, 1, 0], S[:, 1, 1], S[:, 1, 2] = a12 * a02, n * a22 - a02 * a02, -n * a12
-    S[:, 2, 0], S[:, 2, 1], S[:, 2, 2] = -n * a02, -n * a12, n * n
-    det_inv = 1.0 / (n * n * a22 - n * a12 * a12 - a02 * n * a02)
-    return (atb @ np.swapaxes(S, 1, 2)) * det_inv[:, None, None]
+    algebraic error of ``x ~ R [Qc, 0] + t`` (``Qc``: (V, 2, n) centred plane points, 0 at
+    padding; ``x``: (V, 2, n) normalised points, 0 at padding; ``n``: point counts).
+
+    OpenCV's normal equations, their sums over points taken as moments of the points (the
+    same sums in another order; the terms in sum(X), sum(Y), zero for centred points, left
+    out), solved through the Schur complement of their constant block ``n I``."""
+    X3 = np.empty((len(x), 3, x.shape[2]))  # u, v, w = u^2 + v^2
+    X3[:, :2] = x
+    np.multiply(x[:, 0], x[:, 0], out=X3[:, 2])
+    X3[:, 2] += x[:, 1] * x[:, 1]
+    s = _psum(X3, w)  # sum u = -ATA02, sum v = -ATA12, sum w = ATA22
+    mom = Qc @ np.swapaxes(X3, 1, 2)  # (V, 2, 3): sums of [X, Y] * [u, v, w]
+    E = R[:, :, :, :2] @ mom[:, None]  # (V, 2, 3, 3): E[i, k] = R[i, :2] . mom[:, k]
+    atb0, atb1 = E[:, :, 2, 0], E[:, :, 2, 1]  # sums of bx = u rz - rx, by = v rz - ry
+    atb2 = E[:, :, 0, 0] + E[:, :, 1, 1] - E[:, :, 2, 2]  # -sum(u bx + v by)
+    su, sv, nn = s[:, 0, None], s[:, 1, None], n[:, None]
+    t = np.empty(R.shape[:2] + (3,))
+    t[..., 2] = (atb2 + (su * atb0 + sv * atb1) / nn) / (s[:, 2, None] - (su * su + sv * sv) / nn)
+    t[..., 0] = (atb0 + su * t[..., 2]) / nn
+    t[..., 1] = (atb1 + sv * t[..., 2]) / nn
+    return t
 
 
-def _reprojection_errors(M: np.ndarray, Q: np.ndarray, x: np.ndarray, m, n: np.ndarray):
-    """``evalReprojError`` for both poses of every view (V, 2), float32 as OpenCV: RMS over
-    the 2n coordinates of the normalised reprojection error, summed in order in float32."""
+def _reprojection_errors(M: np.ndarray, Q: np.ndarray, x: np.ndarray, m, n: np.ndarray) -> np.ndarray:
+    """``evalReprojError`` of both poses of every view (V, 2): the RMS over the 2n coordinates
+    of the normalised reprojection error (no distortion). Only their order matters: where
+    the two are within 1e-3 (relative) of each other, they are recomputed as OpenCV does,
+    in float32 summed in order, so that near-ties break the same way."""
     P = M[:, :, :3, :2] @ Q[:, None] + M[:, :, :3, 3:]  # (V, 2, 3, n)
-    with np.errstate(all="ignore"):
-        d = (P[:, :, :2] * (1.0 / P[:, :, 2:]) - x[:, None]).astype(np.float32)  # (V, 2, 2, n)
+    V, N = len(Q), Q.shape[2]
+    d = P[:, :, :2] / P[:, :, 2:] - x[:, None]  # (V, 2, 2, n)
+    d *= d
+    d = d.reshape(V, 2, 2 * N)
+    err = d @ np.ones(2 * N) if m is None else (d @ np.concatenate([m, m], axis=1)[:, :, None])[..., 0]
+    close = ~(np.abs(err[:, 0] - err[:, 1]) > (1e-3 + 2.4e-7 * n) * np.maximum(err[:, 0], err[:, 1]))
+    if close.any():
+        Pc = P[close]
+        d = (Pc[:, :, :2] * (1.0 / Pc[:, :, 2:]) - x[close][:, None]).astype(np.float32)
         d *= d
-        s = d[:, :, 0] + d[:, :, 1]
+        f = d[:, :, 0] + d[:, :, 1]
         if m is not None:
-            s *= m[:, None].astype(np.float32)
-        acc = np.cumsum(s, axis=2, dtype=np.float32)[..., -1]  # sequential, as the C++ loop
-        return np.sqrt(acc / (np.float32(2.0) * n[:, None].astype(np.float32)))
+            f *= m[close][:, None].astype(np.float32)
+        acc = np.cumsum(f, axis=2, dtype=np.float32)[..., -1]  # in order, as the C++ loop
+        err[close] = np.sqrt(acc / (np.float32(2.0) * n[close][:, None].astype(np.float32)))
+    return err
 
 
 def solve_stacked(Q: np.ndarray, x: np.ndarray, m, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -266,22 +265,23 @@ def solve_stacked(Q: np.ndarray, x: np.ndarray, m, counts: np.ndarray) -> tuple[
     if V == 0:
         return np.zeros((0, 2, 4, 4)), np.zeros(0, bool)
     nf = np.maximum(counts, 1).astype(np.float64)
+    w = np.ones(Q.shape[2]) if m is None else m
     with np.errstate(all="ignore"):  # a degenerate view gives inf / nan: flagged in ok
-        c = Q.sum(axis=2) / nf[:, None]
+        c = _psum(Q, w) / nf[:, None]
         Qc = Q - c[:, :, None]
         if m is not None:
             Qc *= m[:, None]
-        H, ok_h = _homographies(Qc, x, m, nf)
+        H, ok_h = _homographies(Qc, x, w, nf)
         R, ok_r = _rotations(H)
         M = np.zeros((V, 2, 4, 4))
         M[:, :, :3, :3] = R
-        M[:, :, :3, 3] = _translations(R, Qc, x, m, nf) - (R[..., :2] @ c[:, None, :, None])[..., 0]
+        M[:, :, :3, 3] = _translations(R, Qc, x, w, nf) - (R[..., :2] @ c[:, None, :, None])[..., 0]
         M[:, :, 3, 3] = 1.0
         err = _reprojection_errors(M, Q, x, m, nf)
     swap = err[:, 1] < err[:, 0]  # else (tie, NaN): OpenCV keeps the first solution first
     if swap.any():
         M[swap] = M[swap][:, ::-1]
-    ok = (counts >= 4) & ok_h & ok_r & np.isfinite(M).all(axis=(1, 2, 3))
+    ok = (counts >= 4) & ok_h & ok_r & np.isfinite(M.reshape(V, 32)).all(axis=1)
     return M, ok
 
 
