@@ -162,8 +162,9 @@ def observation_poses(problem: Problem, intr: dict, mode: str = "auto",
             lens[camera] = (camera_matrix(vec, cam.param_names), opencv_distortion(vec, cam.param_names))
         return lens[camera]
 
+    configs = problem.obs.configurations
     for ref in problem.refs:
-        ob = problem.obs.configurations[ref.config].observations[ref.index]
+        ob = configs[ref.config].observations[ref.index]
         if ob.initial_pose is not None and mode != "corners":
             out.append([np.asarray(ob.initial_pose, float)])
             continue
@@ -172,7 +173,9 @@ def observation_poses(problem: Problem, intr: dict, mode: str = "auto",
             continue
         frame = planes.get_frame(ref.config, ref.index, ob)
         if frame[0] is not None and len(frame[1]) >= 4:
-            views = planar.setdefault(ref.camera, ([], [], []))
+            views = planar.get(ref.camera)
+            if views is None:
+                views = planar[ref.camera] = ([], [], [])
             views[0].append(len(out))
             views[1].append(frame)
             views[2].append(ob.image_points)

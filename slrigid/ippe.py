@@ -129,7 +129,7 @@ def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
         P *= w[:, None]
     np.multiply(P[:, 2:, None], P[:, None, :2], out=R[:, 4:8].reshape(V, 2, 2, N))  # bx ax, bx ay, ...
     R[:, 8] = w
-    Gm = R @ np.swapaxes(R, 1, 2)  # (V, 9, 9)
+    Gm = R @ np.ascontiguousarray(np.swapaxes(R, 1, 2))  # (V, 9, 9); a transposed view is slower
     beta = np.sqrt(2 * n[:, None] / (Gm[:, (0, 2), (0, 2)] + Gm[:, (1, 3), (1, 3)]))  # (V, 2): A's, B's
     sc = np.ones((V, 9))  # the normalisation's scale of each row
     sc[:, :2], sc[:, 2:4], sc[:, 4:8] = beta[:, :1], beta[:, 1:], beta[:, :1] * beta[:, 1:]
@@ -187,9 +187,9 @@ def _rotations(H: np.ndarray):
     Rv[:, :2, 2:] = w
     np.negative(np.swapaxes(w, 1, 2), out=Rv[:, 2:, :2])
     Rv[:, 2, 2] = 1.0 - (w2 / (nrm * nrm)) * d
-    Bm = Rv[:, :2, :2] - pq * Rv[:, 2:, :2]  # b_ij = rv_ij - (p, q)_i rv_2j
-    det = Bm[:, 0, 0] * Bm[:, 1, 1] - Bm[:, 0, 1] * Bm[:, 1, 0]
-    A = (np.swapaxes(Bm[:, ::-1, ::-1], 1, 2) * (_ADJ2 / det[:, None, None])) @ J  # inv(B) J
+    # OpenCV's B = Rv[:2, :2] - (p, q) Rv[2, :2] = I + (nrm - d) w w^T, whose inverse is
+    # I - d w w^T = Rv[:2, :2] (Sherman-Morrison, with d = nrm / (nrm + 1))
+    A = Rv[:, :2, :2] @ J  # inv(B) J
     ata = A @ np.swapaxes(A, 1, 2)
     ata00, ata01, ata11 = ata[:, 0, 0], ata[:, 0, 1], ata[:, 1, 1]
     gamma2 = 0.5 * (ata00 + ata11 + np.sqrt((ata00 - ata11) * (ata00 - ata11) + 4.0 * ata01 * ata01))
@@ -240,9 +240,11 @@ def _reprojection_errors(M: np.ndarray, Q: np.ndarray, x: np.ndarray, m, n: np.n
     of the normalised reprojection error (no distortion). Only their order matters: where
     the two are within 1e-3 (relative) of each other, they are recomputed as OpenCV does,
     in float32 summed in order, so that near-ties break the same way."""
-    P = M[:, :, :3, :2] @ Q[:, None] + M[:, :, :3, 3:]  # (V, 2, 3, n)
     V, N = len(Q), Q.shape[2]
-    d = P[:, :, :2] / P[:, :, 2:] - x[:, None]  # (V, 2, 2, n)
+    P = (M[:, :, :3, :2].reshape(V, 6, 2) @ Q).reshape(V, 2, 3, N)  # camera coordinates
+    P += M[:, :, :3, 3:]
+    d = P[:, :, :2] / P[:, :, 2:]
+    d -= x[:, None]  # (V, 2, 2, n)
     d *= d
     d = d.reshape(V, 2, 2 * N)
     err = d @ np.ones(2 * N) if m is None else (d @ np.concatenate([m, m], axis=1)[:, :, None])[..., 0]
@@ -279,9 +281,8 @@ def solve_stacked(Q: np.ndarray, x: np.ndarray, m, counts: np.ndarray) -> tuple[
         M[:, :, 3, 3] = 1.0
         err = _reprojection_errors(M, Q, x, m, nf)
     swap = err[:, 1] < err[:, 0]  # else (tie, NaN): OpenCV keeps the first solution first
-    if swap.any():
-        M[swap] = M[swap][:, ::-1]
-    ok = (counts >= 4) & ok_h & ok_r & np.isfinite(M.reshape(V, 32)).all(axis=1)
+    M = np.where(swap[:, None, None, None], M[:, ::-1], M)
+    ok = (counts >= 4) & ok_h & ok_r & np.isfinite(M.reshape(V, 32) @ np.ones(32))  # NaN / inf propagate
     return M, ok
 
 
@@ -316,9 +317,10 @@ def candidates(M: np.ndarray, ok: np.ndarray, target_T_planes: list) -> list[lis
     plane_T_target[:, 3, 3] = 1.0
     with np.errstate(all="ignore"):
         T = M @ plane_T_target[:, None]
-        keep = ok[:, None] & (T[:, :, 2, 3] > 0)
-    return [[T[v, 0], T[v, 1]] if k0 and k1 else [T[v, 0]] if k0 else [T[v, 1]] if k1 else []
-            for v, (k0, k1) in enumerate(keep.tolist())]
+        keep = (ok[:, None] & (T[:, :, 2, 3] > 0)).tolist()
+    Ts = list(T.reshape(2 * V, 4, 4))
+    return [[Ts[2 * v], Ts[2 * v + 1]] if k0 and k1 else [Ts[2 * v]] if k0 else [Ts[2 * v + 1]] if k1 else []
+            for v, (k0, k1) in enumerate(keep)]
 
 
 def planar_pose_candidates(K: np.ndarray, dist, frames: list, image_points: list) -> list[list[np.ndarray]]:
@@ -340,10 +342,10 @@ def pose_candidates_cameras(groups: list) -> list[list[np.ndarray]]:
     frames = [f for g in groups for f in g[2]]
     if not frames:
         return []
-    norm = [undistort(K, dist, np.concatenate([np.asarray(x, np.float64).reshape(-1, 2) for x in imgs]))
+    norm = [undistort(K, dist, np.asarray(np.concatenate(imgs), np.float64).reshape(-1, 2))
             for K, dist, fr, imgs in groups if len(fr)]
     counts = np.array([len(f[1]) for f in frames], dtype=np.intp)
     x, m = stack_flat(np.concatenate(norm), counts)
-    Q, _ = stack_flat(np.concatenate([np.asarray(f[1], np.float64)[:, :2] for f in frames]), counts)
+    Q, _ = stack_flat(np.asarray(np.concatenate([f[1] for f in frames]), np.float64)[:, :2], counts)
     M, ok = solve_stacked(Q, x, m, counts)
     return candidates(M, ok, [f[0] for f in frames])
