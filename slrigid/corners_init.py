@@ -347,6 +347,11 @@ def pose_candidates(K: np.ndarray, dist, target_points, image_points,
     A planar target gives IPPE's two solutions (a small or distant board is often ambiguous
     between a pose and its mirror tilt; the tree's consistency picks between them).
     ``plane``: :func:`plane_frame` of the target points, if already known.
+
+    One view at a time, by OpenCV. ``initialize.observation_poses`` poses the planar views
+    of all cameras in one batch by :func:`slrigid.ippe.pose_candidates_cameras` (the same
+    candidates, vectorised; ``tests/test_ippe.py`` holds the two to 1e-6) and calls this for
+    the non-planar ones (``SOLVEPNP_SQPNP``).
     """
     import cv2
 

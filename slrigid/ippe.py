@@ -18,14 +18,15 @@ per view:
 
 Here steps 2-5 run for all views at once on stacks ``(V, 2, n)`` (x row, y row) padded to
 the largest point count, with a mask; step 1 is one ``cv2.undistortPoints`` call per camera
-(:func:`normalized_points`). The arithmetic is OpenCV's, regrouped into small matrix
-products (the same sums in another order; step 3's SVD null vector is the eigenvector of
-``D^T D`` for its smallest eigenvalue, in closed form); the poses agree with OpenCV's to
-~1e-9 rad and ~1e-13 relative translation on the shared datasets (``tests/test_ippe.py``
-checks 1e-6 rad / 1e-6 relative), as does the order of the two solutions except where
-their float32 errors tie to the last bit. OpenCV
-returns rotations as vectors through its own ``rot2vec`` (``acos``-based); here the
-rotation matrices are returned directly.
+(:func:`undistort`). The arithmetic is OpenCV's, regrouped into matrix products over views
+(the same sums in another order; ``D^T D`` of step 3 from one Gram matrix per view and its
+null vector by ``eigh`` instead of the SVD of ``D``; ``inv(B)`` of ``computeRotations`` in
+closed form; see each function). The poses agree with OpenCV's to ~1e-9 rad and ~1e-13
+relative translation on the shared datasets, the order of the two solutions included
+(``tests/test_ippe.py`` holds them to 1e-6 rad / 1e-6 relative, on synthetic views with
+near-ties too). OpenCV returns rotations as vectors through its own ``rot2vec``
+(``acos``-based, so ~1e-9 rad off near 180 degrees); here the rotation matrices are
+returned directly.
 
 Deliberate differences, only on degenerate input:
 
