@@ -12,7 +12,7 @@ import pytest
 
 from slrigid import initialize, load_observations, load_setup
 from slrigid.corners_init import PlaneFrames, camera_matrix, opencv_distortion, plane_frame, pose_candidates
-from slrigid.ippe import planar_pose_candidates, pose_candidates_cameras, solve
+from slrigid.ippe import candidates, normalized_points, planar_pose_candidates, pose_candidates_cameras, solve
 from slrigid.kinematics import make_T, rot_axis_angle
 from slrigid.problem import Problem
 from slrigid.readers import observations_from_dict, setup_from_dict
@@ -130,7 +130,12 @@ def test_unequal_point_counts_and_non_square_boards():
         targets.append(pts)
         pixels.append(project(K0, DIST0, T, pts, 0.2, rng))
     assert len({len(p) for p in targets}) > 5
-    check_views(K0, DIST0, targets, pixels, "unequal counts")
+    new = check_views(K0, DIST0, targets, pixels, "unequal counts")
+    # the list interface gives the same
+    frames = [plane_frame(P) for P in targets]
+    M, ok = solve([f[1] for f in frames], normalized_points(K0, DIST0, pixels))
+    for a, b in zip(new, candidates(M, ok, [f[0] for f in frames]), strict=True):
+        assert len(a) == len(b) and all(np.array_equal(A, B) for A, B in zip(a, b, strict=True))
 
 
 def test_target_plane_not_at_z0():
