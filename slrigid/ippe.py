@@ -154,6 +154,7 @@ def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
     AATi = np.swapaxes(AAT[:, ::-1, ::-1], 1, 2) * (_ADJ2 / dA[:, None, None])
     Bxy = AATi[:, None] @ AM  # (V, 2, 2, 3): Bx, By = Pp Mx, Pp My; Pp = inv(A A^T) A
     G = (MM - np.swapaxes(AM, 2, 3) @ Bxy).sum(axis=1)
+    ok &= np.isfinite(G.reshape(V, 9) @ np.ones(9))  # (NaN pixels: eigh would fail the whole batch)
     G[~ok] = np.eye(3)
     h = np.linalg.eigh(G)[1][:, :, 0]  # h7, h8, h9: D's right singular vector of its smallest singular value
     # Hn = [[-Bx h, -(mC1 h7 + mC2 h8)], [-By h, ...], [h]] (mC1 = -mu of bx ax); then H = TB Hn TAi

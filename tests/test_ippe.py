@@ -173,6 +173,12 @@ def test_degenerate_and_short_views_fail_alone():
     assert new[1] == [] and new[2] == []
     for i in (0, 3):
         assert_same_candidates(pose_candidates(K0, DIST0, targets[i], pixels[i], frames[i]), new[i])
+    # a view with a NaN pixel fails alone (OpenCV: NaN poses, dropped)
+    bad = pixels[3].copy()
+    bad[5] = np.nan
+    new = planar_pose_candidates(K0, DIST0, [frames[0], frames[3]], [pixels[0], bad])
+    assert new[1] == [] == pose_candidates(K0, DIST0, pts, bad, frames[3])
+    assert_same_candidates(pose_candidates(K0, DIST0, pts, pixels[0], frames[0]), new[0])
     # collinear image points of a non-collinear board (seen edge-on) fail too
     edge = np.column_stack([np.linspace(100, 500, len(pts)), np.full(len(pts), 240.0)])
     M, ok = solve([pts[:, :2]], [np.linalg.solve(K0, np.column_stack([edge, np.ones(len(edge))]).T).T[:, :2]])
