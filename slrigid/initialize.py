@@ -41,6 +41,7 @@ from .corners_init import (
     pose_candidates,
 )
 from .errors import InputError
+from .ippe import pose_candidates_cameras
 from .problem import Problem, view_poses
 from .propagate import Propagator, joint_motion
 
@@ -102,8 +103,6 @@ def observation_poses(problem: Problem, intr: dict, mode: str = "auto",
     The planar views (>= 4 points) of all cameras are posed in one batch by
     :func:`slrigid.ippe.pose_candidates_cameras` (``SOLVEPNP_IPPE``'s answer, vectorised);
     the others one by one by :func:`pose_candidates` (``SOLVEPNP_SQPNP``)."""
-    from .ippe import pose_candidates_cameras
-
     out: list = []
     n_pnp = 0
     planes = PlaneFrames() if planes is None else planes
