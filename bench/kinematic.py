@@ -3,10 +3,11 @@
     python -m bench.kinematic [--repeats 5] [--write]
 
 For each shared Caliber dataset, ``calibrate`` from the corners alone (``init="corners"``) and
-from the file's hints (``init="hints"``); medians over the repeats of the initialisation
-seconds (problem build + kinematic estimation) and the LM seconds, and their ratio (the
-issue-3 target: initialisation under 25 % of LM). Also says whether a cube-rotation guess
-was needed. ``--write`` replaces the ``init`` section of BENCHMARKS.md.
+from the file's hints (``init="hints"``), after one untimed call (imports); medians over the
+repeats of the initialisation seconds (problem build + kinematic estimation) and the LM
+seconds, and their ratio (the issue-3 target: initialisation under 25 % of LM), and where
+the initialisation goes, stage by stage. Also says whether a cube-rotation guess was
+needed. ``--write`` replaces the ``init`` section of BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -24,17 +25,24 @@ SHARED = ROOT.parent / "shared" / "datasets" / "caliber"
 NAMES = ["stereo_pair", "spherical_gantry", "two_arm_gantry", "facing_devices", "ladybug"]
 
 
+STAGES = ("problem", "intrinsics", "pnp", "propagation", "refine", "scene_size")
+
+
 def measure(name: str, mode: str, repeats: int) -> dict:
     s = load_setup(SHARED / name / "setup.yaml")
     o = load_observations(SHARED / name / "observations.json", s)
-    ti, tl, res = [], [], None
+    calibrate(s, o, options=SolveOptions(init=mode))  # imports and first-call costs
+    ti, tl, st, res = [], [], {k: [] for k in STAGES}, None
     for _ in range(repeats):
         res = calibrate(s, o, options=SolveOptions(init=mode))
         ti.append(res.solver["seconds_initialization"])
         tl.append(res.solver["seconds_lm"])
+        for k in STAGES:
+            st[k].append(res.solver.get(f"seconds_initialization_{k}", 0.0))
     return {
         "init": statistics.median(ti),
         "lm": statistics.median(tl),
+        "stages": {k: statistics.median(v) for k, v in st.items()},
         "iterations": res.solver["iterations"],
         "rms": res.residuals["all"]["rms_px_per_coordinate"],
         "guessed": any("guessed" in n for n in res.notes),
@@ -46,6 +54,10 @@ def table(repeats: int) -> str:
         "| dataset | start | init s | LM s | init / LM | LM iterations | RMS px/coord | cube guess |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    split = [
+        "| dataset | " + " | ".join(STAGES) + " | init total |",
+        "|---|" + "---|" * (len(STAGES) + 1),
+    ]
     for name in NAMES:
         for mode in ("corners", "hints"):
             m = measure(name, mode, repeats)
@@ -53,7 +65,11 @@ def table(repeats: int) -> str:
                 f"| {name} | {mode} | {m['init']:.4f} | {m['lm']:.4f} | {m['init'] / m['lm']:.0%} | "
                 f"{m['iterations']} | {m['rms']:.5f} | {'yes' if m['guessed'] else 'no'} |"
             )
-    return "\n".join(rows)
+            if mode == "corners":
+                split.append(f"| {name} | " + " | ".join(f"{1000 * m['stages'][k]:.2f}" for k in STAGES)
+                             + f" | {1000 * m['init']:.2f} |")
+    return ("\n".join(rows) + "\n\nWhere the initialisation from the corners goes (ms, medians; "
+            "`solver.seconds_initialization_<stage>` of calibration.json):\n\n" + "\n".join(split))
 
 
 def main(argv=None) -> int:

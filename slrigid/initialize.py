@@ -31,6 +31,8 @@ Where the hints come from (``mode``):
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from .corners_init import (
@@ -170,14 +172,19 @@ def scene_size(problem: Problem, values: dict | None = None, poses: list | None 
 
 
 def initial_values(problem: Problem, L: float | None = None, mode: str = "auto",
-                   distortion: bool = True) -> tuple[dict, list[str]]:
+                   distortion: bool = True, timings: dict | None = None,
+                   ) -> tuple[dict, list[str]]:
     """Initial numpy values of every variable (see the module text); and notes on how.
-    ``distortion``: see :func:`initial_intrinsics`."""
+    ``distortion``: see :func:`initial_intrinsics`. ``timings``: a dict that receives the
+    seconds of each stage (``intrinsics``, ``pnp``, ``propagation``, ``refine``)."""
     if mode not in MODES:
         raise InputError(f"initialisation mode {mode!r}: expected one of {', '.join(MODES)}")
+    clock = _Clock(timings)
     planes = PlaneFrames()
     init, notes = initial_intrinsics(problem, mode, planes, distortion)
+    clock("intrinsics")
     poses, n_pnp = observation_poses(problem, init, mode, planes)
+    clock("pnp")
     if n_pnp:
         notes.append(f"initial camera_T_target of {n_pnp} image(s) by PnP from the corners")
     L = scene_size(problem, poses=[c[0] if c else None for c in poses]) if L is None else L
@@ -197,6 +204,7 @@ def initial_values(problem: Problem, L: float | None = None, mode: str = "auto",
             f"camera_T_target (hint or PnP) reaches them (missing at {where})"
         )
     prop.repick()
+    clock("propagation")
     for v in problem.variables:
         if v.role == "rigid":
             init[v.key] = prop.est[(v.name, None)]
@@ -217,7 +225,22 @@ def initial_values(problem: Problem, L: float | None = None, mode: str = "auto",
     if guessed or n_pnp:
         init = refine_poses(problem, init, L, prop.poses())
         notes.append("initial values refined by a pose-level fit to the per-image poses")
+    clock("refine")
     return init, notes
+
+
+class _Clock:
+    """Records into ``timings`` (if given) the seconds since the previous call, by name."""
+
+    def __init__(self, timings: dict | None):
+        self.timings = timings
+        self.t = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        if self.timings is not None:
+            t = time.perf_counter()
+            self.timings[name] = self.timings.get(name, 0.0) + t - self.t
+            self.t = t
 
 
 def refine_poses(problem: Problem, init: dict, L: float, poses: list) -> dict:

@@ -385,12 +385,15 @@ def calibrate(
     t0 = time.perf_counter()
     problem = Problem.build(s, observations)
     check_memory(problem)  # refuse up front what would not fit (slrigid.limits)
+    stages = {"problem": time.perf_counter() - t0}
     if initial is None:
         init, init_notes = _staged_start(problem, opts) or initial_values(
-            problem, mode=opts.init, distortion=opts.distortion_start)
+            problem, mode=opts.init, distortion=opts.distortion_start, timings=stages)
     else:
         init, init_notes = dict(initial), ["initial values given by the caller"]
+    t1 = time.perf_counter()
     L = scene_size(problem, init)
+    stages["scene_size"] = time.perf_counter() - t1
     t_init = time.perf_counter() - t0
     gauge = analyse_gauge(problem, init, L, opts.pin_sigma)
     graph, specs = build_graph(problem, init, gauge, gauge_at or init, loss=loss)
@@ -424,6 +427,7 @@ def calibrate(
         "lambda": float(lam),
         "seconds": float(t_init + t_lm + 0.0),
         "seconds_initialization": float(t_init),
+        **{f"seconds_initialization_{k}": float(v) for k, v in stages.items()},
         "seconds_lm": float(t_lm),
     }
     residuals, per_obs = evaluate_residuals(problem, specs, values)
