@@ -210,8 +210,11 @@ def robust_picks(problems: list[list[list[np.ndarray]]], L: float, tol: float = 
 def average_pose_stacks(stacks: list[np.ndarray]) -> np.ndarray:
     """The average of each of several stacks of poses (n_i, 4, 4) -> (len, 4, 4): the
     chordal mean of the rotations (the rotation nearest their sum), the mean translation."""
-    S = np.array([T[:, :3, :3].sum(axis=0) for T in stacks])
-    t = np.array([T[:, :3, 3].mean(axis=0) for T in stacks])
+    n = np.array([len(T) for T in stacks])
+    allT = np.concatenate(stacks) if len(stacks) > 1 else stacks[0]
+    starts = np.r_[0, np.cumsum(n)[:-1]]
+    S = np.add.reduceat(allT[:, :3, :3], starts, axis=0)
+    t = np.add.reduceat(allT[:, :3, 3], starts, axis=0) / n[:, None]
     U, _, Vt = np.linalg.svd(S)
     d = np.sign(np.linalg.det(U @ Vt))
     U[:, :, 2] *= d[:, None]
