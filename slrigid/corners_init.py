@@ -31,6 +31,8 @@ solutions), ``SOLVEPNP_SQPNP`` on non-planar ones.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .errors import InputError
@@ -46,8 +48,9 @@ def plane_frame(points: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
     """
     P = np.asarray(points, float)
     if len(P) and (P[:, 2] == P[0, 2]).all():  # the usual board: the same result, sooner
-        T = make_T(np.eye(3), np.array([0.0, 0.0, P[0, 2]]))
-        Q = P - T[:3, 3]
+        T = np.eye(4)
+        T[2, 3] = P[0, 2]
+        Q = P.copy()
         Q[:, 2] = 0.0
         return T, Q
     c = P.mean(axis=0)
@@ -102,114 +105,272 @@ def _dlt_focal(target_points: np.ndarray, image_points: np.ndarray) -> float | N
     return float(f) if np.isfinite(f) and f > 0 else None
 
 
-def homographies(objs: list, imgs: list, iterations: int = 10) -> np.ndarray:
-    """``image ~ H [X, Y, 1]`` per view (``objs``: (n, 2) plane points, ``imgs``: (n, 2)
-    pixels; n >= 4), stacked (V, 3, 3) with ``H[2, 2] = 1``; NaN for a degenerate view.
-
-    As ``cv2.findHomography`` with all points: the DLT on coordinates normalised per axis
-    (centroid, mean absolute deviation), then the reprojection error minimised (Gauss-Newton
-    here, at most ``iterations`` steps; OpenCV: Levenberg-Marquardt, 10).
-    """
-    V, nmax = len(objs), max(len(q) for q in objs)
-    Q, X, m = np.zeros((V, nmax, 2)), np.zeros((V, nmax, 2)), np.zeros((V, nmax))
+def _padded(objs: list, imgs: list):
+    """Views padded to one length, point index last: ``Q`` (V, 3, n) homogeneous plane
+    points (padding ``[0, 0, 1]``), ``X`` (V, 2, n) pixels (padding 0), ``m`` (V, n) 1 on
+    the real points, 0 on the padding."""
+    V, n = len(objs), max(len(q) for q in objs)
+    Q, X, m = np.zeros((V, 3, n)), np.zeros((V, 2, n)), np.zeros((V, n))
+    Q[:, 2] = 1.0
     for i, (q, x) in enumerate(zip(objs, imgs, strict=True)):
-        Q[i, : len(q)], X[i, : len(q)], m[i, : len(q)] = q, x, 1.0
+        k = len(q)
+        Q[i, :2, :k], X[i, :, :k], m[i, :k] = q.T, x.T, 1.0
+    return Q, X, m
+
+
+def _gram(a: np.ndarray, u: np.ndarray, v: np.ndarray, R: np.ndarray | None = None,
+          B: np.ndarray | None = None):
+    """``sum_n w_n a_n a_n'`` of ``a`` (V, 3, n) for the weights ``1, u, v, u^2 + v^2``
+    (each (V, n)): (V, 4, 3, 3); and ``R @ a'`` ((V, k, 3)) for rows ``R`` (V, k, n).
+    ``B``: (V, 12 + k, n) work space whose rows 0:3 hold ``a`` already."""
+    V, _, n = a.shape
+    k = 0 if R is None else R.shape[1]
+    if B is None:
+        B = np.empty((V, 12 + k, n))
+        B[:, 0:3] = a
+    np.multiply(a, u[:, None], out=B[:, 3:6])
+    np.multiply(a, v[:, None], out=B[:, 6:9])
+    np.multiply(a, (u * u + v * v)[:, None], out=B[:, 9:12])
+    if k:
+        B[:, 12:] = R
+    G = B @ a.transpose(0, 2, 1)
+    return G[:, :12].reshape(V, 4, 3, 3), G[:, 12:]
+
+
+def _block_index(k: int):
+    """Where each entry of :func:`_blocks`'s matrix is in ``[G.ravel(), 0]`` and its sign."""
+    idx, sign = np.full((6 + k, 6 + k), 36), np.ones((6 + k, 6 + k))
+    for i in range(6 + k):
+        for j in range(6 + k):
+            bi, bj, ii, jj = min(i // 3, 2), min(j // 3, 2), i - 3 * min(i // 3, 2), j - 3 * min(j // 3, 2)
+            if bi < 2 and bi == bj:
+                idx[i, j] = 9 * 0 + 3 * ii + jj
+            elif bi < 2 and bj == 2:
+                idx[i, j], sign[i, j] = 9 * (1 + bi) + 3 * ii + jj, -1.0
+            elif bj < 2 and bi == 2:
+                idx[i, j], sign[i, j] = 9 * (1 + bj) + 3 * ii + jj, -1.0
+            elif bi == bj == 2:
+                idx[i, j] = 27 + 3 * ii + jj
+    return idx, sign
+
+
+_BLOCKS = {k: _block_index(k) for k in (2, 3)}
+
+
+def _blocks(G: np.ndarray, k: int) -> np.ndarray:
+    """``[[G0, 0, -G1], [0, G0, -G2], [-G1', -G2', G3]]`` (V, 6 + k, 6 + k), the last block
+    row / column cut to ``k``, from the Gram matrices ``G`` (V, 4, 3, 3) of :func:`_gram`:
+    the normal matrix of a homography's equation rows ``[a, 0, -u a]``, ``[0, a, -v a]``."""
+    idx, sign = _BLOCKS[k]
+    flat = np.zeros((len(G), 37))
+    flat[:, :36] = G.reshape(len(G), 36)
+    return flat[:, idx] * sign
+
+
+def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
+    """Normalised DLT of padded views (:func:`_padded`): ``(H (V, 3, 3) with H[2, 2] = 1,
+    bad (V,))``; a degenerate view (bad) has the identity."""
     cnt = m.sum(axis=1)[:, None]
+    mm = m[:, None]
     with np.errstate(all="ignore"):  # a degenerate view gives inf / nan: dropped below
-        cq, cx = (Q * m[..., None]).sum(1) / cnt, (X * m[..., None]).sum(1) / cnt
-        sq = cnt / (np.abs(Q - cq[:, None]) * m[..., None]).sum(1)
-        sx = cnt / (np.abs(X - cx[:, None]) * m[..., None]).sum(1)
-        q, y = (Q - cq[:, None]) * sq[:, None], (X - cx[:, None]) * sx[:, None]
-        L = np.zeros((V, nmax, 2, 9))
-        L[:, :, 0, 0:2], L[:, :, 0, 2] = q, 1.0
-        L[:, :, 1, 3:5], L[:, :, 1, 5] = q, 1.0
-        L[:, :, 0, 6:8], L[:, :, 0, 8] = -y[..., :1] * q, -y[..., 0]
-        L[:, :, 1, 6:8], L[:, :, 1, 8] = -y[..., 1:] * q, -y[..., 1]
-        L = (L * m[..., None, None]).reshape(V, -1, 9)
-        bad = ~(np.isfinite(L).all(axis=(1, 2)) & np.isfinite(sq).all(1) & np.isfinite(sx).all(1))
-        L[bad] = 0.0
-        _, E = np.linalg.eigh(L.transpose(0, 2, 1) @ L)
-        Hn = E[:, :, 0].reshape(V, 3, 3)
-        Tq = np.zeros((V, 3, 3))
+        cq, cx = (Q[:, :2] * mm).sum(2) / cnt, (X * mm).sum(2) / cnt
+        sq = cnt / (np.abs(Q[:, :2] - cq[..., None]) * mm).sum(2)
+        sx = cnt / (np.abs(X - cx[..., None]) * mm).sum(2)
+        bad = ~(np.isfinite(sq).all(1) & np.isfinite(sx).all(1))
+        sq[bad], sx[bad], cq[bad], cx[bad] = 1.0, 1.0, 0.0, 0.0
+        q = np.empty_like(Q)
+        q[:, :2] = (Q[:, :2] - cq[..., None]) * sq[..., None]
+        q[:, 2] = 1.0
+        q *= mm
+        y = (X - cx[..., None]) * sx[..., None]
+        bad |= ~(np.isfinite(q).all(axis=(1, 2)) & np.isfinite(y).all(axis=(1, 2)))
+        q[bad], y[bad] = 0.0, 0.0
+        M = _blocks(_gram(q, y[:, 0], y[:, 1])[0], 3)
+        Hn = _smallest_eigenvector(M).reshape(-1, 3, 3)
+        Tq = np.zeros_like(Hn)
         Tq[:, 0, 0], Tq[:, 1, 1], Tq[:, 2, 2] = sq[:, 0], sq[:, 1], 1.0
         Tq[:, :2, 2] = -cq * sq
-        Tx = np.zeros((V, 3, 3))
+        Tx = np.zeros_like(Hn)
         Tx[:, 0, 0], Tx[:, 1, 1], Tx[:, 2, 2] = 1.0 / sx[:, 0], 1.0 / sx[:, 1], 1.0
         Tx[:, :2, 2] = cx
         H = Tx @ Hn @ Tq
         H = H / H[:, 2:, 2:]
     bad |= ~np.isfinite(H).all(axis=(1, 2))
     H[bad] = np.eye(3)
+    return H, bad
 
-    def residual(H):
-        w = H[:, None, 2, 0] * Q[..., 0] + H[:, None, 2, 1] * Q[..., 1] + H[:, None, 2, 2]
-        u = (H[:, None, 0, 0] * Q[..., 0] + H[:, None, 0, 1] * Q[..., 1] + H[:, None, 0, 2]) / w
-        v = (H[:, None, 1, 0] * Q[..., 0] + H[:, None, 1, 1] * Q[..., 1] + H[:, None, 1, 2]) / w
-        return np.stack([u - X[..., 0], v - X[..., 1]], axis=-1) * m[..., None], u, v, w
+
+def _smallest_eigenvector(M: np.ndarray) -> np.ndarray:
+    """Unit eigenvector of the smallest eigenvalue of each positive semi-definite matrix of
+    ``M`` (V, k, k): two steps of inverse iteration from the last axis (a DLT's is near
+    its null space), ``np.linalg.eigh`` for a matrix where they have not converged."""
+    k = M.shape[-1]
+    d = np.einsum("vii->v", M)
+    Ms = M + (1e-15 * d + 1e-300)[:, None, None] * np.eye(k)
+    x = np.zeros(M.shape[:2])
+    x[:, -1] = 1.0
+    try:
+        for _ in range(2):
+            x = np.linalg.solve(Ms, x[..., None])[..., 0]
+            x /= np.linalg.norm(x, axis=1, keepdims=True)
+    except np.linalg.LinAlgError:
+        return np.linalg.eigh(M)[1][..., 0]
+    Mx = (M @ x[..., None])[..., 0]
+    res = Mx - np.einsum("vi,vi->v", x, Mx)[:, None] * x
+    off = ~(np.einsum("vi,vi->v", res, res) <= (1e-6 * d) ** 2)
+    if off.any():
+        x[off] = np.linalg.eigh(M[off])[1][..., 0]
+    return x
+
+
+GN_GAIN = 1e-4
+
+
+def _refine(H: np.ndarray, bad: np.ndarray, Q: np.ndarray, X: np.ndarray, m: np.ndarray,
+            iterations: int) -> np.ndarray:
+    """Gauss-Newton on the reprojection error of padded views (:func:`_padded`) from ``H``,
+    each view until a step no longer lowers its error by more than 1e-10 of it, at most
+    ``iterations`` steps; NaN for the ``bad`` views."""
+    H = H.copy()
+    V, _, n = Q.shape
+    mm = m[:, None]
+    B = np.empty((V, 15, n))  # work space of _gram: a, u a, v a, (u^2 + v^2) a, residuals
+
+    def project(H):
+        P = H @ Q
+        uv = P[:, :2] / P[:, 2:]
+        r = (uv - X) * mm
+        return P[:, 2:], uv, r, np.einsum("vkn,vkn->v", r, r)
 
     with np.errstate(all="ignore"):  # a poor view may project to infinity: not taken
-        r, u, v, w = residual(H)
-        cost = np.einsum("vnk,vnk->v", r, r)
+        w, uv, r, cost = project(H)
+        active = ~bad
         for _ in range(iterations):
-            J = np.zeros((V, nmax, 2, 8))
-            qw = Q / w[..., None]
-            J[:, :, 0, 0:2], J[:, :, 0, 2] = qw, 1.0 / w
-            J[:, :, 1, 3:5], J[:, :, 1, 5] = qw, 1.0 / w
-            J[:, :, 0, 6:8], J[:, :, 1, 6:8] = -u[..., None] * qw, -v[..., None] * qw
-            J = (J * m[..., None, None]).reshape(V, -1, 8)
-            Jt = J.transpose(0, 2, 1)
-            A, g = Jt @ J, (Jt @ r.reshape(V, -1, 1))[..., 0]
-            A[bad] = np.eye(8)
+            if not active.any():
+                break
+            a = np.multiply(Q, mm / w, out=B[:, 0:3])
+            u, v = uv[:, 0], uv[:, 1]
+            B[:, 12:14] = r
+            np.multiply(u, r[:, 0], out=B[:, 14])
+            B[:, 14] += v * r[:, 1]
+            G, Ga = _gram(a, u, v, B[:, 12:], B)
+            A = _blocks(G, 2)
+            g = np.concatenate([Ga[:, 0], Ga[:, 1], -Ga[:, 2, :2]], axis=1)
+            A[~active] = np.eye(8)
+            d = np.einsum("vii->vi", A)
+            d += 1e-12 * d + (1e-24 * d.sum(1))[:, None]
             try:
-                dh = -np.linalg.solve(A + 1e-12 * np.eye(8) * np.trace(A, axis1=1, axis2=2)[:, None, None],
-                                      g[..., None])[..., 0]
+                dh = np.linalg.solve(A, -g[..., None])[..., 0]
             except np.linalg.LinAlgError:
                 break
+            dh[~active] = 0.0
             Hn = H.reshape(V, 9).copy()
             Hn[:, :8] += dh
             Hn = Hn.reshape(V, 3, 3)
-            rn, un, vn, wn = residual(Hn)
-            cn = np.einsum("vnk,vnk->v", rn, rn)
-            better = (cn < cost) & ~bad
-            if not better.any():
-                break
+            wn, uvn, rn, cn = project(Hn)
+            better = (cn < cost) & active
             gain = (cost - cn) / np.maximum(cost, 1e-300)
-            H[better], cost[better] = Hn[better], cn[better]
-            r[better], u[better], v[better], w[better] = rn[better], un[better], vn[better], wn[better]
-            if not (gain[better] > 1e-10).any():
-                break
+            if (better == active).all():
+                H, cost, w, uv, r = Hn, cn, wn, uvn, rn
+            else:
+                H[better], cost[better] = Hn[better], cn[better]
+                w[better], uv[better], r[better] = wn[better], uvn[better], rn[better]
+            active = better & (gain > GN_GAIN)
     H[bad] = np.nan
     return H
+
+
+def homographies(objs: list, imgs: list, iterations: int = 10) -> np.ndarray:
+    """``image ~ H [X, Y, 1]`` per view (``objs``: (n, 2) plane points, ``imgs``: (n, 2)
+    pixels; n >= 4), stacked (V, 3, 3) with ``H[2, 2] = 1``; NaN for a degenerate view.
+
+    As ``cv2.findHomography`` with all points: the DLT on coordinates normalised per axis
+    (centroid, mean absolute deviation), then the reprojection error minimised (Gauss-Newton
+    here, at most ``iterations`` steps per view, ``iterations`` 0: the DLT alone; OpenCV:
+    Levenberg-Marquardt, 10).
+    """
+    Q, X, m = _padded(objs, imgs)
+    H, bad = _dlt(Q, X, m)
+    return _refine(H, bad, Q, X, m, iterations)
+
+
+def _zhang_rows(H: np.ndarray, c: np.ndarray):
+    """Zhang's two equations per view in ``(1 / fx^2, 1 / fy^2)``: ``A`` (V, 2, 2) and ``rhs``
+    (V, 2), from homographies (V, 3, 3) and principal points ``c`` ((2,) or (V, 2))."""
+    H = np.array(H, float)
+    H[:, :2, :] -= np.asarray(c, float)[..., :, None] * H[:, 2:3, :]
+    a, b = H[:, :, 0], H[:, :, 1]
+    U = np.stack([a, b, (a + b) * 0.5, (a - b) * 0.5], axis=1)
+    U /= np.linalg.norm(U, axis=2, keepdims=True)
+    P = U[:, 0::2] * U[:, 1::2]  # (V, 2, 3): a * b and d1 * d2, per component
+    return P[:, :, :2], -P[:, :, 2]
+
+
+def _zhang_solve(A: np.ndarray, rhs: np.ndarray) -> float:
+    f, *_ = np.linalg.lstsq(A.reshape(-1, 2), rhs.reshape(-1), rcond=None)
+    with np.errstate(divide="ignore"):
+        fx, fy = np.sqrt(np.abs(1.0 / f))
+    return float((fx + fy) / 2.0)
+
+
+def _centre(image_size) -> np.ndarray:
+    w, h = image_size
+    return np.array([(w - 1) * 0.5 if w else 0.5, (h - 1) * 0.5 if h else 0.5])
 
 
 def zhang_focal(H: np.ndarray, image_size) -> float:
     """OpenCV's ``initCameraMatrix2D`` (aspect ratio 1) from homographies (V, 3, 3): the
     principal point at the image centre, ``1 / f^2`` by least squares from the orthogonality
     of each view's (h1, h2) and of its diagonals; ``f`` the mean of the x and y focal lengths."""
-    w, h = image_size
-    c = np.array([(w - 1) * 0.5 if w else 0.5, (h - 1) * 0.5 if h else 0.5])
-    H = np.array(H, float)
-    H[:, :2, :] -= c[None, :, None] * H[:, 2:3, :]
-    a, b = H[:, :, 0], H[:, :, 1]
-    d1, d2 = (a + b) * 0.5, (a - b) * 0.5
-    a, b, d1, d2 = (x / np.linalg.norm(x, axis=1, keepdims=True) for x in (a, b, d1, d2))
-    A = np.stack([a[:, 0] * b[:, 0], a[:, 1] * b[:, 1], d1[:, 0] * d2[:, 0], d1[:, 1] * d2[:, 1]],
-                 axis=1).reshape(-1, 2)
-    rhs = np.stack([-a[:, 2] * b[:, 2], -d1[:, 2] * d2[:, 2]], axis=1).reshape(-1)
-    f, *_ = np.linalg.lstsq(A, rhs, rcond=None)
-    with np.errstate(divide="ignore"):
-        fx, fy = np.sqrt(np.abs(1.0 / f))
-    return float((fx + fy) / 2.0)
+    return _zhang_solve(*_zhang_rows(H, _centre(image_size)))
+
+
+def _group_focals(H: np.ndarray, c: np.ndarray, group: np.ndarray, groups) -> dict:
+    """:func:`zhang_focal` of the views of each of ``groups`` (``group`` (V,): each view's),
+    over its views with a finite homography; NaN for a group with fewer than 2."""
+    A, rhs = _zhang_rows(np.where(np.isfinite(H), H, 0.0), c)
+    ok = np.isfinite(H).all(axis=(1, 2))
+    out = {}
+    for g in groups:
+        sel = ok & (group == g)
+        out[g] = _zhang_solve(A[sel], rhs[sel]) if sel.sum() >= 2 else np.nan
+    return out
+
+
+#: the iterations of :func:`homographies` in the intrinsics start
+HOMOGRAPHY_ITERATIONS = 10
+#: a lens the DLT's homographies already put this far over :data:`NARROW` is wide for the
+#: division start without refining them (their f, 0.3 to 3 % off the refined f on the
+#: shared sets, is needed only for that test; a lens inside the margin is refined and tested
+#: as before)
+DLT_MARGIN = 1.25
+
+
+@dataclass
+class GroupStart:
+    """What :meth:`PlaneFrames.estimate` found of one intrinsics group."""
+
+    n_planar: int  #: views of a planar target with >= 4 points
+    focals: list  #: DLT focal lengths of the non-planar views
+    f: float | None = None  #: Zhang's pinhole f (None: not computed or not usable)
+    wide: tuple | None = None  #: :func:`_division_start`'s ``(f, {k: value}, lambda)``
+
+
+def _division_candidate(cam) -> list | None:
+    """The free ``k1`` (``k2``) of a lens that may get the division start, else None."""
+    ks = [n for n in ("k1", "k2") if n in cam.param_names and n not in cam.fix]
+    return ks if cam.model in ("Cal3DS2", "radial6") and "k1" in ks else None
 
 
 class PlaneFrames(dict):
     """:func:`plane_frame` of each observation's target points, memoised by
-    ``(configuration, index)`` (the intrinsics and the PnP both need it); and the planar
-    views' :func:`homographies`."""
+    ``(configuration, index)`` (the intrinsics and the PnP both need it); the planar
+    views' :func:`homographies`; and the intrinsics groups' starts (:meth:`estimate`)."""
 
     def __init__(self):
         super().__init__()
         self.H: dict = {}
+        self.starts: dict = {}  # (group, distortion) -> GroupStart
 
     def get_frame(self, ci: int, oi: int, ob):
         r = self.get((ci, oi))
@@ -217,16 +378,28 @@ class PlaneFrames(dict):
             r = self[(ci, oi)] = plane_frame(ob.target_points)
         return r
 
+    def padded(self, problem, keys: list):
+        """The planar views ``keys`` as :func:`_padded` arrays (plane xy, pixels)."""
+        obs = problem.obs.configurations
+        pts = [(self.get_frame(ci, oi, ob)[1], ob.image_points)
+               for ci, oi in keys for ob in (obs[ci].observations[oi],)]
+        n = max(len(x) for _, x in pts)
+        V = len(keys)
+        Q, X, m = np.zeros((V, 3, n)), np.zeros((V, 2, n)), np.zeros((V, n))
+        Q[:, 2] = 1.0
+        for i, (q, x) in enumerate(pts):
+            k = len(x)
+            Q[i, :2, :k], X[i, :, :k], m[i, :k] = q[:, :2].T, np.asarray(x).T, 1.0
+        return Q, X, m
+
     def homographies(self, problem, keys: list) -> np.ndarray:
         """Homographies (V, 3, 3) of the planar views ``keys`` (``(configuration, index)``),
         those not known yet computed together."""
         missing = [k for k in keys if k not in self.H]
         if missing:
-            obs = problem.obs.configurations
-            objs = [self.get_frame(ci, oi, obs[ci].observations[oi])[1][:, :2] for ci, oi in missing]
-            imgs = [np.asarray(obs[ci].observations[oi].image_points, np.float64)
-                    for ci, oi in missing]
-            self.H.update(zip(missing, homographies(objs, imgs), strict=True))
+            Q, X, m = self.padded(problem, missing)
+            H = _refine(*_dlt(Q, X, m), Q, X, m, HOMOGRAPHY_ITERATIONS)
+            self.H.update(zip(missing, H, strict=True))
         return np.array([self.H[k] for k in keys]).reshape(-1, 3, 3)
 
     def planar_views(self, problem, cam_names) -> list:
@@ -235,6 +408,66 @@ class PlaneFrames(dict):
         return [(ci, oi) for ci, oi, _, ob in problem.obs.iter_observations()
                 if ob.camera in cam_names and len(ob.image_points) >= 4
                 and self.get_frame(ci, oi, ob)[0] is not None]
+
+    def estimate(self, problem, groups: dict, distortion: bool = True) -> dict:
+        """:class:`GroupStart` of each intrinsics group of ``groups`` (name -> cameras),
+        the groups not known yet computed together: Zhang's f over a group's planar views
+        and the division-model start of a wide lens (:func:`_division_start`), the
+        homographies of all groups in one batch."""
+        todo = {g: cams for g, cams in groups.items() if (g, distortion) not in self.starts}
+        if todo:
+            self.starts.update({(g, distortion): s for g, s in self._estimate(
+                problem, todo, distortion).items()})
+        return {g: self.starts[(g, distortion)] for g in groups}
+
+    def _estimate(self, problem, groups: dict, distortion: bool) -> dict:
+        of_cam = {c.name: g for g, cams in groups.items() for c in cams}
+        planar = {g: [] for g in groups}
+        out = {g: GroupStart(0, []) for g in groups}
+        for ci, oi, _, ob in problem.obs.iter_observations():
+            g = of_cam.get(ob.camera)
+            if g is None or len(ob.image_points) < 4:
+                continue
+            if self.get_frame(ci, oi, ob)[0] is not None:
+                planar[g].append((ci, oi))
+            else:
+                f = _dlt_focal(ob.target_points, ob.image_points)
+                if f is not None:
+                    out[g].focals.append(f)
+        for g in groups:
+            out[g].n_planar = len(planar[g])
+        zg = [g for g in groups if len(planar[g]) >= 2]
+        if not zg:
+            return out
+        keys = [k for g in zg for k in planar[g]]
+        gid = np.repeat(np.arange(len(zg)), [len(planar[g]) for g in zg])
+        Q, X, m = self.padded(problem, keys)
+        H, bad = _dlt(Q, X, m)
+        c = np.array([_centre(groups[g][0].image_size) for g in zg])[gid]
+        size = {i: groups[g][0].image_size for i, g in enumerate(zg)}
+        S = {i: 0.5 * float(np.hypot(*size[i])) for i in size}
+        ks = {i: _division_candidate(groups[g][0]) if distortion else None
+              for i, g in enumerate(zg)}
+        f0 = _group_focals(np.where(bad[:, None, None], np.nan, H), c, gid, range(len(zg)))
+        dlt_only = {i for i in size if ks[i] and f0[i] > 0 and S[i] / f0[i] >= NARROW * DLT_MARGIN}
+
+        def refine(ids):
+            sel = np.isin(gid, list(ids))
+            H[sel] = _refine(H[sel], bad[sel], Q[sel], X[sel], m[sel], HOMOGRAPHY_ITERATIONS)
+            self.H.update((k, H[i]) for i in np.flatnonzero(sel) for k in (keys[i],))
+            f = _group_focals(H, c, gid, ids)
+            return {i: f[i] if np.isfinite(f[i]) and f[i] > 0 else None for i in ids}
+
+        fz = refine([i for i in size if i not in dlt_only]) if len(dlt_only) < len(size) else {}
+        fz.update({i: f0[i] for i in dlt_only})
+        wide = [i for i in size if ks[i] and fz[i] is not None and S[i] / fz[i] >= NARROW]
+        starts = _division_start(Q, X, m, gid, wide, c, S, ks) if wide else {}
+        late = [i for i in dlt_only if starts.get(i) is None]
+        if late:  # the division start failed: the pinhole f of refined homographies
+            fz.update(refine(late))
+        for i, g in enumerate(zg):
+            out[g].f, out[g].wide = fz[i], starts.get(i)
+        return out
 
 
 def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
@@ -252,46 +485,31 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
                 f"{problem.obs.source}: cameras.{cams[0].name}.initial.{req}: `{req}` is fixed "
                 "in the setup but has no initial value to be fixed at"
             )
-    cam_names = {c.name for c in cams}
     w, h = cams[0].image_size
-    planar, focals = [], []
     planes = PlaneFrames() if planes is None else planes
-    for ci, oi, _, ob in problem.obs.iter_observations():
-        if ob.camera not in cam_names or len(ob.image_points) < 4:
-            continue
-        T, _Q = planes.get_frame(ci, oi, ob)
-        if T is not None:
-            planar.append((ci, oi))
-        else:
-            f = _dlt_focal(ob.target_points, ob.image_points)
-            if f is not None:
-                focals.append(f)
+    est = planes.estimate(problem, {group: cams}, distortion)[group]
     label = f"intrinsics group {group!r}" if len(cams) > 1 or group != cams[0].name else (
         f"camera {cams[0].name!r}")
     f, wide = None, None
     how = ""
-    if len(planar) >= 2:
-        H = planes.homographies(problem, planar)
-        H = H[np.isfinite(H).all(axis=(1, 2))]
-        fz = zhang_focal(H, (int(w), int(h))) if len(H) >= 2 else np.nan
-        if np.isfinite(fz) and fz > 0:
-            f = fz
-            how = f"Zhang's closed form over {len(planar)} planar views"
-            wide = _division_start(problem, planes, planar, cams[0], f) if distortion else None
-            if wide is not None:
-                f, radial, lam = wide
-                ks = ", ".join(f"{n} {x:.3g}" for n, x in radial.items())
-                how += (f", the corners undistorted by Fitzgibbon's division model (lambda "
-                        f"{lam:.3g} per half-diagonal squared; {ks})")
-    if f is None and focals:
-        f = float(np.median(focals))
-        how = f"DLT over {len(focals)} non-planar views"
+    if est.f is not None:
+        f = est.f
+        how = f"Zhang's closed form over {est.n_planar} planar views"
+        wide = est.wide
+        if wide is not None:
+            f, radial, lam = wide
+            ks = ", ".join(f"{n} {x:.3g}" for n, x in radial.items())
+            how += (f", the corners undistorted by Fitzgibbon's division model (lambda "
+                    f"{lam:.3g} per half-diagonal squared; {ks})")
+    if f is None and est.focals:
+        f = float(np.median(est.focals))
+        how = f"DLT over {len(est.focals)} non-planar views"
     if f is None:
         raise InputError(
             f"{problem.obs.source}: cannot estimate the intrinsics of {label} from the corners: "
             f"it needs >= 2 views of a planar target (or >= 1 of a non-planar one with >= 6 "
-            f"points); it has {len(planar)} planar and {len(focals)} usable non-planar views. "
-            f"Give cameras.{cams[0].name}.initial or more views"
+            f"points); it has {est.n_planar} planar and {len(est.focals)} usable non-planar "
+            f"views. Give cameras.{cams[0].name}.initial or more views"
         )
     start = {"fx": f, "fy": f, "cx": (w - 1) / 2.0, "cy": (h - 1) / 2.0}
     if wide is not None:
@@ -305,39 +523,44 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
 NARROW = 0.3
 
 
-def _division_start(problem, planes: PlaneFrames, planar: list, cam, f: float):
-    """For a lens with a free ``k1`` in a radial-polynomial model: the division-model lambda
-    of its planar views (:mod:`slrigid.division`), Zhang's f from the undistorted corners,
-    and the free ``k1`` (``k2``) matching the division model. ``(f, {name: value},
-    lambda)``, or None (a fixed or absent ``k1``, a narrow lens, or an estimate that fails).
-    Zhang's f from the distorted corners (``f``) is biased long by barrel distortion (the
-    shared ladybug: 781 px against 378; a synthetic 694 px phone camera: 823), and the bias
-    hides the lens's width, so only lenses that look narrower than :data:`NARROW` even so
-    are left out (the shared stereo pair, 0.11 and 0.23; the gantry, 0.20)."""
-    from .division import division_lambda, radial_from_division, undistort
+def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
+    """For lenses with a free ``k1`` in a radial-polynomial model (``ks``: its free ``k1``
+    (``k2``)): the division-model lambda of its planar views (:mod:`slrigid.division`),
+    Zhang's f from the undistorted corners, and the free ``k1`` (``k2``) matching the
+    division model. Per lens of ``groups`` (indices in ``gid``, the lens of each padded view
+    of ``Q, X, m``; ``c`` the views' image centres, ``S`` the lenses' half diagonals):
+    ``(f, {name: value}, lambda)``, or None if an estimate fails. Only lenses whose pinhole
+    f says they are not narrower than :data:`NARROW` get here: Zhang's f from the distorted
+    corners is biased long by barrel distortion (the shared ladybug: 781 px against 378; a
+    synthetic 694 px phone camera: 823), and the bias hides the lens's width, so only lenses
+    that look narrower than :data:`NARROW` even so are left out (the shared stereo pair,
+    0.11 and 0.23; the gantry, 0.20)."""
+    from .division import lambdas, moments_padded, radial_from_division, subsample
 
-    names = cam.param_names
-    ks = [n for n in ("k1", "k2") if n in names and n not in cam.fix]
-    w, h = cam.image_size
-    S = 0.5 * float(np.hypot(w, h))
-    if cam.model not in ("Cal3DS2", "radial6") or "k1" not in ks or S / f < NARROW:
-        return None
-    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-    obs = problem.obs.configurations
-    objs = [planes.get_frame(ci, oi, obs[ci].observations[oi])[1][:, :2] for ci, oi in planar]
-    imgs = [np.asarray(obs[ci].observations[oi].image_points, np.float64) for ci, oi in planar]
-    lam = division_lambda(list(zip(objs, imgs, strict=True)), c, S)
-    und = [undistort(x, lam, c, S) for x in imgs]
-    H = homographies(objs, und)
-    H = H[np.isfinite(H).all(axis=(1, 2))]
-    fd = zhang_focal(H, (int(w), int(h))) if len(H) >= 2 else np.nan
-    if not (np.isfinite(fd) and fd > 0):
-        return None
-    radii = np.concatenate([np.linalg.norm((x - c) / S, axis=1) for x in imgs])
-    k = radial_from_division(lam, radii, fd, S, n_terms=len(ks))
-    if not np.all(np.isfinite(k)):
-        return None
-    return float(fd), dict(zip(ks, map(float, k), strict=True)), lam
+    sel = np.flatnonzero(np.isin(gid, groups))
+    Q, X, m, gid, c = Q[sel], X[sel], m[sel], gid[sel], c[sel]
+    Sv = np.array([S[i] for i in gid])[:, None, None]
+    x = (X - c[..., None]) / Sv
+    local = np.searchsorted(groups, gid)  # groups: increasing
+    sub = np.concatenate([np.flatnonzero(gid == i)[subsample(int((gid == i).sum()))]
+                          for i in groups])
+    lam = lambdas(*moments_padded(Q[sub], x[sub], m[sub]), local[sub], len(groups))
+    lv = lam[local][:, None, None]
+    r2 = (x * x).sum(axis=1, keepdims=True)
+    und = c[..., None] + Sv * x / (1.0 + lv * r2)
+    H = _refine(*_dlt(Q, und, m), Q, und, m, HOMOGRAPHY_ITERATIONS)
+    fd = _group_focals(H, c, gid, groups)
+    radii = np.sqrt(r2[:, 0])
+    out = {}
+    for j, i in enumerate(groups):
+        if not (np.isfinite(fd[i]) and fd[i] > 0):
+            out[i] = None
+            continue
+        k = radial_from_division(lam[j], radii[gid == i][m[gid == i] > 0], fd[i], S[i],
+                                 n_terms=len(ks[i]))
+        out[i] = (float(fd[i]), dict(zip(ks[i], map(float, k), strict=True)), float(lam[j])) if (
+            np.all(np.isfinite(k))) else None
+    return out
 
 
 def pose_candidates(K: np.ndarray, dist, target_points, image_points,

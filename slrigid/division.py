@@ -27,29 +27,57 @@ import numpy as np
 LAM_BOUND = 1.5  #: |lam| searched [1 / half-diagonal^2]; -1 folds the image corner to 0
 GRID = 9  #: coarse grid points over [-LAM_BOUND, LAM_BOUND]
 MAX_VIEWS = 8  #: views used (evenly spread over the list): lam is a property of the lens
+NEWTON_STEPS = 10  #: at most, after the grid
+LAM_STEP = 1e-4  #: Newton stops after a step below this on every lens (the next: ~its square)
+
+
+def _padded(views: list[tuple[np.ndarray, np.ndarray]]):
+    """``views`` padded to one length, point index last: ``Q`` (V, 3, n) homogeneous board
+    points (padding ``[0, 0, 1]``), ``X`` (V, 2, n) pixels (padding 0), ``m`` (V, n)."""
+    V, n = len(views), max(len(q) for q, _ in views)
+    Q, X, m = np.zeros((V, 3, n)), np.zeros((V, 2, n)), np.zeros((V, n))
+    Q[:, 2] = 1.0
+    for i, (q, uv) in enumerate(views):
+        k = len(q)
+        Q[i, :2, :k], X[i, :, :k], m[i, :k] = q.T, uv.T, 1.0
+    return Q, X, m
 
 
 def _moments(views: list[tuple[np.ndarray, np.ndarray]], c: np.ndarray, S: float):
     """Per view the 9 x 9 matrices ``M0, M1, M2`` (stacked: (V, 9, 9) each)."""
-    n = max(len(q) for q, _ in views)
-    V = len(views)
-    Q = np.zeros((V, n, 3))  # normalised board points (homogeneous); zero rows = padding
-    X = np.zeros((V, n, 2))
-    for i, (q, uv) in enumerate(views):
-        m = q.mean(axis=0)
-        d = np.mean(np.linalg.norm(q - m, axis=1))
-        s = np.sqrt(2.0) / d if d > 0 else 1.0
-        Q[i, : len(q), :2] = (q - m) * s
-        Q[i, : len(q), 2] = 1.0
-        X[i, : len(q)] = (uv - c) / S
-    x, y = X[..., 0], X[..., 1]
-    r2 = x * x + y * y
+    Q, X, m = _padded(views)
+    return moments_padded(Q, (X - np.asarray(c, float)[:, None]) / S, m)
+
+
+def moments_padded(Q: np.ndarray, x: np.ndarray, m: np.ndarray):
+    """:func:`_moments` of padded views: ``Q`` (V, 3, n) homogeneous board points, ``x``
+    (V, 2, n) image points relative to the distortion centre in units of ``S``, ``m`` (V, n)
+    1 on the real points."""
+    V, _, n = Q.shape
+    cnt = m.sum(axis=1)
+    mean = (Q[:, :2] * m[:, None]).sum(axis=2) / cnt[:, None]
+    q = np.empty_like(Q)
+    q[:, :2] = Q[:, :2] - mean[..., None]
+    d = np.sqrt(q[:, 0] ** 2 + q[:, 1] ** 2)
+    d = (d * m).sum(axis=1) / cnt
+    with np.errstate(divide="ignore"):
+        s = np.where(d > 0, np.sqrt(2.0) / d, 1.0)
+    q[:, :2] *= (s[:, None] * m)[:, None]  # normalised board points; zero columns = padding
+    q[:, 2] = m
+    x = x * m[:, None]
+    r2 = x[:, 0] ** 2 + x[:, 1] ** 2
     # Every 3 x 3 block of the three matrices is a weighted Gram matrix sum_n w_n q_n q_n^T of
     # the board points, with the weights below (from the rows of A and B: the equation
     # pairs  y (h3 q) - (1 + lam r2)(h2 q) = 0  and  (1 + lam r2)(h1 q) - x (h3 q) = 0).
-    W = np.stack([np.ones_like(x), x, y, r2, r2 * r2, x * r2, y * r2], axis=2)
-    QQ = (Q[..., :, None] * Q[..., None, :]).reshape(V, n, 9)  # zero on padding rows
-    G = (W.transpose(0, 2, 1) @ QQ).reshape(V, 7, 3, 3)
+    B = np.empty((V, 7, 3, n))
+    B[:, 0] = q
+    np.multiply(q, x[:, 0:1], out=B[:, 1])
+    np.multiply(q, x[:, 1:2], out=B[:, 2])
+    np.multiply(q, r2[:, None], out=B[:, 3])
+    np.multiply(B[:, 3], r2[:, None], out=B[:, 4])
+    np.multiply(B[:, 3], x[:, 0:1], out=B[:, 5])
+    np.multiply(B[:, 3], x[:, 1:2], out=B[:, 6])
+    G = (B.reshape(V, 21, n) @ q.transpose(0, 2, 1)).reshape(V, 7, 3, 3)
     one, gx, gy, gr2, gr4, gxr2, gyr2 = (G[:, i] for i in range(7))
     M0 = np.zeros((V, 3, 3, 3, 3))  # [view, block row, block col, i, j]
     M0[:, 0, 0] = M0[:, 1, 1] = one
@@ -70,25 +98,68 @@ def _moments(views: list[tuple[np.ndarray, np.ndarray]], c: np.ndarray, S: float
     return full(M0), AB + AB.transpose(0, 2, 1), full(M2)
 
 
+def subsample(n: int) -> slice:
+    """The views used of ``n`` (at most :data:`MAX_VIEWS`, evenly spread)."""
+    return slice(None, None, -(-n // MAX_VIEWS))
+
+
 def division_lambda(views: list[tuple[np.ndarray, np.ndarray]], c, S: float) -> float:
     """The division parameter shared by ``views``: ``(board xy (N, 2), image uv (N, 2))``
     pairs of one lens; ``c`` the distortion centre [px], ``S`` the length unit [px]."""
-    from scipy.optimize import minimize_scalar
-
-    views = views[:: -(-len(views) // MAX_VIEWS)]
+    views = views[subsample(len(views))]
     M0, M1, M2 = _moments(views, np.asarray(c, float), float(S))
-    scale = max(float(np.trace(M0.sum(axis=0))), 1e-300)
+    return float(lambdas(M0, M1, M2, np.zeros(len(views), int), 1)[0])
 
-    def cost(lam: float) -> float:
-        return float(np.linalg.eigvalsh(M0 + lam * M1 + (lam * lam) * M2)[:, 0].sum()) / scale
 
+def lambdas(M0: np.ndarray, M1: np.ndarray, M2: np.ndarray, group: np.ndarray, n_groups: int,
+            ) -> np.ndarray:
+    """The division parameter of each of ``n_groups`` lenses, from the moments (V, 9, 9) of
+    their views (``group`` (V,): the lens of each view): the minimum over [-LAM_BOUND,
+    LAM_BOUND] of the lens's summed smallest eigenvalues (divided by the trace of its summed
+    ``M0``), by a grid of :data:`GRID` points, then safeguarded Newton steps inside the grid
+    points either side of the grid's best (the eigenvalue's first derivative is
+    ``v' (M1 + 2 lam M2) v`` for its unit eigenvector ``v``, its second from the other
+    eigenpairs), all lenses at once. The grid's best if that is lower."""
+    member = np.zeros((len(group), n_groups))
+    member[np.arange(len(group)), group] = 1.0
+    scale = np.maximum(np.einsum("vii,vg->g", M0, member), 1e-300)
     grid = np.linspace(-LAM_BOUND, LAM_BOUND, GRID)
-    vals = [cost(g) for g in grid]
-    i = int(np.argmin(vals))
-    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, GRID - 1)]
-    r = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 1e-3})
-    lam = float(r.x) if r.success and cost(r.x) <= vals[i] else float(grid[i])
-    return lam
+    Mg = M0 + grid[:, None, None, None] * M1 + (grid * grid)[:, None, None, None] * M2
+    vals = np.linalg.eigvalsh(Mg)[..., 0] @ member / scale  # (GRID, groups)
+    i = np.argmin(vals, axis=0)
+    best = vals[i, np.arange(n_groups)]
+    lo, hi = grid[np.maximum(i - 1, 0)], grid[np.minimum(i + 1, GRID - 1)]
+    lam = grid[i].copy()
+    with np.errstate(all="ignore"):
+        inner = (i > 0) & (i < GRID - 1)  # start at the vertex of the parabola through 3 points
+        j = np.clip(i, 1, GRID - 2)
+        a, b_, c_ = vals[j - 1, np.arange(n_groups)], best, vals[j + 1, np.arange(n_groups)]
+        curv = a - 2.0 * b_ + c_
+        vertex = lam + 0.5 * (grid[1] - grid[0]) * (a - c_) / curv
+        lam = np.where(inner & (curv > 0) & (vertex > lo) & (vertex < hi), vertex, lam)
+        for step in range(NEWTON_STEPS):
+            lv = lam[group][:, None, None]
+            Mp = M1 + 2.0 * lv * M2
+            E, U = np.linalg.eigh(M0 + lv * (M1 + lv * M2))
+            cost = E[:, 0] @ member / scale
+            u0 = U[:, :, 0]
+            b = np.einsum("vji,vjk,vk->vi", U, Mp, u0)
+            d1 = b[:, 0] @ member / scale
+            gap = E[:, :1] - E[:, 1:]
+            d2 = (2.0 * np.einsum("vi,vij,vj->v", u0, M2, u0)
+                  + 2.0 * np.sum(np.where(gap < 0, b[:, 1:] ** 2 / gap, 0.0), axis=1)) @ member / scale
+            # the minimum is inside [lo, hi]: shrink it on the derivative's sign
+            lo = np.where(d1 < 0, np.maximum(lo, lam), lo)
+            hi = np.where(d1 > 0, np.minimum(hi, lam), hi)
+            new = lam - np.where(d2 > 0, d1 / d2, np.nan)
+            new = np.where(np.isfinite(new) & (new > lo) & (new < hi), new, 0.5 * (lo + hi))
+            if (np.abs(new - lam) <= LAM_STEP).all():
+                lam = new  # the next steps: of the order of this one squared
+                break
+            if step == NEWTON_STEPS - 1:
+                break
+            lam = new
+    return np.where(cost <= best, lam, grid[i])
 
 
 def undistort(uv: np.ndarray, lam: float, c, S: float) -> np.ndarray:

@@ -107,13 +107,11 @@ def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames
     memo of the targets' plane frames, shared with :func:`observation_poses`. ``distortion``
     False: the corners' estimate is a pinhole one (no division-model distortion start)."""
     out, notes = {}, []
-    if mode != "hints":  # the homographies of every group's planar views, together
+    if mode != "hints":  # the starts of every group from the corners, together
         planes = PlaneFrames() if planes is None else planes
-        names = {c.name for cams in problem.setup.groups().values()
-                 if mode == "corners" or group_hint(problem, cams) is None for c in cams}
-        keys = planes.planar_views(problem, names)
-        if len(keys) >= 2:
-            planes.homographies(problem, keys)
+        planes.estimate(problem, {g: cams for g, cams in problem.setup.groups().items()
+                                  if mode == "corners" or group_hint(problem, cams) is None},
+                        distortion)
     for group, cams in problem.setup.groups().items():
         var = problem.var("intrinsics", group)
         hint = group_hint(problem, cams)
