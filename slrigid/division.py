@@ -27,7 +27,8 @@ import numpy as np
 LAM_BOUND = 1.5  #: |lam| searched [1 / half-diagonal^2]; -1 folds the image corner to 0
 GRID = 9  #: coarse grid points over [-LAM_BOUND, LAM_BOUND]
 MAX_VIEWS = 8  #: views used (evenly spread over the list): lam is a property of the lens
-NEWTON_STEPS = 10  #: at most, after the grid
+PARABOLA_STEPS = 8  #: at most, after the grid
+PARABOLA_H = 1e-3  #: spacing of a parabola step's three points [1 / half-diagonal^2]
 LAM_STEP = 1e-4  #: Newton stops after a step below this on every lens (the next: ~its square)
 
 
@@ -111,54 +112,82 @@ def division_lambda(views: list[tuple[np.ndarray, np.ndarray]], c, S: float) -> 
     return float(lambdas(M0, M1, M2, np.zeros(len(views), int), 1)[0])
 
 
+def smallest_eigenvalues(M: np.ndarray) -> np.ndarray:
+    """The smallest eigenvalue of each positive semi-definite 9 x 9 matrix of ``M`` (..., 9,
+    9): the Rayleigh quotient after two steps of inverse iteration from the last axis (the
+    division model's matrices are near-singular, the next eigenvalue 1e3 times larger or
+    more: the second step moves the quotient by a factor of that ratio squared less than the
+    first), ``np.linalg.eigvalsh`` where the second step still moved it by more than 1e-3
+    of it."""
+    shape = M.shape[:-2]
+    M = M.reshape(-1, 9, 9)
+    d = np.einsum("vii->v", M)
+    Ms = M + (1e-15 * d + 1e-300)[:, None, None] * np.eye(9)
+    x = np.zeros((len(M), 9))
+    x[:, -1] = 1.0
+    rq = []
+    try:
+        for _ in range(2):
+            x = np.linalg.solve(Ms, x[..., None])[..., 0]
+            x /= np.linalg.norm(x, axis=1, keepdims=True)
+            rq.append(np.einsum("vi,vij,vj->v", x, M, x))
+    except np.linalg.LinAlgError:
+        return np.linalg.eigvalsh(M)[:, 0].reshape(shape)
+    off = ~(np.abs(rq[0] - rq[1]) <= 1e-3 * np.abs(rq[1]) + 1e-15 * d)
+    if off.any():
+        rq[1][off] = np.linalg.eigvalsh(M[off])[:, 0]
+    return rq[1].reshape(shape)
+
+
+def _vertex(x, h, cm, c0, cp, lo, hi, fallback):
+    """The vertex of the parabola through ``(x - h, cm), (x, c0), (x + h, cp)`` where it is
+    convex and inside ``[lo, hi]`` (to within :data:`LAM_STEP`), else ``fallback``."""
+    with np.errstate(all="ignore"):
+        curv = cm - 2.0 * c0 + cp
+        v = x + 0.5 * h * (cm - cp) / curv
+    ok = np.isfinite(v) & (curv > 0) & (v >= lo - LAM_STEP) & (v <= hi + LAM_STEP)
+    return np.where(ok, np.clip(v, lo - LAM_STEP, hi + LAM_STEP), fallback)
+
+
 def lambdas(M0: np.ndarray, M1: np.ndarray, M2: np.ndarray, group: np.ndarray, n_groups: int,
             ) -> np.ndarray:
     """The division parameter of each of ``n_groups`` lenses, from the moments (V, 9, 9) of
     their views (``group`` (V,): the lens of each view): the minimum over [-LAM_BOUND,
     LAM_BOUND] of the lens's summed smallest eigenvalues (divided by the trace of its summed
-    ``M0``), by a grid of :data:`GRID` points, then safeguarded Newton steps inside the grid
-    points either side of the grid's best (the eigenvalue's first derivative is
-    ``v' (M1 + 2 lam M2) v`` for its unit eigenvector ``v``, its second from the other
-    eigenpairs), all lenses at once. The grid's best if that is lower."""
+    ``M0``). A grid of :data:`GRID` points; from the vertex of the parabola through the
+    grid's best and its neighbours, parabola steps through three points
+    :data:`PARABOLA_H` apart (Newton's step, the derivatives by central differences) inside
+    the neighbours, until every lens's step is below :data:`LAM_STEP`; all lenses at once,
+    each evaluation one stacked ``eigvalsh``. The grid's best if that is lower."""
     member = np.zeros((len(group), n_groups))
     member[np.arange(len(group)), group] = 1.0
     scale = np.maximum(np.einsum("vii,vg->g", M0, member), 1e-300)
+
+    def costs(lam):  # (k, groups) -> the lenses' costs there, (k, groups)
+        lv = lam[:, group][..., None, None]
+        return smallest_eigenvalues(M0 + lv * (M1 + lv * M2)) @ member / scale
+
     grid = np.linspace(-LAM_BOUND, LAM_BOUND, GRID)
-    Mg = M0 + grid[:, None, None, None] * M1 + (grid * grid)[:, None, None, None] * M2
-    vals = np.linalg.eigvalsh(Mg)[..., 0] @ member / scale  # (GRID, groups)
+    vals = costs(np.repeat(grid[:, None], n_groups, axis=1))
     i = np.argmin(vals, axis=0)
-    best = vals[i, np.arange(n_groups)]
+    cols = np.arange(n_groups)
+    best = vals[i, cols]
     lo, hi = grid[np.maximum(i - 1, 0)], grid[np.minimum(i + 1, GRID - 1)]
-    lam = grid[i].copy()
-    with np.errstate(all="ignore"):
-        inner = (i > 0) & (i < GRID - 1)  # start at the vertex of the parabola through 3 points
-        j = np.clip(i, 1, GRID - 2)
-        a, b_, c_ = vals[j - 1, np.arange(n_groups)], best, vals[j + 1, np.arange(n_groups)]
-        curv = a - 2.0 * b_ + c_
-        vertex = lam + 0.5 * (grid[1] - grid[0]) * (a - c_) / curv
-        lam = np.where(inner & (curv > 0) & (vertex > lo) & (vertex < hi), vertex, lam)
-        for step in range(NEWTON_STEPS):
-            lv = lam[group][:, None, None]
-            Mp = M1 + 2.0 * lv * M2
-            E, U = np.linalg.eigh(M0 + lv * (M1 + lv * M2))
-            cost = E[:, 0] @ member / scale
-            u0 = U[:, :, 0]
-            b = np.einsum("vji,vjk,vk->vi", U, Mp, u0)
-            d1 = b[:, 0] @ member / scale
-            gap = E[:, :1] - E[:, 1:]
-            d2 = (2.0 * np.einsum("vi,vij,vj->v", u0, M2, u0)
-                  + 2.0 * np.sum(np.where(gap < 0, b[:, 1:] ** 2 / gap, 0.0), axis=1)) @ member / scale
-            # the minimum is inside [lo, hi]: shrink it on the derivative's sign
-            lo = np.where(d1 < 0, np.maximum(lo, lam), lo)
-            hi = np.where(d1 > 0, np.minimum(hi, lam), hi)
-            new = lam - np.where(d2 > 0, d1 / d2, np.nan)
-            new = np.where(np.isfinite(new) & (new > lo) & (new < hi), new, 0.5 * (lo + hi))
-            if (np.abs(new - lam) <= LAM_STEP).all():
-                lam = new  # the next steps: of the order of this one squared
-                break
-            if step == NEWTON_STEPS - 1:
-                break
-            lam = new
+    j = np.clip(i, 1, GRID - 2)
+    lam = _vertex(grid[j], grid[1] - grid[0], vals[j - 1, cols], vals[j, cols], vals[j + 1, cols],
+                  lo, hi, grid[i])
+    lam = np.where((i > 0) & (i < GRID - 1), lam, grid[i])
+    cost = best
+    for _ in range(PARABOLA_STEPS):
+        c = costs(np.stack([lam - PARABOLA_H, lam, lam + PARABOLA_H]))
+        cost = c[1]
+        lo = np.where(c[2] < c[0], np.maximum(lo, lam), lo)  # the minimum is inside [lo, hi]
+        hi = np.where(c[0] < c[2], np.minimum(hi, lam), hi)
+        new = _vertex(lam, PARABOLA_H, c[0], c[1], c[2], lo, hi, 0.5 * (lo + hi))
+        done = (np.abs(new - lam) <= LAM_STEP).all()
+        lam = new  # when done: within ~ the square of the last step of the minimum
+        if done:
+            break
     return np.where(cost <= best, lam, grid[i])
 
 
