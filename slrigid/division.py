@@ -112,31 +112,35 @@ def division_lambda(views: list[tuple[np.ndarray, np.ndarray]], c, S: float) -> 
     return float(lambdas(M0, M1, M2, np.zeros(len(views), int), 1)[0])
 
 
-def smallest_eigenvalues(M: np.ndarray) -> np.ndarray:
-    """The smallest eigenvalue of each positive semi-definite 9 x 9 matrix of ``M`` (..., 9,
-    9): the Rayleigh quotient after two steps of inverse iteration from the last axis (the
-    division model's matrices are near-singular, the next eigenvalue 1e3 times larger or
-    more: the second step moves the quotient by a factor of that ratio squared less than the
-    first), ``np.linalg.eigvalsh`` where the second step still moved it by more than 1e-3
-    of it."""
-    shape = M.shape[:-2]
-    M = M.reshape(-1, 9, 9)
+def smallest_eigenpairs(M: np.ndarray, x: np.ndarray | None = None, steps: int = 2):
+    """``(value, unit vector)`` of the smallest eigenvalue of each positive semi-definite
+    matrix of ``M`` (V, k, k): the Rayleigh quotient after ``steps`` of inverse iteration
+    from ``x`` (V, k) (default: the last axis). The division model's matrices are
+    near-singular, the next eigenvalue 1e3 times larger or more, so a step moves the
+    quotient by a factor of that ratio squared less than the step before; with two steps,
+    ``np.linalg.eigh`` where the second still moved it by more than 1e-3 of it. One step from
+    the last axis: the value to ~1e-3."""
+    V, k = M.shape[:2]
     d = np.einsum("vii->v", M)
-    Ms = M + (1e-15 * d + 1e-300)[:, None, None] * np.eye(9)
-    x = np.zeros((len(M), 9))
-    x[:, -1] = 1.0
+    if x is None:
+        x = np.zeros((V, k))
+        x[:, -1] = 1.0
+    Ms = M + (1e-15 * d + 1e-300)[:, None, None] * np.eye(k)
     rq = []
     try:
-        for _ in range(2):
+        for _ in range(steps):
             x = np.linalg.solve(Ms, x[..., None])[..., 0]
-            x /= np.linalg.norm(x, axis=1, keepdims=True)
+            x /= np.sqrt(np.einsum("vi,vi->v", x, x))[:, None]
             rq.append(np.einsum("vi,vij,vj->v", x, M, x))
     except np.linalg.LinAlgError:
-        return np.linalg.eigvalsh(M)[:, 0].reshape(shape)
-    off = ~(np.abs(rq[0] - rq[1]) <= 1e-3 * np.abs(rq[1]) + 1e-15 * d)
-    if off.any():
-        rq[1][off] = np.linalg.eigvalsh(M[off])[:, 0]
-    return rq[1].reshape(shape)
+        E, U = np.linalg.eigh(M)
+        return E[:, 0], U[:, :, 0]
+    if steps > 1:
+        off = ~(np.abs(rq[-2] - rq[-1]) <= 1e-3 * np.abs(rq[-1]) + 1e-15 * d)
+        if off.any():
+            E, U = np.linalg.eigh(M[off])
+            rq[-1][off], x[off] = E[:, 0], U[:, :, 0]
+    return rq[-1], x
 
 
 def _vertex(x, h, cm, c0, cp, lo, hi, fallback):
@@ -163,12 +167,11 @@ def lambdas(M0: np.ndarray, M1: np.ndarray, M2: np.ndarray, group: np.ndarray, n
     member[np.arange(len(group)), group] = 1.0
     scale = np.maximum(np.einsum("vii,vg->g", M0, member), 1e-300)
 
-    def costs(lam):  # (k, groups) -> the lenses' costs there, (k, groups)
-        lv = lam[:, group][..., None, None]
-        return smallest_eigenvalues(M0 + lv * (M1 + lv * M2)) @ member / scale
-
+    V = len(group)
     grid = np.linspace(-LAM_BOUND, LAM_BOUND, GRID)
-    vals = costs(np.repeat(grid[:, None], n_groups, axis=1))
+    lg = grid[:, None, None, None]
+    vals, xg = smallest_eigenpairs((M0 + lg * (M1 + lg * M2)).reshape(-1, 9, 9), steps=1)
+    vals = vals.reshape(GRID, V) @ member / scale  # (GRID, groups): to ~1e-3, for the argmin
     i = np.argmin(vals, axis=0)
     cols = np.arange(n_groups)
     best = vals[i, cols]
@@ -177,9 +180,13 @@ def lambdas(M0: np.ndarray, M1: np.ndarray, M2: np.ndarray, group: np.ndarray, n
     lam = _vertex(grid[j], grid[1] - grid[0], vals[j - 1, cols], vals[j, cols], vals[j + 1, cols],
                   lo, hi, grid[i])
     lam = np.where((i > 0) & (i < GRID - 1), lam, grid[i])
+    x = np.tile(xg.reshape(GRID, V, 9)[i[group], np.arange(V)], (3, 1))  # warm starts
     cost = best
+    T0, T1, T2 = (np.tile(M, (3, 1, 1)) for M in (M0, M1, M2))
     for _ in range(PARABOLA_STEPS):
-        c = costs(np.stack([lam - PARABOLA_H, lam, lam + PARABOLA_H]))
+        lv = (lam[group] + PARABOLA_H * np.array([-1.0, 0.0, 1.0])[:, None]).reshape(-1, 1, 1)
+        c, x = smallest_eigenpairs(T0 + lv * (T1 + lv * T2), x)
+        c = c.reshape(3, V) @ member / scale
         cost = c[1]
         lo = np.where(c[2] < c[0], np.maximum(lo, lam), lo)  # the minimum is inside [lo, hi]
         hi = np.where(c[0] < c[2], np.minimum(hi, lam), hi)
