@@ -167,32 +167,33 @@ def _blocks(G: np.ndarray, k: int) -> np.ndarray:
     return flat[:, idx] * sign
 
 
-def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
+def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray, steps: int = 2):
     """Normalised DLT of padded views (:func:`_padded`): ``(H (V, 3, 3) with H[2, 2] = 1,
-    bad (V,))``; a degenerate view (bad) has the identity."""
+    bad (V,))``; a degenerate view (bad) has the identity. ``steps``: of the inverse
+    iteration for the null vector (:func:`_smallest_eigenvector`; 1: to ~1e-4, as a start
+    for :func:`_refine`)."""
     cnt = m.sum(axis=1)[:, None]
     mm = m[:, None]
+    P = np.concatenate([Q[:, :2], X], axis=1)  # (V, 4, n): plane x, y, pixel u, v
     with np.errstate(all="ignore"):  # a degenerate view gives inf / nan: dropped below
-        cq, cx = (Q[:, :2] * mm).sum(2) / cnt, (X * mm).sum(2) / cnt
-        sq = cnt / (np.abs(Q[:, :2] - cq[..., None]) * mm).sum(2)
-        sx = cnt / (np.abs(X - cx[..., None]) * mm).sum(2)
-        bad = ~(np.isfinite(sq).all(1) & np.isfinite(sx).all(1))
-        sq[bad], sx[bad], cq[bad], cx[bad] = 1.0, 1.0, 0.0, 0.0
+        c = (P * mm).sum(2) / cnt
+        D = (P - c[..., None]) * mm
+        s = cnt / np.abs(D).sum(2)
+        bad = ~(np.isfinite(c).all(1) & np.isfinite(s).all(1))
+        D *= s[..., None]
+        c[bad], s[bad], D[bad] = 0.0, 1.0, 0.0
         q = np.empty_like(Q)
-        q[:, :2] = (Q[:, :2] - cq[..., None]) * sq[..., None]
-        q[:, 2] = 1.0
-        q *= mm
-        y = (X - cx[..., None]) * sx[..., None]
-        bad |= ~(np.isfinite(q).all(axis=(1, 2)) & np.isfinite(y).all(axis=(1, 2)))
-        q[bad], y[bad] = 0.0, 0.0
-        M = _blocks(_gram(q, y[:, 0], y[:, 1])[0], 3)
-        Hn = _smallest_eigenvector(M).reshape(-1, 3, 3)
+        q[:, :2] = D[:, :2]
+        q[:, 2] = m
+        q[bad] = 0.0
+        M = _blocks(_gram(q, D[:, 2], D[:, 3])[0], 3)
+        Hn = _smallest_eigenvector(M, steps).reshape(-1, 3, 3)
         Tq = np.zeros_like(Hn)
-        Tq[:, 0, 0], Tq[:, 1, 1], Tq[:, 2, 2] = sq[:, 0], sq[:, 1], 1.0
-        Tq[:, :2, 2] = -cq * sq
+        Tq[:, 0, 0], Tq[:, 1, 1], Tq[:, 2, 2] = s[:, 0], s[:, 1], 1.0
+        Tq[:, :2, 2] = -c[:, :2] * s[:, :2]
         Tx = np.zeros_like(Hn)
-        Tx[:, 0, 0], Tx[:, 1, 1], Tx[:, 2, 2] = 1.0 / sx[:, 0], 1.0 / sx[:, 1], 1.0
-        Tx[:, :2, 2] = cx
+        Tx[:, 0, 0], Tx[:, 1, 1], Tx[:, 2, 2] = 1.0 / s[:, 2], 1.0 / s[:, 3], 1.0
+        Tx[:, :2, 2] = c[:, 2:]
         H = Tx @ Hn @ Tq
         H = H / H[:, 2:, 2:]
     bad |= ~np.isfinite(H).all(axis=(1, 2))
@@ -200,24 +201,25 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
     return H, bad
 
 
-def _smallest_eigenvector(M: np.ndarray) -> np.ndarray:
+def _smallest_eigenvector(M: np.ndarray, steps: int = 2) -> np.ndarray:
     """Unit eigenvector of the smallest eigenvalue of each positive semi-definite matrix of
-    ``M`` (V, k, k): two steps of inverse iteration from the last axis (a DLT's is near
-    its null space), ``np.linalg.eigh`` for a matrix where they have not converged."""
+    ``M`` (V, k, k): ``steps`` of inverse iteration from the last axis (a DLT's is near its
+    null space, the next eigenvalue 1e3 times larger or more), ``np.linalg.eigh`` for a
+    matrix where its residual is still over 1e-6 (one step: 1e-3) of its trace."""
     k = M.shape[-1]
     d = np.einsum("vii->v", M)
     Ms = M + (1e-15 * d + 1e-300)[:, None, None] * np.eye(k)
     x = np.zeros(M.shape[:2])
     x[:, -1] = 1.0
     try:
-        for _ in range(2):
+        for _ in range(steps):
             x = np.linalg.solve(Ms, x[..., None])[..., 0]
-            x /= np.linalg.norm(x, axis=1, keepdims=True)
+            x /= np.sqrt(np.einsum("vi,vi->v", x, x))[:, None]
     except np.linalg.LinAlgError:
         return np.linalg.eigh(M)[1][..., 0]
     Mx = (M @ x[..., None])[..., 0]
     res = Mx - np.einsum("vi,vi->v", x, Mx)[:, None] * x
-    off = ~(np.einsum("vi,vi->v", res, res) <= (1e-6 * d) ** 2)
+    off = ~(np.einsum("vi,vi->v", res, res) <= ((1e-6 if steps > 1 else 1e-3) * d) ** 2)
     if off.any():
         x[off] = np.linalg.eigh(M[off])[1][..., 0]
     return x
@@ -442,7 +444,7 @@ class PlaneFrames(dict):
         keys = [k for g in zg for k in planar[g]]
         gid = np.repeat(np.arange(len(zg)), [len(planar[g]) for g in zg])
         Q, X, m = self.padded(problem, keys)
-        H, bad = _dlt(Q, X, m)
+        H, bad = _dlt(Q, X, m, steps=1)
         c = np.array([_centre(groups[g][0].image_size) for g in zg])[gid]
         size = {i: groups[g][0].image_size for i, g in enumerate(zg)}
         S = {i: 0.5 * float(np.hypot(*size[i])) for i in size}
@@ -548,7 +550,7 @@ def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
     lv = lam[local][:, None, None]
     r2 = (x * x).sum(axis=1, keepdims=True)
     und = c[..., None] + Sv * x / (1.0 + lv * r2)
-    H = _refine(*_dlt(Q, und, m), Q, und, m, HOMOGRAPHY_ITERATIONS)
+    H = _refine(*_dlt(Q, und, m, steps=1), Q, und, m, HOMOGRAPHY_ITERATIONS)
     fd = _group_focals(H, c, gid, groups)
     radii = np.sqrt(r2[:, 0])
     out = {}
