@@ -329,13 +329,28 @@ def zhang_focal(H: np.ndarray, image_size) -> float:
 
 def _group_focals(H: np.ndarray, c: np.ndarray, group: np.ndarray, groups) -> dict:
     """:func:`zhang_focal` of the views of each of ``groups`` (``group`` (V,): each view's),
-    over its views with a finite homography; NaN for a group with fewer than 2."""
-    A, rhs = _zhang_rows(np.where(np.isfinite(H), H, 0.0), c)
+    over its views with a finite homography; NaN for a group with fewer than 2. The least
+    squares by the 2 x 2 normal equations of all groups at once (``lstsq`` for a group
+    whose normal matrix is near-singular)."""
     ok = np.isfinite(H).all(axis=(1, 2))
+    A, rhs = _zhang_rows(np.where(ok[:, None, None], H, 0.0), c)
+    groups = list(groups)
+    W = (group[:, None] == np.array(groups)[None, :]) & ok[:, None]  # (V, G)
+    N = np.einsum("vij,vik,vg->gjk", A, A, W)
+    b = np.einsum("vij,vi,vg->gj", A, rhs, W)
+    det = N[:, 0, 0] * N[:, 1, 1] - N[:, 0, 1] * N[:, 1, 0]
     out = {}
-    for g in groups:
-        sel = ok & (group == g)
-        out[g] = _zhang_solve(A[sel], rhs[sel]) if sel.sum() >= 2 else np.nan
+    for j, g in enumerate(groups):
+        if W[:, j].sum() < 2:
+            out[g] = np.nan
+        elif det[j] > 1e-8 * N[j, 0, 0] * N[j, 1, 1]:
+            f = np.array([N[j, 1, 1] * b[j, 0] - N[j, 0, 1] * b[j, 1],
+                          N[j, 0, 0] * b[j, 1] - N[j, 1, 0] * b[j, 0]]) / det[j]
+            with np.errstate(divide="ignore"):
+                fx, fy = np.sqrt(np.abs(1.0 / f))
+            out[g] = float((fx + fy) / 2.0)
+        else:
+            out[g] = _zhang_solve(A[W[:, j]], rhs[W[:, j]])
     return out
 
 

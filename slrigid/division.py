@@ -212,4 +212,10 @@ def radial_from_division(lam: float, radii: np.ndarray, f: float, S: float,
     ru = rd / (1.0 + lam * rd * rd)
     rho2 = (ru * S / f) ** 2
     A = np.stack([rho2 ** (i + 1) for i in range(n_terms)], axis=1)
-    return np.linalg.lstsq(A, lam * rd * rd, rcond=None)[0]
+    b = lam * rd * rd
+    N = A.T @ A
+    with np.errstate(all="ignore"):
+        well = np.linalg.cond(N) < 1e8
+    if well:  # the normal equations: the same to rounding, without an SVD of (N, n) rows
+        return np.linalg.solve(N, A.T @ b)
+    return np.linalg.lstsq(A, b, rcond=None)[0]
