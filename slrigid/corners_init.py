@@ -303,7 +303,8 @@ def _zhang_rows(H: np.ndarray, c: np.ndarray):
     H[:, :2, :] -= np.asarray(c, float)[..., :, None] * H[:, 2:3, :]
     a, b = H[:, :, 0], H[:, :, 1]
     U = np.stack([a, b, (a + b) * 0.5, (a - b) * 0.5], axis=1)
-    U /= np.linalg.norm(U, axis=2, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a zero (left-out) view
+        U /= np.linalg.norm(U, axis=2, keepdims=True)
     P = U[:, 0::2] * U[:, 1::2]  # (V, 2, 3): a * b and d1 * d2, per component
     return P[:, :, :2], -P[:, :, 2]
 

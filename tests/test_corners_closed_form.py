@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from slrigid.corners_init import homographies, plane_frame, zhang_focal
 
@@ -56,3 +57,49 @@ def test_plane_frame_fast_path_is_the_general_result():
     P2[0, 2] += 1e-9  # not exactly constant: the general path, the same frame
     T2, Q2 = plane_frame(P2)
     assert np.allclose(T2, T) and np.allclose(Q2, Q, atol=1e-6)
+
+
+def test_a_views_homography_does_not_depend_on_its_batch():
+    rng = np.random.default_rng(24)
+    objs, imgs, _ = _views(rng, n_views=6)
+    H = homographies(objs, imgs)
+    for i in (0, 4):
+        np.testing.assert_allclose(homographies(objs[i:i + 1], imgs[i:i + 1])[0], H[i], rtol=1e-12)
+
+
+def test_group_focals_are_zhang_per_group():
+    from slrigid.corners_init import _group_focals
+
+    rng = np.random.default_rng(25)
+    objs, imgs, size = _views(rng, n_views=9)
+    H = homographies(objs, imgs)
+    H[4] = np.nan  # a degenerate view: left out
+    group = np.array([0, 1, 0, 1, 0, 1, 0, 2, 1])
+    c = np.full((9, 2), [(size[0] - 1) / 2, (size[1] - 1) / 2])
+    f = _group_focals(H, c, group, [0, 1, 2])
+    for g in (0, 1):
+        sel = (group == g) & np.isfinite(H).all(axis=(1, 2))
+        assert f[g] == pytest.approx(zhang_focal(H[sel], size), rel=1e-10)
+    assert np.isnan(f[2])  # one view
+
+
+@pytest.mark.parametrize("rig", ["ladybug", "facing_devices"])
+def test_wide_lens_start_without_refining_its_distorted_homographies(rig, monkeypatch):
+    """A lens the DLT already shows wide skips refining its distorted homographies (their f
+    only decides that): the same start as with them refined."""
+    import slrigid.corners_init as ci
+    from slrigid.initialize import initial_intrinsics
+    from slrigid.problem import Problem
+    from slrigid.readers import observations_from_dict, setup_from_dict
+    from slrigid.synth import make_rig
+
+    r = make_rig(rig, seed=1, noise_px=0.3)
+    s = setup_from_dict(r["setup"])
+    p = Problem.build(s, observations_from_dict(r["observations"], s))
+    fast, notes = initial_intrinsics(p, "corners")
+    assert all("division model" in n for n in notes)
+    monkeypatch.setattr(ci, "DLT_MARGIN", np.inf)
+    refined, notes2 = initial_intrinsics(p, "corners")
+    assert notes == notes2
+    for k in fast:
+        np.testing.assert_array_equal(fast[k], refined[k])

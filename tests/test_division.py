@@ -98,3 +98,51 @@ def test_wide_lens_start_from_the_corners():
     assert wide[key][5] == pytest.approx(truth["k1"], abs=0.05)  # -0.224 (8 of 65 views)
     assert pinhole[key][0] > 1.05 * truth["fx"] and pinhole[key][5] == 0.0  # 401 px
     assert "division model" in notes[0]
+
+
+def _noisy_views(lam, seed, noise=0.3, n_views=8):
+    views, c, S = _views(lam, n_views=n_views, seed=seed)
+    rng = np.random.default_rng(100 + seed)
+    return [(q, uv + rng.normal(0, noise, uv.shape)) for q, uv in views], c, S
+
+
+@pytest.mark.parametrize("lam", [-0.6, -0.2, 0.0, 0.15])
+@pytest.mark.parametrize("seed", [1, 2])
+def test_lambda_search_is_the_dense_grid_minimum(lam, seed):
+    """The grid + parabola-step search lands on the minimum of the summed smallest
+    eigenvalues that a brute-force dense grid finds (spacing 1e-3 over the whole range,
+    then 1e-5 around its best), with noisy corners."""
+    views, c, S = _noisy_views(lam, seed)
+    est = division_lambda(views, c, S)
+    M0, M1, M2 = _moments(views, c, S)
+
+    def best(grid):
+        g = grid[:, None, None, None]
+        return grid[np.argmin(np.linalg.eigvalsh(M0 + g * M1 + g * g * M2)[..., 0].sum(axis=1))]
+
+    coarse = best(np.linspace(-1.5, 1.5, 3001))
+    assert est == pytest.approx(best(np.linspace(coarse - 2e-3, coarse + 2e-3, 401)), abs=2e-5)
+
+
+def test_lambdas_of_several_lenses_at_once_are_each_lens_alone():
+    from slrigid.division import lambdas
+
+    lenses = [_noisy_views(lam, seed, n_views=n) for lam, seed, n in
+              [(-0.4, 3, 8), (0.1, 4, 5), (-0.05, 5, 7)]]
+    moments = [_moments(v, c, S) for v, c, S in lenses]
+    alone = [lambdas(*M, np.zeros(len(M[0]), int), 1)[0] for M in moments]
+    group = np.concatenate([np.full(len(M[0]), i) for i, M in enumerate(moments)])
+    together = lambdas(*(np.concatenate([M[k] for M in moments]) for k in range(3)), group, 3)
+    np.testing.assert_allclose(together, alone, atol=1e-6)
+
+
+def test_smallest_eigenpairs_match_eigh():
+    from slrigid.division import smallest_eigenpairs
+
+    views, c, S = _noisy_views(-0.3, 6)
+    M0, M1, M2 = _moments(views, c, S)
+    M = M0 - 0.3 * M1 + 0.09 * M2
+    val, vec = smallest_eigenpairs(M)
+    E, U = np.linalg.eigh(M)
+    np.testing.assert_allclose(val, E[:, 0], rtol=1e-8, atol=1e-14 * np.trace(M, axis1=1, axis2=2).max())
+    np.testing.assert_allclose(np.abs(np.einsum("vi,vi->v", vec, U[:, :, 0])), 1.0, atol=1e-10)
