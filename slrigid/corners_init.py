@@ -9,9 +9,12 @@ Intrinsics, per intrinsics group (the views of every camera of the group are poo
   Zhang's closed form as OpenCV implements it in ``cv2.initCameraMatrix2D`` (one
   homography per view; principal point at the image centre, square pixels, no skew,
   no distortion). It needs views that are not all parallel to each other. Computed in
-  numpy for all views at once (:func:`homographies`, :func:`zhang_focal`): the same
-  homographies as ``cv2.findHomography`` (normalised DLT, then the reprojection error
-  minimised) and the same closed form.
+  numpy for all views of all groups at once (:meth:`PlaneFrames.estimate`,
+  :func:`homographies`, :func:`zhang_focal`): the same homographies as
+  ``cv2.findHomography`` (normalised DLT, then the reprojection error minimised) and the
+  same closed form. A wide lens (:func:`_division_start`) is undistorted first; the
+  homographies of its distorted corners are then only needed to tell it is wide, and the
+  DLT's are used for that unless they put it within :data:`DLT_MARGIN` of :data:`NARROW`.
 - **non-planar targets** (>= 6 points per view): the direct linear transform of each view
   (``P = K [R | t]``, RQ decomposition); the median focal length over views, principal point
   at the image centre.
@@ -138,19 +141,16 @@ def _gram(a: np.ndarray, u: np.ndarray, v: np.ndarray, R: np.ndarray | None = No
 
 
 def _block_index(k: int):
-    """Where each entry of :func:`_blocks`'s matrix is in ``[G.ravel(), 0]`` and its sign."""
+    """Where each entry of :func:`_blocks`'s matrix is in ``[G.ravel(), 0]`` (index 36: the
+    zero) and its sign."""
     idx, sign = np.full((6 + k, 6 + k), 36), np.ones((6 + k, 6 + k))
     for i in range(6 + k):
         for j in range(6 + k):
-            bi, bj, ii, jj = min(i // 3, 2), min(j // 3, 2), i - 3 * min(i // 3, 2), j - 3 * min(j // 3, 2)
-            if bi < 2 and bi == bj:
-                idx[i, j] = 9 * 0 + 3 * ii + jj
-            elif bi < 2 and bj == 2:
-                idx[i, j], sign[i, j] = 9 * (1 + bi) + 3 * ii + jj, -1.0
-            elif bj < 2 and bi == 2:
-                idx[i, j], sign[i, j] = 9 * (1 + bj) + 3 * ii + jj, -1.0
-            elif bi == bj == 2:
-                idx[i, j] = 27 + 3 * ii + jj
+            (bi, ii), (bj, jj) = divmod(i, 3), divmod(j, 3)
+            if bi == bj:  # G0, G0, G3
+                idx[i, j] = (27 if bi == 2 else 0) + 3 * ii + jj
+            elif 2 in (bi, bj):  # -G1, -G2 and their transposes
+                idx[i, j], sign[i, j] = 9 * (1 + min(bi, bj)) + 3 * ii + jj, -1.0
     return idx, sign
 
 
@@ -225,14 +225,18 @@ def _smallest_eigenvector(M: np.ndarray, steps: int = 2) -> np.ndarray:
     return x
 
 
+#: a view's Gauss-Newton stops after a step that lowers its squared error by less than this
+#: fraction (the steps converge quadratically: Zhang's f is then within ~5e-6 of the
+#: fully converged one on the shared and synthetic sets)
 GN_GAIN = 1e-4
 
 
 def _refine(H: np.ndarray, bad: np.ndarray, Q: np.ndarray, X: np.ndarray, m: np.ndarray,
             iterations: int) -> np.ndarray:
     """Gauss-Newton on the reprojection error of padded views (:func:`_padded`) from ``H``,
-    each view until a step no longer lowers its error by more than 1e-10 of it, at most
-    ``iterations`` steps; NaN for the ``bad`` views."""
+    each view until a step no longer lowers its error by more than :data:`GN_GAIN` of it,
+    at most ``iterations`` steps; NaN for the ``bad`` views. The damping is relative to
+    each diagonal entry (pixel and board units differ by orders of magnitude)."""
     H = H.copy()
     V, _, n = Q.shape
     mm = m[:, None]

@@ -12,7 +12,8 @@ the cross product gives two equations per corner that are linear in ``H`` and ``
 ``(A + lam B) h = 0``. With one ``lam`` shared by all the views of a lens and one ``H`` per
 view, the least-squares residual of view ``v`` at ``lam`` is the smallest eigenvalue of
 ``M0 + lam M1 + lam^2 M2`` (``M0 = A'A``, ``M1 = A'B + B'A``, ``M2 = B'B``, 9 x 9), so
-``lam`` is a 1-D minimisation of the summed eigenvalues: a coarse grid, then Brent.
+``lam`` is a 1-D minimisation of the summed eigenvalues: a coarse grid, then parabola
+steps (:func:`lambdas`, every lens of a rig at once, each evaluation one stacked batch).
 
 The undistorted corners then go to Zhang's closed form for ``f``, and the division model is
 converted to Cal3DS2's ``k1, k2`` (``x_d = x_u (1 + k1 rho^2 + k2 rho^4)``, ``rho`` in focal
