@@ -42,6 +42,7 @@ from .errors import InputError
 from .kinematics import inv_T, make_T
 
 PLANAR_TOL = 1e-4
+_EYE4 = np.eye(4)
 
 
 def plane_frame(points: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
@@ -50,9 +51,10 @@ def plane_frame(points: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
     ``plane_points`` have z = 0 and ``target_T_plane @ [p, 1]`` gives the target points.
     """
     P = np.asarray(points, float)
-    if len(P) and (P[:, 2] == P[0, 2]).all():  # the usual board: the same result, sooner
-        T = np.eye(4)
-        T[2, 3] = P[0, 2]
+    z = P[:, 2]
+    if len(P) and not (z != z[0]).any():  # the usual board: the same result, sooner
+        T = _EYE4.copy()
+        T[2, 3] = z[0]
         Q = P.copy()
         Q[:, 2] = 0.0
         return T, Q
@@ -559,8 +561,9 @@ def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
     0.11 and 0.23; the gantry, 0.20)."""
     from .division import lambdas, moments_padded, radial_from_division, subsample
 
-    sel = np.flatnonzero(np.isin(gid, groups))
-    Q, X, m, gid, c = Q[sel], X[sel], m[sel], gid[sel], c[sel]
+    if len(groups) <= gid.max():  # not every lens of the batch
+        sel = np.flatnonzero(np.isin(gid, groups))
+        Q, X, m, gid, c = Q[sel], X[sel], m[sel], gid[sel], c[sel]
     Sv = np.array([S[i] for i in gid])[:, None, None]
     x = (X - c[..., None]) / Sv
     local = np.searchsorted(groups, gid)  # groups: increasing
