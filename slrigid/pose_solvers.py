@@ -189,12 +189,16 @@ def robust_picks(problems: list[list[list[np.ndarray]]], L: float, tol: float = 
                 C[b, g, : len(alts)] = alts
                 valid[b, g, : len(alts)] = True
         C, valid = C.reshape(n, G * A, 4, 4), valid.reshape(n, G * A)
-        R, t = C[..., :3, :3], C[..., :3, 3]
-        cos = (np.einsum("naij,nbij->nab", R, R) - 1.0) / 2.0
-        D = (np.arccos(np.clip(cos, -1.0, 1.0))
-             + np.linalg.norm(t[:, :, None] - t[:, None], axis=3) / L)
-        D = np.where(valid[:, None, :] & valid[:, :, None], D, np.inf)
-        per_group = D.reshape(n, G * A, G, A).min(axis=3)  # (problem, candidate, group)
+        R, t = C[..., :3, :3].reshape(n, G * A, 9), np.ascontiguousarray(C[..., :3, 3])
+        cos = (R @ R.transpose(0, 2, 1) - 1.0) / 2.0  # trace(R_a^T R_b) = <R_a, R_b>
+        tt = np.einsum("nai,nai->na", t, t)
+        d2 = tt[:, :, None] + tt[:, None, :] - 2.0 * (t @ t.transpose(0, 2, 1))
+        D = np.arccos(np.clip(cos, -1.0, 1.0)) + np.sqrt(np.maximum(d2, 0.0)) / L
+        D[~(valid[:, None, :] & valid[:, :, None])] = np.inf
+        D4 = D.reshape(n, G * A, G, A)
+        per_group = D4[..., 0]  # (problem, candidate, group): the image's closest alternative
+        for a in range(1, A):
+            per_group = np.minimum(per_group, D4[..., a])
         support = (per_group < tol).sum(axis=2) - 1  # minus the candidate's own group
         alt = np.tile(np.arange(A), G)
         idx = np.arange(G * A)
@@ -299,7 +303,7 @@ def ax_xb_finish(axes) -> np.ndarray:
         b = (be * sgn[:, None]).sum(axis=0)
         a = (al * sgn[:, None]).sum(axis=0)
         b, a = b / np.linalg.norm(b), a / np.linalg.norm(a)
-        v, c = np.cross(b, a), float(b @ a)
+        v, c = _cross(b, a), float(b @ a)
         if np.linalg.norm(v) < 1e-12:
             R = np.eye(3) if c > 0 else rot_axis_angle(_any_perpendicular(b), np.pi)
         else:
@@ -310,10 +314,15 @@ def ax_xb_finish(axes) -> np.ndarray:
     return make_T(R, t)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of two 3-vectors (numpy's is ~20x slower on one pair)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _any_perpendicular(v: np.ndarray) -> np.ndarray:
-    w = np.cross(v, [1.0, 0.0, 0.0])
+    w = _cross(v, np.array([1.0, 0.0, 0.0]))
     if np.linalg.norm(w) < 1e-6:
-        w = np.cross(v, [0.0, 1.0, 0.0])
+        w = _cross(v, np.array([0.0, 1.0, 0.0]))
     return w / np.linalg.norm(w)
 
 
