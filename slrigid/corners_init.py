@@ -10,11 +10,11 @@ Intrinsics, per intrinsics group (the views of every camera of the group are poo
   homography per view; principal point at the image centre, square pixels, no skew,
   no distortion). It needs views that are not all parallel to each other. Computed in
   numpy for all views of all groups at once (:meth:`PlaneFrames.estimate`,
-  :func:`homographies`, :func:`zhang_focal`): the same homographies as
-  ``cv2.findHomography`` (normalised DLT, then the reprojection error minimised) and the
-  same closed form. A wide lens (:func:`_division_start`) is undistorted first; the
-  homographies of its distorted corners are then only needed to tell it is wide, and the
-  DLT's are used for that unless they put it within :data:`DLT_MARGIN` of :data:`NARROW`.
+  :func:`zhang_focal`), with the homographies of the normalised DLT: OpenCV also minimises
+  their reprojection error (:func:`homographies` does, as ``cv2.findHomography``), which
+  moves f by 0.04-3 % on the shared datasets and the synthetic rigs but leaves the solve
+  its optimum and its LM iterations (the same, or 1-2 fewer: docs/kinematic_estimation.md).
+  A wide lens (:func:`_division_start`) is undistorted first.
 - **non-planar targets** (>= 6 points per view): the direct linear transform of each view
   (``P = K [R | t]``, RQ decomposition); the median focal length over views, principal point
   at the image centre.
@@ -172,8 +172,8 @@ def _blocks(G: np.ndarray, k: int) -> np.ndarray:
 def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray, steps: int = 2):
     """Normalised DLT of padded views (:func:`_padded`): ``(H (V, 3, 3) with H[2, 2] = 1,
     bad (V,))``; a degenerate view (bad) has the identity. ``steps``: of the inverse
-    iteration for the null vector (:func:`_smallest_eigenvector`; 1: to ~1e-4, as a start
-    for :func:`_refine`)."""
+    iteration for the null vector (:func:`_smallest_eigenvector`; 1: to ~1e-4, enough as a
+    start for :func:`_refine`; 2: the intrinsics start's homographies)."""
     cnt = m.sum(axis=1)[:, None]
     mm = m[:, None]
     P = np.concatenate([Q[:, :2], X], axis=1)  # (V, 4, n): plane x, y, pixel u, v
@@ -361,15 +361,6 @@ def _group_focals(H: np.ndarray, c: np.ndarray, group: np.ndarray, groups) -> di
     return out
 
 
-#: the iterations of :func:`homographies` in the intrinsics start
-HOMOGRAPHY_ITERATIONS = 10
-#: a lens the DLT's homographies already put this far over :data:`NARROW` is wide for the
-#: division start without refining them (their f, 0.3 to 3 % off the refined f on the
-#: shared sets, is needed only for that test; a lens inside the margin is refined and tested
-#: as before)
-DLT_MARGIN = 1.25
-
-
 @dataclass
 class GroupStart:
     """What :meth:`PlaneFrames.estimate` found of one intrinsics group."""
@@ -388,12 +379,11 @@ def _division_candidate(cam) -> list | None:
 
 class PlaneFrames(dict):
     """:func:`plane_frame` of each observation's target points, memoised by
-    ``(configuration, index)`` (the intrinsics and the PnP both need it); the planar
-    views' :func:`homographies`; and the intrinsics groups' starts (:meth:`estimate`)."""
+    ``(configuration, index)`` (the intrinsics and the PnP both need it); and the
+    intrinsics groups' starts (:meth:`estimate`)."""
 
     def __init__(self):
         super().__init__()
-        self.H: dict = {}
         self.starts: dict = {}  # (group, distortion) -> GroupStart
 
     def get_frame(self, ci: int, oi: int, ob):
@@ -415,23 +405,6 @@ class PlaneFrames(dict):
             k = len(x)
             Q[i, :2, :k], X[i, :, :k], m[i, :k] = q[:, :2].T, np.asarray(x).T, 1.0
         return Q, X, m
-
-    def homographies(self, problem, keys: list) -> np.ndarray:
-        """Homographies (V, 3, 3) of the planar views ``keys`` (``(configuration, index)``),
-        those not known yet computed together."""
-        missing = [k for k in keys if k not in self.H]
-        if missing:
-            Q, X, m = self.padded(problem, missing)
-            H = _refine(*_dlt(Q, X, m), Q, X, m, HOMOGRAPHY_ITERATIONS)
-            self.H.update(zip(missing, H, strict=True))
-        return np.array([self.H[k] for k in keys]).reshape(-1, 3, 3)
-
-    def planar_views(self, problem, cam_names) -> list:
-        """``(configuration, index)`` of the views of those cameras with >= 4 points of a
-        planar target."""
-        return [(ci, oi) for ci, oi, _, ob in problem.obs.iter_observations()
-                if ob.camera in cam_names and len(ob.image_points) >= 4
-                and self.get_frame(ci, oi, ob)[0] is not None]
 
     def estimate(self, problem, groups: dict, distortion: bool = True) -> dict:
         """:class:`GroupStart` of each intrinsics group of ``groups`` (name -> cameras),
@@ -466,29 +439,16 @@ class PlaneFrames(dict):
         keys = [k for g in zg for k in planar[g]]
         gid = np.repeat(np.arange(len(zg)), [len(planar[g]) for g in zg])
         Q, X, m = self.padded(problem, keys)
-        H, bad = _dlt(Q, X, m, steps=1)
+        H, bad = _dlt(Q, X, m)
         c = np.array([_centre(groups[g][0].image_size) for g in zg])[gid]
         size = {i: groups[g][0].image_size for i, g in enumerate(zg)}
         S = {i: 0.5 * float(np.hypot(*size[i])) for i in size}
         ks = {i: _division_candidate(groups[g][0]) if distortion else None
               for i, g in enumerate(zg)}
         f0 = _group_focals(np.where(bad[:, None, None], np.nan, H), c, gid, range(len(zg)))
-        dlt_only = {i for i in size if ks[i] and f0[i] > 0 and S[i] / f0[i] >= NARROW * DLT_MARGIN}
-
-        def refine(ids):
-            sel = np.isin(gid, list(ids))
-            H[sel] = _refine(H[sel], bad[sel], Q[sel], X[sel], m[sel], HOMOGRAPHY_ITERATIONS)
-            self.H.update((k, H[i]) for i in np.flatnonzero(sel) for k in (keys[i],))
-            f = _group_focals(H, c, gid, ids)
-            return {i: f[i] if np.isfinite(f[i]) and f[i] > 0 else None for i in ids}
-
-        fz = refine([i for i in size if i not in dlt_only]) if len(dlt_only) < len(size) else {}
-        fz.update({i: f0[i] for i in dlt_only})
+        fz = {i: f0[i] if np.isfinite(f0[i]) and f0[i] > 0 else None for i in size}
         wide = [i for i in size if ks[i] and fz[i] is not None and S[i] / fz[i] >= NARROW]
         starts = _division_start(Q, X, m, gid, wide, c, S, ks) if wide else {}
-        late = [i for i in dlt_only if starts.get(i) is None]
-        if late:  # the division start failed: the pinhole f of refined homographies
-            fz.update(refine(late))
         for i, g in enumerate(zg):
             out[g].f, out[g].wide = fz[i], starts.get(i)
         return out
@@ -573,8 +533,8 @@ def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
     lv = lam[local][:, None, None]
     r2 = (x * x).sum(axis=1, keepdims=True)
     und = c[..., None] + Sv * x / (1.0 + lv * r2)
-    H = _refine(*_dlt(Q, und, m, steps=1), Q, und, m, HOMOGRAPHY_ITERATIONS)
-    fd = _group_focals(H, c, gid, groups)
+    H, bad = _dlt(Q, und, m)
+    fd = _group_focals(np.where(bad[:, None, None], np.nan, H), c, gid, groups)
     radii = np.sqrt(r2[:, 0])
     out = {}
     for j, i in enumerate(groups):

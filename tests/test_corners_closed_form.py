@@ -83,23 +83,26 @@ def test_group_focals_are_zhang_per_group():
     assert np.isnan(f[2])  # one view
 
 
-@pytest.mark.parametrize("rig", ["ladybug", "facing_devices"])
-def test_wide_lens_start_without_refining_its_distorted_homographies(rig, monkeypatch):
-    """A lens the DLT already shows wide skips refining its distorted homographies (their f
-    only decides that): the same start as with them refined."""
-    import slrigid.corners_init as ci
+def test_narrow_lens_start_is_zhang_on_the_dlt_homographies():
+    """The start of a narrow lens is Zhang's closed form on the normalised DLT's homographies
+    (not refined: docs/kinematic_estimation.md); a wide lens is undistorted first."""
     from slrigid.initialize import initial_intrinsics
     from slrigid.problem import Problem
     from slrigid.readers import observations_from_dict, setup_from_dict
     from slrigid.synth import make_rig
 
-    r = make_rig(rig, seed=1, noise_px=0.3)
+    r = make_rig("stereo_pair", seed=1, noise_px=0.3)
     s = setup_from_dict(r["setup"])
-    p = Problem.build(s, observations_from_dict(r["observations"], s))
-    fast, notes = initial_intrinsics(p, "corners")
-    assert all("division model" in n for n in notes)
-    monkeypatch.setattr(ci, "DLT_MARGIN", np.inf)
-    refined, notes2 = initial_intrinsics(p, "corners")
-    assert notes == notes2
-    for k in fast:
-        np.testing.assert_array_equal(fast[k], refined[k])
+    o = observations_from_dict(r["observations"], s)
+    p = Problem.build(s, o)
+    init, notes = initial_intrinsics(p, "corners")
+    assert not any("division model" in n for n in notes)
+    for cam in s.cameras:
+        views = [ob for _, _, _, ob in o.iter_observations() if ob.camera == cam.name]
+        objs = [plane_frame(ob.target_points)[1][:, :2] for ob in views]
+        imgs = [np.asarray(ob.image_points, float) for ob in views]
+        f_dlt = zhang_focal(homographies(objs, imgs, iterations=0), cam.image_size)
+        f_ref = zhang_focal(homographies(objs, imgs), cam.image_size)
+        vec = dict(zip(cam.param_names, init[p.var("intrinsics", cam.group).key], strict=True))
+        assert vec["fx"] == pytest.approx(f_dlt, rel=1e-9)
+        assert abs(f_dlt / f_ref - 1) > 1e-7  # the two differ: the test tells them apart
