@@ -5,7 +5,8 @@
 For each shared Caliber dataset, ``calibrate`` from the corners alone (``init="corners"``) and
 from the file's hints (``init="hints"``), after one untimed call (imports); medians over the
 repeats of the initialisation seconds (problem build + kinematic estimation) and the LM
-seconds, and their ratio (the issue-3 target: initialisation under 25 % of LM), and where
+seconds, and their ratio (the issue-3 target: initialisation under 25 % of LM; also the
+ratio of the fastest runs, the least disturbed on a shared machine), and where
 the initialisation goes, stage by stage. Also says whether a cube-rotation guess was
 needed. ``--write`` replaces the ``init`` section of BENCHMARKS.md.
 """
@@ -42,6 +43,8 @@ def measure(name: str, mode: str, repeats: int) -> dict:
     return {
         "init": statistics.median(ti),
         "lm": statistics.median(tl),
+        "init_min": min(ti),
+        "lm_min": min(tl),
         "stages": {k: statistics.median(v) for k, v in st.items()},
         "iterations": res.solver["iterations"],
         "rms": res.residuals["all"]["rms_px_per_coordinate"],
@@ -51,8 +54,9 @@ def measure(name: str, mode: str, repeats: int) -> dict:
 
 def table(repeats: int) -> str:
     rows = [
-        "| dataset | start | init s | LM s | init / LM | LM iterations | RMS px/coord | cube guess |",
-        "|---|---|---|---|---|---|---|---|",
+        "| dataset | start | init s | LM s | init / LM | init / LM, fastest runs | LM iterations "
+        "| RMS px/coord | cube guess |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     split = [
         "| dataset | " + " | ".join(STAGES) + " | init total |",
@@ -63,6 +67,7 @@ def table(repeats: int) -> str:
             m = measure(name, mode, repeats)
             rows.append(
                 f"| {name} | {mode} | {m['init']:.4f} | {m['lm']:.4f} | {m['init'] / m['lm']:.0%} | "
+                f"{m['init_min'] / m['lm_min']:.0%} | "
                 f"{m['iterations']} | {m['rms']:.5f} | {'yes' if m['guessed'] else 'no'} |"
             )
             if mode == "corners":

@@ -128,13 +128,16 @@ def _pair_translations(RU, RW, eqs):
 def _pair_linear(eqs):
     """Closed-form rotations (null space of ``X B_o - M_o Z = 0``), or None."""
     B, M = eqs
-    n, eye = len(B), np.eye(3)
-    # row blocks [kron(RB^T, I), -kron(I, RM)] per equation
-    A = np.empty((n, 9, 18))
-    A[:, :, :9] = np.einsum("nji,kl->nikjl", B[:, :3, :3], eye).reshape(n, 9, 9)
-    A[:, :, 9:] = -np.einsum("ij,nkl->nikjl", eye, M[:, :3, :3]).reshape(n, 9, 9)
-    A = A.reshape(9 * n, 18)
-    w, V = np.linalg.eigh(A.T @ A)  # ascending: squared singular values of A
+    RB, RM = B[:, :3, :3], M[:, :3, :3]
+    eye = np.eye(3)
+    # A has the row blocks [kron(RB^T, I), -kron(I, RM)] per equation; its normal matrix is
+    # [[kron(sum RB RB^T, I), -K], [-K^T, kron(I, sum RM^T RM)]], K = sum kron(RB, RM)
+    K = np.einsum("nij,nkl->ikjl", RB, RM).reshape(9, 9)
+    AtA = np.empty((18, 18))
+    AtA[:9, :9] = np.kron(np.einsum("nij,nkj->ik", RB, RB), eye)
+    AtA[9:, 9:] = np.kron(eye, np.einsum("nji,njk->ik", RM, RM))
+    AtA[:9, 9:], AtA[9:, :9] = -K, -K.T
+    w, V = np.linalg.eigh(AtA)  # ascending: squared singular values of A
     sv = np.sqrt(np.maximum(w, 0.0))
     if sv[1] < 1e-3 * sv[-1]:
         return None
