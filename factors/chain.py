@@ -112,15 +112,16 @@ _EYE4 = np.eye(4)
 _EYE4.flags.writeable = False
 
 
-def simplify(terms: list[Term]) -> list[Term]:
-    """Merge adjacent constant terms into one (identity constants are dropped)."""
+def simplify(terms: list[Term], is_identity=None) -> list[Term]:
+    """Merge adjacent constant terms into one (identity constants are dropped).
+    ``is_identity``: the test of a constant term (default: its matrix is exactly I)."""
     out: list[Term] = []
     for t in terms:
         if t.kind == "const":
             if out and out[-1].kind == "const":
                 out[-1] = Term("const", const=out[-1].const @ t.const)
                 continue
-            if (t.const == _EYE4).all():  # exactly the identity
+            if is_identity(t) if is_identity is not None else (t.const == _EYE4).all():
                 continue
         out.append(t)
     return out

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .factors.chain import ChainStack, Term
+from .factors.chain import ChainStack, Term, simplify
 from .factors.lens import get_model
 from .factors.reprojection import ReprojectionSpec
 from .factors.values import CAL3DS2, POSE, SCALAR, VECTOR
@@ -219,19 +219,13 @@ class Problem:
     def _simplify(self, terms: list[Term]) -> list[Term]:
         """``factors.chain.simplify`` (the same terms), its identity test of an edge's
         constant memoised (``_batch_edges`` makes those of a joint's in one go)."""
-        out: list[Term] = []
-        for t in terms:
-            if t.kind == "const":
-                if out and out[-1].kind == "const":
-                    out[-1] = Term("const", const=out[-1].const @ t.const)
-                    continue
-                eye = self._edges.get(("eye", id(t)))
-                if eye is None:
-                    eye = self._edges[("eye", id(t))] = bool((t.const == _EYE4).all())
-                if eye:
-                    continue
-            out.append(t)
-        return out
+        def is_identity(t: Term) -> bool:
+            eye = self._edges.get(("eye", id(t)))
+            if eye is None:
+                eye = self._edges[("eye", id(t))] = bool((t.const == _EYE4).all())
+            return eye
+
+        return simplify(terms, is_identity)
 
     def _batch_edges(self, frame: str, inverse: bool) -> None:
         """Fill the :meth:`edge_term` memo of ``(frame, inverse)`` in every configuration
