@@ -12,7 +12,7 @@ Intrinsics, per intrinsics group (the views of every camera of the group are poo
   numpy for all views of all groups at once (:meth:`PlaneFrames.estimate`,
   :func:`zhang_focal`), with the homographies of the normalised DLT: OpenCV also minimises
   their reprojection error (:func:`homographies` does, as ``cv2.findHomography``), which
-  moves f by 0.04-3 % on the shared datasets and the synthetic rigs but leaves the solve
+  moves f by 0.01-3 % on the shared datasets and the synthetic rigs but leaves the solve
   its optimum and its LM iterations (the same, or 1-2 fewer: docs/kinematic_estimation.md).
   A wide lens (:func:`_division_start`) is undistorted first.
 - **non-planar targets** (>= 6 points per view): the direct linear transform of each view
