@@ -311,9 +311,7 @@ class ChainStack:
             self._joff = np.array([t.offset for t in joints], float)
             axis = np.array([t.axis for t in joints], float).reshape(nj, 3)
             rev = np.array([t.kind == "revolute" for t in joints])
-            K = np.zeros((nj, 3, 3))
-            K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
-            K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = axis[:, 2], -axis[:, 1], axis[:, 0]
+            K = skew_stack(axis)
             self._jrev = rev
             self._jK, self._jKK = K[rev], (K @ K)[rev]
             self._jaxis = axis[~rev]

@@ -11,7 +11,7 @@ from functools import partial
 import numpy as np
 
 from .chain import SKEW9 as _SKEW9
-from .chain import ChainStack, chain_keys, evaluate_chain, inv_T_stack
+from .chain import ChainStack, chain_keys, evaluate_chain, inv_T_stack, skew_stack
 from .values import read_value
 
 
@@ -85,7 +85,7 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     small = th < 1e-10
     ths = th.copy()
     ths[small] = 1.0
-    W = ((w / ths[:, None]) @ _SKEW9).reshape(-1, 3, 3)
+    W = skew_stack(w / ths[:, None])
     Wt = W @ t[:, :, None]
     coef = 1.0 - ths / (2.0 * np.tan(0.5 * ths))
     h = 0.5 * th
@@ -159,7 +159,7 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
         B[small] = (0.5 - th2 / 24.0)[small]
         C[small] = (1.0 / 6.0 - th2 / 120.0)[small]
     # R = I + A W + B W^2, t = (I + B W + C W^2) v; W = [w]x, W^2 = w w^T - th^2 I
-    W = (w @ _SKEW9).reshape(n, 3, 3)
+    W = skew_stack(w)
     T = np.zeros((n, 4, 4))
     T[:, :3, :3] = (A[:, None] * W.reshape(n, 9) + B[:, None] * (w[:, :, None] * w[:, None, :]).reshape(n, 9)
                     + (1.0 - B * th2)[:, None] * _EYE9).reshape(n, 3, 3)

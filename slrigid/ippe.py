@@ -45,6 +45,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .factors.chain import inv_T_stack
+
 DEGENERATE = 1e-12  #: smallest/largest eigenvalue ratio of a view's 2x2 point scatter
 _FLT_EPS = float(np.finfo(np.float32).eps)
 
@@ -311,12 +313,7 @@ def candidates(M: np.ndarray, ok: np.ndarray, target_T_planes: list) -> list[lis
     V = len(M)
     if V == 0:
         return []
-    Tp = np.asarray(target_T_planes, np.float64).reshape(V, 4, 4)
-    Rp, tp = Tp[:, :3, :3], Tp[:, :3, 3]
-    plane_T_target = np.zeros((V, 4, 4))
-    plane_T_target[:, :3, :3] = Rp.transpose(0, 2, 1)
-    plane_T_target[:, :3, 3] = -(tp[:, None, :] @ Rp)[:, 0]
-    plane_T_target[:, 3, 3] = 1.0
+    plane_T_target = inv_T_stack(np.asarray(target_T_planes, np.float64).reshape(V, 4, 4))
     with np.errstate(all="ignore"):
         T = M @ plane_T_target[:, None]
         keep = (ok[:, None] & (T[:, :, 2, 3] > 0)).tolist()
