@@ -395,11 +395,12 @@ class Propagator:
             out.append(_Group(pos, None, Qb[:, None], np.ones(len(rows), int), order))
         return out
 
-    def pairs(self) -> bool:
+    def pairs(self, extra: list | None = None) -> bool:
         """Hand-eye ``B_o = U M_o W`` for two unknown rigid edges U, W (see
-        :func:`slrigid.pose_solvers.solve_pair`); the group with the most images first."""
+        :func:`slrigid.pose_solvers.solve_pair`); the group with the most images first.
+        ``extra``: the :meth:`composites` groups, if already made."""
         keyed = {}  # (u, w, inv_u, inv_w) -> [(order, item or None, Bos, k0, Mid)]
-        for G in self.groups + self.composites():
+        for G in self.groups + (self.composites() if extra is None else extra):
             U = self._unknown(G)
             two = (U.sum(axis=1) == 2) & (G.nalt > 0)
             for unk, rows in self._patterns(U, two):
@@ -454,14 +455,15 @@ class Propagator:
             k += len(Bos)
         return out
 
-    def single(self) -> bool:
+    def single(self, extra: list | None = None) -> bool:
         """Caliber's AX = XB rule for one unknown rigid edge X: two images whose chains agree
         beyond X up to known terms, ``P_i X K_i S = Q_i``, give ``A X = X B`` with
         ``A = P_i^-1 Q_i Q_j^-1 P_j`` and ``B = K_i K_j^-1`` (the common rest S cancels); the
-        same from the other end of the chain. Solved by AX = XB (``slrigid.pose_solvers``)."""
+        same from the other end of the chain. Solved by AX = XB (``slrigid.pose_solvers``).
+        ``extra``: the :meth:`composites` groups, if already made."""
         ids: dict = {}  # (instance, inverted, rest) -> key number, in order of appearance
         chunks = []  # (P, Q, K, scan order, key numbers) of rows
-        for G in self.groups + self.composites():
+        for G in self.groups + (self.composites() if extra is None else extra):
             U = self._unknown(G)
             has = U.any(axis=1) & (G.nalt > 0)
             if not has.any():
@@ -574,9 +576,10 @@ class Propagator:
             self.direct()
             if self.complete():
                 return guessed
-            if self.pairs():
+            extra = self.composites()  # the same for both: pairs changes nothing when it fails
+            if self.pairs(extra):
                 continue
-            if self.single():
+            if self.single(extra):
                 continue
             cands = self.unknown_rigid()
             if not cands:
