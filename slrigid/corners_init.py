@@ -169,11 +169,10 @@ def _blocks(G: np.ndarray, k: int) -> np.ndarray:
     return flat[:, idx] * sign
 
 
-def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray, steps: int = 2):
+def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
     """Normalised DLT of padded views (:func:`_padded`): ``(H (V, 3, 3) with H[2, 2] = 1,
-    bad (V,))``; a degenerate view (bad) has the identity. ``steps``: of the inverse
-    iteration for the null vector (:func:`_smallest_eigenvector`; 1: to ~1e-4, enough as a
-    start for :func:`_refine`; 2: the intrinsics start's homographies)."""
+    bad (V,))``; a degenerate view (bad) has the identity. The null vector by two steps of
+    inverse iteration (:func:`_smallest_eigenvector`)."""
     cnt = m.sum(axis=1)[:, None]
     mm = m[:, None]
     P = np.concatenate([Q[:, :2], X], axis=1)  # (V, 4, n): plane x, y, pixel u, v
@@ -189,7 +188,7 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray, steps: int = 2):
         q[:, 2] = m
         q[bad] = 0.0
         M = _blocks(_gram(q, D[:, 2], D[:, 3])[0], 3)
-        Hn = _smallest_eigenvector(M, steps).reshape(-1, 3, 3)
+        Hn = _smallest_eigenvector(M, 2).reshape(-1, 3, 3)
         Tq = np.zeros_like(Hn)
         Tq[:, 0, 0], Tq[:, 1, 1], Tq[:, 2, 2] = s[:, 0], s[:, 1], 1.0
         Tq[:, :2, 2] = -c[:, :2] * s[:, :2]
