@@ -86,15 +86,17 @@ def _pair_jacobian(U, W, eqs, L, ev=None) -> np.ndarray:
 PAIR_TOL = 1e-6
 
 
-def _pair_refine(U, W, eqs, L, iterations: int = 20):
+def _pair_refine(U, W, eqs, L, iterations: int = 20, ev=None, J=None):
     """Levenberg-Marquardt on ``B_o^-1 U M_o W = I`` (rotation [rad], translation / L);
-    returns ``(U, W, cost, J)`` with the Jacobian at the end point."""
+    returns ``(U, W, cost, J)`` with the Jacobian at the end point. ``ev``, ``J``:
+    :func:`_pair_eval` and :func:`_pair_jacobian` at the start, if known."""
     lam = 1e-3
-    ev = _pair_eval(U, W, eqs, L)
+    ev = _pair_eval(U, W, eqs, L) if ev is None else ev
     r = ev[0]
     cost = float(r @ r)
-    for _ in range(iterations):
-        J = _pair_jacobian(U, W, eqs, L, ev)
+    for it in range(iterations):
+        if it or J is None:
+            J = _pair_jacobian(U, W, eqs, L, ev)
         H, g = J.T @ J, J.T @ r
         done = False
         while True:
@@ -129,21 +131,18 @@ def _pair_linear(eqs):
     """Closed-form rotations (null space of ``X B_o - M_o Z = 0``), or None."""
     B, M = eqs
     RB, RM = B[:, :3, :3], M[:, :3, :3]
-    eye = np.eye(3)
     # A has the row blocks [kron(RB^T, I), -kron(I, RM)] per equation; its normal matrix is
-    # [[kron(sum RB RB^T, I), -K], [-K^T, kron(I, sum RM^T RM)]], K = sum kron(RB, RM)
+    # [[kron(sum RB RB^T, I), -K], [-K^T, kron(I, sum RM^T RM)]], K = sum kron(RB, RM), and
+    # with rotations the diagonal blocks are n I: its eigenvalues are n -+ the singular
+    # values s_i of K, the smallest one's vector [u_1; v_1] (the top singular vectors of K)
     K = np.einsum("nij,nkl->ikjl", RB, RM).reshape(9, 9)
-    AtA = np.empty((18, 18))
-    AtA[:9, :9] = np.kron(np.einsum("nij,nkj->ik", RB, RB), eye)
-    AtA[9:, 9:] = np.kron(eye, np.einsum("nji,njk->ik", RM, RM))
-    AtA[:9, 9:], AtA[9:, :9] = -K, -K.T
-    w, V = np.linalg.eigh(AtA)  # ascending: squared singular values of A
-    sv = np.sqrt(np.maximum(w, 0.0))
-    if sv[1] < 1e-3 * sv[-1]:
+    u, s, vt = np.linalg.svd(K)
+    n = len(RB)
+    sv0, sv1, top = (np.sqrt(max(n - x, 0.0)) for x in (s[0], s[1], -s[0]))  # of A, ascending
+    if sv1 < 1e-3 * top:
         return None
-    x = V[:, 0]
-    X = x[:9].reshape(3, 3, order="F")
-    Z = x[9:].reshape(3, 3, order="F")
+    X = u[:, 0].reshape(3, 3, order="F")
+    Z = vt[0].reshape(3, 3, order="F")
     if np.linalg.det(X) < 0:
         X, Z = -X, -Z
     return project_rotation(X).T, project_rotation(Z)
@@ -351,20 +350,24 @@ def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
         return None  # U and W are free to turn about that axis in opposite senses
     stack = (inv_T_stack(arrays[0]), arrays[1])
 
-    def start(RU):
+    def start(RU, cost: bool = True):
         RW = project_rotation(np.einsum("nji,jk,nkl->il", arrays[1][:, :3, :3], RU.T,
                                         arrays[0][:, :3, :3]))
         U, W = _pair_translations(RU, RW, arrays)
+        if not cost:
+            return None, U, W
         r = _pair_residual(U, W, stack, L)
         return float(r @ r), U, W
 
     best = None
     lin = _pair_linear(arrays)
     if lin is not None:
-        _, U, W = start(lin[0])
-        if _rank_deficient(_pair_jacobian(U, W, stack, L), DEGENERATE_AT_START):
+        U, W = start(lin[0], cost=False)[1:]
+        ev = _pair_eval(U, W, stack, L)
+        J = _pair_jacobian(U, W, stack, L, ev)
+        if _rank_deficient(J, DEGENERATE_AT_START):
             return None  # a structural freedom (e.g. one middle axis): at every point
-        best = _pair_refine(U, W, stack, L)
+        best = _pair_refine(U, W, stack, L, ev=ev, J=J)
     if best is None or (thorough and best[2] > GOOD_FIT**2 * len(eqs)):
         for _, U, W in sorted((start(R) for R in cube_rotations()), key=lambda c: c[0])[:3]:
             cand = _pair_refine(U, W, stack, L)
