@@ -44,7 +44,7 @@ from .corners_init import (
 )
 from .errors import InputError
 from .ippe import pose_candidates_cameras
-from .problem import Problem, view_poses
+from .problem import Problem
 from .propagate import Propagator, joint_motion
 
 MODES = ("auto", "hints", "corners")
@@ -152,19 +152,16 @@ def scene_size(problem: Problem, values: dict | None = None, poses: list | None 
     """Largest camera-target distance: from ``values`` (chains evaluated), else from the
     per-image ``poses``, else the hints; the target extent x 5 when none is available."""
     if values is not None:
-        T = np.array(view_poses(problem, values)).reshape(-1, 4, 4)  # batched (ChainStack)
-        d = np.linalg.norm(T[:, :3, 3], axis=1)
-        ok = np.isfinite(d) & (d > 0)
-        if ok.any():  # the largest, as np.linalg.norm of the vector itself
-            return float(np.linalg.norm(T[np.flatnonzero(ok)[np.argmax(d[ok])], :3, 3]))
-        d = []
+        st = problem.chain_stack()  # every chain at once
+        t = st.evaluate(st.pack(values))[0].reshape(-1, 4, 4)[:, :3, 3]
     else:
         if poses is None:
             poses = [ob.initial_pose for _, _, _, ob in problem.obs.iter_observations()]
-        d = [np.linalg.norm(Q[:3, 3]) for Q in poses if Q is not None]
-    d = [x for x in d if np.isfinite(x) and x > 0]
-    if d:
-        return float(max(d))
+        t = np.array([Q[:3, 3] for Q in poses if Q is not None], float).reshape(-1, 3)
+    d = np.sqrt(np.einsum("ni,ni->n", t, t))
+    ok = np.isfinite(d) & (d > 0)
+    if ok.any():  # the largest, as np.linalg.norm of the vector itself
+        return float(np.linalg.norm(t[np.flatnonzero(ok)[np.argmax(d[ok])]]))
     ext = [np.ptp(ob.target_points, axis=0).max() for _, _, _, ob in problem.obs.iter_observations()]
     return float(max(ext) * 5 if ext else 1.0)
 

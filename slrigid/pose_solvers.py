@@ -257,10 +257,11 @@ def solve_ax_xb(eqs, L: float, tol_rot: float = 1e-2):
     return ax_xb_finish(axes), axes[0]
 
 
-def ax_xb_axes(A: np.ndarray, B: np.ndarray, tol_rot: float = 1e-2, rv=None):
+def ax_xb_axes(A: np.ndarray, B: np.ndarray, tol_rot: float = 1e-2, rv=None, dof=None):
     """The cheap first half of :func:`solve_ax_xb` on stacks ``A``, ``B`` (n, 4, 4): None
     without rotational information, else ``(dof, state)`` for :func:`ax_xb_finish`.
-    ``rv``: their rotation vectors ``(alpha, beta)`` if already computed."""
+    ``rv``: their rotation vectors ``(alpha, beta)`` if already computed; ``dof``: the dof
+    if already known (:func:`ax_xb_dofs`)."""
     if rv is None:
         n = len(A)
         ab = rotvecs(np.concatenate([A[:, :3, :3], B[:, :3, :3]]))
@@ -273,8 +274,9 @@ def ax_xb_axes(A: np.ndarray, B: np.ndarray, tol_rot: float = 1e-2, rv=None):
     if not ok.all():
         A, B, al, be, nb = A[ok], B[ok], al[ok], be[ok], nb[ok]
     bu = be / nb[:, None]
-    sv = np.linalg.svd(bu, compute_uv=False)
-    dof = 0 if len(sv) > 1 and sv[1] > 0.05 * sv[0] else 2
+    if dof is None:
+        sv = np.linalg.svd(bu, compute_uv=False)
+        dof = 0 if len(sv) > 1 and sv[1] > 0.05 * sv[0] else 2
     return dof, (A, B, al, be, bu)
 
 

@@ -501,41 +501,38 @@ class Propagator:
         first = np.full(len(count), np.iinfo(np.int64).max)
         np.minimum.at(first, kid, order)
         # groups with the most images first (ties: the first in scan order); rows in scan order
-        rank = np.empty(len(count), int)
-        rank[np.lexsort((first, -count))] = np.arange(len(count))
-        sel = np.flatnonzero(count[kid] >= 2)
-        if not len(sel):
+        by_rank = np.lexsort((first, -count))
+        by_rank = by_rank[count[by_rank] >= 2]
+        if not len(by_rank):
             return False
+        rank = np.full(len(count), len(count))
+        rank[by_rank] = np.arange(len(by_rank))
+        sel = np.flatnonzero(rank[kid] < len(by_rank))
         sel = sel[np.lexsort((order[sel], rank[kid[sel]]))]
         keys = list(ids)
-        sizes = np.bincount(rank[kid[sel]], minlength=len(count))
-        sizes = sizes[sizes > 0]
-        todo_keys = [keys[k] for k in np.lexsort((first, -count)) if count[k] >= 2]
-        todo = [(key[0][0], key[0][1], int(size)) for key, size in zip(todo_keys, sizes, strict=True)]
+        sizes = count[by_rank].tolist()
+        todo = [keys[k][0] for k in by_rank.tolist()]  # (instance, inverted) per group
         P, Q, K = P[sel], Q[sel], K[sel]
         # the relative motions of every group at once: A = G_a G_b^-1, B = K_a K_b^-1
-        Gm, Km = inv_T_stack(P) @ Q, K
-        idx, start = [], 0
-        for _, _, size in todo:
-            idx.append(_pairings(size) + start)
-            start += size
-        ia, ib = np.concatenate(idx, axis=1)
-        A, B = Gm[ia] @ inv_T_stack(Gm[ib]), Km[ia] @ inv_T_stack(Km[ib])
+        Gm = inv_T_stack(P) @ Q
+        offsets = np.cumsum([0] + sizes[:-1])
+        idx = [_pairings(size) for size in sizes]
+        ia, ib = np.concatenate(idx, axis=1) + np.repeat(offsets, [x.shape[1] for x in idx])
+        A, B = Gm[ia] @ inv_T_stack(Gm)[ib], K[ia] @ inv_T_stack(K)[ib]
         rv = rotvecs(np.concatenate([A[:, :3, :3], B[:, :3, :3]]))
         na = len(A)
-        starts = np.cumsum([0] + [pairs.shape[1] for pairs in idx[:-1]])
-        dofs = ax_xb_dofs(rv[:na], rv[na:], starts)
-        best, lo = None, 0
-        for (inst, inv, _), pairs, dof in zip(todo, idx, dofs, strict=True):
-            hi = lo + pairs.shape[1]
-            if best is not None and best[1] == 0:
-                break  # a fully determined edge found; take it
-            sl, lo = slice(lo, hi), hi
+        bounds = np.cumsum([0] + [pairs.shape[1] for pairs in idx])
+        dofs = ax_xb_dofs(rv[:na], rv[na:], bounds[:-1])
+        best = None
+        for g, dof in enumerate(dofs):
             if dof is None or (best is not None and dof >= best[1]):
                 continue  # no rotational information, or no better than the best so far
-            axes = ax_xb_axes(A[sl], B[sl], rv=(rv[:na][sl], rv[na:][sl]))
-            X = ax_xb_finish((dof, axes[1]))
+            sl = slice(bounds[g], bounds[g + 1])
+            inst, inv = todo[g]
+            X = ax_xb_finish(ax_xb_axes(A[sl], B[sl], rv=(rv[:na][sl], rv[na:][sl]), dof=dof))
             best = (inst, dof, inv_T(X) if inv else X)
+            if dof == 0:
+                break  # a fully determined edge found; take it
         if best is None:
             return False
         self.est[best[0]] = best[2]
