@@ -8,6 +8,7 @@ against rotation (rotation [rad] + translation / L).
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 
@@ -31,10 +32,19 @@ def cube_rotations() -> list[np.ndarray]:
 
 
 def _exp(xi: np.ndarray) -> np.ndarray:
-    w = xi[:3]
-    th = np.linalg.norm(w)
-    R = np.eye(3) if th < 1e-12 else rot_axis_angle(w / th, th)
-    return make_T(R, xi[3:])
+    """``[exp(w), v]`` of a 6-vector ``(w, v)``: Rodrigues' formula on Python floats (a step
+    of the hand-eye refinement; :func:`rot_axis_angle` computes the same, in ~5x the time)."""
+    x, y, z, t0, t1, t2 = map(float, xi[:6])
+    th = math.sqrt(x * x + y * y + z * z)
+    if th < 1e-12:
+        return np.array([[1.0, 0, 0, t0], [0, 1.0, 0, t1], [0, 0, 1.0, t2], [0, 0, 0, 1.0]])
+    x, y, z = x / th, y / th, z / th
+    s, c = math.sin(th), 1.0 - math.cos(th)
+    return np.array([
+        [1.0 + c * (x * x - 1.0), c * x * y - s * z, c * x * z + s * y, t0],
+        [c * x * y + s * z, 1.0 + c * (y * y - 1.0), c * y * z - s * x, t1],
+        [c * x * z - s * y, c * y * z + s * x, 1.0 + c * (z * z - 1.0), t2],
+        [0.0, 0.0, 0.0, 1.0]])
 
 
 def _pair_eval(U, W, eqs, L):
@@ -135,11 +145,12 @@ def _pair_linear(eqs):
     # [[kron(sum RB RB^T, I), -K], [-K^T, kron(I, sum RM^T RM)]], K = sum kron(RB, RM), and
     # with rotations the diagonal blocks are n I: its eigenvalues are n -+ the singular
     # values s_i of K, the smallest one's vector [u_1; v_1] (the top singular vectors of K)
-    K = np.einsum("nij,nkl->ikjl", RB, RM).reshape(9, 9)
-    u, s, vt = np.linalg.svd(K)
     n = len(RB)
-    sv0, sv1, top = (np.sqrt(max(n - x, 0.0)) for x in (s[0], s[1], -s[0]))  # of A, ascending
-    if sv1 < 1e-3 * top:
+    K = (RB.reshape(n, 9).T @ RM.reshape(n, 9)).reshape(3, 3, 3, 3).transpose(0, 2, 1, 3)
+    u, s, vt = np.linalg.svd(K.reshape(9, 9))
+    # of A: the second smallest and the largest singular value
+    second, top = (np.sqrt(max(n - x, 0.0)) for x in (s[1], -s[0]))
+    if second < 1e-3 * top:
         return None
     X = u[:, 0].reshape(3, 3, order="F")
     Z = vt[0].reshape(3, 3, order="F")

@@ -115,6 +115,40 @@ def test_solve_pair_refuses_a_middle_motion_about_one_axis():
     assert np.allclose(sol[0], U, atol=1e-6) and np.allclose(sol[1], W, atol=1e-6)
 
 
+def _pair_linear_18(B, M):
+    """The closed form of ``X B_o = M_o Z`` the long way: the null vector of the 18 x 18
+    normal matrix of the stacked Kronecker rows."""
+    rows = [np.hstack([np.kron(b[:3, :3].T, np.eye(3)), -np.kron(np.eye(3), m[:3, :3])])
+            for b, m in zip(B, M, strict=True)]
+    A = np.vstack(rows)
+    x = np.linalg.eigh(A.T @ A)[1][:, 0]
+    X, Z = x[:9].reshape(3, 3, order="F"), x[9:].reshape(3, 3, order="F")
+    if np.linalg.det(X) < 0:
+        X, Z = -X, -Z
+    return project_rotation(X).T, project_rotation(Z)
+
+
+def test_pair_closed_form_is_the_null_vector_of_the_kronecker_rows():
+    """``_pair_linear`` (a 9 x 9 SVD) gives the rotations of the 18 x 18 formulation, and
+    the true U, W on exact data; ``_exp`` is Rodrigues' formula."""
+    from slrigid.pose_solvers import _exp, _pair_linear
+
+    rng = np.random.default_rng(11)
+    for n in (3, 6, 12):
+        U, W = _rand_pose(rng), _rand_pose(rng)
+        M = np.array([_rand_pose(rng) for _ in range(n)])
+        B = np.array([U @ m @ W for m in M])
+        RU, RW = _pair_linear((B, M))
+        assert np.allclose(RU, U[:3, :3], atol=1e-9) and np.allclose(RW, W[:3, :3], atol=1e-9)
+        Bn = np.array([b @ _near(rng, np.eye(4), 3.0, 0.0) for b in B])  # noisy: not exact
+        got, ref = _pair_linear((Bn, M)), _pair_linear_18(Bn, M)
+        assert np.allclose(got[0], ref[0], atol=1e-9) and np.allclose(got[1], ref[1], atol=1e-9)
+        assert not np.allclose(got[0], U[:3, :3], atol=1e-6)
+    for xi in rng.normal(size=(20, 6)) * np.array([[2.0] * 3 + [1.0] * 3]):
+        th = np.linalg.norm(xi[:3])
+        assert np.allclose(_exp(xi), make_T(rot_axis_angle(xi[:3] / th, th), xi[3:]), atol=1e-14)
+
+
 def _truth_problem(name, seed):
     rig = make_rig(name, seed=seed, noise_px=0.0)
     s = setup_from_dict(rig["setup"], "setup")
