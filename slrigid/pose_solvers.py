@@ -184,16 +184,13 @@ def robust_picks(problems: list[list[list[np.ndarray]]], L: float, tol: float = 
     wins (ties: earlier alternatives, i.e. the better PnP fits, then earlier images), then
     each image takes its alternative closest to it. ``problems``: many such lists of images'
     alternatives, solved independently; those of one shape (images x alternatives, padded)
-    are stacked and solved together. Returns the choice per image of each problem."""
+    are stacked and solved together (:func:`robust_picks_padded`). Returns the choice per
+    image of each problem."""
     out = [None] * len(problems)
     shapes: dict = {}
     for i, groups in enumerate(problems):
         shapes.setdefault((len(groups), max(len(g) for g in groups)), []).append(i)
     for (G, A), which in shapes.items():
-        if G == 1 or A == 1:
-            for i in which:
-                out[i] = [0] * G
-            continue
         n = len(which)
         C = np.tile(np.eye(4), (n, G, A, 1, 1))
         valid = np.zeros((n, G, A), bool)
@@ -201,27 +198,31 @@ def robust_picks(problems: list[list[list[np.ndarray]]], L: float, tol: float = 
             for g, alts in enumerate(problems[i]):
                 C[b, g, : len(alts)] = alts
                 valid[b, g, : len(alts)] = True
-        C, valid = C.reshape(n, G * A, 4, 4), valid.reshape(n, G * A)
-        R, t = C[..., :3, :3].reshape(n, G * A, 9), np.ascontiguousarray(C[..., :3, 3])
-        cos = (R @ R.transpose(0, 2, 1) - 1.0) / 2.0  # trace(R_a^T R_b) = <R_a, R_b>
-        tt = np.einsum("nai,nai->na", t, t)
-        d2 = tt[:, :, None] + tt[:, None, :] - 2.0 * (t @ t.transpose(0, 2, 1))
-        D = np.arccos(np.clip(cos, -1.0, 1.0)) + np.sqrt(np.maximum(d2, 0.0)) / L
-        D[~(valid[:, None, :] & valid[:, :, None])] = np.inf
-        D4 = D.reshape(n, G * A, G, A)
-        per_group = D4[..., 0]  # (problem, candidate, group): the image's closest alternative
-        for a in range(1, A):
-            per_group = np.minimum(per_group, D4[..., a])
-        support = (per_group < tol).sum(axis=2) - 1  # minus the candidate's own group
-        alt = np.tile(np.arange(A), G)
-        idx = np.arange(G * A)
-        # most support, then the earlier alternative, then the earlier image
-        rank = (-support * A + alt[None]) * (G * A) + idx[None]
-        best = np.argmin(np.where(valid, rank, np.iinfo(np.int64).max), axis=1)
-        Db = D[np.arange(n), best].reshape(n, G, A)
-        for b, i in enumerate(which):
-            out[i] = [int(k) for k in np.argmin(Db[b], axis=1)]
+        for b, k in zip(which, robust_picks_padded(C, valid, L, tol).tolist(), strict=True):
+            out[b] = k
     return out
+
+
+def robust_picks_padded(C: np.ndarray, valid: np.ndarray, L: float, tol: float = 0.15) -> np.ndarray:
+    """:func:`robust_picks` of ``n`` problems of one shape: ``C`` (n, images, alternatives,
+    4, 4) padded, ``valid`` (n, images, alternatives) True on the real alternatives (every
+    image has its first). Returns the choice per image (n, images)."""
+    n, G, A = valid.shape
+    if G == 1 or A == 1:
+        return np.zeros((n, G), int)
+    C, valid = C.reshape(n, G * A, 4, 4), valid.reshape(n, G * A)
+    R, t = C[..., :3, :3].reshape(n, G * A, 9), np.ascontiguousarray(C[..., :3, 3])
+    cos = (R @ R.transpose(0, 2, 1) - 1.0) / 2.0  # trace(R_a^T R_b) = <R_a, R_b>
+    tt = np.einsum("nai,nai->na", t, t)
+    d2 = tt[:, :, None] + tt[:, None, :] - 2.0 * (t @ t.transpose(0, 2, 1))
+    D = np.arccos(np.clip(cos, -1.0, 1.0)) + np.sqrt(np.maximum(d2, 0.0)) / L
+    D[~(valid[:, None, :] & valid[:, :, None])] = np.inf
+    per_group = D.reshape(n, G * A, G, A).min(axis=3)  # (problem, candidate, image): its closest
+    support = (per_group < tol).sum(axis=2) - 1  # minus the candidate's own group
+    # most support, then the earlier alternative, then the earlier image
+    rank = (-support * A + np.tile(np.arange(A), G)[None]) * (G * A) + np.arange(G * A)[None]
+    best = np.argmin(np.where(valid, rank, np.iinfo(np.int64).max), axis=1)
+    return np.argmin(D[np.arange(n), best].reshape(n, G, A), axis=2)
 
 
 def average_pose_stacks(stacks: list[np.ndarray]) -> np.ndarray:
@@ -232,10 +233,20 @@ def average_pose_stacks(stacks: list[np.ndarray]) -> np.ndarray:
     starts = np.r_[0, np.cumsum(n)[:-1]]
     S = np.add.reduceat(allT[:, :3, :3], starts, axis=0)
     t = np.add.reduceat(allT[:, :3, 3], starts, axis=0) / n[:, None]
+    return _chordal(S, t)
+
+
+def average_pose_array(T: np.ndarray) -> np.ndarray:
+    """:func:`average_pose_stacks` of stacks of one length: ``T`` (n, m, 4, 4) -> (n, 4, 4)."""
+    return _chordal(T[:, :, :3, :3].sum(axis=1), T[:, :, :3, 3].mean(axis=1))
+
+
+def _chordal(S: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Poses with the rotations nearest ``S`` (n, 3, 3) and the translations ``t`` (n, 3)."""
     U, _, Vt = np.linalg.svd(S)
     d = np.sign(np.linalg.det(U @ Vt))
     U[:, :, 2] *= d[:, None]
-    out = np.zeros((len(stacks), 4, 4))
+    out = np.zeros((len(S), 4, 4))
     out[:, :3, :3] = U @ Vt
     out[:, :3, 3] = t
     out[:, 3, 3] = 1.0

@@ -24,14 +24,14 @@ import numpy as np
 from .factors.chain import inv_T, inv_T_stack, joint_matrix
 from .kinematics import make_T, scalar_joint_stack
 from .pose_solvers import (
-    average_pose_stacks,
+    average_pose_array,
     ax_xb_axes,
     ax_xb_dofs,
     ax_xb_finish,
     cube_rotations,
     pairings,
     pose_distances,
-    robust_picks,
+    robust_picks_padded,
     rotvecs,
     solve_pair,
 )
@@ -276,14 +276,14 @@ class Propagator:
                     seen.append(inst)
         return seen
 
-    def set_estimates(self, insts: list, stacks: list) -> None:
-        """Each instance's estimate: the average of its stack of estimates (n, 4, 4) (for a
-        joint, only the joint's own motion of it)."""
-        for inst, T in zip(insts, average_pose_stacks(stacks), strict=True):
+    def set_estimates(self, insts: list, T: np.ndarray) -> None:
+        """Each instance's estimate ``T`` (len, 4, 4) (for a joint, only the joint's own
+        motion of it)."""
+        for inst, X in zip(insts, T, strict=True):
             j = self.p.setup.frame(inst[0]).joint
             if j.is_scalar_joint:
-                T = joint_matrix(j.type, np.asarray(j.axis, float), joint_motion(j, T))
-            self.est[inst] = T
+                X = joint_matrix(j.type, np.asarray(j.axis, float), joint_motion(j, X))
+            self.est[inst] = X
 
     def repick(self) -> None:
         """Once every edge has an estimate: each image takes the PnP alternative closest to
@@ -305,10 +305,12 @@ class Propagator:
     def direct(self) -> bool:
         """An image whose chain has exactly one unknown instance gives it,
         ``U = A^-1 Q B^-1``; the estimates of an instance from all such images are averaged
-        (the PnP alternative of each chosen by :func:`robust_picks`). Repeated."""
+        (the PnP alternative of each chosen by :func:`robust_picks`, the images in their
+        order). Repeated."""
         any_progress = False
         while True:
-            cands = defaultdict(list)  # instance -> [(item, [estimate per alternative])]
+            blocks = []  # (estimates (m, A, 4, 4), alternatives, items, instance numbers)
+            ids: dict = {}  # instance -> number, in order of appearance
             for G in self.groups:
                 U = self._unknown(G)
                 one = (U.sum(axis=1) == 1) & (G.nalt > 0)
@@ -320,21 +322,28 @@ class Propagator:
                     Us = Ai[:, None] @ G.Q[rows] @ Bi[:, None]
                     if p.inv:
                         Us = inv_T_stack(Us.reshape(-1, 4, 4)).reshape(Us.shape)
-                    for r, Ur in zip(rows, Us, strict=True):
-                        inst = p.inst if p.kind == "rigid" else p.insts[r]
-                        cands[inst].append((int(G.items[r]), list(Ur[: G.nalt[r]])))
-            if not cands:
+                    if p.kind == "rigid":
+                        num = np.full(len(rows), ids.setdefault(p.inst, len(ids)))
+                    else:
+                        num = np.array([ids.setdefault(p.insts[r], len(ids)) for r in rows])
+                    blocks.append((Us, G.nalt[rows], G.items[rows], num))
+            if not blocks:
                 return any_progress
-            insts = list(cands)
-            for group in cands.values():
-                group.sort(key=lambda g: g[0])
-            choices = robust_picks([[ts for _, ts in cands[i]] for i in insts], self.L)
-            chosen = []
-            for inst, choice in zip(insts, choices, strict=True):
-                for (n, _), k in zip(cands[inst], choice, strict=True):
-                    self.choice[n] = k
-                chosen.append(np.array([ts[k] for (_, ts), k in zip(cands[inst], choice, strict=True)]))
-            self.set_estimates(insts, chosen)
+            Us, nalt, items, num = (np.concatenate([b[k] for b in blocks]) for k in range(4))
+            order = np.lexsort((items, num))  # by instance, then image
+            size = np.bincount(num)
+            starts = np.r_[0, np.cumsum(size)[:-1]]
+            width = np.maximum.reduceat(nalt[order], starts)
+            insts = list(ids)
+            for shape in sorted(set(zip(size.tolist(), width.tolist(), strict=True))):
+                js = np.flatnonzero((size == shape[0]) & (width == shape[1]))
+                rows = order[starts[js][:, None] + np.arange(shape[0])]  # (n, images)
+                C = Us[rows][:, :, : shape[1]]
+                valid = np.arange(shape[1]) < nalt[rows][..., None]
+                pick = robust_picks_padded(C, valid, self.L)
+                self.choice[items[rows]] = pick
+                self.set_estimates([insts[j] for j in js], average_pose_array(
+                    np.take_along_axis(C, pick[:, :, None, None, None], axis=2)[:, :, 0]))
             any_progress = True
 
     def composites(self) -> list:
