@@ -12,8 +12,9 @@ the cross product gives two equations per corner that are linear in ``H`` and ``
 ``(A + lam B) h = 0``. With one ``lam`` shared by all the views of a lens and one ``H`` per
 view, the least-squares residual of view ``v`` at ``lam`` is the smallest eigenvalue of
 ``M0 + lam M1 + lam^2 M2`` (``M0 = A'A``, ``M1 = A'B + B'A``, ``M2 = B'B``, 9 x 9), so
-``lam`` is a 1-D minimisation of the summed eigenvalues: a coarse grid, then parabola
-steps (:func:`lambdas`, every lens of a rig at once, each evaluation one stacked batch).
+``lam`` is a 1-D minimisation of the summed eigenvalues: a coarse grid, then Newton steps
+with exact derivatives (:func:`lambdas`, every lens of a rig at once, each evaluation one
+stacked batch).
 
 The undistorted corners then go to Zhang's closed form for ``f``, and the division model is
 converted to Cal3DS2's ``k1, k2`` (``x_d = x_u (1 + k1 rho^2 + k2 rho^4)``, ``rho`` in focal
@@ -23,13 +24,14 @@ calibration.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 LAM_BOUND = 1.5  #: |lam| searched [1 / half-diagonal^2]; -1 folds the image corner to 0
 GRID = 9  #: coarse grid points over [-LAM_BOUND, LAM_BOUND]
 MAX_VIEWS = 8  #: views used (evenly spread over the list): lam is a property of the lens
-PARABOLA_STEPS = 8  #: at most, after the grid
-PARABOLA_H = 1e-3  #: spacing of a parabola step's three points [1 / half-diagonal^2]
+NEWTON_STEPS = 8  #: at most, after the grid
 LAM_STEP = 1e-4  #: Newton stops after a step below this on every lens (the next: ~its square)
 
 
@@ -144,59 +146,158 @@ def smallest_eigenpairs(M: np.ndarray, x: np.ndarray | None = None, steps: int =
     return rq[-1], x
 
 
-def _vertex(x, h, cm, c0, cp, lo, hi, fallback):
-    """The vertex of the parabola through ``(x - h, cm), (x, c0), (x + h, cp)`` where it is
-    convex and inside ``[lo, hi]`` (to within :data:`LAM_STEP`), else ``fallback``."""
-    with np.errstate(all="ignore"):
-        curv = cm - 2.0 * c0 + cp
-        v = x + 0.5 * h * (cm - cp) / curv
-    ok = np.isfinite(v) & (curv > 0) & (v >= lo - LAM_STEP) & (v <= hi + LAM_STEP)
-    return np.where(ok, np.clip(v, lo - LAM_STEP, hi + LAM_STEP), fallback)
+# The grid values near the grid's best are fitted by the polynomial of degree 6 through the 7
+# grid points around it (a window of the grid, shifted inward at the ends); the start is that
+# polynomial's minimum. _FIT[w] maps the GRID values to the coefficients of the polynomial's
+# first (6) and second (5) derivatives in t = (lam - _GRID[w + 3]) / spacing, lowest first.
+_GRID = np.linspace(-LAM_BOUND, LAM_BOUND, GRID)
+_GRID_L = _GRID.tolist()
+_SPACING = _GRID_L[1] - _GRID_L[0]
+_LG = _GRID[:, None, None, None]
+_LAST = np.eye(9)[:, 8:]  # the last axis, a column
+
+
+def _fit_matrices() -> np.ndarray:
+    """:data:`_FIT`: (GRID - 6, 11, GRID)."""
+    a = np.linalg.inv(np.vander(np.arange(-3.0, 4.0), 7, increasing=True))  # values -> coeffs
+    out = np.zeros((GRID - 6, 11, GRID))
+    for w in range(GRID - 6):
+        out[w, :6, w:w + 7] = np.arange(1.0, 7.0)[:, None] * a[1:]
+        out[w, 6:, w:w + 7] = (np.arange(1.0, 6.0) * np.arange(2.0, 7.0))[:, None] * a[2:]
+    return out
+
+
+_FIT = _fit_matrices()
+_COLS = np.array([2.0, 1.0])
+
+
+def _start(k: int, f: list, fit: list) -> float:
+    """The start of the search of a lens whose grid values are ``f`` (GRID), best at ``k``
+    (0 < k < GRID - 1): the minimum in [k - 1, k + 1] of the degree-6 polynomial through the 7
+    grid values around ``k`` (``fit``: its derivatives' coefficients, :data:`_FIT`), by Newton
+    from the vertex of the parabola through ``k`` and its neighbours; that vertex (or the grid
+    point) where the polynomial has no minimum there."""
+    cm, c0, cp = f[k - 1], f[k], f[k + 1]
+    curv = cm - 2.0 * c0 + cp
+    t = 0.5 * (cm - cp) / curv if curv > 0 else 0.0
+    t = t if -1.0 <= t <= 1.0 else 0.0
+    j = min(max(k, 3), GRID - 4)  # the window's centre
+    b0, b1, b2, b3, b4, b5, c0, c1, c2, c3, c4 = fit
+    s = t + (k - j)
+    for _ in range(8):
+        d1 = b0 + s * (b1 + s * (b2 + s * (b3 + s * (b4 + s * b5))))
+        d2 = c0 + s * (c1 + s * (c2 + s * (c3 + s * c4)))
+        if not d2 > 0:
+            break
+        s -= d1 / d2
+        if not -1.0 <= s - (k - j) <= 1.0:
+            break
+        if abs(d1) <= 1e-10 * d2:
+            return _GRID_L[j] + _SPACING * s
+    return _GRID_L[k] + _SPACING * t
 
 
 def lambdas(M0: np.ndarray, M1: np.ndarray, M2: np.ndarray, group: np.ndarray, n_groups: int,
             ) -> np.ndarray:
     """The division parameter of each of ``n_groups`` lenses, from the moments (V, 9, 9) of
     their views (``group`` (V,): the lens of each view): the minimum over [-LAM_BOUND,
-    LAM_BOUND] of the lens's summed smallest eigenvalues (divided by the trace of its summed
-    ``M0``). A grid of :data:`GRID` points; from the vertex of the parabola through the
-    grid's best and its neighbours, parabola steps through three points
-    :data:`PARABOLA_H` apart (Newton's step, the derivatives by central differences) inside
-    the neighbours, until every lens's step is below :data:`LAM_STEP`; all lenses at once,
-    each evaluation one stacked ``eigvalsh``. The grid's best if that is lower."""
-    member = np.zeros((len(group), n_groups))
-    member[np.arange(len(group)), group] = 1.0
-    scale = np.maximum(np.einsum("vii,vg->g", M0, member), 1e-300)
+    LAM_BOUND] of the lens's summed smallest eigenvalues ``F(lam)``.
 
+    A grid of :data:`GRID` points (one inverse-iteration step from the last axis per view and
+    point: each value to ~1e-3) picks the lowest basin, between the best grid point's
+    neighbours; the minimum of the degree-6 polynomial through the 7 grid values around the
+    best (:func:`_start`; within 3e-5 of the minimum on the shared and synthetic rigs) starts
+    Newton's method on ``F`` inside those neighbours, with exact derivatives, all lenses at
+    once, until every lens's step is below :data:`LAM_STEP` (on the rigs: one step). The
+    grid's best if that is lower.
+
+    The derivatives: with ``u`` the eigenvector of ``M = M0 + lam M1 + lam^2 M2``, ``mu`` its
+    eigenvalue, ``D = M1 + 2 lam M2``, ``r = (I - u u') D u``: ``mu' = u'Du`` and ``mu'' =
+    2 u'M2u - 2 r'(M - mu)^+ r``. The two terms of ``mu''`` nearly cancel (by a factor ~1e5
+    on the shared two_arm gantry: the eigenvector turns fast with ``lam``), and ``mu'`` is as
+    sensitive to an error in ``u``, so the step is Newton's on (``lam``, the views'
+    eigenvectors) jointly: one solve of the bordered system ``[M - mu, u; u', 0]`` for ``r``
+    and the eigen-residual ``rho = (M - mu) u`` gives ``(M - mu)^+`` of both, the gradient
+    ``sum(mu' - 2 r'(M - mu)^+ rho)`` (``mu'`` corrected for the error in ``u`` to first
+    order), the second derivative exactly, and the next eigenvectors to first order. ``u``
+    comes from one inverse-iteration step on the first step and after a step above 1e-3
+    (where that first order is not enough)."""
     V = len(group)
-    grid = np.linspace(-LAM_BOUND, LAM_BOUND, GRID)
-    lg = grid[:, None, None, None]
-    vals, xg = smallest_eigenpairs((M0 + lg * (M1 + lg * M2)).reshape(-1, 9, 9), steps=1)
-    vals = vals.reshape(GRID, V) @ member / scale  # (GRID, groups): to ~1e-3, for the argmin
+    member = np.eye(n_groups)[group]  # (V, G)
+    shift = 1e-14 * M0.reshape(V, 81)[:, ::10].sum(axis=1)  # keeps the solves regular
+    M0s = M0.copy()
+    M0s.reshape(V, 81)[:, ::10] += shift[:, None]
+    # the grid: the Rayleigh quotient z_9 / z'z of z = (M0s + ...)^-1 e_9 (of M + shift I: the
+    # shift is the same at every grid point, and 4e-5 or less of the eigenvalues on the rigs)
+    z = np.linalg.solve(M0s + _LG * (M1 + _LG * M2), _LAST)  # (GRID, V, 9, 1)
+    vals = (z[:, :, 8, 0] / np.einsum("gvij,gvij->gv", z, z)) @ member  # (GRID, G)
     i = np.argmin(vals, axis=0)
-    cols = np.arange(n_groups)
-    best = vals[i, cols]
-    lo, hi = grid[np.maximum(i - 1, 0)], grid[np.minimum(i + 1, GRID - 1)]
-    j = np.clip(i, 1, GRID - 2)
-    lam = _vertex(grid[j], grid[1] - grid[0], vals[j - 1, cols], vals[j, cols], vals[j + 1, cols],
-                  lo, hi, grid[i])
-    lam = np.where((i > 0) & (i < GRID - 1), lam, grid[i])
-    x = np.tile(xg.reshape(GRID, V, 9)[i[group], np.arange(V)], (3, 1))  # warm starts
-    cost = best
-    T0, T1, T2 = (np.tile(M, (3, 1, 1)) for M in (M0, M1, M2))
-    for _ in range(PARABOLA_STEPS):
-        lv = (lam[group] + PARABOLA_H * np.array([-1.0, 0.0, 1.0])[:, None]).reshape(-1, 1, 1)
-        c, x = smallest_eigenpairs(T0 + lv * (T1 + lv * T2), x)
-        c = c.reshape(3, V) @ member / scale
-        cost = c[1]
-        lo = np.where(c[2] < c[0], np.maximum(lo, lam), lo)  # the minimum is inside [lo, hi]
-        hi = np.where(c[0] < c[2], np.minimum(hi, lam), hi)
-        new = _vertex(lam, PARABOLA_H, c[0], c[1], c[2], lo, hi, 0.5 * (lo + hi))
-        done = (np.abs(new - lam) <= LAM_STEP).all()
-        lam = new  # when done: within ~ the square of the last step of the minimum
-        if done:
-            break
-    return np.where(cost <= best, lam, grid[i])
+    x = z[i[group], np.arange(V)]  # (V, 9, 1) warm starts
+    ks = i.tolist()
+    fits = (_FIT @ vals).transpose(0, 2, 1).tolist()  # [window][lens]: the polynomials
+    lam, lo, hi, best = [], [], [], []
+    for g, (k, f) in enumerate(zip(ks, vals.T.tolist(), strict=True)):
+        best.append(f[k])
+        lo.append(_GRID_L[max(k - 1, 0)])
+        hi.append(_GRID_L[min(k + 1, GRID - 1)])
+        inner = 0 < k < GRID - 1
+        lam.append(_start(k, f, fits[min(max(k, 3), GRID - 4) - 3][g]) if inner else _GRID_L[k])
+    # Newton's steps
+    DD = np.empty((V, 2, 9, 9))  # D, M2
+    DD[:, 1] = M2
+    T = np.empty((V, 9, 9))
+    K = np.zeros((V, 10, 10))  # the bordered matrix
+    Ms = K[:, :9, :9]
+    diag = K.reshape(V, 100)[:, 0:89:11]
+    R = np.zeros((V, 10, 2))  # its right-hand sides: D u, M u (their u-components do not count)
+    inverse = True
+    try:
+        for _ in range(NEWTON_STEPS):
+            lc = np.array(lam)[group][:, None, None]
+            np.multiply(lc, M2, out=T)
+            np.add(M1, T, out=DD[:, 0])
+            np.multiply(lc, DD[:, 0], out=Ms)
+            Ms += M0s  # M + shift I
+            DD[:, 0] += T  # D
+            if inverse:  # z = Ms^-1 x, u = z / |z|: Ms u = x / |z|, mu + shift = z'x / z'z
+                z = np.linalg.solve(Ms, x)
+                zz = np.einsum("vij,vij->v", z, z)
+                mu = np.einsum("vij,vij->v", z, x) / zz
+                w = zz ** -0.5
+                u = z * w[:, None, None]
+                np.multiply(x[:, :, 0], w[:, None], out=R[:, :9, 1])
+            else:  # the predicted eigenvectors
+                u = x * (np.einsum("vij,vij->v", x, x) ** -0.5)[:, None, None]
+                R[:, :9, 1:] = Ms @ u
+                mu = np.einsum("vi,vi->v", R[:, :9, 1], u[:, :, 0])
+            DU = DD @ u[:, None]  # (V, 2, 9, 1): D u, M2 u
+            q = np.einsum("vkij,vij->vk", DU, u)  # mu', u'M2u
+            diag -= mu[:, None]  # M - mu
+            K[:, :9, 9] = K[:, 9, :9] = u[:, :, 0]
+            R[:, :9, 0] = DU[:, 0, :, 0]
+            Y = np.linalg.solve(K, R)[:, :9]  # (M - mu)^+ (r, rho)
+            q -= np.einsum("vi,vik->vk", R[:, :9, 0], Y)[:, ::-1] * _COLS
+            cost = (mu @ member).tolist()  # F + the shifts
+            d1, d2 = (q.T @ member).tolist()  # F', F'' / 2
+            new = []
+            for g, l in enumerate(lam):  # Newton's step inside [lo, hi], else bisection
+                if d1[g] < 0:
+                    lo[g] = max(lo[g], l)
+                elif d1[g] > 0:
+                    hi[g] = min(hi[g], l)
+                v = l - 0.5 * d1[g] / d2[g] if d2[g] > 0 else math.nan
+                new.append(v if lo[g] - LAM_STEP <= v <= hi[g] + LAM_STEP else 0.5 * (lo[g] + hi[g]))
+            dl = [a - b for a, b in zip(new, lam, strict=True)]
+            lam = new  # when done: within ~ the square of the last step of the minimum
+            step = max(map(abs, dl))
+            if step <= LAM_STEP:
+                break
+            inverse = step > 1e-3
+            x = u - Y[:, :, 1:] - Y[:, :, :1] * np.array(dl)[group][:, None, None]
+    except np.linalg.LinAlgError:  # a degenerate eigenvalue: where the search got to
+        return np.array(lam)
+    return np.array([l if c <= b else _GRID_L[k]
+                     for l, c, b, k in zip(lam, cost, best, ks, strict=True)])
 
 
 def undistort(uv: np.ndarray, lam: float, c, S: float) -> np.ndarray:
