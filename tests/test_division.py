@@ -146,3 +146,101 @@ def test_smallest_eigenpairs_match_eigh():
     E, U = np.linalg.eigh(M)
     np.testing.assert_allclose(val, E[:, 0], rtol=1e-8, atol=1e-14 * np.trace(M, axis1=1, axis2=2).max())
     np.testing.assert_allclose(np.abs(np.einsum("vi,vi->v", vec, U[:, :, 0])), 1.0, atol=1e-10)
+
+
+def _exact_minimum(M0, M1, M2, lo, hi):
+    """The zero of the summed eigenvalues' derivative ``sum u'(M1 + 2 lam M2)u`` in [lo, hi]
+    (``np.linalg.eigh``'s eigenvectors; the derivative increasing there), by bisection."""
+    for _ in range(60):
+        lam = 0.5 * (lo + hi)
+        u = np.linalg.eigh(M0 + lam * M1 + lam * lam * M2)[1][:, :, 0]
+        d = np.einsum("vi,vij,vj->", u, M1 + 2 * lam * M2, u)
+        lo, hi = (lam, hi) if d < 0 else (lo, lam)
+    return 0.5 * (lo + hi)
+
+
+def _two_basins(a, b, e_a, e_b, n_views=4, seed=0):
+    """Moments whose summed smallest eigenvalue has two basins, near ``a`` (depth ~``e_a``)
+    and near ``b``: per view ``(A + lam B)'(A + lam B) + N`` in a random basis, ``A + lam B``
+    near ``diag((lam - a) s, 1, 1, 1, (lam - b) s, 1, ...)`` (the smallest eigenvalue switches
+    between the two diagonal entries that vanish at ``a`` and ``b``; ``N`` lifts them by
+    ``e_a``, ``e_b``), with a small random coupling so that the eigenvectors turn with
+    ``lam``."""
+    rng = np.random.default_rng(seed)
+    s = np.sqrt(0.3)
+    out = [[], [], []]
+    for _ in range(n_views):
+        A = np.diag([-a * s, 1, 1, 1, -b * s, 1, 1, 1, 1]) + 0.02 * rng.normal(size=(9, 9))
+        B = np.diag([s, 0, 0, 0, s, 0, 0, 0, 0]) + 0.02 * rng.normal(size=(9, 9))
+        N = np.zeros((9, 9))
+        N[0, 0], N[4, 4] = e_a, e_b
+        Q = np.linalg.qr(rng.normal(size=(9, 9)))[0]
+        for k, Mk in enumerate((A.T @ A + N, A.T @ B + B.T @ A, B.T @ B)):
+            out[k].append(Q.T @ Mk @ Q)
+    return [np.array(m) for m in out]
+
+
+@pytest.mark.parametrize("a,b", [(-0.8, 0.3), (0.9, -0.2)])
+def test_lambdas_finds_the_lower_of_two_minima(a, b):
+    """Of two local minima the lower one (near ``a``), to 1e-6, though the other one (near
+    ``b``) is nearer the middle of the range, where a local search would start."""
+    from slrigid.division import lambdas
+
+    M = _two_basins(a, b, 1e-3, 4e-3)
+    grid = np.linspace(-1.5, 1.5, 601)
+    g = grid[:, None, None, None]
+    cost = np.linalg.eigvalsh(M[0] + g * M[1] + g * g * M[2])[..., 0].sum(axis=1)
+    mins = np.flatnonzero((cost[1:-1] < cost[:-2]) & (cost[1:-1] < cost[2:])) + 1
+    assert len(mins) == 2 and abs(grid[mins] - b).min() < 0.05  # two basins, one near b
+    k = np.argmin(cost)
+    assert abs(grid[k] - a) < 0.05 and cost[k] < 0.5 * cost[mins].max()  # a's is clearly lower
+    est = lambdas(*M, np.zeros(len(M[0]), int), 1)[0]
+    assert est == pytest.approx(_exact_minimum(*M, grid[k - 1], grid[k + 1]), abs=1e-6)
+
+
+def _rig_moments(monkeypatch, name):
+    """The moments ``lambdas`` gets, per lens, from the corners start of a synthetic rig."""
+    import slrigid.division as division
+    from slrigid.initialize import initial_intrinsics
+    from slrigid.problem import Problem
+    from slrigid.readers import observations_from_dict, setup_from_dict
+    from slrigid.synth import make_rig
+
+    calls = []
+    lambdas = division.lambdas
+    monkeypatch.setattr(division, "lambdas", lambda *a: calls.append(a) or lambdas(*a))
+    rig = make_rig(name, seed=0, noise_px=0.1)
+    s = setup_from_dict(rig["setup"])
+    initial_intrinsics(Problem.build(s, observations_from_dict(rig["observations"], s)), "corners")
+    monkeypatch.setattr(division, "lambdas", lambdas)
+    return [[M[group == g] for M in (M0, M1, M2)]
+            for M0, M1, M2, group, n in calls for g in range(n)]
+
+
+@pytest.mark.parametrize("start", ["grid point", "polynomial"])
+def test_lambdas_newton_steps_reach_the_exact_minimum(monkeypatch, start):
+    """From the grid's best point itself (several Newton steps, through both eigenvector
+    updates) as from the polynomial start: the minimum to 1e-6, all lenses at once: noisy
+    corners, a two-basin lens, and the lenses of synthetic rigs (whose eigenvectors turn fast
+    with lam: there, the gradient without its correction for the eigenvectors' error misses
+    by up to 1e-4)."""
+    import slrigid.division as division
+
+    lenses = [_moments(*_noisy_views(lam, seed, n_views=n)) for lam, seed, n in
+              [(-0.6, 1, 8), (-0.2, 2, 8), (0.15, 3, 6), (-0.45, 4, 8), (0.0, 5, 7)]]
+    lenses.append(_two_basins(-0.8, 0.3, 1e-3, 4e-3))
+    for name in ["two_arm_gantry", "facing_devices", "ladybug"]:
+        lenses += _rig_moments(monkeypatch, name)
+    assert len(lenses) == 10
+    if start == "grid point":
+        monkeypatch.setattr(division, "_start", lambda k, f, fit: division._GRID_L[k])
+    group = np.concatenate([np.full(len(M[0]), i) for i, M in enumerate(lenses)])
+    est = division.lambdas(*(np.concatenate([M[k] for M in lenses]) for k in range(3)), group,
+                           len(lenses))
+    alone = [division.lambdas(*M, np.zeros(len(M[0]), int), 1)[0] for M in lenses]
+    for e, a, M in zip(est, alone, lenses, strict=True):
+        grid = np.linspace(-1.5, 1.5, 301)
+        g = grid[:, None, None, None]
+        k = np.argmin(np.linalg.eigvalsh(M[0] + g * M[1] + g * g * M[2])[..., 0].sum(axis=1))
+        exact = _exact_minimum(*M, grid[k - 1], grid[k + 1])
+        assert e == pytest.approx(exact, abs=1e-6) and a == pytest.approx(exact, abs=1e-6)
