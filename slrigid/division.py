@@ -249,7 +249,7 @@ def lambdas(M0: np.ndarray, M1: np.ndarray, M2: np.ndarray, group: np.ndarray, n
     K = np.zeros((V, 10, 10))  # the bordered matrix
     Ms = K[:, :9, :9]
     diag = K.reshape(V, 100)[:, 0:89:11]
-    R = np.zeros((V, 10, 2))  # its right-hand sides: D u, M u (their u-components do not count)
+    R = np.zeros((V, 10, 2))  # its right-hand sides: M u, D u (their u-components do not count)
     inverse = True
     try:
         for _ in range(NEWTON_STEPS):
@@ -265,18 +265,18 @@ def lambdas(M0: np.ndarray, M1: np.ndarray, M2: np.ndarray, group: np.ndarray, n
                 mu = np.einsum("vij,vij->v", z, x) / zz
                 w = zz ** -0.5
                 u = z * w[:, None, None]
-                np.multiply(x[:, :, 0], w[:, None], out=R[:, :9, 1])
+                np.multiply(x[:, :, 0], w[:, None], out=R[:, :9, 0])
             else:  # the predicted eigenvectors
                 u = x * (np.einsum("vij,vij->v", x, x) ** -0.5)[:, None, None]
-                R[:, :9, 1:] = Ms @ u
-                mu = np.einsum("vi,vi->v", R[:, :9, 1], u[:, :, 0])
+                R[:, :9, :1] = Ms @ u
+                mu = np.einsum("vi,vi->v", R[:, :9, 0], u[:, :, 0])
             DU = DD @ u[:, None]  # (V, 2, 9, 1): D u, M2 u
             q = np.einsum("vkij,vij->vk", DU, u)  # mu', u'M2u
             diag -= mu[:, None]  # M - mu
             K[:, :9, 9] = K[:, 9, :9] = u[:, :, 0]
-            R[:, :9, 0] = DU[:, 0, :, 0]
-            Y = np.linalg.solve(K, R)[:, :9]  # (M - mu)^+ (r, rho)
-            q -= np.einsum("vi,vik->vk", R[:, :9, 0], Y)[:, ::-1] * _COLS
+            R[:, :9, 1] = DU[:, 0, :, 0]
+            Y = np.linalg.solve(K, R)[:, :9]  # (M - mu)^+ (rho, r)
+            q -= np.einsum("vi,vik->vk", R[:, :9, 1], Y) * _COLS
             cost = (mu @ member).tolist()  # F + the shifts
             d1, d2 = (q.T @ member).tolist()  # F', F'' / 2
             new = []
@@ -293,7 +293,7 @@ def lambdas(M0: np.ndarray, M1: np.ndarray, M2: np.ndarray, group: np.ndarray, n
             if step <= LAM_STEP:
                 break
             inverse = step > 1e-3
-            x = u - Y[:, :, 1:] - Y[:, :, :1] * np.array(dl)[group][:, None, None]
+            x = u - Y[:, :, :1] - Y[:, :, 1:] * np.array(dl)[group][:, None, None]
     except np.linalg.LinAlgError:  # a degenerate eigenvalue: where the search got to
         return np.array(lam)
     return np.array([l if c <= b else _GRID_L[k]
