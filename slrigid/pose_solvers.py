@@ -357,7 +357,8 @@ GOOD_FIT = 0.25  # RMS per image of (rotation [rad] + translation / L) a closed 
 
 
 def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
-    """Solve ``B_o = U M_o W`` for constant poses U, W; None when degenerate.
+    """Solve ``B_o = U M_o W`` for constant poses U, W; None when degenerate. ``eqs``: the
+    ``(B_o, M_o)`` pairs, or the tuple of their stacks ``(B (n, 4, 4), M (n, 4, 4))``.
 
     The closed-form rotations (with translations by linear least squares) are refined by
     Levenberg-Marquardt on rotations and translations together (so a middle motion that is
@@ -369,7 +370,8 @@ def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
     """
     if len(eqs) < 2:
         return None
-    arrays = np.array([B for B, _ in eqs]), np.array([M for _, M in eqs])
+    arrays = eqs if isinstance(eqs, tuple) else (np.array([B for B, _ in eqs]),
+                                                 np.array([M for _, M in eqs]))
     if one_screw_axis(arrays[1], L):
         return None  # U and W are free to turn about that axis in opposite senses
     stack = (inv_T_stack(arrays[0]), arrays[1])

@@ -408,7 +408,7 @@ class Propagator:
         """Hand-eye ``B_o = U M_o W`` for two unknown rigid edges U, W (see
         :func:`slrigid.pose_solvers.solve_pair`); the group with the most images first.
         ``extra``: the :meth:`composites` groups, if already made."""
-        keyed = {}  # (u, w, inv_u, inv_w) -> [(order, item or None, Bos, k0, Mid)]
+        keyed = {}  # (u, w, inv_u, inv_w) -> [(scan order, item (-1: none), Bos, nalt, k0, Mid)]
         for G in self.groups + (self.composites() if extra is None else extra):
             U = self._unknown(G)
             two = (U.sum(axis=1) == 2) & (G.nalt > 0)
@@ -421,48 +421,45 @@ class Propagator:
                 Ai = inv_T_stack(self._prod(G, 0, i, rows))
                 Ci = inv_T_stack(self._prod(G, k + 1, len(G.pos), rows))
                 Bos = Ai[:, None] @ G.Q[rows] @ Ci[:, None]
-                lst = keyed.setdefault((pi.inst, pk.inst, pi.inv, pk.inv), [])
-                for r, B, M in zip(rows, Bos, Mid, strict=True):
-                    n = None if G.items is None else int(G.items[r])
-                    k0 = 0 if n is None else int(self.choice[n])
-                    lst.append((int(G.order[r]), n, list(B[: G.nalt[r]]), k0, M))
-        for rows in keyed.values():
-            rows.sort(key=lambda x: x[0])
-        for (u, w, inv_u, inv_w), rows in sorted(keyed.items(),
-                                                 key=lambda kv: (-len(kv[1]), kv[1][0][0])):
-            choice = [k0 for _, _, _, k0, _ in rows]
+                if G.items is None:
+                    items, k0 = np.full(len(rows), -1), np.zeros(len(rows), int)
+                else:
+                    items = G.items[rows]
+                    k0 = self.choice[items]
+                keyed.setdefault((pi.inst, pk.inst, pi.inv, pk.inv), []).append(
+                    (G.order[rows], items, Bos, G.nalt[rows], k0, Mid))
+        stacked = {}
+        for key, blocks in keyed.items():
+            cols = [np.concatenate([b[c] for b in blocks]) for c in range(6)]
+            o = np.argsort(cols[0], kind="stable")
+            stacked[key] = [c[o] for c in cols]
+        for (u, w, inv_u, inv_w), (_, items, Bos, nalt, choice, Mid) in sorted(
+                stacked.items(), key=lambda kv: (-len(kv[1][0]), kv[1][0][0])):
             sol = None
+            m, A = Bos.shape[:2]
+            rows = np.arange(m)
             for _ in range(3):  # solve; re-pick each image's PnP alternative; re-solve
-                eqs = [(Bos[k], Mid) for (_, _, Bos, _, Mid), k in zip(rows, choice, strict=True)]
-                sol = solve_pair(eqs, self.L, thorough=self.depth == 0)
+                sol = solve_pair((Bos[rows, choice], Mid), self.L, thorough=self.depth == 0)
                 if sol is None:
                     break
                 Us, Ws = sol
-                new = self._closest([(Bos, Us @ Mid @ Ws) for _, _, Bos, _, Mid in rows])
-                if new == choice:
+                pred = Us @ Mid @ Ws  # each image's camera_T_target, predicted
+                d = pose_distances(Bos.reshape(-1, 4, 4), np.repeat(pred, A, axis=0),
+                                   self.L).reshape(m, A)
+                d[np.arange(A)[None] >= nalt[:, None]] = np.inf
+                new = np.argmin(d, axis=1)
+                if (new == choice).all():
                     break
                 choice = new
             if sol is None:
                 continue
-            for (_, n, _, _, _), k in zip(rows, choice, strict=True):
-                if n is not None:
-                    self.choice[n] = k
+            mine = items >= 0
+            self.choice[items[mine]] = choice[mine]
             Us, Ws = sol
             self.est[u] = inv_T(Us) if inv_u else Us
             self.est[w] = inv_T(Ws) if inv_w else Ws
             return True
         return False
-
-    def _closest(self, rows: list) -> list[int]:
-        """For ``(alternatives, prediction)`` per row: the index of the closest alternative."""
-        alts = np.array([B for Bos, _ in rows for B in Bos])
-        preds = np.array([T for Bos, T in rows for _ in Bos])
-        d = pose_distances(alts, preds, self.L)
-        out, k = [], 0
-        for Bos, _ in rows:
-            out.append(int(np.argmin(d[k:k + len(Bos)])))
-            k += len(Bos)
-        return out
 
     def single(self, extra: list | None = None) -> bool:
         """Caliber's AX = XB rule for one unknown rigid edge X: two images whose chains agree
