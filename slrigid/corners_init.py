@@ -169,26 +169,91 @@ def _blocks(G: np.ndarray, k: int) -> np.ndarray:
     return flat[:, idx] * sign
 
 
+# _dlt's work rows E: 0 xy, 1 x, 2 y, 3 u, 4 v, 5 m, 6 xx, 7 yy, 8 uu, 9 vv (normalised; m: the
+# mask, the homogeneous 1); its sums S = E[3:10] @ E[0:8]' (7 x 8, flattened: 8 * row + column)
+_QQ = np.array([6, 0, 1, 0, 7, 2, 1, 2, 5])  # columns of [x, y, 1][x, y, 1]' (row-major)
+_DLT_G = np.array([8 * r + _QQ for r in (2, 0, 1, 5)]).ravel()  # G0 (weight 1), G1 (u), G2 (v), uu part of G3
+_DLT_VV = 8 * 6 + _QQ  # vv part of G3
+_DLT_TRACE = np.zeros(56)  # trace of _blocks(G, 3): 2 tr G0 + tr G3
+for _r, _w in ((2, 2.0), (5, 1.0), (6, 1.0)):
+    _DLT_TRACE[8 * _r + _QQ[[0, 4, 8]]] += _w
+_I3 = np.eye(3).ravel()
+# adj(X)[i, j] = X[a] X[b] - X[c] X[d] (flattened 3 x 3; cofactors)
+_ADJ3 = np.array([[[3 * ((j + 1) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)],
+                   [3 * ((j + 1) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)]],
+                  [[3 * ((j + 2) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)],
+                   [3 * ((j + 2) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)]]])
+
+
+def _inv3(X: np.ndarray) -> np.ndarray:
+    """Inverses of flattened 3 x 3 matrices ``X`` (V, 9), by the adjugate."""
+    Y = X[:, _ADJ3]
+    Z = Y[:, 0] * Y[:, 1]
+    adj = Z[:, 0] - Z[:, 1]
+    return adj / ((X[:, :3] * adj[:, ::3]) @ np.ones(3))[:, None]
+
+
 def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
     """Normalised DLT of padded views (:func:`_padded`): ``(H (V, 3, 3) with H[2, 2] = 1,
-    bad (V,))``; a degenerate view (bad) has the identity. The null vector by two steps of
-    inverse iteration (:func:`_smallest_eigenvector`)."""
-    cnt = m.sum(axis=1)[:, None]
-    mm = m[:, None]
-    P = np.concatenate([Q[:, :2], X], axis=1)  # (V, 4, n): plane x, y, pixel u, v
+    bad (V,))``; a degenerate view (bad) has the identity.
+
+    The null vector of the normal matrix ``M = _blocks(G, 3)`` (``G``: the Gram matrices of
+    :func:`_gram` of the normalised points) by two steps of inverse iteration from the last
+    axis, ``x ~ Ms^-2 e9`` (``Ms = M + (1e-15 tr M) I``; a DLT's is near its null space, the
+    next eigenvalue 1e3 times larger or more), ``np.linalg.eigh`` for a view whose residual
+    ``|M x - (x'Mx) x|`` is still over 1e-6 of ``tr M``. ``Ms^-1`` by blocks: ``Ms = [[A, 0,
+    -B1], [0, A, -B2], [-B1, -B2, C]]``, ``Ai = inv(A)``, ``P = [Ai B1; Ai B2; I]``,
+    ``Si = inv(C - B1 Ai B1 - B2 Ai B2)``: ``Ms^-1 = diag(Ai, Ai, 0) + P Si P'`` (3 x 3
+    inverses by the adjugate). The same vector as ``np.linalg.solve`` on the 9 x 9 matrices,
+    to ~1e-15 on the shared and synthetic sets."""
+    V, _, n = Q.shape
+    ones = np.ones(n)
+    cnt = m @ ones
+    full = not (cnt < n).any()
+    E = np.empty((V, 10, n))
+    E[:, 1:3] = Q[:, :2]
+    E[:, 3:5] = X
+    E[:, 5] = m
+    P = E[:, 1:5]  # plane x, y, pixel u, v
     with np.errstate(all="ignore"):  # a degenerate view gives inf / nan: dropped below
-        c = (P * mm).sum(2) / cnt
-        D = (P - c[..., None]) * mm
-        s = cnt / np.abs(D).sum(2)
-        bad = ~(np.isfinite(c).all(1) & np.isfinite(s).all(1))
-        D *= s[..., None]
-        c[bad], s[bad], D[bad] = 0.0, 1.0, 0.0
-        q = np.empty_like(Q)
-        q[:, :2] = D[:, :2]
-        q[:, 2] = m
-        q[bad] = 0.0
-        M = _blocks(_gram(q, D[:, 2], D[:, 3])[0], 3)
-        Hn = _smallest_eigenvector(M, 2).reshape(-1, 3, 3)
+        c = (P @ ones if full else (P @ m[:, :, None])[..., 0]) / cnt[:, None]
+        P -= c[..., None]
+        if not full:
+            P *= m[:, None]
+        s = cnt[:, None] / (np.abs(P) @ ones)
+        bad = ~np.isfinite((c + s) @ np.ones(4))
+        P *= s[..., None]
+        if bad.any():
+            c[bad], s[bad], E[bad] = 0.0, 1.0, 0.0
+        np.multiply(P, P, out=E[:, 6:10])
+        np.multiply(E[:, 1], E[:, 2], out=E[:, 0])
+        S = (E[:, 3:10] @ np.swapaxes(E[:, 0:8], 1, 2)).reshape(V, 56)
+        d = S @ _DLT_TRACE
+        G = np.empty((V, 37))  # G0, G1, G2, G3 flattened; and a 0 for _blocks
+        G[:, :36] = S[:, _DLT_G]
+        G[:, 27:36] += S[:, _DLT_VV]
+        G[:, 36] = 0.0
+        eI = (1e-15 * d + 1e-300)[:, None] * _I3
+        Ai = _inv3(G[:, 0:9] + eI).reshape(V, 1, 3, 3)
+        B = G[:, 9:27].reshape(V, 2, 3, 3)
+        Pm = Ai @ B  # Ai B1, Ai B2
+        BP = (B @ Pm).reshape(V, 18)
+        Si = _inv3(G[:, 27:36] + eI - BP[:, :9] - BP[:, 9:]).reshape(V, 3, 3)
+        Pf = np.empty((V, 9, 3))
+        Pf[:, :6] = Pm.reshape(V, 6, 3)
+        Pf[:, 6:] = np.eye(3)
+        y = Pf @ Si[:, :, 2:]  # Ms^-1 e9
+        z = Pf @ (Si @ (np.swapaxes(Pf, 1, 2) @ y))  # Ms^-1 y
+        z[:, :6] += (Ai @ y[:, :6].reshape(V, 2, 3, 1)).reshape(V, 6, 1)
+        x = z[..., 0] / np.sqrt(z[..., 0] * z[..., 0] @ np.ones(9))[:, None]
+        idx, sign = _BLOCKS[3]
+        M = G[:, idx] * sign
+        Mx = (M @ x[..., None])[..., 0]
+        res = Mx - (x * Mx @ np.ones(9))[:, None] * x
+        off = ~(res * res @ np.ones(9) <= (1e-6 * d) ** 2) & ~bad
+        if off.any():
+            x[off] = np.linalg.eigh(M[off])[1][..., 0]
+        Hn = x.reshape(V, 3, 3)
         Tq = np.zeros_like(Hn)
         Tq[:, 0, 0], Tq[:, 1, 1], Tq[:, 2, 2] = s[:, 0], s[:, 1], 1.0
         Tq[:, :2, 2] = -c[:, :2] * s[:, :2]
@@ -197,33 +262,10 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
         Tx[:, :2, 2] = c[:, 2:]
         H = Tx @ Hn @ Tq
         H = H / H[:, 2:, 2:]
-    bad |= ~np.isfinite(H).all(axis=(1, 2))
-    H[bad] = np.eye(3)
+    bad |= ~np.isfinite(H.reshape(V, 9) @ np.ones(9))
+    if bad.any():
+        H[bad] = np.eye(3)
     return H, bad
-
-
-def _smallest_eigenvector(M: np.ndarray, steps: int = 2) -> np.ndarray:
-    """Unit eigenvector of the smallest eigenvalue of each positive semi-definite matrix of
-    ``M`` (V, k, k): ``steps`` of inverse iteration from the last axis (a DLT's is near its
-    null space, the next eigenvalue 1e3 times larger or more), ``np.linalg.eigh`` for a
-    matrix where its residual is still over 1e-6 (one step: 1e-3) of its trace."""
-    k = M.shape[-1]
-    d = np.einsum("vii->v", M)
-    Ms = M + (1e-15 * d + 1e-300)[:, None, None] * np.eye(k)
-    x = np.zeros(M.shape[:2])
-    x[:, -1] = 1.0
-    try:
-        for _ in range(steps):
-            x = np.linalg.solve(Ms, x[..., None])[..., 0]
-            x /= np.sqrt(np.einsum("vi,vi->v", x, x))[:, None]
-    except np.linalg.LinAlgError:
-        return np.linalg.eigh(M)[1][..., 0]
-    Mx = (M @ x[..., None])[..., 0]
-    res = Mx - np.einsum("vi,vi->v", x, Mx)[:, None] * x
-    off = ~(np.einsum("vi,vi->v", res, res) <= ((1e-6 if steps > 1 else 1e-3) * d) ** 2)
-    if off.any():
-        x[off] = np.linalg.eigh(M[off])[1][..., 0]
-    return x
 
 
 #: a view's Gauss-Newton stops after a step that lowers its squared error by less than this
@@ -301,17 +343,19 @@ def homographies(objs: list, imgs: list, iterations: int = 10) -> np.ndarray:
     return _refine(H, bad, Q, X, m, iterations)
 
 
+_ZHANG_U = np.array([[1.0, 0.0, 0.5, 0.5], [0.0, 1.0, 0.5, -0.5]])  # (a, b) -> a, b, (a + b) / 2, (a - b) / 2
+
+
 def _zhang_rows(H: np.ndarray, c: np.ndarray):
     """Zhang's two equations per view in ``(1 / fx^2, 1 / fy^2)``: ``A`` (V, 2, 2) and ``rhs``
     (V, 2), from homographies (V, 3, 3) and principal points ``c`` ((2,) or (V, 2))."""
     H = np.array(H, float)
-    H[:, :2, :] -= np.asarray(c, float)[..., :, None] * H[:, 2:3, :]
-    a, b = H[:, :, 0], H[:, :, 1]
-    U = np.stack([a, b, (a + b) * 0.5, (a - b) * 0.5], axis=1)
+    H[:, :2, :2] -= np.asarray(c, float)[..., :, None] * H[:, 2:3, :2]
+    U = H[:, :, :2] @ _ZHANG_U  # (V, 3 components, 4): a, b and the diagonals (exact: * 0.5)
     with np.errstate(invalid="ignore", divide="ignore"):  # a zero (left-out) view
-        U /= np.linalg.norm(U, axis=2, keepdims=True)
-    P = U[:, 0::2] * U[:, 1::2]  # (V, 2, 3): a * b and d1 * d2, per component
-    return P[:, :, :2], -P[:, :, 2]
+        U /= np.sqrt(np.einsum("vkj,vkj->vj", U, U))[:, None]
+    P = U[:, :, 0::2] * U[:, :, 1::2]  # (V, 3, 2): a * b and d1 * d2, per component
+    return np.swapaxes(P[:, :2], 1, 2), -P[:, 2]
 
 
 def _zhang_solve(A: np.ndarray, rhs: np.ndarray) -> float:
@@ -338,25 +382,24 @@ def _group_focals(H: np.ndarray, c: np.ndarray, group: np.ndarray, groups) -> di
     over its views with a finite homography; NaN for a group with fewer than 2. The least
     squares by the 2 x 2 normal equations of all groups at once (``lstsq`` for a group
     whose normal matrix is near-singular)."""
-    ok = np.isfinite(H).all(axis=(1, 2))
+    V = len(H)
+    ok = np.isfinite(H.reshape(V, 9) @ np.ones(9))
     A, rhs = _zhang_rows(np.where(ok[:, None, None], H, 0.0), c)
     groups = list(groups)
     W = (group[:, None] == np.array(groups)[None, :]) & ok[:, None]  # (V, G)
-    N = np.einsum("vij,vik,vg->gjk", A, A, W)
-    b = np.einsum("vij,vi,vg->gj", A, rhs, W)
-    det = N[:, 0, 0] * N[:, 1, 1] - N[:, 0, 1] * N[:, 1, 0]
+    Ab = np.empty((V, 2, 3))  # [A, rhs]: its Gram holds A'A and A'rhs
+    Ab[:, :, :2], Ab[:, :, 2] = A, rhs
+    N = (W.T.astype(np.float64) @ (np.swapaxes(Ab, 1, 2) @ Ab).reshape(V, 9)).reshape(-1, 3, 3)
+    n00, n01, n10, n11, b0, b1 = N[:, 0, 0], N[:, 0, 1], N[:, 1, 0], N[:, 1, 1], N[:, 0, 2], N[:, 1, 2]
+    det = n00 * n11 - n01 * n10
+    with np.errstate(all="ignore"):
+        fx, fy = np.sqrt(np.abs(det / np.array([n11 * b0 - n01 * b1, n00 * b1 - n10 * b0])))
+    f = ((fx + fy) / 2.0).tolist()
+    enough = (W.sum(axis=0) >= 2).tolist()
+    regular = (det > 1e-8 * n00 * n11).tolist()
     out = {}
     for j, g in enumerate(groups):
-        if W[:, j].sum() < 2:
-            out[g] = np.nan
-        elif det[j] > 1e-8 * N[j, 0, 0] * N[j, 1, 1]:
-            f = np.array([N[j, 1, 1] * b[j, 0] - N[j, 0, 1] * b[j, 1],
-                          N[j, 0, 0] * b[j, 1] - N[j, 1, 0] * b[j, 0]]) / det[j]
-            with np.errstate(divide="ignore"):
-                fx, fy = np.sqrt(np.abs(1.0 / f))
-            out[g] = float((fx + fy) / 2.0)
-        else:
-            out[g] = _zhang_solve(A[W[:, j]], rhs[W[:, j]])
+        out[g] = (f[j] if regular[j] else _zhang_solve(A[W[:, j]], rhs[W[:, j]])) if enough[j] else np.nan
     return out
 
 
@@ -396,8 +439,14 @@ class PlaneFrames(dict):
         obs = problem.obs.configurations
         pts = [(self.get_frame(ci, oi, ob)[1], ob.image_points)
                for ci, oi in keys for ob in (obs[ci].observations[oi],)]
-        n = max(len(x) for _, x in pts)
-        V = len(keys)
+        counts = [len(x) for _, x in pts]
+        n, V = max(counts), len(keys)
+        if min(counts) == n:  # the usual case: every view has every point
+            Q = np.empty((V, 3, n))
+            Q[:, :2] = np.concatenate([q for q, _ in pts]).reshape(V, n, 3)[:, :, :2].transpose(0, 2, 1)
+            Q[:, 2] = 1.0
+            X = np.concatenate([x for _, x in pts]).reshape(V, n, 2).transpose(0, 2, 1)
+            return Q, np.ascontiguousarray(X, dtype=np.float64), np.ones((V, n))
         Q, X, m = np.zeros((V, 3, n)), np.zeros((V, 2, n)), np.zeros((V, n))
         Q[:, 2] = 1.0
         for i, (q, x) in enumerate(pts):
