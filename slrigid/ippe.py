@@ -80,12 +80,90 @@ def stack_flat(flat: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.nda
 def undistort(K: np.ndarray, dist, pixels: np.ndarray) -> np.ndarray:
     """``cv2.undistortPoints`` of (N, 2) pixels to normalised coordinates (N, 2), as
     ``solvePnPGeneric`` does (5 fixed iterations; ``dist``: OpenCV's coefficients or None)."""
-    import cv2
-
     if not len(pixels):
         return np.zeros((0, 2))
-    return cv2.undistortPoints(np.asarray(pixels, np.float64).reshape(-1, 1, 2),
-                               np.asarray(K, np.float64), dist).reshape(-1, 2)
+    return undistort_many([(K, dist, np.asarray(pixels, np.float64).reshape(-1, 2))])
+
+
+def _numpy_undistortable(dist) -> bool:
+    return dist is None or np.size(dist) in (4, 5)
+
+
+def undistort_many(lenses: list) -> np.ndarray:
+    """:func:`undistort` of several lenses' pixels at once: ``lenses`` a list of ``(K, dist,
+    pixels (n_i, 2))``; the normalised points of all, end to end (sum n_i, 2).
+
+    ``cvUndistortPointsInternal``'s arithmetic, in its order, vectorised (OpenCV's result
+    bit for bit: ``tests/test_ippe.py``): ``x0 = (u - cx) (1 / fx)`` (the skew of ``K``
+    ignored, as OpenCV does), then 5 times ``x = (x0 - dx) / (1 + ((k3 r^2 + k2) r^2 + k1)
+    r^2)`` with OpenCV's tangential ``dx``, ``dy``; a point whose denominator turns negative
+    keeps ``x0`` (OpenCV's ``icdist < 0`` break). A lens without distortion (None, or all
+    coefficients 0: each step then returns ``x0`` exactly) skips the iterations; other
+    coefficient counts than 4 or 5 go to ``cv2.undistortPoints``."""
+    if not all(_numpy_undistortable(d) for _, d, _ in lenses):
+        import cv2
+
+        return np.concatenate([cv2.undistortPoints(np.asarray(x, np.float64).reshape(-1, 1, 2),
+                                                   np.asarray(K, np.float64), d).reshape(-1, 2)
+                               for K, d, x in lenses])
+    counts = [len(x) for _, _, x in lenses]
+    px = np.concatenate([x for _, _, x in lenses]).astype(np.float64, copy=False)
+    par = np.zeros((len(lenses), 9))  # per lens 1 / fx, 1 / fy, cx, cy, k1, k2, p1, p2, k3
+    for i, (K, d, _) in enumerate(lenses):
+        par[i, :4] = 1.0 / K[0, 0], 1.0 / K[1, 1], K[0, 2], K[1, 2]
+        if d is not None:
+            par[i, 4:4 + np.size(d)] = np.ravel(d)
+    k1, k2, p1, p2, k3 = par[:, 4:].T  # per lens
+    distorted = bool(par[:, 4:].any())
+    tangential, cubic = bool(p1.any() or p2.any()), bool(k3.any())
+    # the denominator stays >= 1 - k1^2 / (4 k2) > 0 for every r^2 >= 0 when k2 > 0 and
+    # k1^2 < 4 k2 (or k1, k2 >= 0): no icdist < 0 test needed
+    safe = not cubic and bool((((k1 >= 0) & (k2 >= 0)) | ((k2 > 0) & (k1 * k1 < 3.9 * k2))).all())
+    pxT = np.ascontiguousarray(px.T)
+    if len(lenses) > 1:  # per point, (9, N)
+        par = np.repeat(par.T, counts, axis=1)
+        X0 = pxT
+        X0 -= par[2:4]
+        X0 *= par[0:2]
+        k1, k2, p1, p2, k3 = par[4:]
+    else:
+        X0 = pxT
+        X0 -= par[0, 2:4, None]
+        X0 *= par[0, 0:2, None]
+        k1, k2, p1, p2, k3 = par[0, 4:]
+    if not distorted:
+        return X0.T
+    N = len(px)
+    X, sq, r2, den = np.empty((2, N)), np.empty((2, N)), np.empty(N), np.empty(N)
+    X[:] = X0
+    low = None if safe else np.full(N, np.inf)
+    with np.errstate(all="ignore"):
+        for _ in range(5):
+            np.multiply(X, X, out=sq)
+            np.add(sq[0], sq[1], out=r2)
+            if cubic:
+                np.multiply(k3, r2, out=den)
+                den += k2
+                den *= r2
+            else:
+                np.multiply(k2, r2, out=den)
+            den += k1
+            den *= r2
+            den += 1.0
+            icd = np.divide(1.0, den, out=den)
+            if low is not None:
+                np.fmin(low, icd, out=low)
+            if tangential:
+                x, y = X
+                dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+                dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+                X[0] = (X0[0] - dx) * icd
+                X[1] = (X0[1] - dy) * icd
+            else:
+                np.multiply(X0, icd, out=X)
+        if low is not None and (low < 0).any():
+            X = np.where(low < 0, X0, X)
+    return X.T
 
 
 def normalized_points(K: np.ndarray, dist, image_points: list) -> list:
@@ -341,10 +419,10 @@ def pose_candidates_cameras(groups: list) -> list[list[np.ndarray]]:
     frames = [f for g in groups for f in g[2]]
     if not frames:
         return []
-    norm = [undistort(K, dist, np.asarray(np.concatenate(imgs), np.float64).reshape(-1, 2))
-            for K, dist, fr, imgs in groups if len(fr)]
+    norm = undistort_many([(K, dist, np.asarray(np.concatenate(imgs), np.float64).reshape(-1, 2))
+                           for K, dist, fr, imgs in groups if len(fr)])
     counts = np.array([len(f[1]) for f in frames], dtype=np.intp)
-    x, m = stack_flat(np.concatenate(norm), counts)
+    x, m = stack_flat(norm, counts)
     Q, _ = stack_flat(np.asarray(np.concatenate([f[1] for f in frames]), np.float64)[:, :2], counts)
     M, ok = solve_stacked(Q, x, m, counts)
     return candidates(M, ok, [f[0] for f in frames])

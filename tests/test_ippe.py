@@ -242,3 +242,25 @@ def test_shared_datasets(shared_dir, name):
     d = shared_dir / name
     s = load_setup(d / "setup.yaml")
     check_problem(Problem.build(s, load_observations(d / "observations.json", s)), name)
+
+
+@pytest.mark.parametrize("dist", [None, np.zeros(4), DIST0, np.array([0.05, -0.01, 0.0, 0.0]),
+                                  np.array([-0.6, 0.05, 0.0, 0.0]), np.array([0.1, -0.3, 0.0, 0.0]),
+                                  np.array([-0.2, -0.3, 1e-3, 0.0, 0.1])])
+def test_undistort_is_opencvs_bit_for_bit(dist):
+    """``undistort`` / ``undistort_many`` (numpy) give ``cv2.undistortPoints``'s values exactly:
+    skew ignored, NaN pixels, points far outside the image (OpenCV's icdist < 0 break)."""
+    import cv2
+
+    from slrigid.ippe import undistort, undistort_many
+
+    rng = np.random.default_rng(8)
+    K = np.array([[800.0, 0.5, 640.0], [0.0, 810.0, 480.0], [0.0, 0.0, 1.0]])
+    px = rng.uniform(-600.0, 1900.0, (2000, 2))
+    px[3] = np.nan
+    ref = cv2.undistortPoints(px.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+    assert np.array_equal(undistort(K, dist, px), ref, equal_nan=True)
+    lenses = [(K, dist, px[:700]), (K0, DIST0, px[700:1500]), (K0, None, px[1500:])]
+    ref = np.concatenate([cv2.undistortPoints(x.reshape(-1, 1, 2), k, d).reshape(-1, 2)
+                          for k, d, x in lenses])
+    assert np.array_equal(undistort_many(lenses), ref, equal_nan=True)
