@@ -176,77 +176,78 @@ def normalized_points(K: np.ndarray, dist, image_points: list) -> list:
     return np.split(und, np.cumsum([len(x) for x in image_points])[:-1])
 
 
-_ADJ2 = np.array([[1.0, -1.0], [-1.0, 1.0]])  # adj(X) = X[::-1, ::-1].T * _ADJ2 for 2x2 X
-
-
 def _psum(P: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Sums over the last (points) axis of ``P`` (V, k, n), weighted by ``w``: (n,) ones,
     or the (V, n) mask (a matrix product: much cheaper than ``sum(axis=-1)`` on short rows)."""
     return P @ w if w.ndim == 1 else (P @ w[:, :, None])[..., 0]
 
 
-_BLOCKS = np.array([[4, 5, 2], [6, 7, 3]])  # rows of _homographies' R forming OpenCV's Mx, My
+# _homographies' rows R: 0 ax, 1 ay, 2 bx ax, 3 bx ay, 4 by ax, 5 by ay, 6 bx, 7 by (b centred)
+_HG_SCALE = np.array([0, 0, 2, 2, 2, 2, 1, 1])  # their normalisation: 0 beta_A, 1 beta_B, 2 both
+_HG_X = np.array([6 * i + j for i in (0, 1, 4) for j in (0, 1, 4)])  # block x of rows 2: x 2:
+_HG_Y = np.array([6 * i + j for i in (2, 3, 5) for j in (2, 3, 5)])  # block y
+_HG_T = np.array([0, 1, 4, 2, 3, 5])  # rows 2: as blocks x, y
 
 
 def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
-    """``HomographyHO::homographyHO`` per view (``A``, ``B``: (V, 2, n), 0 at padding; ``w``:
-    see :func:`_psum`): H (V, 3, 3), ``B ~ H [A, 1]``, H[2, 2] = 1; and a per-view flag,
-    False where the plane or the image points are collinear.
+    """``HomographyHO::homographyHO`` per view (``A``: (V, 2, n) centred plane points, ``B``:
+    (V, 2, n) normalised image points, 0 at padding; ``w``: see :func:`_psum`): H (V, 3, 3),
+    ``B ~ H [A, 1]``, H[2, 2] = 1; and a per-view flag, False where the plane or the image
+    points are collinear.
 
     OpenCV builds ``Mx = [C1 - mC1, C2 - mC2, -bx]`` and ``My`` (n x 3; ``C1 = -bx ax`` etc.
     of the isotropically normalised points), projects them off the span of the plane points
     (``D = M - A^T inv(A A^T) A M``) and takes the smallest right singular vector of ``D``.
-    Here ``D^T D = M^T M - (A M)^T inv(A A^T) (A M)`` comes from one Gram matrix of the rows
-    ``ax, ay, bx, by, bx ax, bx ay, by ax, by ay, 1`` (the normalisation applied to it
-    afterwards), and the vector is the eigenvector of ``D^T D`` (the same, up to rounding:
+    Here ``D^T D = M^T M - (A M)^T inv(A A^T) (A M)`` (summed over the x and y blocks) comes
+    from one Gram matrix of the rows ``ax, ay, bx ax, bx ay, by ax, by ay, bx, by`` (the
+    products' centring and the normalisation applied to it afterwards; the plane points come
+    centred), and the vector is the eigenvector of ``D^T D`` (the same, up to rounding:
     ``|M^T M| / lambda_2(D^T D)`` is at most ~10 on the shared datasets)."""
     V, N = len(A), A.shape[2]
-    R = np.empty((V, 9, N))
-    P = R[:, :4]
-    P[:, :2], P[:, 2:] = A, B
-    c = _psum(P, w) / n[:, None]  # centroids (A's is ~0: the plane points come centred)
-    P -= c[:, :, None]
+    R = np.empty((V, 8, N))
+    R[:, :2] = A
+    cB = _psum(B, w) / n[:, None]
+    Bc = R[:, 6:8]
+    np.subtract(B, cB[:, :, None], out=Bc)
     if w.ndim == 2:
-        P *= w[:, None]
-    np.multiply(P[:, 2:, None], P[:, None, :2], out=R[:, 4:8].reshape(V, 2, 2, N))  # bx ax, bx ay, ...
-    R[:, 8] = w
-    Gm = R @ np.ascontiguousarray(np.swapaxes(R, 1, 2))  # (V, 9, 9); a transposed view is slower
-    beta = np.sqrt(2 * n[:, None] / (Gm[:, (0, 2), (0, 2)] + Gm[:, (1, 3), (1, 3)]))  # (V, 2): A's, B's
-    sc = np.ones((V, 9))  # the normalisation's scale of each row
-    sc[:, :2], sc[:, 2:4], sc[:, 4:8] = beta[:, :1], beta[:, 1:], beta[:, :1] * beta[:, 1:]
+        Bc *= w[:, None]
+    np.multiply(Bc[:, :, None], A[:, None], out=R[:, 2:6].reshape(V, 2, 2, N))
+    Gm = R @ np.ascontiguousarray(np.swapaxes(R, 1, 2))  # (V, 8, 8); a transposed view is slower
+    mp = _psum(R[:, 2:6], w) / n[:, None]  # the products' means (mC1, ... but for the sign)
+    Gm[:, 2:6, 2:6] -= n[:, None, None] * (mp[:, :, None] * mp[:, None, :])
+    Gf = Gm.reshape(V, 64)
+    beta = np.sqrt(2 * n[:, None] / (Gf[:, [0, 54]] + Gf[:, [9, 63]]))  # (V, 2): A's, B's
+    sc = np.empty((V, 3))
+    sc[:, :2] = beta
+    sc[:, 2] = beta[:, 0] * beta[:, 1]
+    sc = sc[:, _HG_SCALE]
     Gm *= sc[:, :, None] * sc[:, None, :]
-    AAT = Gm[:, :2, :2]
-    dA = AAT[:, 0, 0] * AAT[:, 1, 1] - AAT[:, 0, 1] * AAT[:, 1, 0]
-    dB = Gm[:, 2, 2] * Gm[:, 3, 3] - Gm[:, 2, 3] * Gm[:, 3, 2]
+    dA = Gm[:, 0, 0] * Gm[:, 1, 1] - Gm[:, 0, 1] * Gm[:, 1, 0]
+    dB = Gm[:, 6, 6] * Gm[:, 7, 7] - Gm[:, 6, 7] * Gm[:, 7, 6]
     # both scatters have trace 2n: det / n^2 ~ 4 * (smaller / larger eigenvalue) when small
     tol = (4 * DEGENERATE) * n * n
     ok = (dA > tol) & (dB > tol)
-    s = Gm[:, 8, _BLOCKS]  # (V, 2, 3): sums of the rows of Mx, My before centring and sign
-    mu = s / n[:, None, None]
-    mu[:, :, 2] = 0.0  # -bx, -by are not centred
-    # M^T M and A M of the x and y blocks (the minus signs of M cancel in M^T M)
-    MM = Gm[:, _BLOCKS[:, :, None], _BLOCKS[:, None, :]]  # (V, 2, 3, 3)
-    MM -= mu[..., :, None] * s[..., None, :] + s[..., :, None] * mu[..., None, :]
-    MM += n[:, None, None, None] * (mu[..., :, None] * mu[..., None, :])
-    AM = np.swapaxes(Gm[:, :2][:, :, _BLOCKS], 1, 2)  # (V, 2 blocks, 2, 3)
-    AM -= Gm[:, None, :2, 8, None] * mu[:, :, None, :]
-    AM *= -1.0
-    AATi = np.swapaxes(AAT[:, ::-1, ::-1], 1, 2) * (_ADJ2 / dA[:, None, None])
-    Bxy = AATi[:, None] @ AM  # (V, 2, 2, 3): Bx, By = Pp Mx, Pp My; Pp = inv(A A^T) A
-    G = (MM - np.swapaxes(AM, 2, 3) @ Bxy).sum(axis=1)
+    AATi = np.empty((V, 2, 2))  # inv(A A^T), in closed form
+    AATi[:, 0, 0], AATi[:, 1, 1] = Gm[:, 1, 1], Gm[:, 0, 0]
+    AATi[:, 0, 1], AATi[:, 1, 0] = -Gm[:, 0, 1], -Gm[:, 1, 0]
+    AATi /= dA[:, None, None]
+    AM = Gm[:, :2, 2:]  # (V, 2, 6): A M of both blocks (up to the sign of M)
+    T = np.swapaxes(AM, 1, 2) @ AATi  # (V, 6, 2): (Pp M)^T; Pp = inv(A A^T) A
+    D = (Gm[:, 2:, 2:] - T @ AM).reshape(V, 36)
+    G = (D[:, _HG_X] + D[:, _HG_Y]).reshape(V, 3, 3)
     ok &= np.isfinite(G.reshape(V, 9) @ np.ones(9))  # (NaN pixels: eigh would fail the whole batch)
     G[~ok] = np.eye(3)
     h = np.linalg.eigh(G)[1][:, :, 0]  # h7, h8, h9: D's right singular vector of its smallest singular value
-    # Hn = [[-Bx h, -(mC1 h7 + mC2 h8)], [-By h, ...], [h]] (mC1 = -mu of bx ax); then H = TB Hn TAi
-    # (TAi: A's normalisation, TB: B's undone); h1, h2, h4, h5, h7, h8 scaled by beta_A at once
+    # Hn = [[-Bx h, -(mC1 h7 + mC2 h8)], [-By h, ...], [h]]; then H = TB Hn TAi (TAi: A's
+    # normalisation, TB: B's undone); h1, h2, h4, h5, h7, h8 scaled by beta_A at once
     Hn = np.empty((V, 3, 3))
-    Hn[:, :2, :2] = (Bxy @ (h * -beta[:, :1])[:, None, :, None])[..., 0]
-    Hn[:, :2, 2] = (mu[:, :, :2] @ h[:, :2, None])[..., 0]
-    Hn[:, 2, :2] = h[:, :2] * beta[:, :1]
+    hb = h * beta[:, :1]
+    Hn[:, :2, :2] = (hb[:, None, None, :] @ T[:, _HG_T].reshape(V, 2, 3, 2))[:, :, 0]
+    Hn[:, :2, 2] = ((mp.reshape(V, 2, 2) * sc[:, 2:3, None]) @ h[:, :2, None])[..., 0]
+    Hn[:, 2, :2] = hb[:, :2]
     Hn[:, 2, 2] = h[:, 2]
-    Hn[:, :, 2] -= (Hn[:, :, :2] @ c[:, :2, None])[..., 0]
     Hn[:, :2] /= beta[:, 1:, None]
-    Hn[:, :2] += c[:, 2:, None] * Hn[:, 2:]
+    Hn[:, :2] += cB[:, :, None] * Hn[:, 2:]
     return Hn / Hn[:, 2:, 2:], ok
 
 
