@@ -237,7 +237,7 @@ def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
     G = (D[:, _HG_X] + D[:, _HG_Y]).reshape(V, 3, 3)
     ok &= np.isfinite(G.reshape(V, 9) @ np.ones(9))  # (NaN pixels: eigh would fail the whole batch)
     G[~ok] = np.eye(3)
-    h = np.linalg.eigh(G)[1][:, :, 0]  # h7, h8, h9: D's right singular vector of its smallest singular value
+    h = _smallest_eigenvectors(G, ok)  # h7, h8, h9: D's right singular vector of its smallest singular value
     # Hn = [[-Bx h, -(mC1 h7 + mC2 h8)], [-By h, ...], [h]]; then H = TB Hn TAi (TAi: A's
     # normalisation, TB: B's undone); h1, h2, h4, h5, h7, h8 scaled by beta_A at once
     Hn = np.empty((V, 3, 3))
@@ -249,6 +249,45 @@ def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
     Hn[:, :2] /= beta[:, 1:, None]
     Hn[:, :2] += cB[:, :, None] * Hn[:, 2:]
     return Hn / Hn[:, 2:, 2:], ok
+
+
+# adj(X)[i, j] = X[a] X[b] - X[c] X[d] (flattened 3 x 3; cofactors)
+_ADJ3 = np.array([[[3 * ((j + 1) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)],
+                   [3 * ((j + 1) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)]],
+                  [[3 * ((j + 2) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)],
+                   [3 * ((j + 2) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)]]])
+_TRACE3 = np.eye(3).ravel()
+#: largest (estimated) ratio of the two smallest eigenvalues for which
+#: :func:`_smallest_eigenvectors` takes its power iteration's vector (its error then
+#: ~2 ratio^4 < 2e-12); above, ``np.linalg.eigh``
+EIG_RATIO = 1e-3
+
+
+def _smallest_eigenvectors(G: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Unit eigenvectors (V, 3) of the smallest eigenvalues of the symmetric positive
+    semi-definite ``G`` (V, 3, 3), sign arbitrary; as ``np.linalg.eigh(G)[1][:, :, 0]`` (to
+    ~1e-15 on the shared and synthetic sets).
+
+    ``adj(G)`` has the eigenvalues ``l2 l3 >= l1 l3 >= l1 l2`` on the same vectors: its column
+    of the largest diagonal entry, times ``adj(G)`` three times, leaves the others at ``~(l1 /
+    l2)^4`` of the first. ``l1 / l2 + l1 / l3 = det(G) tr(G) / tr(adj G)^2`` (at most twice
+    ``l1 / l2``) decides: views not below :data:`EIG_RATIO` (a rank-1 ``G`` included) get
+    ``eigh`` (those of ``ok``: the others' vector is not used)."""
+    V = len(G)
+    Gf = G.reshape(V, 9)
+    Y = Gf[:, _ADJ3]
+    Z = Y[:, 0] * Y[:, 1]
+    adj = Z[:, 0] - Z[:, 1]
+    A = adj.reshape(V, 3, 3)
+    j = np.argmax(adj[:, ::4], axis=1)
+    v = A @ (A @ (A @ np.take_along_axis(A, j[:, None, None], axis=2)))
+    v = v[..., 0]
+    v /= np.sqrt(v * v @ np.ones(3))[:, None]
+    c1 = adj @ _TRACE3
+    far = ~((Gf[:, :3] * adj[:, ::3]) @ np.ones(3) * (Gf @ _TRACE3) < EIG_RATIO * c1 * c1) & ok
+    if far.any():
+        v[far] = np.linalg.eigh(G[far])[1][:, :, 0]
+    return v
 
 
 _SOLUTION_SIGNS = np.array([np.ones((3, 3)), [[1, 1, -1], [1, 1, -1], [-1, -1, 1]]])
