@@ -35,6 +35,7 @@ solutions), ``SOLVEPNP_SQPNP`` on non-planar ones.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import accumulate
 
 import numpy as np
 
@@ -434,6 +435,26 @@ class PlaneFrames(dict):
             r = self[(ci, oi)] = plane_frame(ob.target_points)
         return r
 
+    def fill(self, items: list):
+        """:meth:`get_frame` of each ``(ci, oi, ob)`` of ``items`` not memoised yet, the
+        targets whose points all have one z (:func:`plane_frame`'s fast path: the same
+        frames) in one batch."""
+        todo = [((ci, oi), P) for ci, oi, ob in items
+                if (ci, oi) not in self and len(P := np.asarray(ob.target_points, float))]
+        if not todo:
+            return
+        ends = list(accumulate(len(P) for _, P in todo))
+        starts = [0, *ends[:-1]]
+        P = np.concatenate([P for _, P in todo])
+        z = P[:, 2]
+        flat = (np.minimum.reduceat(z, starts) == np.maximum.reduceat(z, starts)).tolist()
+        Q = P.copy()
+        Q[:, 2] = 0.0
+        T = np.repeat(_EYE4[None], len(todo), axis=0)
+        T[:, 2, 3] = z[starts]
+        for (k, Pk), a, b, fl, Tk in zip(todo, starts, ends, flat, T, strict=True):
+            self[k] = (Tk, Q[a:b]) if fl else plane_frame(Pk)
+
     def padded(self, problem, keys: list):
         """The planar views ``keys`` as :func:`_padded` arrays (plane xy, pixels)."""
         obs = problem.obs.configurations
@@ -469,10 +490,11 @@ class PlaneFrames(dict):
         of_cam = {c.name: g for g, cams in groups.items() for c in cams}
         planar = {g: [] for g in groups}
         out = {g: GroupStart(0, []) for g in groups}
-        for ci, oi, _, ob in problem.obs.iter_observations():
-            g = of_cam.get(ob.camera)
-            if g is None or len(ob.image_points) < 4:
-                continue
+        items = [(ci, oi, ob) for ci, oi, _, ob in problem.obs.iter_observations()
+                 if ob.camera in of_cam and len(ob.image_points) >= 4]
+        self.fill(items)
+        for ci, oi, ob in items:
+            g = of_cam[ob.camera]
             if self.get_frame(ci, oi, ob)[0] is not None:
                 planar[g].append((ci, oi))
             else:
