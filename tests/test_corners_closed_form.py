@@ -106,3 +106,24 @@ def test_narrow_lens_start_is_zhang_on_the_dlt_homographies():
         vec = dict(zip(cam.param_names, init[p.var("intrinsics", cam.group).key], strict=True))
         assert vec["fx"] == pytest.approx(f_dlt, rel=1e-9)
         assert abs(f_dlt / f_ref - 1) > 1e-7  # the two differ: the test tells them apart
+
+
+def test_plane_frames_fill_is_plane_frame():
+    """``PlaneFrames.fill`` (one batch) memoises :func:`plane_frame`'s frames exactly: boards
+    with one z (its fast path), a tilted plane, a non-planar target."""
+    from types import SimpleNamespace
+
+    from slrigid.corners_init import PlaneFrames
+
+    rng = np.random.default_rng(25)
+    board = np.c_[rng.normal(size=(20, 2)), np.zeros(20)]
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    targets = [board, board + [0, 0, 2.5], board @ R.T + 1.0, rng.normal(size=(12, 3)), board[:5] - [0, 0, 1]]
+    items = [(0, i, SimpleNamespace(target_points=P)) for i, P in enumerate(targets)]
+    planes = PlaneFrames()
+    planes.fill(items)
+    for i, P in enumerate(targets):
+        T, Q = plane_frame(P)
+        T2, Q2 = planes[(0, i)]
+        assert (T is None) == (T2 is None) and np.array_equal(Q, Q2)
+        assert T is None or np.array_equal(T, T2)
