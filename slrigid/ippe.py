@@ -91,7 +91,12 @@ def _numpy_undistortable(dist) -> bool:
 
 def undistort_many(lenses: list) -> np.ndarray:
     """:func:`undistort` of several lenses' pixels at once: ``lenses`` a list of ``(K, dist,
-    pixels (n_i, 2))``; the normalised points of all, end to end (sum n_i, 2).
+    pixels (n_i, 2))``; the normalised points of all, end to end (sum n_i, 2)."""
+    return _undistort_rows(lenses).T
+
+
+def _undistort_rows(lenses: list) -> np.ndarray:
+    """:func:`undistort_many` as (2, sum n_i): x row, y row.
 
     ``cvUndistortPointsInternal``'s arithmetic, in its order, vectorised (OpenCV's result
     bit for bit: ``tests/test_ippe.py``): ``x0 = (u - cx) (1 / fx)`` (the skew of ``K``
@@ -105,7 +110,7 @@ def undistort_many(lenses: list) -> np.ndarray:
 
         return np.concatenate([cv2.undistortPoints(np.asarray(x, np.float64).reshape(-1, 1, 2),
                                                    np.asarray(K, np.float64), d).reshape(-1, 2)
-                               for K, d, x in lenses])
+                               for K, d, x in lenses]).T
     counts = [len(x) for _, _, x in lenses]
     px = np.concatenate([x for _, _, x in lenses]).astype(np.float64, copy=False)
     par = np.zeros((len(lenses), 9))  # per lens 1 / fx, 1 / fy, cx, cy, k1, k2, p1, p2, k3
@@ -132,7 +137,7 @@ def undistort_many(lenses: list) -> np.ndarray:
         X0 *= par[0, 0:2, None]
         k1, k2, p1, p2, k3 = par[0, 4:]
     if not distorted:
-        return X0.T
+        return X0
     N = len(px)
     X, sq, r2, den = np.empty((2, N)), np.empty((2, N)), np.empty(N), np.empty(N)
     X[:] = X0
@@ -163,7 +168,7 @@ def undistort_many(lenses: list) -> np.ndarray:
                 np.multiply(X0, icd, out=X)
         if low is not None and (low < 0).any():
             X = np.where(low < 0, X0, X)
-    return X.T
+    return X
 
 
 def normalized_points(K: np.ndarray, dist, image_points: list) -> list:
@@ -459,10 +464,18 @@ def pose_candidates_cameras(groups: list) -> list[list[np.ndarray]]:
     frames = [f for g in groups for f in g[2]]
     if not frames:
         return []
-    norm = undistort_many([(K, dist, np.asarray(np.concatenate(imgs), np.float64).reshape(-1, 2))
-                           for K, dist, fr, imgs in groups if len(fr)])
-    counts = np.array([len(f[1]) for f in frames], dtype=np.intp)
-    x, m = stack_flat(norm, counts)
-    Q, _ = stack_flat(np.asarray(np.concatenate([f[1] for f in frames]), np.float64)[:, :2], counts)
+    norm = _undistort_rows([(K, dist, np.asarray(np.concatenate(imgs), np.float64).reshape(-1, 2))
+                            for K, dist, fr, imgs in groups if len(fr)])  # (2, N)
+    counts = [len(f[1]) for f in frames]
+    plane = np.asarray(np.concatenate([f[1] for f in frames]), np.float64)
+    V, n = len(frames), max(counts)
+    if min(counts) == n:  # every view has n points
+        x, m = np.ascontiguousarray(norm.reshape(2, V, n).transpose(1, 0, 2)), None
+        Q = np.ascontiguousarray(plane.reshape(V, n, -1)[:, :, :2].transpose(0, 2, 1))
+        counts = np.full(V, n, dtype=np.intp)
+    else:
+        counts = np.array(counts, dtype=np.intp)
+        x, m = stack_flat(norm.T, counts)
+        Q, _ = stack_flat(plane[:, :2], counts)
     M, ok = solve_stacked(Q, x, m, counts)
     return candidates(M, ok, [f[0] for f in frames])
