@@ -473,9 +473,14 @@ def pose_candidates_cameras(groups: list) -> list[list[np.ndarray]]:
         x, m = np.ascontiguousarray(norm.reshape(2, V, n).transpose(1, 0, 2)), None
         Q = np.ascontiguousarray(plane.reshape(V, n, -1)[:, :, :2].transpose(0, 2, 1))
         counts = np.full(V, n, dtype=np.intp)
-    else:
+    else:  # padded: both stacks through one index of the real points
         counts = np.array(counts, dtype=np.intp)
-        x, m = stack_flat(norm.T, counts)
-        Q, _ = stack_flat(plane[:, :2], counts)
+        m = np.arange(n)[None, :] < counts[:, None]
+        idx = np.flatnonzero(m)
+        x, Q = np.zeros((2, V * n)), np.zeros((2, V * n))
+        x[:, idx], Q[:, idx] = norm, plane[:, :2].T
+        x = np.ascontiguousarray(x.reshape(2, V, n).transpose(1, 0, 2))
+        Q = np.ascontiguousarray(Q.reshape(2, V, n).transpose(1, 0, 2))
+        m = m.astype(np.float64)
     M, ok = solve_stacked(Q, x, m, counts)
     return candidates(M, ok, [f[0] for f in frames])
