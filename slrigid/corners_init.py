@@ -186,12 +186,78 @@ _ADJ3 = np.array([[[3 * ((j + 1) % 3) + (i + 1) % 3 for i in range(3) for j in r
                    [3 * ((j + 2) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)]]])
 
 
-def _inv3(X: np.ndarray) -> np.ndarray:
-    """Inverses of flattened 3 x 3 matrices ``X`` (V, 9), by the adjugate."""
+#: :func:`_dlt` takes a view's plane points for collinear when the determinant of their
+#: normalised scatter ``G0`` is below this times its trace cubed (the block inverse's error
+#: then ~1e-16 / COLLINEAR / 27, still rounding-level)
+COLLINEAR = 1e-6
+
+
+def _inv3(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverses of flattened 3 x 3 matrices ``X`` (V, 9), by the adjugate; and their
+    determinants."""
     Y = X[:, _ADJ3]
     Z = Y[:, 0] * Y[:, 1]
     adj = Z[:, 0] - Z[:, 1]
-    return adj / ((X[:, :3] * adj[:, ::3]) @ np.ones(3))[:, None]
+    det = (X[:, :3] * adj[:, ::3]) @ np.ones(3)
+    return adj / det[:, None], det
+
+
+def _dlt_9x9(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
+    """:func:`_dlt` by the 9 x 9 normal matrices (two ``np.linalg.solve`` steps of inverse
+    iteration, :func:`_smallest_eigenvector`): for views whose plane points are (nearly)
+    collinear, where the null vector is not unique and only this arithmetic gives the same
+    (arbitrary) one as before."""
+    cnt = m.sum(axis=1)[:, None]
+    mm = m[:, None]
+    P = np.concatenate([Q[:, :2], X], axis=1)  # (V, 4, n): plane x, y, pixel u, v
+    with np.errstate(all="ignore"):  # a degenerate view gives inf / nan: dropped below
+        c = (P * mm).sum(2) / cnt
+        D = (P - c[..., None]) * mm
+        s = cnt / np.abs(D).sum(2)
+        bad = ~(np.isfinite(c).all(1) & np.isfinite(s).all(1))
+        D *= s[..., None]
+        c[bad], s[bad], D[bad] = 0.0, 1.0, 0.0
+        q = np.empty_like(Q)
+        q[:, :2] = D[:, :2]
+        q[:, 2] = m
+        q[bad] = 0.0
+        M = _blocks(_gram(q, D[:, 2], D[:, 3])[0], 3)
+        Hn = _smallest_eigenvector(M, 2).reshape(-1, 3, 3)
+        Tq = np.zeros_like(Hn)
+        Tq[:, 0, 0], Tq[:, 1, 1], Tq[:, 2, 2] = s[:, 0], s[:, 1], 1.0
+        Tq[:, :2, 2] = -c[:, :2] * s[:, :2]
+        Tx = np.zeros_like(Hn)
+        Tx[:, 0, 0], Tx[:, 1, 1], Tx[:, 2, 2] = 1.0 / s[:, 2], 1.0 / s[:, 3], 1.0
+        Tx[:, :2, 2] = c[:, 2:]
+        H = Tx @ Hn @ Tq
+        H = H / H[:, 2:, 2:]
+    bad |= ~np.isfinite(H).all(axis=(1, 2))
+    H[bad] = np.eye(3)
+    return H, bad
+
+
+def _smallest_eigenvector(M: np.ndarray, steps: int = 2) -> np.ndarray:
+    """Unit eigenvector of the smallest eigenvalue of each positive semi-definite matrix of
+    ``M`` (V, k, k): ``steps`` of inverse iteration from the last axis (a DLT's is near its
+    null space, the next eigenvalue 1e3 times larger or more), ``np.linalg.eigh`` for a
+    matrix where its residual is still over 1e-6 (one step: 1e-3) of its trace."""
+    k = M.shape[-1]
+    d = np.einsum("vii->v", M)
+    Ms = M + (1e-15 * d + 1e-300)[:, None, None] * np.eye(k)
+    x = np.zeros(M.shape[:2])
+    x[:, -1] = 1.0
+    try:
+        for _ in range(steps):
+            x = np.linalg.solve(Ms, x[..., None])[..., 0]
+            x /= np.sqrt(np.einsum("vi,vi->v", x, x))[:, None]
+    except np.linalg.LinAlgError:
+        return np.linalg.eigh(M)[1][..., 0]
+    Mx = (M @ x[..., None])[..., 0]
+    res = Mx - np.einsum("vi,vi->v", x, Mx)[:, None] * x
+    off = ~(np.einsum("vi,vi->v", res, res) <= ((1e-6 if steps > 1 else 1e-3) * d) ** 2)
+    if off.any():
+        x[off] = np.linalg.eigh(M[off])[1][..., 0]
+    return x
 
 
 def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
@@ -205,8 +271,10 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
     ``|M x - (x'Mx) x|`` is still over 1e-6 of ``tr M``. ``Ms^-1`` by blocks: ``Ms = [[A, 0,
     -B1], [0, A, -B2], [-B1, -B2, C]]``, ``Ai = inv(A)``, ``P = [Ai B1; Ai B2; I]``,
     ``Si = inv(C - B1 Ai B1 - B2 Ai B2)``: ``Ms^-1 = diag(Ai, Ai, 0) + P Si P'`` (3 x 3
-    inverses by the adjugate). The same vector as ``np.linalg.solve`` on the 9 x 9 matrices,
-    to ~1e-15 on the shared and synthetic sets."""
+    inverses by the adjugate). The same vector as ``np.linalg.solve`` on the 9 x 9 matrices
+    (:func:`_dlt_9x9`), to ~1e-15 on the shared and synthetic sets; views whose plane points
+    are (nearly) collinear (:data:`COLLINEAR`), whose null vector is not unique, go to
+    :func:`_dlt_9x9` itself."""
     V, _, n = Q.shape
     ones = np.ones(n)
     cnt = m @ ones
@@ -235,11 +303,17 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
         G[:, 27:36] += S[:, _DLT_VV]
         G[:, 36] = 0.0
         eI = (1e-15 * d + 1e-300)[:, None] * _I3
-        Ai = _inv3(G[:, 0:9] + eI).reshape(V, 1, 3, 3)
+        As = G[:, 0:9] + eI
+        Ai, det = _inv3(As)
+        Ai = Ai.reshape(V, 1, 3, 3)
+        tr = As @ _I3
+        # plane points (nearly) collinear: G0 (nearly) singular (its determinant / trace^3:
+        # ~1/27 for a board, ~1/27 of the smallest / largest eigenvalue ratio when small)
+        lined = ~(det > COLLINEAR * tr * tr * tr) & ~bad
         B = G[:, 9:27].reshape(V, 2, 3, 3)
         Pm = Ai @ B  # Ai B1, Ai B2
         BP = (B @ Pm).reshape(V, 18)
-        Si = _inv3(G[:, 27:36] + eI - BP[:, :9] - BP[:, 9:]).reshape(V, 3, 3)
+        Si = _inv3(G[:, 27:36] + eI - BP[:, :9] - BP[:, 9:])[0].reshape(V, 3, 3)
         Pf = np.empty((V, 9, 3))
         Pf[:, :6] = Pm.reshape(V, 6, 3)
         Pf[:, 6:] = np.eye(3)
@@ -264,9 +338,35 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
         H = Tx @ Hn @ Tq
         H = H / H[:, 2:, 2:]
     bad |= ~np.isfinite(H.reshape(V, 9) @ np.ones(9))
+    if lined.any():
+        H[lined], bad[lined] = _dlt_9x9(Q[lined], X[lined], m[lined])
     if bad.any():
         H[bad] = np.eye(3)
     return H, bad
+
+
+def _smallest_eigenvector(M: np.ndarray, steps: int = 2) -> np.ndarray:
+    """Unit eigenvector of the smallest eigenvalue of each positive semi-definite matrix of
+    ``M`` (V, k, k): ``steps`` of inverse iteration from the last axis (a DLT's is near its
+    null space, the next eigenvalue 1e3 times larger or more), ``np.linalg.eigh`` for a
+    matrix where its residual is still over 1e-6 (one step: 1e-3) of its trace."""
+    k = M.shape[-1]
+    d = np.einsum("vii->v", M)
+    Ms = M + (1e-15 * d + 1e-300)[:, None, None] * np.eye(k)
+    x = np.zeros(M.shape[:2])
+    x[:, -1] = 1.0
+    try:
+        for _ in range(steps):
+            x = np.linalg.solve(Ms, x[..., None])[..., 0]
+            x /= np.sqrt(np.einsum("vi,vi->v", x, x))[:, None]
+    except np.linalg.LinAlgError:
+        return np.linalg.eigh(M)[1][..., 0]
+    Mx = (M @ x[..., None])[..., 0]
+    res = Mx - np.einsum("vi,vi->v", x, Mx)[:, None] * x
+    off = ~(np.einsum("vi,vi->v", res, res) <= ((1e-6 if steps > 1 else 1e-3) * d) ** 2)
+    if off.any():
+        x[off] = np.linalg.eigh(M[off])[1][..., 0]
+    return x
 
 
 #: a view's Gauss-Newton stops after a step that lowers its squared error by less than this

@@ -127,3 +127,20 @@ def test_plane_frames_fill_is_plane_frame():
         T2, Q2 = planes[(0, i)]
         assert (T is None) == (T2 is None) and np.array_equal(Q, Q2)
         assert T is None or np.array_equal(T, T2)
+
+
+def test_dlt_blocks_are_the_9x9_inverse_iteration():
+    """``_dlt``'s block inverse iteration gives the 9 x 9 one's homographies (``_dlt_9x9``), and
+    a view with collinear plane points (no unique null vector) gets exactly the latter's."""
+    from slrigid.corners_init import _dlt, _dlt_9x9, _padded
+
+    rng = np.random.default_rng(26)
+    objs, imgs, _ = _views(rng, n_views=6)
+    d = np.arange(8) * 30.0
+    objs[2], imgs[2] = np.c_[d, 0.5 * d + 3.0], imgs[2][:8]  # one diagonal line of the board
+    Q, X, m = _padded(objs, imgs)
+    H, bad = _dlt(Q, X, m)
+    H9, bad9 = _dlt_9x9(Q, X, m)
+    assert not bad.any() and not bad9.any()
+    assert np.array_equal(H[2], H9[2])
+    np.testing.assert_allclose(H, H9, rtol=1e-12, atol=1e-12 * np.abs(H9).max())
