@@ -564,7 +564,7 @@ class PlaneFrames(dict):
         n, V = max(counts), len(keys)
         if min(counts) == n:  # the usual case: every view has every point
             Q = np.empty((V, 3, n))
-            Q[:, :2] = np.concatenate([q for q, _ in pts]).reshape(V, n, 3)[:, :, :2].transpose(0, 2, 1)
+            Q[:, :2] = np.concatenate([q for q, _ in pts]).reshape(V, n, -1)[:, :, :2].transpose(0, 2, 1)
             Q[:, 2] = 1.0
             X = np.concatenate([x for _, x in pts]).reshape(V, n, 2).transpose(0, 2, 1)
             return Q, np.ascontiguousarray(X, dtype=np.float64), np.ones((V, n))
