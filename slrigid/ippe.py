@@ -17,11 +17,12 @@ per view:
    solution of step 4 comes first.
 
 Here steps 2-5 run for all views at once on stacks ``(V, 2, n)`` (x row, y row) padded to
-the largest point count, with a mask; step 1 is one ``cv2.undistortPoints`` call per camera
-(:func:`undistort`). The arithmetic is OpenCV's, regrouped into matrix products over views
-(the same sums in another order; ``D^T D`` of step 3 from one Gram matrix per view and its
-null vector by ``eigh`` instead of the SVD of ``D``; ``inv(B)`` of ``computeRotations`` in
-closed form; see each function). The poses agree with OpenCV's to ~1e-9 rad and ~1e-13
+the largest point count, with a mask; step 1 is OpenCV's arithmetic in numpy, for every
+camera at once (:func:`undistort_many`: its values bit for bit). The arithmetic is OpenCV's,
+regrouped into matrix products over views (the same sums in another order; ``D^T D`` of
+step 3 from one Gram matrix per view and its null vector by powers of its adjugate, or
+``eigh``, instead of the SVD of ``D``; ``inv(B)`` of ``computeRotations`` in closed form;
+see each function). The poses agree with OpenCV's to ~1e-9 rad and ~1e-13
 relative translation on the shared datasets, the order of the two solutions included
 (``tests/test_ippe.py`` holds them to 1e-6 rad / 1e-6 relative, on synthetic views with
 near-ties too). OpenCV returns rotations as vectors through its own ``rot2vec``
@@ -459,8 +460,7 @@ def planar_pose_candidates(K: np.ndarray, dist, frames: list, image_points: list
 def pose_candidates_cameras(groups: list) -> list[list[np.ndarray]]:
     """:func:`planar_pose_candidates` of several cameras' views in one batch: ``groups`` is a
     list of ``(K, dist, frames, image_points)``, one per camera; the result lists the views
-    of all groups, in order. One ``cv2.undistortPoints`` call per camera, one :func:`solve`
-    for all."""
+    of all groups, in order. One :func:`undistort_many` and one :func:`solve` for all."""
     frames = [f for g in groups for f in g[2]]
     if not frames:
         return []
