@@ -568,12 +568,14 @@ class PlaneFrames(dict):
             Q[:, 2] = 1.0
             X = np.concatenate([x for _, x in pts]).reshape(V, n, 2).transpose(0, 2, 1)
             return Q, np.ascontiguousarray(X, dtype=np.float64), np.ones((V, n))
-        Q, X, m = np.zeros((V, 3, n)), np.zeros((V, 2, n)), np.zeros((V, n))
+        Q, X = np.zeros((V, 3, n)), np.zeros((V, 2, n))
         Q[:, 2] = 1.0
-        for i, (q, x) in enumerate(pts):
-            k = len(x)
-            Q[i, :2, :k], X[i, :, :k], m[i, :k] = q[:, :2].T, np.asarray(x).T, 1.0
-        return Q, X, m
+        for k in set(counts):  # the views of each point count together
+            sel = [i for i, c in enumerate(counts) if c == k]
+            q = np.concatenate([pts[i][0] for i in sel]).reshape(len(sel), k, -1)
+            x = np.concatenate([pts[i][1] for i in sel]).reshape(len(sel), k, 2)
+            Q[sel, :2, :k], X[sel, :, :k] = q[:, :, :2].transpose(0, 2, 1), x.transpose(0, 2, 1)
+        return Q, X, (np.arange(n)[None, :] < np.array(counts)[:, None]).astype(np.float64)
 
     def estimate(self, problem, groups: dict, distortion: bool = True) -> dict:
         """:class:`GroupStart` of each intrinsics group of ``groups`` (name -> cameras),
