@@ -328,15 +328,14 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
         off = ~(res * res @ np.ones(9) <= (1e-6 * d) ** 2) & ~bad
         if off.any():
             x[off] = np.linalg.eigh(M[off])[1][..., 0]
-        Hn = x.reshape(V, 3, 3)
-        Tq = np.zeros_like(Hn)
-        Tq[:, 0, 0], Tq[:, 1, 1], Tq[:, 2, 2] = s[:, 0], s[:, 1], 1.0
-        Tq[:, :2, 2] = -c[:, :2] * s[:, :2]
-        Tx = np.zeros_like(Hn)
-        Tx[:, 0, 0], Tx[:, 1, 1], Tx[:, 2, 2] = 1.0 / s[:, 2], 1.0 / s[:, 3], 1.0
-        Tx[:, :2, 2] = c[:, 2:]
-        H = Tx @ Hn @ Tq
-        H = H / H[:, 2:, 2:]
+        # H = Tx Hn Tq: Tq = diag(s_x, s_y, 1) [I, -c_q], Tx = [I, c_x] diag(1 / s_u, 1 / s_v, 1)
+        sq = np.ones((V, 1, 3))
+        sq[:, 0, :2] = s[:, :2]
+        H = x.reshape(V, 3, 3) * sq
+        H[:, :, 2] -= (H[:, :, :2] @ c[:, :2, None])[..., 0]
+        H[:, :2] /= s[:, 2:, None]
+        H[:, :2] += c[:, 2:, None] * H[:, 2:]
+        H /= H[:, 2:, 2:]
     bad |= ~np.isfinite(H.reshape(V, 9) @ np.ones(9))
     if lined.any():
         H[lined], bad[lined] = _dlt_9x9(Q[lined], X[lined], m[lined])
