@@ -279,11 +279,9 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
     ones = np.ones(n)
     cnt = m @ ones
     full = not (cnt < n).any()
-    E = np.empty((V, 10, n))
-    E[:, 1:3] = Q[:, :2]
-    E[:, 3:5] = X
-    E[:, 5] = m
-    P = E[:, 1:5]  # plane x, y, pixel u, v
+    P = np.empty((V, 4, n))  # plane x, y, pixel u, v (contiguous: cheaper than a view of E)
+    P[:, :2] = Q[:, :2]
+    P[:, 2:] = X
     with np.errstate(all="ignore"):  # a degenerate view gives inf / nan: dropped below
         c = (P @ ones if full else (P @ m[:, :, None])[..., 0]) / cnt[:, None]
         P -= c[..., None]
@@ -292,10 +290,14 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
         s = cnt[:, None] / (np.abs(P) @ ones)
         bad = ~np.isfinite((c + s) @ np.ones(4))
         P *= s[..., None]
+        E = np.empty((V, 10, n))
+        E[:, 1:5] = P
+        E[:, 5] = m
         if bad.any():
             c[bad], s[bad], E[bad] = 0.0, 1.0, 0.0
+            P[bad] = 0.0
         np.multiply(P, P, out=E[:, 6:10])
-        np.multiply(E[:, 1], E[:, 2], out=E[:, 0])
+        np.multiply(P[:, 0], P[:, 1], out=E[:, 0])
         S = (E[:, 3:10] @ np.swapaxes(E[:, 0:8], 1, 2)).reshape(V, 56)
         d = S @ _DLT_TRACE
         G = np.empty((V, 37))  # G0, G1, G2, G3 flattened; and a 0 for _blocks
