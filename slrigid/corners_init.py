@@ -479,18 +479,23 @@ def zhang_focal(H: np.ndarray, image_size) -> float:
     return _zhang_solve(*_zhang_rows(H, _centre(image_size)))
 
 
-def _group_focals(H: np.ndarray, c: np.ndarray, group: np.ndarray, groups) -> dict:
+def _group_focals(H: np.ndarray, c: np.ndarray, group: np.ndarray, groups, ok=None) -> dict:
     """:func:`zhang_focal` of the views of each of ``groups`` (``group`` (V,): each view's),
-    over its views with a finite homography; NaN for a group with fewer than 2. The least
+    over its views with a finite homography (``ok`` (V,), if given: those views, whose
+    homographies must then all be finite); NaN for a group with fewer than 2. The least
     squares by the 2 x 2 normal equations of all groups at once (``lstsq`` for a group
     whose normal matrix is near-singular)."""
     V = len(H)
-    ok = np.isfinite(H.reshape(V, 9) @ np.ones(9))
-    A, rhs = _zhang_rows(np.where(ok[:, None, None], H, 0.0), c)
+    if ok is None:
+        ok = np.isfinite(H.reshape(V, 9) @ np.ones(9))
+        H = np.where(ok[:, None, None], H, 0.0)
+    A, rhs = _zhang_rows(H, c)
     groups = list(groups)
     W = (group[:, None] == np.array(groups)[None, :]) & ok[:, None]  # (V, G)
     Ab = np.empty((V, 2, 3))  # [A, rhs]: its Gram holds A'A and A'rhs
     Ab[:, :, :2], Ab[:, :, 2] = A, rhs
+    if not ok.all():  # (a zero homography's rows are NaN: 0 / 0)
+        Ab[~ok] = 0.0
     N = (W.T.astype(np.float64) @ (np.swapaxes(Ab, 1, 2) @ Ab).reshape(V, 9)).reshape(-1, 3, 3)
     n00, n01, n10, n11, b0, b1 = N[:, 0, 0], N[:, 0, 1], N[:, 1, 0], N[:, 1, 1], N[:, 0, 2], N[:, 1, 2]
     det = n00 * n11 - n01 * n10
@@ -618,7 +623,7 @@ class PlaneFrames(dict):
         S = {i: 0.5 * float(np.hypot(*size[i])) for i in size}
         ks = {i: _division_candidate(groups[g][0]) if distortion else None
               for i, g in enumerate(zg)}
-        f0 = _group_focals(np.where(bad[:, None, None], np.nan, H), c, gid, range(len(zg)))
+        f0 = _group_focals(H, c, gid, range(len(zg)), ~bad)  # (H: the identity where bad)
         fz = {i: f0[i] if np.isfinite(f0[i]) and f0[i] > 0 else None for i in size}
         wide = [i for i in size if ks[i] and fz[i] is not None and S[i] / fz[i] >= NARROW]
         starts = _division_start(Q, X, m, gid, wide, c, S, ks) if wide else {}
@@ -707,7 +712,7 @@ def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
     r2 = (x * x).sum(axis=1, keepdims=True)
     und = c[..., None] + Sv * x / (1.0 + lv * r2)
     H, bad = _dlt(Q, und, m)
-    fd = _group_focals(np.where(bad[:, None, None], np.nan, H), c, gid, groups)
+    fd = _group_focals(H, c, gid, groups, ~bad)
     radii = np.sqrt(r2[:, 0])
     out = {}
     for j, i in enumerate(groups):
