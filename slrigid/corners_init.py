@@ -35,6 +35,7 @@ solutions), ``SOLVEPNP_SQPNP`` on non-planar ones.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import accumulate
 
 import numpy as np
 
@@ -169,10 +170,43 @@ def _blocks(G: np.ndarray, k: int) -> np.ndarray:
     return flat[:, idx] * sign
 
 
-def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
-    """Normalised DLT of padded views (:func:`_padded`): ``(H (V, 3, 3) with H[2, 2] = 1,
-    bad (V,))``; a degenerate view (bad) has the identity. The null vector by two steps of
-    inverse iteration (:func:`_smallest_eigenvector`)."""
+# _dlt's work rows E: 0 xy, 1 x, 2 y, 3 u, 4 v, 5 m, 6 xx, 7 yy, 8 uu, 9 vv (normalised; m: the
+# mask, the homogeneous 1); its sums S = E[3:10] @ E[0:8]' (7 x 8, flattened: 8 * row + column)
+_QQ = np.array([6, 0, 1, 0, 7, 2, 1, 2, 5])  # columns of [x, y, 1][x, y, 1]' (row-major)
+_DLT_G = np.array([8 * r + _QQ for r in (2, 0, 1, 5)]).ravel()  # G0 (weight 1), G1 (u), G2 (v), uu part of G3
+_DLT_VV = 8 * 6 + _QQ  # vv part of G3
+_DLT_TRACE = np.zeros(56)  # trace of _blocks(G, 3): 2 tr G0 + tr G3
+for _r, _w in ((2, 2.0), (5, 1.0), (6, 1.0)):
+    _DLT_TRACE[8 * _r + _QQ[[0, 4, 8]]] += _w
+_I3 = np.eye(3).ravel()
+# adj(X)[i, j] = X[a] X[b] - X[c] X[d] (flattened 3 x 3; cofactors)
+_ADJ3 = np.array([[[3 * ((j + 1) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)],
+                   [3 * ((j + 1) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)]],
+                  [[3 * ((j + 2) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)],
+                   [3 * ((j + 2) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)]]])
+
+
+#: :func:`_dlt` takes a view's plane points for collinear when the determinant of their
+#: normalised scatter ``G0`` is below this times its trace cubed (the block inverse's error
+#: then ~1e-16 / COLLINEAR / 27, still rounding-level)
+COLLINEAR = 1e-6
+
+
+def _inv3(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverses of flattened 3 x 3 matrices ``X`` (V, 9), by the adjugate; and their
+    determinants."""
+    Y = X[:, _ADJ3]
+    Z = Y[:, 0] * Y[:, 1]
+    adj = Z[:, 0] - Z[:, 1]
+    det = (X[:, :3] * adj[:, ::3]) @ np.ones(3)
+    return adj / det[:, None], det
+
+
+def _dlt_9x9(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
+    """:func:`_dlt` by the 9 x 9 normal matrices (two ``np.linalg.solve`` steps of inverse
+    iteration, :func:`_smallest_eigenvector`): for views whose plane points are (nearly)
+    collinear, where the null vector is not unique and only this arithmetic gives the same
+    (arbitrary) one as before."""
     cnt = m.sum(axis=1)[:, None]
     mm = m[:, None]
     P = np.concatenate([Q[:, :2], X], axis=1)  # (V, 4, n): plane x, y, pixel u, v
@@ -199,6 +233,116 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
         H = H / H[:, 2:, 2:]
     bad |= ~np.isfinite(H).all(axis=(1, 2))
     H[bad] = np.eye(3)
+    return H, bad
+
+
+def _smallest_eigenvector(M: np.ndarray, steps: int = 2) -> np.ndarray:
+    """Unit eigenvector of the smallest eigenvalue of each positive semi-definite matrix of
+    ``M`` (V, k, k): ``steps`` of inverse iteration from the last axis (a DLT's is near its
+    null space, the next eigenvalue 1e3 times larger or more), ``np.linalg.eigh`` for a
+    matrix where its residual is still over 1e-6 (one step: 1e-3) of its trace."""
+    k = M.shape[-1]
+    d = np.einsum("vii->v", M)
+    Ms = M + (1e-15 * d + 1e-300)[:, None, None] * np.eye(k)
+    x = np.zeros(M.shape[:2])
+    x[:, -1] = 1.0
+    try:
+        for _ in range(steps):
+            x = np.linalg.solve(Ms, x[..., None])[..., 0]
+            x /= np.sqrt(np.einsum("vi,vi->v", x, x))[:, None]
+    except np.linalg.LinAlgError:
+        return np.linalg.eigh(M)[1][..., 0]
+    Mx = (M @ x[..., None])[..., 0]
+    res = Mx - np.einsum("vi,vi->v", x, Mx)[:, None] * x
+    off = ~(np.einsum("vi,vi->v", res, res) <= ((1e-6 if steps > 1 else 1e-3) * d) ** 2)
+    if off.any():
+        x[off] = np.linalg.eigh(M[off])[1][..., 0]
+    return x
+
+
+def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
+    """Normalised DLT of padded views (:func:`_padded`): ``(H (V, 3, 3) with H[2, 2] = 1,
+    bad (V,))``; a degenerate view (bad) has the identity.
+
+    The null vector of the normal matrix ``M = _blocks(G, 3)`` (``G``: the Gram matrices of
+    :func:`_gram` of the normalised points) by two steps of inverse iteration from the last
+    axis, ``x ~ Ms^-2 e9`` (``Ms = M + (1e-15 tr M) I``; a DLT's is near its null space, the
+    next eigenvalue 1e3 times larger or more), ``np.linalg.eigh`` for a view whose residual
+    ``|M x - (x'Mx) x|`` is still over 1e-6 of ``tr M``. ``Ms^-1`` by blocks: ``Ms = [[A, 0,
+    -B1], [0, A, -B2], [-B1, -B2, C]]``, ``Ai = inv(A)``, ``P = [Ai B1; Ai B2; I]``,
+    ``Si = inv(C - B1 Ai B1 - B2 Ai B2)``: ``Ms^-1 = diag(Ai, Ai, 0) + P Si P'`` (3 x 3
+    inverses by the adjugate). The same vector as ``np.linalg.solve`` on the 9 x 9 matrices
+    (:func:`_dlt_9x9`), to ~1e-15 on the shared and synthetic sets; views whose plane points
+    are (nearly) collinear (:data:`COLLINEAR`), whose null vector is not unique, go to
+    :func:`_dlt_9x9` itself."""
+    V, _, n = Q.shape
+    ones = np.ones(n)
+    cnt = m @ ones
+    full = not (cnt < n).any()
+    P = np.empty((V, 4, n))  # plane x, y, pixel u, v (contiguous: cheaper than a view of E)
+    P[:, :2] = Q[:, :2]
+    P[:, 2:] = X
+    with np.errstate(all="ignore"):  # a degenerate view gives inf / nan: dropped below
+        c = (P @ ones if full else (P @ m[:, :, None])[..., 0]) / cnt[:, None]
+        P -= c[..., None]
+        if not full:
+            P *= m[:, None]
+        s = cnt[:, None] / (np.abs(P) @ ones)
+        bad = ~np.isfinite((c + s) @ np.ones(4))
+        P *= s[..., None]
+        E = np.empty((V, 10, n))
+        E[:, 1:5] = P
+        E[:, 5] = m
+        if bad.any():
+            c[bad], s[bad], E[bad] = 0.0, 1.0, 0.0
+            P[bad] = 0.0
+        np.multiply(P, P, out=E[:, 6:10])
+        np.multiply(P[:, 0], P[:, 1], out=E[:, 0])
+        S = (E[:, 3:10] @ np.swapaxes(E[:, 0:8], 1, 2)).reshape(V, 56)
+        d = S @ _DLT_TRACE
+        G = np.empty((V, 37))  # G0, G1, G2, G3 flattened; and a 0 for _blocks
+        G[:, :36] = S[:, _DLT_G]
+        G[:, 27:36] += S[:, _DLT_VV]
+        G[:, 36] = 0.0
+        eI = (1e-15 * d + 1e-300)[:, None] * _I3
+        As = G[:, 0:9] + eI
+        Ai, det = _inv3(As)
+        Ai = Ai.reshape(V, 1, 3, 3)
+        tr = As @ _I3
+        # plane points (nearly) collinear: G0 (nearly) singular (its determinant / trace^3:
+        # ~1/27 for a board, ~1/27 of the smallest / largest eigenvalue ratio when small)
+        lined = ~(det > COLLINEAR * tr * tr * tr) & ~bad
+        B = G[:, 9:27].reshape(V, 2, 3, 3)
+        Pm = Ai @ B  # Ai B1, Ai B2
+        BP = (B @ Pm).reshape(V, 18)
+        Si = _inv3(G[:, 27:36] + eI - BP[:, :9] - BP[:, 9:])[0].reshape(V, 3, 3)
+        Pf = np.empty((V, 9, 3))
+        Pf[:, :6] = Pm.reshape(V, 6, 3)
+        Pf[:, 6:] = np.eye(3)
+        y = Pf @ Si[:, :, 2:]  # Ms^-1 e9
+        z = Pf @ (Si @ (np.swapaxes(Pf, 1, 2) @ y))  # Ms^-1 y
+        z[:, :6] += (Ai @ y[:, :6].reshape(V, 2, 3, 1)).reshape(V, 6, 1)
+        x = z[..., 0] / np.sqrt(z[..., 0] * z[..., 0] @ np.ones(9))[:, None]
+        idx, sign = _BLOCKS[3]
+        M = G[:, idx] * sign
+        Mx = (M @ x[..., None])[..., 0]
+        res = Mx - (x * Mx @ np.ones(9))[:, None] * x
+        off = ~(res * res @ np.ones(9) <= (1e-6 * d) ** 2) & ~bad
+        if off.any():
+            x[off] = np.linalg.eigh(M[off])[1][..., 0]
+        # H = Tx Hn Tq: Tq = diag(s_x, s_y, 1) [I, -c_q], Tx = [I, c_x] diag(1 / s_u, 1 / s_v, 1)
+        sq = np.ones((V, 1, 3))
+        sq[:, 0, :2] = s[:, :2]
+        H = x.reshape(V, 3, 3) * sq
+        H[:, :, 2] -= (H[:, :, :2] @ c[:, :2, None])[..., 0]
+        H[:, :2] /= s[:, 2:, None]
+        H[:, :2] += c[:, 2:, None] * H[:, 2:]
+        H /= H[:, 2:, 2:]
+    bad |= ~np.isfinite(H.reshape(V, 9) @ np.ones(9))
+    if lined.any():
+        H[lined], bad[lined] = _dlt_9x9(Q[lined], X[lined], m[lined])
+    if bad.any():
+        H[bad] = np.eye(3)
     return H, bad
 
 
@@ -301,17 +445,19 @@ def homographies(objs: list, imgs: list, iterations: int = 10) -> np.ndarray:
     return _refine(H, bad, Q, X, m, iterations)
 
 
+_ZHANG_U = np.array([[1.0, 0.0, 0.5, 0.5], [0.0, 1.0, 0.5, -0.5]])  # (a, b) -> a, b, (a + b) / 2, (a - b) / 2
+
+
 def _zhang_rows(H: np.ndarray, c: np.ndarray):
     """Zhang's two equations per view in ``(1 / fx^2, 1 / fy^2)``: ``A`` (V, 2, 2) and ``rhs``
     (V, 2), from homographies (V, 3, 3) and principal points ``c`` ((2,) or (V, 2))."""
     H = np.array(H, float)
-    H[:, :2, :] -= np.asarray(c, float)[..., :, None] * H[:, 2:3, :]
-    a, b = H[:, :, 0], H[:, :, 1]
-    U = np.stack([a, b, (a + b) * 0.5, (a - b) * 0.5], axis=1)
+    H[:, :2, :2] -= np.asarray(c, float)[..., :, None] * H[:, 2:3, :2]
+    U = H[:, :, :2] @ _ZHANG_U  # (V, 3 components, 4): a, b and the diagonals (exact: * 0.5)
     with np.errstate(invalid="ignore", divide="ignore"):  # a zero (left-out) view
-        U /= np.linalg.norm(U, axis=2, keepdims=True)
-    P = U[:, 0::2] * U[:, 1::2]  # (V, 2, 3): a * b and d1 * d2, per component
-    return P[:, :, :2], -P[:, :, 2]
+        U /= np.sqrt(np.einsum("vkj,vkj->vj", U, U))[:, None]
+    P = U[:, :, 0::2] * U[:, :, 1::2]  # (V, 3, 2): a * b and d1 * d2, per component
+    return np.swapaxes(P[:, :2], 1, 2), -P[:, 2]
 
 
 def _zhang_solve(A: np.ndarray, rhs: np.ndarray) -> float:
@@ -333,30 +479,34 @@ def zhang_focal(H: np.ndarray, image_size) -> float:
     return _zhang_solve(*_zhang_rows(H, _centre(image_size)))
 
 
-def _group_focals(H: np.ndarray, c: np.ndarray, group: np.ndarray, groups) -> dict:
+def _group_focals(H: np.ndarray, c: np.ndarray, group: np.ndarray, groups, ok=None) -> dict:
     """:func:`zhang_focal` of the views of each of ``groups`` (``group`` (V,): each view's),
-    over its views with a finite homography; NaN for a group with fewer than 2. The least
+    over its views with a finite homography (``ok`` (V,), if given: those views, whose
+    homographies must then all be finite); NaN for a group with fewer than 2. The least
     squares by the 2 x 2 normal equations of all groups at once (``lstsq`` for a group
     whose normal matrix is near-singular)."""
-    ok = np.isfinite(H).all(axis=(1, 2))
-    A, rhs = _zhang_rows(np.where(ok[:, None, None], H, 0.0), c)
+    V = len(H)
+    if ok is None:
+        ok = np.isfinite(H.reshape(V, 9) @ np.ones(9))
+        H = np.where(ok[:, None, None], H, 0.0)
+    A, rhs = _zhang_rows(H, c)
     groups = list(groups)
     W = (group[:, None] == np.array(groups)[None, :]) & ok[:, None]  # (V, G)
-    N = np.einsum("vij,vik,vg->gjk", A, A, W)
-    b = np.einsum("vij,vi,vg->gj", A, rhs, W)
-    det = N[:, 0, 0] * N[:, 1, 1] - N[:, 0, 1] * N[:, 1, 0]
+    Ab = np.empty((V, 2, 3))  # [A, rhs]: its Gram holds A'A and A'rhs
+    Ab[:, :, :2], Ab[:, :, 2] = A, rhs
+    if not ok.all():  # (a zero homography's rows are NaN: 0 / 0)
+        Ab[~ok] = 0.0
+    N = (W.T.astype(np.float64) @ (np.swapaxes(Ab, 1, 2) @ Ab).reshape(V, 9)).reshape(-1, 3, 3)
+    n00, n01, n10, n11, b0, b1 = N[:, 0, 0], N[:, 0, 1], N[:, 1, 0], N[:, 1, 1], N[:, 0, 2], N[:, 1, 2]
+    det = n00 * n11 - n01 * n10
+    with np.errstate(all="ignore"):
+        fx, fy = np.sqrt(np.abs(det / np.array([n11 * b0 - n01 * b1, n00 * b1 - n10 * b0])))
+    f = ((fx + fy) / 2.0).tolist()
+    enough = (W.sum(axis=0) >= 2).tolist()
+    regular = (det > 1e-8 * n00 * n11).tolist()
     out = {}
     for j, g in enumerate(groups):
-        if W[:, j].sum() < 2:
-            out[g] = np.nan
-        elif det[j] > 1e-8 * N[j, 0, 0] * N[j, 1, 1]:
-            f = np.array([N[j, 1, 1] * b[j, 0] - N[j, 0, 1] * b[j, 1],
-                          N[j, 0, 0] * b[j, 1] - N[j, 1, 0] * b[j, 0]]) / det[j]
-            with np.errstate(divide="ignore"):
-                fx, fy = np.sqrt(np.abs(1.0 / f))
-            out[g] = float((fx + fy) / 2.0)
-        else:
-            out[g] = _zhang_solve(A[W[:, j]], rhs[W[:, j]])
+        out[g] = (f[j] if regular[j] else _zhang_solve(A[W[:, j]], rhs[W[:, j]])) if enough[j] else np.nan
     return out
 
 
@@ -391,19 +541,47 @@ class PlaneFrames(dict):
             r = self[(ci, oi)] = plane_frame(ob.target_points)
         return r
 
+    def fill(self, items: list):
+        """:meth:`get_frame` of each ``(ci, oi, ob)`` of ``items`` not memoised yet, the
+        targets whose points all have one z (:func:`plane_frame`'s fast path: the same
+        frames) in one batch."""
+        todo = [((ci, oi), P) for ci, oi, ob in items
+                if (ci, oi) not in self and len(P := np.asarray(ob.target_points, float))]
+        if not todo:
+            return
+        ends = list(accumulate(len(P) for _, P in todo))
+        starts = [0, *ends[:-1]]
+        P = np.concatenate([P for _, P in todo])
+        z = P[:, 2]
+        flat = (np.minimum.reduceat(z, starts) == np.maximum.reduceat(z, starts)).tolist()
+        Q = P.copy()
+        Q[:, 2] = 0.0
+        T = np.repeat(_EYE4[None], len(todo), axis=0)
+        T[:, 2, 3] = z[starts]
+        for (k, Pk), a, b, fl, Tk in zip(todo, starts, ends, flat, T, strict=True):
+            self[k] = (Tk, Q[a:b]) if fl else plane_frame(Pk)
+
     def padded(self, problem, keys: list):
         """The planar views ``keys`` as :func:`_padded` arrays (plane xy, pixels)."""
         obs = problem.obs.configurations
         pts = [(self.get_frame(ci, oi, ob)[1], ob.image_points)
                for ci, oi in keys for ob in (obs[ci].observations[oi],)]
-        n = max(len(x) for _, x in pts)
-        V = len(keys)
-        Q, X, m = np.zeros((V, 3, n)), np.zeros((V, 2, n)), np.zeros((V, n))
+        counts = [len(x) for _, x in pts]
+        n, V = max(counts), len(keys)
+        if min(counts) == n:  # the usual case: every view has every point
+            Q = np.empty((V, 3, n))
+            Q[:, :2] = np.concatenate([q for q, _ in pts]).reshape(V, n, -1)[:, :, :2].transpose(0, 2, 1)
+            Q[:, 2] = 1.0
+            X = np.concatenate([x for _, x in pts]).reshape(V, n, 2).transpose(0, 2, 1)
+            return Q, np.ascontiguousarray(X, dtype=np.float64), np.ones((V, n))
+        Q, X = np.zeros((V, 3, n)), np.zeros((V, 2, n))
         Q[:, 2] = 1.0
-        for i, (q, x) in enumerate(pts):
-            k = len(x)
-            Q[i, :2, :k], X[i, :, :k], m[i, :k] = q[:, :2].T, np.asarray(x).T, 1.0
-        return Q, X, m
+        for k in set(counts):  # the views of each point count together
+            sel = [i for i, c in enumerate(counts) if c == k]
+            q = np.concatenate([pts[i][0] for i in sel]).reshape(len(sel), k, -1)
+            x = np.concatenate([pts[i][1] for i in sel]).reshape(len(sel), k, 2)
+            Q[sel, :2, :k], X[sel, :, :k] = q[:, :, :2].transpose(0, 2, 1), x.transpose(0, 2, 1)
+        return Q, X, (np.arange(n)[None, :] < np.array(counts)[:, None]).astype(np.float64)
 
     def estimate(self, problem, groups: dict, distortion: bool = True) -> dict:
         """:class:`GroupStart` of each intrinsics group of ``groups`` (name -> cameras),
@@ -420,10 +598,11 @@ class PlaneFrames(dict):
         of_cam = {c.name: g for g, cams in groups.items() for c in cams}
         planar = {g: [] for g in groups}
         out = {g: GroupStart(0, []) for g in groups}
-        for ci, oi, _, ob in problem.obs.iter_observations():
-            g = of_cam.get(ob.camera)
-            if g is None or len(ob.image_points) < 4:
-                continue
+        items = [(ci, oi, ob) for ci, oi, _, ob in problem.obs.iter_observations()
+                 if ob.camera in of_cam and len(ob.image_points) >= 4]
+        self.fill(items)
+        for ci, oi, ob in items:
+            g = of_cam[ob.camera]
             if self.get_frame(ci, oi, ob)[0] is not None:
                 planar[g].append((ci, oi))
             else:
@@ -444,7 +623,7 @@ class PlaneFrames(dict):
         S = {i: 0.5 * float(np.hypot(*size[i])) for i in size}
         ks = {i: _division_candidate(groups[g][0]) if distortion else None
               for i, g in enumerate(zg)}
-        f0 = _group_focals(np.where(bad[:, None, None], np.nan, H), c, gid, range(len(zg)))
+        f0 = _group_focals(H, c, gid, range(len(zg)), ~bad)  # (H: the identity where bad)
         fz = {i: f0[i] if np.isfinite(f0[i]) and f0[i] > 0 else None for i in size}
         wide = [i for i in size if ks[i] and fz[i] is not None and S[i] / fz[i] >= NARROW]
         starts = _division_start(Q, X, m, gid, wide, c, S, ks) if wide else {}
@@ -533,7 +712,7 @@ def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
     r2 = (x * x).sum(axis=1, keepdims=True)
     und = c[..., None] + Sv * x / (1.0 + lv * r2)
     H, bad = _dlt(Q, und, m)
-    fd = _group_focals(np.where(bad[:, None, None], np.nan, H), c, gid, groups)
+    fd = _group_focals(H, c, gid, groups, ~bad)
     radii = np.sqrt(r2[:, 0])
     out = {}
     for j, i in enumerate(groups):

@@ -17,11 +17,12 @@ per view:
    solution of step 4 comes first.
 
 Here steps 2-5 run for all views at once on stacks ``(V, 2, n)`` (x row, y row) padded to
-the largest point count, with a mask; step 1 is one ``cv2.undistortPoints`` call per camera
-(:func:`undistort`). The arithmetic is OpenCV's, regrouped into matrix products over views
-(the same sums in another order; ``D^T D`` of step 3 from one Gram matrix per view and its
-null vector by ``eigh`` instead of the SVD of ``D``; ``inv(B)`` of ``computeRotations`` in
-closed form; see each function). The poses agree with OpenCV's to ~1e-9 rad and ~1e-13
+the largest point count, with a mask; step 1 is OpenCV's arithmetic in numpy, for every
+camera at once (:func:`undistort_many`: its values bit for bit). The arithmetic is OpenCV's,
+regrouped into matrix products over views (the same sums in another order; ``D^T D`` of
+step 3 from one Gram matrix per view and its null vector by powers of its adjugate, or
+``eigh``, instead of the SVD of ``D``; ``inv(B)`` of ``computeRotations`` in closed form;
+see each function). The poses agree with OpenCV's to ~1e-9 rad and ~1e-13
 relative translation on the shared datasets, the order of the two solutions included
 (``tests/test_ippe.py`` holds them to 1e-6 rad / 1e-6 relative, on synthetic views with
 near-ties too). OpenCV returns rotations as vectors through its own ``rot2vec``
@@ -80,12 +81,95 @@ def stack_flat(flat: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.nda
 def undistort(K: np.ndarray, dist, pixels: np.ndarray) -> np.ndarray:
     """``cv2.undistortPoints`` of (N, 2) pixels to normalised coordinates (N, 2), as
     ``solvePnPGeneric`` does (5 fixed iterations; ``dist``: OpenCV's coefficients or None)."""
-    import cv2
-
     if not len(pixels):
         return np.zeros((0, 2))
-    return cv2.undistortPoints(np.asarray(pixels, np.float64).reshape(-1, 1, 2),
-                               np.asarray(K, np.float64), dist).reshape(-1, 2)
+    return undistort_many([(K, dist, np.asarray(pixels, np.float64).reshape(-1, 2))])
+
+
+def _numpy_undistortable(dist) -> bool:
+    return dist is None or np.size(dist) in (4, 5)
+
+
+def undistort_many(lenses: list) -> np.ndarray:
+    """:func:`undistort` of several lenses' pixels at once: ``lenses`` a list of ``(K, dist,
+    pixels (n_i, 2))``; the normalised points of all, end to end (sum n_i, 2)."""
+    return _undistort_rows(lenses).T
+
+
+def _undistort_rows(lenses: list) -> np.ndarray:
+    """:func:`undistort_many` as (2, sum n_i): x row, y row.
+
+    ``cvUndistortPointsInternal``'s arithmetic, in its order, vectorised (OpenCV's result
+    bit for bit: ``tests/test_ippe.py``): ``x0 = (u - cx) (1 / fx)`` (the skew of ``K``
+    ignored, as OpenCV does), then 5 times ``x = (x0 - dx) / (1 + ((k3 r^2 + k2) r^2 + k1)
+    r^2)`` with OpenCV's tangential ``dx``, ``dy``; a point whose denominator turns negative
+    keeps ``x0`` (OpenCV's ``icdist < 0`` break). A lens without distortion (None, or all
+    coefficients 0: each step then returns ``x0`` exactly) skips the iterations; other
+    coefficient counts than 4 or 5 go to ``cv2.undistortPoints``."""
+    if not all(_numpy_undistortable(d) for _, d, _ in lenses):
+        import cv2
+
+        return np.concatenate([cv2.undistortPoints(np.asarray(x, np.float64).reshape(-1, 1, 2),
+                                                   np.asarray(K, np.float64), d).reshape(-1, 2)
+                               for K, d, x in lenses]).T
+    counts = [len(x) for _, _, x in lenses]
+    px = np.concatenate([x for _, _, x in lenses]).astype(np.float64, copy=False)
+    par = np.zeros((len(lenses), 9))  # per lens 1 / fx, 1 / fy, cx, cy, k1, k2, p1, p2, k3
+    for i, (K, d, _) in enumerate(lenses):
+        par[i, :4] = 1.0 / K[0, 0], 1.0 / K[1, 1], K[0, 2], K[1, 2]
+        if d is not None:
+            par[i, 4:4 + np.size(d)] = np.ravel(d)
+    k1, k2, p1, p2, k3 = par[:, 4:].T  # per lens
+    distorted = bool(par[:, 4:].any())
+    tangential, cubic = bool(p1.any() or p2.any()), bool(k3.any())
+    # the denominator stays >= 1 - k1^2 / (4 k2) > 0 for every r^2 >= 0 when k2 > 0 and
+    # k1^2 < 4 k2 (or k1, k2 >= 0): no icdist < 0 test needed
+    safe = not cubic and bool((((k1 >= 0) & (k2 >= 0)) | ((k2 > 0) & (k1 * k1 < 3.9 * k2))).all())
+    pxT = np.ascontiguousarray(px.T)
+    if len(lenses) > 1:  # per point, (9, N)
+        par = np.repeat(par.T, counts, axis=1)
+        X0 = pxT
+        X0 -= par[2:4]
+        X0 *= par[0:2]
+        k1, k2, p1, p2, k3 = par[4:]
+    else:
+        X0 = pxT
+        X0 -= par[0, 2:4, None]
+        X0 *= par[0, 0:2, None]
+        k1, k2, p1, p2, k3 = par[0, 4:]
+    if not distorted:
+        return X0
+    N = len(px)
+    X, sq, r2, den = np.empty((2, N)), np.empty((2, N)), np.empty(N), np.empty(N)
+    X[:] = X0
+    low = None if safe else np.full(N, np.inf)
+    with np.errstate(all="ignore"):
+        for _ in range(5):
+            np.multiply(X, X, out=sq)
+            np.add(sq[0], sq[1], out=r2)
+            if cubic:
+                np.multiply(k3, r2, out=den)
+                den += k2
+                den *= r2
+            else:
+                np.multiply(k2, r2, out=den)
+            den += k1
+            den *= r2
+            den += 1.0
+            icd = np.divide(1.0, den, out=den)
+            if low is not None:
+                np.fmin(low, icd, out=low)
+            if tangential:
+                x, y = X
+                dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+                dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+                X[0] = (X0[0] - dx) * icd
+                X[1] = (X0[1] - dy) * icd
+            else:
+                np.multiply(X0, icd, out=X)
+        if low is not None and (low < 0).any():
+            X = np.where(low < 0, X0, X)
+    return X
 
 
 def normalized_points(K: np.ndarray, dist, image_points: list) -> list:
@@ -98,78 +182,118 @@ def normalized_points(K: np.ndarray, dist, image_points: list) -> list:
     return np.split(und, np.cumsum([len(x) for x in image_points])[:-1])
 
 
-_ADJ2 = np.array([[1.0, -1.0], [-1.0, 1.0]])  # adj(X) = X[::-1, ::-1].T * _ADJ2 for 2x2 X
-
-
 def _psum(P: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Sums over the last (points) axis of ``P`` (V, k, n), weighted by ``w``: (n,) ones,
     or the (V, n) mask (a matrix product: much cheaper than ``sum(axis=-1)`` on short rows)."""
     return P @ w if w.ndim == 1 else (P @ w[:, :, None])[..., 0]
 
 
-_BLOCKS = np.array([[4, 5, 2], [6, 7, 3]])  # rows of _homographies' R forming OpenCV's Mx, My
+# _homographies' rows R: 0 ax, 1 ay, 2 bx ax, 3 bx ay, 4 by ax, 5 by ay, 6 bx, 7 by (b centred)
+_HG_SCALE = np.array([0, 0, 2, 2, 2, 2, 1, 1])  # their normalisation: 0 beta_A, 1 beta_B, 2 both
+_HG_X = np.array([6 * i + j for i in (0, 1, 4) for j in (0, 1, 4)])  # block x of rows 2: x 2:
+_HG_Y = np.array([6 * i + j for i in (2, 3, 5) for j in (2, 3, 5)])  # block y
+_HG_T = np.array([0, 1, 4, 2, 3, 5])  # rows 2: as blocks x, y
 
 
 def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
-    """``HomographyHO::homographyHO`` per view (``A``, ``B``: (V, 2, n), 0 at padding; ``w``:
-    see :func:`_psum`): H (V, 3, 3), ``B ~ H [A, 1]``, H[2, 2] = 1; and a per-view flag,
-    False where the plane or the image points are collinear.
+    """``HomographyHO::homographyHO`` per view (``A``: (V, 2, n) centred plane points, ``B``:
+    (V, 2, n) normalised image points, 0 at padding; ``w``: see :func:`_psum`): H (V, 3, 3),
+    ``B ~ H [A, 1]``, H[2, 2] = 1; and a per-view flag, False where the plane or the image
+    points are collinear.
 
     OpenCV builds ``Mx = [C1 - mC1, C2 - mC2, -bx]`` and ``My`` (n x 3; ``C1 = -bx ax`` etc.
     of the isotropically normalised points), projects them off the span of the plane points
     (``D = M - A^T inv(A A^T) A M``) and takes the smallest right singular vector of ``D``.
-    Here ``D^T D = M^T M - (A M)^T inv(A A^T) (A M)`` comes from one Gram matrix of the rows
-    ``ax, ay, bx, by, bx ax, bx ay, by ax, by ay, 1`` (the normalisation applied to it
-    afterwards), and the vector is the eigenvector of ``D^T D`` (the same, up to rounding:
+    Here ``D^T D = M^T M - (A M)^T inv(A A^T) (A M)`` (summed over the x and y blocks) comes
+    from one Gram matrix of the rows ``ax, ay, bx ax, bx ay, by ax, by ay, bx, by`` (the
+    products' centring and the normalisation applied to it afterwards; the plane points come
+    centred), and the vector is the eigenvector of ``D^T D`` (the same, up to rounding:
     ``|M^T M| / lambda_2(D^T D)`` is at most ~10 on the shared datasets)."""
     V, N = len(A), A.shape[2]
-    R = np.empty((V, 9, N))
-    P = R[:, :4]
-    P[:, :2], P[:, 2:] = A, B
-    c = _psum(P, w) / n[:, None]  # centroids (A's is ~0: the plane points come centred)
-    P -= c[:, :, None]
+    R = np.empty((V, 8, N))
+    R[:, :2] = A
+    cB = _psum(B, w) / n[:, None]
+    Bc = R[:, 6:8]
+    np.subtract(B, cB[:, :, None], out=Bc)
     if w.ndim == 2:
-        P *= w[:, None]
-    np.multiply(P[:, 2:, None], P[:, None, :2], out=R[:, 4:8].reshape(V, 2, 2, N))  # bx ax, bx ay, ...
-    R[:, 8] = w
-    Gm = R @ np.ascontiguousarray(np.swapaxes(R, 1, 2))  # (V, 9, 9); a transposed view is slower
-    beta = np.sqrt(2 * n[:, None] / (Gm[:, (0, 2), (0, 2)] + Gm[:, (1, 3), (1, 3)]))  # (V, 2): A's, B's
-    sc = np.ones((V, 9))  # the normalisation's scale of each row
-    sc[:, :2], sc[:, 2:4], sc[:, 4:8] = beta[:, :1], beta[:, 1:], beta[:, :1] * beta[:, 1:]
+        Bc *= w[:, None]
+    np.multiply(Bc[:, :, None], A[:, None], out=R[:, 2:6].reshape(V, 2, 2, N))
+    Gm = R @ np.ascontiguousarray(np.swapaxes(R, 1, 2))  # (V, 8, 8); a transposed view is slower
+    mp = _psum(R[:, 2:6], w) / n[:, None]  # the products' means (mC1, ... but for the sign)
+    Gm[:, 2:6, 2:6] -= n[:, None, None] * (mp[:, :, None] * mp[:, None, :])
+    Gf = Gm.reshape(V, 64)
+    beta = np.sqrt(2 * n[:, None] / (Gf[:, [0, 54]] + Gf[:, [9, 63]]))  # (V, 2): A's, B's
+    sc = np.empty((V, 3))
+    sc[:, :2] = beta
+    sc[:, 2] = beta[:, 0] * beta[:, 1]
+    sc = sc[:, _HG_SCALE]
     Gm *= sc[:, :, None] * sc[:, None, :]
-    AAT = Gm[:, :2, :2]
-    dA = AAT[:, 0, 0] * AAT[:, 1, 1] - AAT[:, 0, 1] * AAT[:, 1, 0]
-    dB = Gm[:, 2, 2] * Gm[:, 3, 3] - Gm[:, 2, 3] * Gm[:, 3, 2]
+    dA = Gm[:, 0, 0] * Gm[:, 1, 1] - Gm[:, 0, 1] * Gm[:, 1, 0]
+    dB = Gm[:, 6, 6] * Gm[:, 7, 7] - Gm[:, 6, 7] * Gm[:, 7, 6]
     # both scatters have trace 2n: det / n^2 ~ 4 * (smaller / larger eigenvalue) when small
     tol = (4 * DEGENERATE) * n * n
     ok = (dA > tol) & (dB > tol)
-    s = Gm[:, 8, _BLOCKS]  # (V, 2, 3): sums of the rows of Mx, My before centring and sign
-    mu = s / n[:, None, None]
-    mu[:, :, 2] = 0.0  # -bx, -by are not centred
-    # M^T M and A M of the x and y blocks (the minus signs of M cancel in M^T M)
-    MM = Gm[:, _BLOCKS[:, :, None], _BLOCKS[:, None, :]]  # (V, 2, 3, 3)
-    MM -= mu[..., :, None] * s[..., None, :] + s[..., :, None] * mu[..., None, :]
-    MM += n[:, None, None, None] * (mu[..., :, None] * mu[..., None, :])
-    AM = np.swapaxes(Gm[:, :2][:, :, _BLOCKS], 1, 2)  # (V, 2 blocks, 2, 3)
-    AM -= Gm[:, None, :2, 8, None] * mu[:, :, None, :]
-    AM *= -1.0
-    AATi = np.swapaxes(AAT[:, ::-1, ::-1], 1, 2) * (_ADJ2 / dA[:, None, None])
-    Bxy = AATi[:, None] @ AM  # (V, 2, 2, 3): Bx, By = Pp Mx, Pp My; Pp = inv(A A^T) A
-    G = (MM - np.swapaxes(AM, 2, 3) @ Bxy).sum(axis=1)
+    AATi = np.empty((V, 2, 2))  # inv(A A^T), in closed form
+    AATi[:, 0, 0], AATi[:, 1, 1] = Gm[:, 1, 1], Gm[:, 0, 0]
+    AATi[:, 0, 1], AATi[:, 1, 0] = -Gm[:, 0, 1], -Gm[:, 1, 0]
+    AATi /= dA[:, None, None]
+    AM = Gm[:, :2, 2:]  # (V, 2, 6): A M of both blocks (up to the sign of M)
+    T = np.swapaxes(AM, 1, 2) @ AATi  # (V, 6, 2): (Pp M)^T; Pp = inv(A A^T) A
+    D = (Gm[:, 2:, 2:] - T @ AM).reshape(V, 36)
+    G = (D[:, _HG_X] + D[:, _HG_Y]).reshape(V, 3, 3)
     ok &= np.isfinite(G.reshape(V, 9) @ np.ones(9))  # (NaN pixels: eigh would fail the whole batch)
     G[~ok] = np.eye(3)
-    h = np.linalg.eigh(G)[1][:, :, 0]  # h7, h8, h9: D's right singular vector of its smallest singular value
-    # Hn = [[-Bx h, -(mC1 h7 + mC2 h8)], [-By h, ...], [h]] (mC1 = -mu of bx ax); then H = TB Hn TAi
-    # (TAi: A's normalisation, TB: B's undone); h1, h2, h4, h5, h7, h8 scaled by beta_A at once
+    h = _smallest_eigenvectors(G, ok)  # h7, h8, h9: D's right singular vector of its smallest singular value
+    # Hn = [[-Bx h, -(mC1 h7 + mC2 h8)], [-By h, ...], [h]]; then H = TB Hn TAi (TAi: A's
+    # normalisation, TB: B's undone); h1, h2, h4, h5, h7, h8 scaled by beta_A at once
     Hn = np.empty((V, 3, 3))
-    Hn[:, :2, :2] = (Bxy @ (h * -beta[:, :1])[:, None, :, None])[..., 0]
-    Hn[:, :2, 2] = (mu[:, :, :2] @ h[:, :2, None])[..., 0]
-    Hn[:, 2, :2] = h[:, :2] * beta[:, :1]
+    hb = h * beta[:, :1]
+    Hn[:, :2, :2] = (hb[:, None, None, :] @ T[:, _HG_T].reshape(V, 2, 3, 2))[:, :, 0]
+    Hn[:, :2, 2] = ((mp.reshape(V, 2, 2) * sc[:, 2:3, None]) @ h[:, :2, None])[..., 0]
+    Hn[:, 2, :2] = hb[:, :2]
     Hn[:, 2, 2] = h[:, 2]
-    Hn[:, :, 2] -= (Hn[:, :, :2] @ c[:, :2, None])[..., 0]
     Hn[:, :2] /= beta[:, 1:, None]
-    Hn[:, :2] += c[:, 2:, None] * Hn[:, 2:]
+    Hn[:, :2] += cB[:, :, None] * Hn[:, 2:]
     return Hn / Hn[:, 2:, 2:], ok
+
+
+# adj(X)[i, j] = X[a] X[b] - X[c] X[d] (flattened 3 x 3; cofactors)
+_ADJ3 = np.array([[[3 * ((j + 1) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)],
+                   [3 * ((j + 1) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)]],
+                  [[3 * ((j + 2) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)],
+                   [3 * ((j + 2) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)]]])
+_TRACE3 = np.eye(3).ravel()
+#: largest (estimated) ratio of the two smallest eigenvalues for which
+#: :func:`_smallest_eigenvectors` takes its power iteration's vector (its error then
+#: ~2 ratio^4 < 2e-12); above, ``np.linalg.eigh``
+EIG_RATIO = 1e-3
+
+
+def _smallest_eigenvectors(G: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Unit eigenvectors (V, 3) of the smallest eigenvalues of the symmetric positive
+    semi-definite ``G`` (V, 3, 3), sign arbitrary; as ``np.linalg.eigh(G)[1][:, :, 0]`` (to
+    ~1e-15 on the shared and synthetic sets).
+
+    ``adj(G)`` has the eigenvalues ``l2 l3 >= l1 l3 >= l1 l2`` on the same vectors: its column
+    of the largest diagonal entry, times ``adj(G)`` three times, leaves the others at ``~(l1 /
+    l2)^4`` of the first. ``l1 / l2 + l1 / l3 = det(G) tr(G) / tr(adj G)^2`` (at most twice
+    ``l1 / l2``) decides: views not below :data:`EIG_RATIO` (a rank-1 ``G`` included) get
+    ``eigh`` (those of ``ok``: the others' vector is not used)."""
+    V = len(G)
+    Gf = G.reshape(V, 9)
+    Y = Gf[:, _ADJ3]
+    Z = Y[:, 0] * Y[:, 1]
+    adj = Z[:, 0] - Z[:, 1]
+    A = adj.reshape(V, 3, 3)
+    j = np.argmax(adj[:, ::4], axis=1)
+    v = A @ (A @ (A @ np.take_along_axis(A, j[:, None, None], axis=2)))
+    v = v[..., 0]
+    v /= np.sqrt(v * v @ np.ones(3))[:, None]
+    c1 = adj @ _TRACE3
+    far = ~((Gf[:, :3] * adj[:, ::3]) @ np.ones(3) * (Gf @ _TRACE3) < EIG_RATIO * c1 * c1) & ok
+    if far.any():
+        v[far] = np.linalg.eigh(G[far])[1][:, :, 0]
+    return v
 
 
 _SOLUTION_SIGNS = np.array([np.ones((3, 3)), [[1, 1, -1], [1, 1, -1], [-1, -1, 1]]])
@@ -336,15 +460,27 @@ def planar_pose_candidates(K: np.ndarray, dist, frames: list, image_points: list
 def pose_candidates_cameras(groups: list) -> list[list[np.ndarray]]:
     """:func:`planar_pose_candidates` of several cameras' views in one batch: ``groups`` is a
     list of ``(K, dist, frames, image_points)``, one per camera; the result lists the views
-    of all groups, in order. One ``cv2.undistortPoints`` call per camera, one :func:`solve`
-    for all."""
+    of all groups, in order. One :func:`undistort_many` and one :func:`solve` for all."""
     frames = [f for g in groups for f in g[2]]
     if not frames:
         return []
-    norm = [undistort(K, dist, np.asarray(np.concatenate(imgs), np.float64).reshape(-1, 2))
-            for K, dist, fr, imgs in groups if len(fr)]
-    counts = np.array([len(f[1]) for f in frames], dtype=np.intp)
-    x, m = stack_flat(np.concatenate(norm), counts)
-    Q, _ = stack_flat(np.asarray(np.concatenate([f[1] for f in frames]), np.float64)[:, :2], counts)
+    norm = _undistort_rows([(K, dist, np.asarray(np.concatenate(imgs), np.float64).reshape(-1, 2))
+                            for K, dist, fr, imgs in groups if len(fr)])  # (2, N)
+    counts = [len(f[1]) for f in frames]
+    plane = np.asarray(np.concatenate([f[1] for f in frames]), np.float64)
+    V, n = len(frames), max(counts)
+    if min(counts) == n:  # every view has n points
+        x, m = np.ascontiguousarray(norm.reshape(2, V, n).transpose(1, 0, 2)), None
+        Q = np.ascontiguousarray(plane.reshape(V, n, -1)[:, :, :2].transpose(0, 2, 1))
+        counts = np.full(V, n, dtype=np.intp)
+    else:  # padded: both stacks through one index of the real points
+        counts = np.array(counts, dtype=np.intp)
+        m = np.arange(n)[None, :] < counts[:, None]
+        idx = np.flatnonzero(m)
+        x, Q = np.zeros((2, V * n)), np.zeros((2, V * n))
+        x[:, idx], Q[:, idx] = norm, plane[:, :2].T
+        x = np.ascontiguousarray(x.reshape(2, V, n).transpose(1, 0, 2))
+        Q = np.ascontiguousarray(Q.reshape(2, V, n).transpose(1, 0, 2))
+        m = m.astype(np.float64)
     M, ok = solve_stacked(Q, x, m, counts)
     return candidates(M, ok, [f[0] for f in frames])
