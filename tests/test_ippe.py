@@ -247,9 +247,11 @@ def test_shared_datasets(shared_dir, name):
 @pytest.mark.parametrize("dist", [None, np.zeros(4), DIST0, np.array([0.05, -0.01, 0.0, 0.0]),
                                   np.array([-0.6, 0.05, 0.0, 0.0]), np.array([0.1, -0.3, 0.0, 0.0]),
                                   np.array([-0.2, -0.3, 1e-3, 0.0, 0.1])])
-def test_undistort_is_opencvs_bit_for_bit(dist):
-    """``undistort`` / ``undistort_many`` (numpy) give ``cv2.undistortPoints``'s values exactly:
-    skew ignored, NaN pixels, points far outside the image (OpenCV's icdist < 0 break)."""
+def test_undistort_matches_opencv(dist):
+    """``undistort`` / ``undistort_many`` (numpy) give ``cv2.undistortPoints``'s values (the
+    same arithmetic in the same order: bit for bit with OpenCV 5.1; held to 1e-12 so that
+    another build's rounding does not fail it): skew ignored, NaN pixels, points far outside
+    the image (OpenCV's icdist < 0 break)."""
     import cv2
 
     from slrigid.ippe import undistort, undistort_many
@@ -259,8 +261,8 @@ def test_undistort_is_opencvs_bit_for_bit(dist):
     px = rng.uniform(-600.0, 1900.0, (2000, 2))
     px[3] = np.nan
     ref = cv2.undistortPoints(px.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
-    assert np.array_equal(undistort(K, dist, px), ref, equal_nan=True)
+    np.testing.assert_allclose(undistort(K, dist, px), ref, rtol=0, atol=1e-12, equal_nan=True)
     lenses = [(K, dist, px[:700]), (K0, DIST0, px[700:1500]), (K0, None, px[1500:])]
     ref = np.concatenate([cv2.undistortPoints(x.reshape(-1, 1, 2), k, d).reshape(-1, 2)
                           for k, d, x in lenses])
-    assert np.array_equal(undistort_many(lenses), ref, equal_nan=True)
+    np.testing.assert_allclose(undistort_many(lenses), ref, rtol=0, atol=1e-12, equal_nan=True)
