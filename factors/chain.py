@@ -390,42 +390,58 @@ class ChainStack:
         return (np.concatenate(parts) if len(parts) > 1 else parts[0]), q, s
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(self, x):
+    def evaluate(self, x, left: np.ndarray | None = None):
         """``(T (n, 4, 4), state)``: every chain's ``camera_T_target`` at ``x``; ``state``
-        for :meth:`jacobian`."""
+        for :meth:`jacobian`. ``left`` (n, 4, 4): a constant put before each chain's
+        product (``T = left_i M_1 ... M_m``; the right tangent of ``T`` is the chain's)."""
         F, q, s = self._pool(*x)
         n, m = self.n, self.m
         pre = np.empty((m + 1, n, 4, 4))  # pre[j] = M_0 ... M_{j-1}
-        pre[0] = self._eye
+        pre[0] = self._eye if left is None else left
         if m:
             pos = self._pos
-            pre[1] = F[pos[0]]
+            if left is None:
+                pre[1] = F[pos[0]]
+            else:
+                np.matmul(pre[0], F[pos[0]], out=pre[1])
             for j in range(1, m):
                 np.matmul(pre[j], F[pos[j]], out=pre[j + 1])
         return pre[m], (pre, q, s)
 
-    def jacobian(self, state) -> np.ndarray:
-        """``J`` (n, 6, K) over :attr:`cols` (see the class text) from an evaluation's state."""
+    def jacobian(self, state, left: bool = False) -> np.ndarray:
+        """``J`` (n, 6, K) over :attr:`cols` (see the class text) from an evaluation's state;
+        ``left``: of the left tangent, ``T(delta) = Exp(tau) T``, instead."""
         pre, q, s = state
         n, sp, sj = self.n, self._sp, self._sj
         if sp + sj == 0:
             return np.zeros((n, 6, 0))
-        T = pre[-1]
-        # term j of a chain moves T = A M_j B by T Exp(Ad(B^-1) tau), B^-1 = T^-1 A M_j;
-        # an inverted term by -Ad(B^-1) tau with B^-1 = T^-1 A
-        Binv = inv_T_stack(T)[self._slot_chain] @ pre.reshape(-1, 4, 4)[self._sel]
-        A = adjoint_stack(Binv) * self._sign[:, None, None]
-        A = A.reshape(n, sp + sj, 6, 6)
-        parts = []
+        # term j of a chain moves T = A M_j B by Exp(Ad(A M_j) tau) T = T Exp(Ad(B^-1) tau),
+        # B^-1 = T^-1 A M_j; an inverted term by -Ad(A) tau, B^-1 = T^-1 A
+        P = pre.reshape(-1, 4, 4)[self._sel]
+        if not left:
+            P = inv_T_stack(pre[-1])[self._slot_chain] @ P
+        P = P.reshape(n, sp + sj, 4, 4)
+        # Ad(P) sign = [[R', 0], [[t]x R', R']], R' = sign R; pose slots written directly in
+        # J's layout (n, 6, slot, 6)
+        R = P[:, :, :3, :3] * self._sign.reshape(n, sp + sj, 1, 1)
+        SR = (P[:, :, :3, 3] @ SKEW9).reshape(n, sp + sj, 3, 3) @ R
+        J = np.zeros((n, 6, 6 * sp + 2 * sj))
         if sp:
-            parts.append(A[:, :sp].transpose(0, 2, 1, 3).reshape(n, 6, 6 * sp))
+            Jp = J[:, :, :6 * sp].reshape(n, 6, sp, 6)
+            Rp = R[:, :sp].transpose(0, 2, 1, 3)
+            Jp[:, :3, :, :3] = Rp
+            Jp[:, 3:, :, 3:] = Rp
+            Jp[:, 3:, :, :3] = SR[:, :sp].transpose(0, 2, 1, 3)
         if sj:
             jl = self._jsl
-            dg = A[:, sp:] @ self._jg[jl][..., None]  # (n, sj, 6, 1): per unit theta
-            Jj = np.concatenate([dg * np.where(self._has_q, s[jl], 0.0)[:, :, None, None],
-                                 dg * np.where(self._has_s, q[jl], 0.0)[:, :, None, None]], axis=3)
-            parts.append(Jj.transpose(0, 2, 1, 3).reshape(n, 6, 2 * sj))
-        return np.concatenate(parts, axis=2) if len(parts) > 1 else parts[0]
+            A = np.zeros((n, sj, 6, 6))
+            A[:, :, :3, :3] = A[:, :, 3:, 3:] = R[:, sp:]
+            A[:, :, 3:, :3] = SR[:, sp:]
+            dg = A @ self._jg[jl][..., None]  # (n, sj, 6, 1): per unit theta
+            Jj = J[:, :, 6 * sp:].reshape(n, 6, sj, 2)
+            Jj[..., 0] = (dg[..., 0] * np.where(self._has_q, s[jl], 0.0)[:, :, None]).transpose(0, 2, 1)
+            Jj[..., 1] = (dg[..., 0] * np.where(self._has_s, q[jl], 0.0)[:, :, None]).transpose(0, 2, 1)
+        return J
 
     def dense(self, J: np.ndarray) -> np.ndarray:
         """``J`` of :meth:`jacobian` as one (n, 6, dim) array."""

@@ -11,7 +11,7 @@ from functools import partial
 import numpy as np
 
 from .chain import SKEW9 as _SKEW9
-from .chain import ChainStack, chain_keys, evaluate_chain, inv_T_stack, skew_stack
+from .chain import ChainStack, chain_keys, evaluate_chain, inv_T_stack
 from .values import read_value
 
 
@@ -55,6 +55,7 @@ _A = np.array([1, 2, 0])
 _B = np.array([2, 0, 1])
 # flat 3x3s: skew(u).ravel() = u @ _SKEW9 (chain.SKEW9); the identity
 _EYE9 = np.eye(3).ravel()
+_EYE3 = np.eye(3)
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
@@ -76,21 +77,53 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return out
 
 
+# T.reshape(n, 16) columns: the rotation's antisymmetric pairs (R21, R02, R10 | R12, R20, R01),
+# its diagonal, the translation
+_LOG_IDX = np.array([9, 2, 4, 6, 8, 1, 0, 5, 10, 3, 7, 11])
+
+
 def se3_log(T: np.ndarray) -> np.ndarray:
-    """``gtsam.Pose3.Logmap`` of a stack (n, 4, 4) -> (n, 6) ``[omega, v]``."""
-    out = np.empty((len(T), 6))
-    w = out[:, :3] = so3_log(T[:, :3, :3])
-    t = T[:, :3, 3]
-    th = np.sqrt(np.einsum("ni,ni->n", w, w))
-    small = th < 1e-10
-    ths = th.copy()
-    ths[small] = 1.0
-    W = skew_stack(w / ths[:, None])
-    Wt = W @ t[:, :, None]
-    coef = 1.0 - ths / (2.0 * np.tan(0.5 * ths))
-    h = 0.5 * th
-    coef[small] = h[small] = 0.0
-    out[:, 3:] = t - h[:, None] * Wt[:, :, 0] + coef[:, None] * (W @ Wt)[:, :, 0]
+    """``gtsam.Pose3.Logmap`` of a stack (n, 4, 4) -> (n, 6) ``[omega, v]``.
+
+    The rotation part is :func:`so3_log`'s (its formulas, inlined: one gather of the 4x4s);
+    ``v = t - [w]x t / 2 + k [w]x^2 t`` with ``[w]x^2 t = w (w.t) - th^2 t`` and
+    ``k = (1 - (th / 2) cot(th / 2)) / th^2`` (its series below th = 1e-3)."""
+    n = len(T)
+    out = np.empty((n, 6))
+    if not n:
+        return out
+    G = np.ascontiguousarray(T, dtype=float).reshape(n, 16)[:, _LOG_IDX]
+    th = np.arccos(np.minimum(np.maximum((G[:, 6] + G[:, 7] + G[:, 8] - 1.0) * 0.5, -1.0), 1.0))
+    if th.max() > np.pi - 1e-4:  # near a half turn somewhere: so3_log's axis from R + R^T
+        w = out[:, :3] = so3_log(T[:, :3, :3])
+    else:
+        s = np.sin(th)
+        if th.min() < 1e-8:
+            tiny = th < 1e-8
+            s[tiny] = 1.0
+            f = th / (2.0 * s)
+            f[tiny] = 0.5
+        else:
+            f = th / (2.0 * s)
+        w = out[:, :3] = f[:, None] * (G[:, :3] - G[:, 3:6])
+    t = G[:, 9:]
+    th2 = np.einsum("ni,ni->n", w, w)
+    th = np.sqrt(th2)
+    h = 0.5
+    if th.min() < 1e-3:
+        small = th < 1e-3
+        ths = np.where(small, 1.0, th)
+        k = (1.0 - 0.5 * ths / np.tan(0.5 * ths)) / (ths * ths)
+        k[small] = (1.0 / 12.0 + th2 / 720.0)[small]
+        tiny = th < 1e-10  # as GTSAM 4.2 (and main before): v = t there
+        if tiny.any():
+            h = np.where(tiny, 0.0, 0.5)[:, None]
+            k[tiny] = 0.0
+    else:
+        k = (1.0 - 0.5 * th / np.tan(0.5 * th)) / th2
+    Wt = ((w @ _SKEW9).reshape(n, 3, 3) @ t[:, :, None])[:, :, 0]
+    out[:, 3:] = (t - h * Wt + k[:, None] * (w * np.einsum("ni,ni->n", w, t)[:, None]
+                                              - th2[:, None] * t))
     return out
 
 
@@ -107,17 +140,18 @@ def se3_log_derivative(xi: np.ndarray, scale: float = 1.0) -> np.ndarray:
     th2 = np.einsum("ni,ni->n", w, w)
     d = np.einsum("ni,ni->n", w, v)
     th = np.sqrt(th2)
-    small = th < 1e-3
-    any_small = small.any()
-    ths = np.where(small, 1.0, th) if any_small else th
-    s, c = np.sin(ths), np.cos(ths)
-    a = 1.0 / (ths * ths) - (1.0 + c) / (2.0 * ths * s)
-    if any_small:
+    if n and th.min() < 1e-3:
+        small = th < 1e-3
+        ths = np.where(small, 1.0, th)
+        s, c = np.sin(ths), np.cos(ths)
+        a = 1.0 / (ths * ths) - (1.0 + c) / (2.0 * ths * s)
         a[small] = (1.0 / 12.0 + th2 / 720.0)[small]
         near = th <= 1e-5
         phi = np.where(near, 1.0, th)
         s, c = np.sin(phi), np.cos(phi)
     else:
+        s, c = np.sin(th), np.cos(th)
+        a = 1.0 / (th * th) - (1.0 + c) / (2.0 * th * s)
         near, phi = None, th
     p2 = phi * phi
     p3 = p2 * phi
@@ -129,16 +163,16 @@ def se3_log_derivative(xi: np.ndarray, scale: float = 1.0) -> np.ndarray:
     ww = (w[:, :, None] * w[:, None, :]).reshape(n, 9)
     vw = v[:, :, None] * w[:, None, :]
     # Jw = (1 - a th^2) I + [w / 2]x + a w w^T
-    Jw = a[:, None] * ww + (0.5 * w) @ _SKEW9 + (1.0 - a * th2)[:, None] * _EYE9
+    Jw = (a[:, None] * ww + (0.5 * w) @ _SKEW9 + (1.0 - a * th2)[:, None] * _EYE9).reshape(n, 3, 3)
     p = ((c1 + 2.0 * c2) * d)[:, None] * w - (0.5 + c2 * th2)[:, None] * v
     Q = (c1[:, None] * (vw + vw.transpose(0, 2, 1)).reshape(n, 9) + (2.0 * c3 * d)[:, None] * ww
-         + p @ _SKEW9 - (2.0 * d * (c1 + c3 * th2))[:, None] * _EYE9)
-    Jw = Jw.reshape(n, 3, 3)
+         + p @ _SKEW9 - (2.0 * d * (c1 + c3 * th2))[:, None] * _EYE9).reshape(n, 3, 3)
     J = np.zeros((n, 6, 6))
     J[:, :3, :3] = Jw
-    sJw = Jw * scale
-    J[:, 3:, 3:] = sJw
-    J[:, 3:, :3] = -(sJw @ Q.reshape(n, 3, 3)) @ Jw
+    sJw = J[:, 3:, 3:]
+    np.multiply(Jw, scale, out=sJw)
+    J[:, 3:, :3] = (sJw @ Q) @ Jw
+    np.negative(J[:, 3:, :3], out=J[:, 3:, :3])
     return J
 
 
@@ -148,24 +182,27 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     w, v = xi[:, :3], xi[:, 3:]
     th2 = np.einsum("ni,ni->n", w, w)
     th = np.sqrt(th2)
-    small = th < 1e-4
-    ths = np.where(small, 1.0, th)
-    s = np.sin(ths)
-    A = s / ths
-    B = (1.0 - np.cos(ths)) / (ths * ths)
-    C = (ths - s) / (ths * ths * ths)
-    if small.any():
+    if n and th.min() < 1e-4:
+        small = th < 1e-4
+        ths = np.where(small, 1.0, th)
+        s = np.sin(ths)
+        A = s / ths
+        B = (1.0 - np.cos(ths)) / (ths * ths)
+        C = (ths - s) / (ths * ths * ths)
         A[small] = (1.0 - th2 / 6.0)[small]
         B[small] = (0.5 - th2 / 24.0)[small]
         C[small] = (1.0 / 6.0 - th2 / 120.0)[small]
-    # R = I + A W + B W^2, t = (I + B W + C W^2) v; W = [w]x, W^2 = w w^T - th^2 I
-    W = skew_stack(w)
+    else:
+        s = np.sin(th)
+        A = s / th
+        B = (1.0 - np.cos(th)) / th2
+        C = (th - s) / (th2 * th)
+    # R = I + A W + B W^2, t = v + (B W + C W^2) v; W = [w]x
+    W = (w @ _SKEW9).reshape(n, 3, 3)
+    W2 = W @ W
     T = np.zeros((n, 4, 4))
-    T[:, :3, :3] = (A[:, None] * W.reshape(n, 9) + B[:, None] * (w[:, :, None] * w[:, None, :]).reshape(n, 9)
-                    + (1.0 - B * th2)[:, None] * _EYE9).reshape(n, 3, 3)
-    wv = (W @ v[:, :, None])[:, :, 0]
-    wwv = w * np.einsum("ni,ni->n", w, v)[:, None] - th2[:, None] * v
-    T[:, :3, 3] = v + B[:, None] * wv + C[:, None] * wwv
+    T[:, :3, :3] = A[:, None, None] * W + B[:, None, None] * W2 + _EYE3
+    T[:, :3, 3:] = (B[:, None, None] * W + C[:, None, None] * W2) @ v[:, :, None] + v[:, :, None]
     T[:, 3, 3] = 1.0
     return T
 
@@ -231,14 +268,17 @@ class PoseFit:
         return self.stack.unpack(x)
 
     def _evaluate(self, x):
-        """``(e (n, 6), state)`` at packed values ``x``."""
-        T, st = self.stack.evaluate(x)
-        xi = se3_log(self.Qinv @ T)
+        """``(e (n, 6), state)`` at packed values ``x``: the chains evaluated behind
+        ``Q^-1``, whose product is the residual's pose ``D = Q^-1 T``."""
+        D, st = self.stack.evaluate(x, self.Qinv)
+        xi = se3_log(D)
         return self.w * xi, (st, xi)
 
     def _jacobian(self, state):
+        """``W H(xi) Ad(D^-1) J_left = W Jl^-1(xi) J_left``, ``Jl^-1(xi) = H(-xi)``: from the
+        left-tangent Jacobians of ``D`` (no inverse of the products)."""
         st, xi = state
-        return se3_log_derivative(xi, self.w[3]) @ self.stack.jacobian(st)  # w * H
+        return se3_log_derivative(-xi, self.w[3]) @ self.stack.jacobian(st, left=True)
 
     def residuals(self, x, want_jac: bool = False):
         """``(e (n, 6), J)`` at packed values ``x``; ``J`` (None unless ``want_jac``), (n, 6,
