@@ -251,6 +251,7 @@ class ChainStack:
 
     def __init__(self, chains: list):
         self.chains = chains
+        self.memo: dict = {}  # users' derived data of the stack (e.g. PoseFit's index maps)
         n = self.n = len(chains)
         m = self.m = max(map(len, chains), default=0)
         consts, cid = [], {}

@@ -127,18 +127,22 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     return out
 
 
-def se3_log_derivative(xi: np.ndarray, scale: float = 1.0) -> np.ndarray:
+def se3_log_derivative(xi: np.ndarray, scale: float = 1.0, left: bool = False) -> np.ndarray:
     """``H`` of ``gtsam.Pose3.Logmap(T, H)`` at ``xi = Logmap(T)``, stacked (n, 6) -> (n, 6, 6);
-    its translation rows times ``scale``.
+    its translation rows times ``scale``. ``left``: the left-tangent one instead,
+    ``Jl^-1(xi) = H(-xi)`` (the signs of the skew terms below flip).
 
     ``H = [[Jw, 0], [-Jw Q Jw, Jw]]`` with GTSAM's ``Jw`` (SO(3) Logmap derivative) and ``Q``
     (``ComputeQforExpmapDerivative``), whose products of skew matrices are written with
     ``d = w.v``: ``Q = [p]x + c1 (v w^T + w v^T) + 2 c3 d w w^T - 2 d (c1 + c3 th^2) I``,
-    ``p = -v / 2 + c1 d w + c2 (2 d w - th^2 v)``."""
+    ``p = -v / 2 + c1 d w + c2 (2 d w - th^2 v)``; ``Jw = (1 - a th^2) I + [w / 2]x + a w w^T``.
+    Both are one product of per-row coefficients with the basis ``w w^T, v w^T + w v^T,
+    [w]x, [v]x, I``."""
     n = len(xi)
+    xi2 = xi.reshape(n, 2, 3)
     w, v = xi[:, :3], xi[:, 3:]
-    th2 = np.einsum("ni,ni->n", w, w)
-    d = np.einsum("ni,ni->n", w, v)
+    dots = np.einsum("nki,ni->kn", xi2, w)  # w.w, v.w
+    th2, d = dots[0], dots[1]
     th = np.sqrt(th2)
     if n and th.min() < 1e-3:
         small = th < 1e-3
@@ -160,19 +164,30 @@ def se3_log_derivative(xi: np.ndarray, scale: float = 1.0) -> np.ndarray:
     c3 = 0.5 * (c2 - 3.0 * (phi - s - p3 / 6.0) / (p3 * p2))
     if near is not None and near.any():
         c1[near], c2[near], c3[near] = 1.0 / 6.0, 1.0 / 24.0, 0.5 * (1.0 / 24.0 + 3.0 / 120.0)
-    ww = (w[:, :, None] * w[:, None, :]).reshape(n, 9)
+    basis = np.empty((n, 5, 9))
+    np.multiply(w[:, :, None], w[:, None, :], out=basis[:, 0].reshape(n, 3, 3))
     vw = v[:, :, None] * w[:, None, :]
-    # Jw = (1 - a th^2) I + [w / 2]x + a w w^T
-    Jw = (a[:, None] * ww + (0.5 * w) @ _SKEW9 + (1.0 - a * th2)[:, None] * _EYE9).reshape(n, 3, 3)
-    p = ((c1 + 2.0 * c2) * d)[:, None] * w - (0.5 + c2 * th2)[:, None] * v
-    Q = (c1[:, None] * (vw + vw.transpose(0, 2, 1)).reshape(n, 9) + (2.0 * c3 * d)[:, None] * ww
-         + p @ _SKEW9 - (2.0 * d * (c1 + c3 * th2))[:, None] * _EYE9).reshape(n, 3, 3)
+    np.add(vw, vw.transpose(0, 2, 1), out=basis[:, 1].reshape(n, 3, 3))
+    np.matmul(xi2, _SKEW9, out=basis[:, 2:4])  # [w]x, [v]x
+    basis[:, 4] = _EYE9
+    sg = -1.0 if left else 1.0
+    coef = np.zeros((n, 2, 5))
+    coef[:, 0, 0] = a
+    coef[:, 0, 2] = 0.5 * sg
+    coef[:, 0, 4] = 1.0 - a * th2
+    # Q times -scale (X = Jw (-scale Q) Jw)
+    ms = -scale
+    coef[:, 1, 0] = (2.0 * ms) * c3 * d
+    coef[:, 1, 1] = ms * c1
+    coef[:, 1, 2] = (ms * sg) * (c1 + 2.0 * c2) * d
+    coef[:, 1, 3] = (-ms * sg) * (0.5 + c2 * th2)
+    coef[:, 1, 4] = (-2.0 * ms) * d * (c1 + c3 * th2)
+    M = (coef @ basis).reshape(n, 2, 3, 3)
+    Jw = M[:, 0]
     J = np.zeros((n, 6, 6))
     J[:, :3, :3] = Jw
-    sJw = J[:, 3:, 3:]
-    np.multiply(Jw, scale, out=sJw)
-    J[:, 3:, :3] = (sJw @ Q) @ Jw
-    np.negative(J[:, 3:, :3], out=J[:, 3:, :3])
+    np.multiply(Jw, scale, out=J[:, 3:, 3:])
+    np.matmul(Jw @ M[:, 1], Jw, out=J[:, 3:, :3])
     return J
 
 
@@ -207,16 +222,30 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     return T
 
 
-def _cho_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
-    """``A^-1 b`` by Cholesky (LAPACK potrf / potrs, as GTSAM: np.linalg.solve is slow
-    multi-threaded); None if ``A`` is not positive definite."""
-    from scipy.linalg.lapack import dpotrf, dpotrs
+_LAPACK: list = []  # (dpotrf, dpotrs), imported on first use
 
-    C, info = dpotrf(A, lower=1, clean=0)
+
+def _cho_solve(A: np.ndarray, b: np.ndarray, overwrite: bool = False) -> np.ndarray | None:
+    """``A^-1 b`` for a symmetric ``A`` by Cholesky (LAPACK potrf / potrs, as GTSAM:
+    np.linalg.solve is slow multi-threaded); None if ``A`` is not positive definite.
+    ``overwrite``: ``A`` (C-ordered) may be destroyed (no copy)."""
+    if not _LAPACK:
+        from scipy.linalg.lapack import dpotrf, dpotrs
+
+        _LAPACK[:] = dpotrf, dpotrs
+    dpotrf, dpotrs = _LAPACK
+    # A^T is A, and Fortran-ordered when A is C-ordered: LAPACK takes it without a copy
+    C, info = dpotrf(A.T, lower=1, clean=0, overwrite_a=int(overwrite and A.flags.c_contiguous))
     if info != 0:
         return None
     x, info = dpotrs(C, b, lower=1)
     return x if info == 0 else None
+
+
+def _sq(a: np.ndarray) -> float:
+    """``sum(a * a)`` of an array."""
+    a = a.ravel()
+    return float(a @ a)
 
 
 class PoseFit:
@@ -236,7 +265,8 @@ class PoseFit:
         if len(poses) != len(lists):
             raise ValueError(f"{len(poses)=} != {len(lists)=}")
         if stack is not None:
-            use = [i for i, Q in enumerate(poses) if Q is not None and stack.n_vars[i]]
+            has = stack.n_vars > 0
+            use = [i for i, Q in enumerate(poses) if Q is not None and has[i]]
         else:
             use = [i for i, (t, Q) in enumerate(zip(lists, poses, strict=True))
                    if Q is not None and chain_keys(t)]
@@ -247,19 +277,23 @@ class PoseFit:
         self.pose_keys, self.scalar_keys = stack.pose_keys, stack.scalar_keys
         self.keys = stack.pose_keys + stack.scalar_keys
         self.Qinv = inv_T_stack(np.array([poses[i] for i in use], float).reshape(-1, 4, 4))
-        d1 = self.dim + 1  # the Jacobian's padding column is dim: dropped here
+        self._d1 = self.dim + 1  # the Jacobian's padding column is dim: dropped here
+        maps = stack.memo.get("pose_fit")  # the index maps depend on the stack only
+        if maps is None:
+            maps = stack.memo["pose_fit"] = self._index_maps(stack)
+        self._dense, self._jidx, self._hidx, self._gidx = maps
+
+    @staticmethod
+    def _index_maps(stack):
+        d1 = stack.dim + 1
         cols = stack.cols
         n, K = cols.shape
         # J^T J as a dense product when the variables are few against a residual's columns
         # (cheaper than adding up the n (K, K) products), else by column
-        self._dense = d1 * d1 < 5 * K * K
-        if self._dense:
-            rows = np.arange(6 * n).reshape(n, 6, 1)
-            self._jidx = (rows * d1 + cols[:, None, :]).ravel()
-        else:
-            self._hidx = (cols[:, :, None] * d1 + cols[:, None, :]).ravel()
-            self._gidx = cols.ravel()
-        self._d1 = d1
+        if d1 * d1 < 5 * K * K:
+            rows = np.arange(6 * n).reshape(n, 1, 6)
+            return True, (rows * d1 + cols[:, :, None]).ravel(), None, None  # over Jt (n, K, 6)
+        return False, None, (cols[:, :, None] * d1 + cols[:, None, :]).ravel(), cols.ravel()
 
     def pack(self, vals: dict):
         return self.stack.pack(vals)
@@ -274,11 +308,19 @@ class PoseFit:
         xi = se3_log(D)
         return self.w * xi, (st, xi)
 
-    def _jacobian(self, state):
-        """``W H(xi) Ad(D^-1) J_left = W Jl^-1(xi) J_left``, ``Jl^-1(xi) = H(-xi)``: from the
-        left-tangent Jacobians of ``D`` (no inverse of the products)."""
+    def _jacobians(self, state, both: bool = True):
+        """``(J^T, J)`` (n, K, 6), (n, 6, K), both C-ordered (``J`` None unless ``both``):
+        ``J = W H(xi) Ad(D^-1) J_left = W Jl^-1(xi) J_left`` with ``Jl^-1(xi) = H(-xi)``, from
+        the left-tangent Jacobians of ``D`` (no inverse of the products). Two products
+        cost less than one and a transposed copy."""
         st, xi = state
-        return se3_log_derivative(-xi, self.w[3]) @ self.stack.jacobian(st, left=True)
+        Jl = self.stack.jacobian(st, left=True)
+        H = se3_log_derivative(xi, self.w[3], True)
+        return Jl.transpose(0, 2, 1) @ H.transpose(0, 2, 1), (H @ Jl if both else None)
+
+    def _jacobian(self, state):
+        st, xi = state
+        return se3_log_derivative(xi, self.w[3], True) @ self.stack.jacobian(st, left=True)
 
     def residuals(self, x, want_jac: bool = False):
         """``(e (n, 6), J)`` at packed values ``x``; ``J`` (None unless ``want_jac``), (n, 6,
@@ -294,11 +336,16 @@ class PoseFit:
     def normal_equations(self, e, J):
         """``(J^T J, J^T e)``: per residual products added up by column, or (few variables)
         one dense product."""
+        return self._normal_t(e, np.ascontiguousarray(J.transpose(0, 2, 1)), J)
+
+    def _normal_t(self, e, Jt, J=None):
+        """:meth:`normal_equations` from ``J^T`` (n, K, 6) (and ``J``), C-ordered."""
         d1 = self._d1
         if self._dense:
-            Jd = np.bincount(self._jidx, J.ravel(), minlength=6 * self.n * d1).reshape(-1, d1)[:, :-1]
+            Jd = np.bincount(self._jidx, Jt.ravel(), minlength=6 * self.n * d1).reshape(-1, d1)[:, :-1]
             return Jd.T @ Jd, Jd.T @ e.ravel()
-        Jt = np.ascontiguousarray(J.transpose(0, 2, 1))  # contiguous: a faster product
+        if J is None:
+            J = np.ascontiguousarray(Jt.transpose(0, 2, 1))  # contiguous: a faster product
         H = np.bincount(self._hidx, (Jt @ J).ravel(), minlength=d1 * d1).reshape(d1, d1)
         g = np.bincount(self._gidx, (Jt @ e[:, :, None]).ravel(), minlength=d1)
         return H[:-1, :-1], g[:-1]
@@ -307,6 +354,13 @@ class PoseFit:
         """``e + J delta``."""
         return e + (J @ np.append(delta, 0.0)[self.stack.cols][:, :, None])[:, :, 0]
 
+    def _linear_residuals_t(self, e, Jt, delta) -> np.ndarray:
+        """:meth:`linear_residuals` from ``J^T``."""
+        ext = np.empty(self._d1)
+        ext[:-1] = delta
+        ext[-1] = 0.0
+        return e + (ext[self.stack.cols][:, None, :] @ Jt)[:, 0, :]
+
     def retract(self, x, delta: np.ndarray):
         P, S = x
         k = 6 * len(P)
@@ -314,7 +368,7 @@ class PoseFit:
 
     def error(self, x) -> float:
         e, _ = self._evaluate(x)
-        return 0.5 * float(np.sum(e * e))
+        return 0.5 * _sq(e)
 
     def fit(self, vals: dict, max_iterations: int = 20, relative_tol: float = 1e-3,
             absolute_tol: float = 1e-5) -> dict:
@@ -323,30 +377,30 @@ class PoseFit:
         ``vals``; returns the fitted values of the chains' variables."""
         x = self.pack(vals)
         e, state = self._evaluate(x)
-        err = 0.5 * float(np.sum(e * e))
+        err = 0.5 * _sq(e)
         lam = 1e-5
         self.iterations = 0
+        diag = slice(None, None, self.dim + 1)
         for _ in range(max_iterations):
             if err <= 0:
                 break
-            J = self._jacobian(state)
-            H, g = self.normal_equations(e, J)
+            Jt, J = self._jacobians(state, not self._dense)
+            H, g = self._normal_t(e, Jt, J)
             d = np.minimum(np.maximum(np.diag(H), 1e-6), 1e32)  # np.clip, faster
             new = None
             while lam < 1e5:
                 A = H.copy()
-                A.flat[::self.dim + 1] += lam * d
-                delta = _cho_solve(A, g)
+                A.flat[diag] += lam * d
+                delta = _cho_solve(A, g, overwrite=True)
                 if delta is None:
                     lam *= 10.0
                     continue
                 delta = -delta
-                r = self.linear_residuals(e, J, delta)
-                lin_change = err - 0.5 * float(np.sum(r * r))
+                lin_change = err - 0.5 * _sq(self._linear_residuals_t(e, Jt, delta))
                 if lin_change >= 0:
                     xn = self.retract(x, delta)
                     en, staten = self._evaluate(xn)
-                    errn = 0.5 * float(np.sum(en * en))
+                    errn = 0.5 * _sq(en)
                     fidelity_ok = (err - errn) / lin_change > 1e-3 if lin_change > 1e-16 * err else True
                     if fidelity_ok and np.isfinite(errn):
                         new = (xn, en, staten, errn)
