@@ -140,9 +140,9 @@ def se3_log_derivative(xi: np.ndarray, scale: float = 1.0, left: bool = False) -
     [w]x, [v]x, I``."""
     n = len(xi)
     xi2 = xi.reshape(n, 2, 3)
-    w, v = xi[:, :3], xi[:, 3:]
-    dots = np.einsum("nki,ni->kn", xi2, w)  # w.w, v.w
-    th2, d = dots[0], dots[1]
+    w = xi[:, :3]
+    dots = (xi2 @ w[:, :, None]).reshape(n, 2)  # w.w, v.w
+    th2, d = dots[:, 0], dots[:, 1]
     th = np.sqrt(th2)
     if n and th.min() < 1e-3:
         small = th < 1e-3
@@ -164,12 +164,10 @@ def se3_log_derivative(xi: np.ndarray, scale: float = 1.0, left: bool = False) -
     c3 = 0.5 * (c2 - 3.0 * (phi - s - p3 / 6.0) / (p3 * p2))
     if near is not None and near.any():
         c1[near], c2[near], c3[near] = 1.0 / 6.0, 1.0 / 24.0, 0.5 * (1.0 / 24.0 + 3.0 / 120.0)
-    basis = np.empty((n, 5, 9))
-    np.multiply(w[:, :, None], w[:, None, :], out=basis[:, 0].reshape(n, 3, 3))
-    vw = v[:, :, None] * w[:, None, :]
-    np.add(vw, vw.transpose(0, 2, 1), out=basis[:, 1].reshape(n, 3, 3))
-    np.matmul(xi2, _SKEW9, out=basis[:, 2:4])  # [w]x, [v]x
-    basis[:, 4] = _EYE9
+    O = xi[:, :, None] @ w[:, None, :]  # (n, 6, 3): w w^T, v w^T
+    vw = O[:, 3:]
+    basis = np.concatenate([O[:, :3].reshape(n, 1, 9), (vw + vw.transpose(0, 2, 1)).reshape(n, 1, 9),
+                            xi2 @ _SKEW9, np.broadcast_to(_EYE9, (n, 1, 9))], axis=1)  # [w]x, [v]x
     sg = -1.0 if left else 1.0
     coef = np.zeros((n, 2, 5))
     coef[:, 0, 0] = a
@@ -186,8 +184,8 @@ def se3_log_derivative(xi: np.ndarray, scale: float = 1.0, left: bool = False) -
     Jw = M[:, 0]
     J = np.zeros((n, 6, 6))
     J[:, :3, :3] = Jw
-    np.multiply(Jw, scale, out=J[:, 3:, 3:])
-    np.matmul(Jw @ M[:, 1], Jw, out=J[:, 3:, :3])
+    J[:, 3:, 3:] = Jw * scale
+    J[:, 3:, :3] = (Jw @ M[:, 1]) @ Jw
     return J
 
 
