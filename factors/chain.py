@@ -359,8 +359,8 @@ class ChainStack:
 
     def unpack(self, x) -> dict:
         P, S = x
-        out = {k: P[i].copy() for i, k in enumerate(self.pose_keys)}
-        out.update({k: float(S[i]) for i, k in enumerate(self.scalar_keys)})
+        out = dict(zip(self.pose_keys, np.array(P, float).reshape(-1, 4, 4), strict=True))  # one copy
+        out.update(zip(self.scalar_keys, np.asarray(S, float).tolist(), strict=True))
         return out
 
     def _joint_values(self, S):

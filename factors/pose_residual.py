@@ -85,9 +85,54 @@ _LOG_IDX = np.array([9, 2, 4, 6, 8, 1, 0, 5, 10, 3, 7, 11])
 def se3_log(T: np.ndarray) -> np.ndarray:
     """``gtsam.Pose3.Logmap`` of a stack (n, 4, 4) -> (n, 6) ``[omega, v]``.
 
-    The rotation part is :func:`so3_log`'s (its formulas, inlined: one gather of the 4x4s);
+    The rotation part is :func:`so3_log`'s (its formulas, inlined);
     ``v = t - [w]x t / 2 + k [w]x^2 t`` with ``[w]x^2 t = w (w.t) - th^2 t`` and
-    ``k = (1 - (th / 2) cot(th / 2)) / th^2`` (its series below th = 1e-3)."""
+    ``k = (1 - (th / 2) cot(th / 2)) / th^2`` (its series below th = 1e-3). When every
+    angle is in [1e-3, pi - 1e-4] (no series, no half turn), on the entries as rows
+    ``(16, n)``: numpy's per-call cost is less on whole rows than on (n, 3) blocks."""
+    n = len(T)
+    if not n:
+        return np.empty((0, 6))
+    F = np.ascontiguousarray(T, dtype=float).reshape(n, 16).T.copy()  # F[4 i + j] = T[:, i, j]
+    th = np.arccos(np.minimum(np.maximum((F[0] + F[5] + F[10] - 1.0) * 0.5, -1.0), 1.0))
+    lo = th.min()
+    if th.max() > np.pi - 1e-4:  # near a half turn somewhere: so3_log's axis from R + R^T
+        return _se3_log_any(T)
+    out = np.empty((6, n))
+    s = np.sin(th)
+    if lo < 1e-8:
+        tiny = th < 1e-8
+        f = np.where(tiny, 0.5, th / (2.0 * np.where(tiny, 1.0, s)))
+    else:
+        f = th / (2.0 * s)
+    wx = np.multiply(F[9] - F[6], f, out=out[0])
+    wy = np.multiply(F[2] - F[8], f, out=out[1])
+    wz = np.multiply(F[4] - F[1], f, out=out[2])
+    tx, ty, tz = F[3], F[7], F[11]
+    th2 = wx * wx + wy * wy + wz * wz
+    th = np.sqrt(th2)
+    h = 0.5
+    if lo < 1e-3 or th.min() < 1e-3:
+        small = th < 1e-3
+        ths = np.where(small, 1.0, th)
+        k = np.where(small, 1.0 / 12.0 + th2 / 720.0, (1.0 - 0.5 * ths / np.tan(0.5 * ths)) / (ths * ths))
+        tiny = th < 1e-10  # as GTSAM 4.2 (and main before): v = t there
+        if tiny.any():
+            h = np.where(tiny, 0.0, 0.5)
+            k[tiny] = 0.0
+    else:
+        k = (1.0 - 0.5 * th / np.tan(0.5 * th)) / th2
+    wt = wx * tx + wy * ty + wz * tz
+    kwt, kth = k * wt, k * th2
+    # v = t - [w]x t / 2 + k (w (w.t) - th^2 t)
+    np.add(tx - h * (wy * tz - wz * ty), kwt * wx - kth * tx, out=out[3])
+    np.add(ty - h * (wz * tx - wx * tz), kwt * wy - kth * ty, out=out[4])
+    np.add(tz - h * (wx * ty - wy * tx), kwt * wz - kth * tz, out=out[5])
+    return out.T.copy()
+
+
+def _se3_log_any(T: np.ndarray) -> np.ndarray:
+    """:func:`se3_log` at any angles (half turns, small angles by series)."""
     n = len(T)
     out = np.empty((n, 6))
     if not n:
@@ -125,6 +170,18 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     out[:, 3:] = (t - h * Wt + k[:, None] * (w * np.einsum("ni,ni->n", w, t)[:, None]
                                               - th2[:, None] * t))
     return out
+
+
+_EYE_ROWS: dict = {}
+
+
+def _eye_rows(n: int) -> np.ndarray:
+    """The flat identity as a read-only (n, 1, 9) array, memoised per n (np.broadcast_to
+    costs more than the products around it)."""
+    a = _EYE_ROWS.get(n)
+    if a is None:
+        a = _EYE_ROWS[n] = np.broadcast_to(_EYE9, (n, 1, 9))
+    return a
 
 
 def se3_log_derivative(xi: np.ndarray, scale: float = 1.0, left: bool = False) -> np.ndarray:
@@ -167,7 +224,7 @@ def se3_log_derivative(xi: np.ndarray, scale: float = 1.0, left: bool = False) -
     O = xi[:, :, None] @ w[:, None, :]  # (n, 6, 3): w w^T, v w^T
     vw = O[:, 3:]
     basis = np.concatenate([O[:, :3].reshape(n, 1, 9), (vw + vw.transpose(0, 2, 1)).reshape(n, 1, 9),
-                            xi2 @ _SKEW9, np.broadcast_to(_EYE9, (n, 1, 9))], axis=1)  # [w]x, [v]x
+                            xi2 @ _SKEW9, _eye_rows(n)], axis=1)  # [w]x, [v]x, I
     sg = -1.0 if left else 1.0
     coef = np.zeros((n, 2, 5))
     coef[:, 0, 0] = a
@@ -384,11 +441,12 @@ class PoseFit:
                 break
             Jt, J = self._jacobians(state, not self._dense)
             H, g = self._normal_t(e, Jt, J)
-            d = np.minimum(np.maximum(np.diag(H), 1e-6), 1e32)  # np.clip, faster
+            d = np.minimum(np.maximum(H.diagonal(), 1e-6), 1e32)  # np.clip, faster
             new = None
             while lam < 1e5:
                 A = H.copy()
-                A.flat[diag] += lam * d
+                Ad = A.reshape(-1)[diag]  # a view of A's diagonal
+                Ad += lam * d
                 delta = _cho_solve(A, g, overwrite=True)
                 if delta is None:
                     lam *= 10.0
