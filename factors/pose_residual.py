@@ -320,8 +320,10 @@ class PoseFit:
         if len(poses) != len(lists):
             raise ValueError(f"{len(poses)=} != {len(lists)=}")
         if stack is not None:
-            has = stack.n_vars > 0
-            use = [i for i, Q in enumerate(poses) if Q is not None and has[i]]
+            has = stack.memo.get("has_vars")
+            if has is None:
+                has = stack.memo["has_vars"] = (stack.n_vars > 0).tolist()
+            use = [i for i, (Q, h) in enumerate(zip(poses, has, strict=True)) if h and Q is not None]
         else:
             use = [i for i, (t, Q) in enumerate(zip(lists, poses, strict=True))
                    if Q is not None and chain_keys(t)]
@@ -336,7 +338,7 @@ class PoseFit:
         maps = stack.memo.get("pose_fit")  # the index maps depend on the stack only
         if maps is None:
             maps = stack.memo["pose_fit"] = self._index_maps(stack)
-        self._dense, self._jidx, self._hidx, self._gidx = maps
+        self._dense, self._jidx, self._hidx, self._gidx, self._unique = maps
 
     @staticmethod
     def _index_maps(stack):
@@ -347,8 +349,11 @@ class PoseFit:
         # (cheaper than adding up the n (K, K) products), else by column
         if d1 * d1 < 5 * K * K:
             rows = np.arange(6 * n).reshape(n, 1, 6)
-            return True, (rows * d1 + cols[:, :, None]).ravel(), None, None  # over Jt (n, K, 6)
-        return False, None, (cols[:, :, None] * d1 + cols[:, None, :]).ravel(), cols.ravel()
+            # no variable column twice in a chain: the dense Jacobian is a scatter, not a sum
+            srt = np.sort(np.where(cols < stack.dim, cols, -1 - np.arange(K)), axis=1)
+            unique = not (srt[:, 1:] == srt[:, :-1]).any()
+            return True, (rows * d1 + cols[:, :, None]).ravel(), None, None, unique  # over Jt (n, K, 6)
+        return False, None, (cols[:, :, None] * d1 + cols[:, None, :]).ravel(), cols.ravel(), False
 
     def pack(self, vals: dict):
         return self.stack.pack(vals)
@@ -397,7 +402,12 @@ class PoseFit:
         """:meth:`normal_equations` from ``J^T`` (n, K, 6) (and ``J``), C-ordered."""
         d1 = self._d1
         if self._dense:
-            Jd = np.bincount(self._jidx, Jt.ravel(), minlength=6 * self.n * d1).reshape(-1, d1)[:, :-1]
+            if self._unique:  # (padding entries, all zero, may land on one another)
+                Jd = np.zeros(6 * self.n * d1)
+                Jd[self._jidx] = Jt.ravel()
+            else:
+                Jd = np.bincount(self._jidx, Jt.ravel(), minlength=6 * self.n * d1)
+            Jd = Jd.reshape(-1, d1)[:, :-1]
             return Jd.T @ Jd, Jd.T @ e.ravel()
         if J is None:
             J = np.ascontiguousarray(Jt.transpose(0, 2, 1))  # contiguous: a faster product

@@ -219,3 +219,24 @@ def test_problem_chains_as_edge_terms(rig):
     if vals is not None:
         for ref, T in zip(p.refs, view_poses(p, vals), strict=True):
             assert np.allclose(T, evaluate_chain(p.chain(ref), vals, False)[0], atol=1e-12)
+
+
+def test_dense_normal_equations_scatter():
+    """Few variables, none twice in a chain: the dense J^T J is made by a scatter (no sum); it
+    equals the dense Jacobian's, as the summed one does when a key repeats."""
+    rng = np.random.default_rng(25)
+    vals, kinds = {}, {}
+    for k in (1, 2, 3):
+        vals[k], kinds[k] = rand_pose(rng).matrix(), "pose"
+    chains = [[Term("pose", inverse=True, key=1), Term("const", const=rand_pose(rng).matrix()),
+               Term("pose", key=2 + i % 2)] for i in range(12)]
+    seen = set()
+    for cs in (chains, chains + [[Term("pose", key=1), Term("pose", inverse=True, key=1)]]):
+        fit = PoseFit(cs, [rand_pose(rng).matrix() for _ in cs], 0.7, kinds)
+        assert fit._dense
+        seen.add(fit._unique)
+        e, J = fit.residuals(fit.pack(vals), True)
+        H, g = fit.normal_equations(e, J)
+        D = fit.dense(J).reshape(-1, fit.dim)
+        assert np.allclose(H, D.T @ D, atol=1e-10) and np.allclose(g, D.T @ e.ravel(), atol=1e-10)
+    assert seen == {True, False}
