@@ -87,9 +87,9 @@ def se3_log(T: np.ndarray) -> np.ndarray:
 
     The rotation part is :func:`so3_log`'s (its formulas, inlined);
     ``v = t - [w]x t / 2 + k [w]x^2 t`` with ``[w]x^2 t = w (w.t) - th^2 t`` and
-    ``k = (1 - (th / 2) cot(th / 2)) / th^2`` (its series below th = 1e-3). When every
-    angle is in [1e-3, pi - 1e-4] (no series, no half turn), on the entries as rows
-    ``(16, n)``: numpy's per-call cost is less on whole rows than on (n, 3) blocks."""
+    ``k = (1 - (th / 2) cot(th / 2)) / th^2`` (its series below th = 1e-3). Computed on the
+    entries as rows ``(16, n)`` (numpy's per-call cost is less on whole rows than on (n, 3)
+    blocks); near a half turn by :func:`_se3_log_any`."""
     n = len(T)
     if not n:
         return np.empty((0, 6))
@@ -132,7 +132,7 @@ def se3_log(T: np.ndarray) -> np.ndarray:
 
 
 def _se3_log_any(T: np.ndarray) -> np.ndarray:
-    """:func:`se3_log` at any angles (half turns, small angles by series)."""
+    """:func:`se3_log` at any angles, half turns included (on (n, 3) blocks)."""
     n = len(T)
     out = np.empty((n, 6))
     if not n:
