@@ -240,3 +240,24 @@ def test_dense_normal_equations_scatter():
         D = fit.dense(J).reshape(-1, fit.dim)
         assert np.allclose(H, D.T @ D, atol=1e-10) and np.allclose(g, D.T @ e.ravel(), atol=1e-10)
     assert seen == {True, False}
+
+
+def test_chain_stack_left_jacobian_and_left_factor():
+    """ChainStack.evaluate(left=L) gives L T with the same right-tangent Jacobian; jacobian(left=
+    True) is the left tangent, Ad(T) times the right one; se3_log_derivative(left=True) is
+    H(-xi)."""
+    from slrigid.factors.chain import adjoint_stack
+
+    rng = np.random.default_rng(26)
+    chains, vals, kinds = _stack_chains(rng)
+    st = ChainStack(chains)
+    x = st.pack(vals)
+    T, state = st.evaluate(x)
+    Lf = np.array([rand_pose(rng).matrix() for _ in chains])
+    T2, state2 = st.evaluate(x, Lf)
+    assert np.allclose(T2, Lf @ T, atol=1e-12)
+    Jr = st.jacobian(state)
+    assert np.allclose(st.jacobian(state2), Jr, atol=1e-10)
+    assert np.allclose(st.jacobian(state, left=True), adjoint_stack(T) @ Jr, atol=1e-10)
+    xi = rng.normal(size=(9, 6)) * [0.5, 0.5, 0.5, 2, 2, 2]
+    assert np.allclose(se3_log_derivative(xi, 0.4, left=True), se3_log_derivative(-xi, 0.4), atol=1e-12)
