@@ -6,6 +6,7 @@ translations [length / L] weigh alike.
 
 from __future__ import annotations
 
+import math
 from functools import partial
 
 import numpy as np
@@ -277,6 +278,7 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     return T
 
 
+_ZERO1 = np.zeros(1)
 _LAPACK: list = []  # (dpotrf, dpotrs), imported on first use
 
 
@@ -353,7 +355,10 @@ class PoseFit:
             srt = np.sort(np.where(cols < stack.dim, cols, -1 - np.arange(K)), axis=1)
             unique = not (srt[:, 1:] == srt[:, :-1]).any()
             return True, (rows * d1 + cols[:, :, None]).ravel(), None, None, unique  # over Jt (n, K, 6)
-        return False, None, (cols[:, :, None] * d1 + cols[:, None, :]).ravel(), cols.ravel(), False
+        dim = stack.dim
+        hidx = np.where((cols[:, :, None] < dim) & (cols[:, None, :] < dim),
+                        cols[:, :, None] * dim + cols[:, None, :], dim * dim)
+        return False, None, hidx.ravel(), cols.ravel(), False
 
     def pack(self, vals: dict):
         return self.stack.pack(vals)
@@ -396,10 +401,11 @@ class PoseFit:
     def normal_equations(self, e, J):
         """``(J^T J, J^T e)``: per residual products added up by column, or (few variables)
         one dense product."""
-        return self._normal_t(e, np.ascontiguousarray(J.transpose(0, 2, 1)), J)
+        return self._normal_t(e, np.ascontiguousarray(J.transpose(0, 2, 1)), J)[:2]
 
     def _normal_t(self, e, Jt, J=None):
-        """:meth:`normal_equations` from ``J^T`` (n, K, 6) (and ``J``), C-ordered."""
+        """:meth:`normal_equations` from ``J^T`` (n, K, 6) (and ``J``), C-ordered; and the
+        dense Jacobian (6 n, dim) when made (few variables), else None."""
         d1 = self._d1
         if self._dense:
             if self._unique:  # (padding entries, all zero, may land on one another)
@@ -408,22 +414,24 @@ class PoseFit:
             else:
                 Jd = np.bincount(self._jidx, Jt.ravel(), minlength=6 * self.n * d1)
             Jd = Jd.reshape(-1, d1)[:, :-1]
-            return Jd.T @ Jd, Jd.T @ e.ravel()
+            return Jd.T @ Jd, Jd.T @ e.ravel(), Jd
         if J is None:
             J = np.ascontiguousarray(Jt.transpose(0, 2, 1))  # contiguous: a faster product
-        H = np.bincount(self._hidx, (Jt @ J).ravel(), minlength=d1 * d1).reshape(d1, d1)
+        # pairs with a padding column go to a last, dropped entry: H is contiguous
+        dim = self.dim
+        H = np.bincount(self._hidx, (Jt @ J).ravel(), minlength=dim * dim + 1)[:-1].reshape(dim, dim)
         g = np.bincount(self._gidx, (Jt @ e[:, :, None]).ravel(), minlength=d1)
-        return H[:-1, :-1], g[:-1]
+        return H, g[:-1], None
 
     def linear_residuals(self, e, J, delta) -> np.ndarray:
         """``e + J delta``."""
         return e + (J @ np.append(delta, 0.0)[self.stack.cols][:, :, None])[:, :, 0]
 
-    def _linear_residuals_t(self, e, Jt, delta) -> np.ndarray:
-        """:meth:`linear_residuals` from ``J^T``."""
-        ext = np.empty(self._d1)
-        ext[:-1] = delta
-        ext[-1] = 0.0
+    def _linear_residuals_t(self, e, Jt, delta, Jd=None) -> np.ndarray:
+        """:meth:`linear_residuals` from ``J^T``, or from the dense Jacobian ``Jd``."""
+        if Jd is not None:
+            return Jd @ delta + e.ravel()
+        ext = np.concatenate((delta, _ZERO1))
         return e + (ext[self.stack.cols][:, None, :] @ Jt)[:, 0, :]
 
     def retract(self, x, delta: np.ndarray):
@@ -450,7 +458,7 @@ class PoseFit:
             if err <= 0:
                 break
             Jt, J = self._jacobians(state, not self._dense)
-            H, g = self._normal_t(e, Jt, J)
+            H, g, Jd = self._normal_t(e, Jt, J)
             d = np.minimum(np.maximum(H.diagonal(), 1e-6), 1e32)  # np.clip, faster
             new = None
             while lam < 1e5:
@@ -462,13 +470,13 @@ class PoseFit:
                     lam *= 10.0
                     continue
                 delta = -delta
-                lin_change = err - 0.5 * _sq(self._linear_residuals_t(e, Jt, delta))
+                lin_change = err - 0.5 * _sq(self._linear_residuals_t(e, Jt, delta, Jd))
                 if lin_change >= 0:
                     xn = self.retract(x, delta)
                     en, staten = self._evaluate(xn)
                     errn = 0.5 * _sq(en)
                     fidelity_ok = (err - errn) / lin_change > 1e-3 if lin_change > 1e-16 * err else True
-                    if fidelity_ok and np.isfinite(errn):
+                    if fidelity_ok and math.isfinite(errn):
                         new = (xn, en, staten, errn)
                         lam /= 10.0
                         break
