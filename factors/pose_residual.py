@@ -6,12 +6,13 @@ translations [length / L] weigh alike.
 
 from __future__ import annotations
 
+import math
 from functools import partial
 
 import numpy as np
 
 from .chain import SKEW9 as _SKEW9
-from .chain import ChainStack, chain_keys, evaluate_chain, inv_T_stack, skew_stack
+from .chain import ChainStack, chain_keys, evaluate_chain, inv_T_stack
 from .values import read_value
 
 
@@ -55,6 +56,7 @@ _A = np.array([1, 2, 0])
 _B = np.array([2, 0, 1])
 # flat 3x3s: skew(u).ravel() = u @ _SKEW9 (chain.SKEW9); the identity
 _EYE9 = np.eye(3).ravel()
+_EYE3 = np.eye(3)
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
@@ -76,48 +78,142 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return out
 
 
+# T.reshape(n, 16) columns: the rotation's antisymmetric pairs (R21, R02, R10 | R12, R20, R01),
+# its diagonal, the translation
+_LOG_IDX = np.array([9, 2, 4, 6, 8, 1, 0, 5, 10, 3, 7, 11])
+
+
 def se3_log(T: np.ndarray) -> np.ndarray:
-    """``gtsam.Pose3.Logmap`` of a stack (n, 4, 4) -> (n, 6) ``[omega, v]``."""
-    out = np.empty((len(T), 6))
-    w = out[:, :3] = so3_log(T[:, :3, :3])
-    t = T[:, :3, 3]
-    th = np.sqrt(np.einsum("ni,ni->n", w, w))
-    small = th < 1e-10
-    ths = th.copy()
-    ths[small] = 1.0
-    W = skew_stack(w / ths[:, None])
-    Wt = W @ t[:, :, None]
-    coef = 1.0 - ths / (2.0 * np.tan(0.5 * ths))
-    h = 0.5 * th
-    coef[small] = h[small] = 0.0
-    out[:, 3:] = t - h[:, None] * Wt[:, :, 0] + coef[:, None] * (W @ Wt)[:, :, 0]
+    """``gtsam.Pose3.Logmap`` of a stack (n, 4, 4) -> (n, 6) ``[omega, v]``.
+
+    The rotation part is :func:`so3_log`'s (its formulas, inlined);
+    ``v = t - [w]x t / 2 + k [w]x^2 t`` with ``[w]x^2 t = w (w.t) - th^2 t`` and
+    ``k = (1 - (th / 2) cot(th / 2)) / th^2`` (its series below th = 1e-3). Computed on the
+    entries as rows ``(16, n)`` (numpy's per-call cost is less on whole rows than on (n, 3)
+    blocks); near a half turn by :func:`_se3_log_any`."""
+    n = len(T)
+    if not n:
+        return np.empty((0, 6))
+    F = np.ascontiguousarray(T, dtype=float).reshape(n, 16).T.copy()  # F[4 i + j] = T[:, i, j]
+    th = np.arccos(np.minimum(np.maximum((F[0] + F[5] + F[10] - 1.0) * 0.5, -1.0), 1.0))
+    lo = th.min()
+    if th.max() > np.pi - 1e-4:  # near a half turn somewhere: so3_log's axis from R + R^T
+        return _se3_log_any(T)
+    out = np.empty((6, n))
+    s = np.sin(th)
+    if lo < 1e-8:
+        tiny = th < 1e-8
+        f = np.where(tiny, 0.5, th / (2.0 * np.where(tiny, 1.0, s)))
+    else:
+        f = th / (2.0 * s)
+    wx = np.multiply(F[9] - F[6], f, out=out[0])
+    wy = np.multiply(F[2] - F[8], f, out=out[1])
+    wz = np.multiply(F[4] - F[1], f, out=out[2])
+    tx, ty, tz = F[3], F[7], F[11]
+    th2 = wx * wx + wy * wy + wz * wz
+    th = np.sqrt(th2)
+    h = 0.5
+    if lo < 1e-3 or th.min() < 1e-3:
+        small = th < 1e-3
+        ths = np.where(small, 1.0, th)
+        k = np.where(small, 1.0 / 12.0 + th2 / 720.0, (1.0 - 0.5 * ths / np.tan(0.5 * ths)) / (ths * ths))
+        tiny = th < 1e-10  # as GTSAM 4.2 (and main before): v = t there
+        if tiny.any():
+            h = np.where(tiny, 0.0, 0.5)
+            k[tiny] = 0.0
+    else:
+        k = (1.0 - 0.5 * th / np.tan(0.5 * th)) / th2
+    wt = wx * tx + wy * ty + wz * tz
+    kwt, kth = k * wt, k * th2
+    # v = t - [w]x t / 2 + k (w (w.t) - th^2 t)
+    np.add(tx - h * (wy * tz - wz * ty), kwt * wx - kth * tx, out=out[3])
+    np.add(ty - h * (wz * tx - wx * tz), kwt * wy - kth * ty, out=out[4])
+    np.add(tz - h * (wx * ty - wy * tx), kwt * wz - kth * tz, out=out[5])
+    return out.T.copy()
+
+
+def _se3_log_any(T: np.ndarray) -> np.ndarray:
+    """:func:`se3_log` at any angles, half turns included (on (n, 3) blocks)."""
+    n = len(T)
+    out = np.empty((n, 6))
+    if not n:
+        return out
+    G = np.ascontiguousarray(T, dtype=float).reshape(n, 16)[:, _LOG_IDX]
+    th = np.arccos(np.minimum(np.maximum((G[:, 6] + G[:, 7] + G[:, 8] - 1.0) * 0.5, -1.0), 1.0))
+    if th.max() > np.pi - 1e-4:  # near a half turn somewhere: so3_log's axis from R + R^T
+        w = out[:, :3] = so3_log(T[:, :3, :3])
+    else:
+        s = np.sin(th)
+        if th.min() < 1e-8:
+            tiny = th < 1e-8
+            s[tiny] = 1.0
+            f = th / (2.0 * s)
+            f[tiny] = 0.5
+        else:
+            f = th / (2.0 * s)
+        w = out[:, :3] = f[:, None] * (G[:, :3] - G[:, 3:6])
+    t = G[:, 9:]
+    th2 = np.einsum("ni,ni->n", w, w)
+    th = np.sqrt(th2)
+    h = 0.5
+    if th.min() < 1e-3:
+        small = th < 1e-3
+        ths = np.where(small, 1.0, th)
+        k = (1.0 - 0.5 * ths / np.tan(0.5 * ths)) / (ths * ths)
+        k[small] = (1.0 / 12.0 + th2 / 720.0)[small]
+        tiny = th < 1e-10  # as GTSAM 4.2 (and main before): v = t there
+        if tiny.any():
+            h = np.where(tiny, 0.0, 0.5)[:, None]
+            k[tiny] = 0.0
+    else:
+        k = (1.0 - 0.5 * th / np.tan(0.5 * th)) / th2
+    Wt = ((w @ _SKEW9).reshape(n, 3, 3) @ t[:, :, None])[:, :, 0]
+    out[:, 3:] = (t - h * Wt + k[:, None] * (w * np.einsum("ni,ni->n", w, t)[:, None]
+                                              - th2[:, None] * t))
     return out
 
 
-def se3_log_derivative(xi: np.ndarray, scale: float = 1.0) -> np.ndarray:
+_EYE_ROWS: dict = {}
+
+
+def _eye_rows(n: int) -> np.ndarray:
+    """The flat identity as a read-only (n, 1, 9) array, memoised per n (np.broadcast_to
+    costs more than the products around it)."""
+    a = _EYE_ROWS.get(n)
+    if a is None:
+        a = _EYE_ROWS[n] = np.broadcast_to(_EYE9, (n, 1, 9))
+    return a
+
+
+def se3_log_derivative(xi: np.ndarray, scale: float = 1.0, left: bool = False) -> np.ndarray:
     """``H`` of ``gtsam.Pose3.Logmap(T, H)`` at ``xi = Logmap(T)``, stacked (n, 6) -> (n, 6, 6);
-    its translation rows times ``scale``.
+    its translation rows times ``scale``. ``left``: the left-tangent one instead,
+    ``Jl^-1(xi) = H(-xi)`` (the signs of the skew terms below flip).
 
     ``H = [[Jw, 0], [-Jw Q Jw, Jw]]`` with GTSAM's ``Jw`` (SO(3) Logmap derivative) and ``Q``
     (``ComputeQforExpmapDerivative``), whose products of skew matrices are written with
     ``d = w.v``: ``Q = [p]x + c1 (v w^T + w v^T) + 2 c3 d w w^T - 2 d (c1 + c3 th^2) I``,
-    ``p = -v / 2 + c1 d w + c2 (2 d w - th^2 v)``."""
+    ``p = -v / 2 + c1 d w + c2 (2 d w - th^2 v)``; ``Jw = (1 - a th^2) I + [w / 2]x + a w w^T``.
+    Both are one product of per-row coefficients with the basis ``w w^T, v w^T + w v^T,
+    [w]x, [v]x, I``."""
     n = len(xi)
-    w, v = xi[:, :3], xi[:, 3:]
-    th2 = np.einsum("ni,ni->n", w, w)
-    d = np.einsum("ni,ni->n", w, v)
+    xi2 = xi.reshape(n, 2, 3)
+    w = xi[:, :3]
+    dots = (xi2 @ w[:, :, None]).reshape(n, 2)  # w.w, v.w
+    th2, d = dots[:, 0], dots[:, 1]
     th = np.sqrt(th2)
-    small = th < 1e-3
-    any_small = small.any()
-    ths = np.where(small, 1.0, th) if any_small else th
-    s, c = np.sin(ths), np.cos(ths)
-    a = 1.0 / (ths * ths) - (1.0 + c) / (2.0 * ths * s)
-    if any_small:
+    if n and th.min() < 1e-3:
+        small = th < 1e-3
+        ths = np.where(small, 1.0, th)
+        s, c = np.sin(ths), np.cos(ths)
+        a = 1.0 / (ths * ths) - (1.0 + c) / (2.0 * ths * s)
         a[small] = (1.0 / 12.0 + th2 / 720.0)[small]
         near = th <= 1e-5
         phi = np.where(near, 1.0, th)
         s, c = np.sin(phi), np.cos(phi)
     else:
+        s, c = np.sin(th), np.cos(th)
+        a = 1.0 / (th * th) - (1.0 + c) / (2.0 * th * s)
         near, phi = None, th
     p2 = phi * phi
     p3 = p2 * phi
@@ -126,19 +222,28 @@ def se3_log_derivative(xi: np.ndarray, scale: float = 1.0) -> np.ndarray:
     c3 = 0.5 * (c2 - 3.0 * (phi - s - p3 / 6.0) / (p3 * p2))
     if near is not None and near.any():
         c1[near], c2[near], c3[near] = 1.0 / 6.0, 1.0 / 24.0, 0.5 * (1.0 / 24.0 + 3.0 / 120.0)
-    ww = (w[:, :, None] * w[:, None, :]).reshape(n, 9)
-    vw = v[:, :, None] * w[:, None, :]
-    # Jw = (1 - a th^2) I + [w / 2]x + a w w^T
-    Jw = a[:, None] * ww + (0.5 * w) @ _SKEW9 + (1.0 - a * th2)[:, None] * _EYE9
-    p = ((c1 + 2.0 * c2) * d)[:, None] * w - (0.5 + c2 * th2)[:, None] * v
-    Q = (c1[:, None] * (vw + vw.transpose(0, 2, 1)).reshape(n, 9) + (2.0 * c3 * d)[:, None] * ww
-         + p @ _SKEW9 - (2.0 * d * (c1 + c3 * th2))[:, None] * _EYE9)
-    Jw = Jw.reshape(n, 3, 3)
+    O = xi[:, :, None] @ w[:, None, :]  # (n, 6, 3): w w^T, v w^T
+    vw = O[:, 3:]
+    basis = np.concatenate([O[:, :3].reshape(n, 1, 9), (vw + vw.transpose(0, 2, 1)).reshape(n, 1, 9),
+                            xi2 @ _SKEW9, _eye_rows(n)], axis=1)  # [w]x, [v]x, I
+    sg = -1.0 if left else 1.0
+    coef = np.zeros((n, 2, 5))
+    coef[:, 0, 0] = a
+    coef[:, 0, 2] = 0.5 * sg
+    coef[:, 0, 4] = 1.0 - a * th2
+    # Q times -scale (X = Jw (-scale Q) Jw)
+    ms = -scale
+    coef[:, 1, 0] = (2.0 * ms) * c3 * d
+    coef[:, 1, 1] = ms * c1
+    coef[:, 1, 2] = (ms * sg) * (c1 + 2.0 * c2) * d
+    coef[:, 1, 3] = (-ms * sg) * (0.5 + c2 * th2)
+    coef[:, 1, 4] = (-2.0 * ms) * d * (c1 + c3 * th2)
+    M = (coef @ basis).reshape(n, 2, 3, 3)
+    Jw = M[:, 0]
     J = np.zeros((n, 6, 6))
     J[:, :3, :3] = Jw
-    sJw = Jw * scale
-    J[:, 3:, 3:] = sJw
-    J[:, 3:, :3] = -(sJw @ Q.reshape(n, 3, 3)) @ Jw
+    J[:, 3:, 3:] = Jw * scale
+    J[:, 3:, :3] = (Jw @ M[:, 1]) @ Jw
     return J
 
 
@@ -148,38 +253,56 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     w, v = xi[:, :3], xi[:, 3:]
     th2 = np.einsum("ni,ni->n", w, w)
     th = np.sqrt(th2)
-    small = th < 1e-4
-    ths = np.where(small, 1.0, th)
-    s = np.sin(ths)
-    A = s / ths
-    B = (1.0 - np.cos(ths)) / (ths * ths)
-    C = (ths - s) / (ths * ths * ths)
-    if small.any():
+    if n and th.min() < 1e-4:
+        small = th < 1e-4
+        ths = np.where(small, 1.0, th)
+        s = np.sin(ths)
+        A = s / ths
+        B = (1.0 - np.cos(ths)) / (ths * ths)
+        C = (ths - s) / (ths * ths * ths)
         A[small] = (1.0 - th2 / 6.0)[small]
         B[small] = (0.5 - th2 / 24.0)[small]
         C[small] = (1.0 / 6.0 - th2 / 120.0)[small]
-    # R = I + A W + B W^2, t = (I + B W + C W^2) v; W = [w]x, W^2 = w w^T - th^2 I
-    W = skew_stack(w)
+    else:
+        s = np.sin(th)
+        A = s / th
+        B = (1.0 - np.cos(th)) / th2
+        C = (th - s) / (th2 * th)
+    # R = I + A W + B W^2, t = v + (B W + C W^2) v; W = [w]x
+    W = (w @ _SKEW9).reshape(n, 3, 3)
+    W2 = W @ W
     T = np.zeros((n, 4, 4))
-    T[:, :3, :3] = (A[:, None] * W.reshape(n, 9) + B[:, None] * (w[:, :, None] * w[:, None, :]).reshape(n, 9)
-                    + (1.0 - B * th2)[:, None] * _EYE9).reshape(n, 3, 3)
-    wv = (W @ v[:, :, None])[:, :, 0]
-    wwv = w * np.einsum("ni,ni->n", w, v)[:, None] - th2[:, None] * v
-    T[:, :3, 3] = v + B[:, None] * wv + C[:, None] * wwv
+    T[:, :3, :3] = A[:, None, None] * W + B[:, None, None] * W2 + _EYE3
+    T[:, :3, 3:] = (B[:, None, None] * W + C[:, None, None] * W2) @ v[:, :, None] + v[:, :, None]
     T[:, 3, 3] = 1.0
     return T
 
 
-def _cho_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
-    """``A^-1 b`` by Cholesky (LAPACK potrf / potrs, as GTSAM: np.linalg.solve is slow
-    multi-threaded); None if ``A`` is not positive definite."""
-    from scipy.linalg.lapack import dpotrf, dpotrs
+_ZERO1 = np.zeros(1)
+_LAPACK: list = []  # (dpotrf, dpotrs), imported on first use
 
-    C, info = dpotrf(A, lower=1, clean=0)
+
+def _cho_solve(A: np.ndarray, b: np.ndarray, overwrite: bool = False) -> np.ndarray | None:
+    """``A^-1 b`` for a symmetric ``A`` by Cholesky (LAPACK potrf / potrs, as GTSAM:
+    np.linalg.solve is slow multi-threaded); None if ``A`` is not positive definite.
+    ``overwrite``: ``A`` (C-ordered) may be destroyed (no copy)."""
+    if not _LAPACK:
+        from scipy.linalg.lapack import dpotrf, dpotrs
+
+        _LAPACK[:] = dpotrf, dpotrs
+    dpotrf, dpotrs = _LAPACK
+    # A^T is A, and Fortran-ordered when A is C-ordered: LAPACK takes it without a copy
+    C, info = dpotrf(A.T, lower=1, clean=0, overwrite_a=int(overwrite and A.flags.c_contiguous))
     if info != 0:
         return None
     x, info = dpotrs(C, b, lower=1)
     return x if info == 0 else None
+
+
+def _sq(a: np.ndarray) -> float:
+    """``sum(a * a)`` of an array."""
+    a = a.ravel()
+    return float(a @ a)
 
 
 class PoseFit:
@@ -199,7 +322,10 @@ class PoseFit:
         if len(poses) != len(lists):
             raise ValueError(f"{len(poses)=} != {len(lists)=}")
         if stack is not None:
-            use = [i for i, Q in enumerate(poses) if Q is not None and stack.n_vars[i]]
+            has = stack.memo.get("has_vars")
+            if has is None:
+                has = stack.memo["has_vars"] = (stack.n_vars > 0).tolist()
+            use = [i for i, (Q, h) in enumerate(zip(poses, has, strict=True)) if h and Q is not None]
         else:
             use = [i for i, (t, Q) in enumerate(zip(lists, poses, strict=True))
                    if Q is not None and chain_keys(t)]
@@ -210,19 +336,29 @@ class PoseFit:
         self.pose_keys, self.scalar_keys = stack.pose_keys, stack.scalar_keys
         self.keys = stack.pose_keys + stack.scalar_keys
         self.Qinv = inv_T_stack(np.array([poses[i] for i in use], float).reshape(-1, 4, 4))
-        d1 = self.dim + 1  # the Jacobian's padding column is dim: dropped here
+        self._d1 = self.dim + 1  # the Jacobian's padding column is dim: dropped here
+        maps = stack.memo.get("pose_fit")  # the index maps depend on the stack only
+        if maps is None:
+            maps = stack.memo["pose_fit"] = self._index_maps(stack)
+        self._dense, self._jidx, self._hidx, self._gidx, self._unique = maps
+
+    @staticmethod
+    def _index_maps(stack):
+        d1 = stack.dim + 1
         cols = stack.cols
         n, K = cols.shape
         # J^T J as a dense product when the variables are few against a residual's columns
         # (cheaper than adding up the n (K, K) products), else by column
-        self._dense = d1 * d1 < 5 * K * K
-        if self._dense:
-            rows = np.arange(6 * n).reshape(n, 6, 1)
-            self._jidx = (rows * d1 + cols[:, None, :]).ravel()
-        else:
-            self._hidx = (cols[:, :, None] * d1 + cols[:, None, :]).ravel()
-            self._gidx = cols.ravel()
-        self._d1 = d1
+        if d1 * d1 < 5 * K * K:
+            rows = np.arange(6 * n).reshape(n, 1, 6)
+            # no variable column twice in a chain: the dense Jacobian is a scatter, not a sum
+            srt = np.sort(np.where(cols < stack.dim, cols, -1 - np.arange(K)), axis=1)
+            unique = not (srt[:, 1:] == srt[:, :-1]).any()
+            return True, (rows * d1 + cols[:, :, None]).ravel(), None, None, unique  # over Jt (n, K, 6)
+        dim = stack.dim
+        hidx = np.where((cols[:, :, None] < dim) & (cols[:, None, :] < dim),
+                        cols[:, :, None] * dim + cols[:, None, :], dim * dim)
+        return False, None, hidx.ravel(), cols.ravel(), False
 
     def pack(self, vals: dict):
         return self.stack.pack(vals)
@@ -231,14 +367,25 @@ class PoseFit:
         return self.stack.unpack(x)
 
     def _evaluate(self, x):
-        """``(e (n, 6), state)`` at packed values ``x``."""
-        T, st = self.stack.evaluate(x)
-        xi = se3_log(self.Qinv @ T)
+        """``(e (n, 6), state)`` at packed values ``x``: the chains evaluated behind
+        ``Q^-1``, whose product is the residual's pose ``D = Q^-1 T``."""
+        D, st = self.stack.evaluate(x, self.Qinv)
+        xi = se3_log(D)
         return self.w * xi, (st, xi)
+
+    def _jacobians(self, state, both: bool = True):
+        """``(J^T, J)`` (n, K, 6), (n, 6, K), both C-ordered (``J`` None unless ``both``):
+        ``J = W H(xi) Ad(D^-1) J_left = W Jl^-1(xi) J_left`` with ``Jl^-1(xi) = H(-xi)``, from
+        the left-tangent Jacobians of ``D`` (no inverse of the products). Two products
+        cost less than one and a transposed copy."""
+        st, xi = state
+        Jl = self.stack.jacobian(st, left=True)
+        H = se3_log_derivative(xi, self.w[3], True)
+        return Jl.transpose(0, 2, 1) @ H.transpose(0, 2, 1), (H @ Jl if both else None)
 
     def _jacobian(self, state):
         st, xi = state
-        return se3_log_derivative(xi, self.w[3]) @ self.stack.jacobian(st)  # w * H
+        return se3_log_derivative(xi, self.w[3], True) @ self.stack.jacobian(st, left=True)
 
     def residuals(self, x, want_jac: bool = False):
         """``(e (n, 6), J)`` at packed values ``x``; ``J`` (None unless ``want_jac``), (n, 6,
@@ -254,18 +401,38 @@ class PoseFit:
     def normal_equations(self, e, J):
         """``(J^T J, J^T e)``: per residual products added up by column, or (few variables)
         one dense product."""
+        return self._normal_t(e, np.ascontiguousarray(J.transpose(0, 2, 1)), J)[:2]
+
+    def _normal_t(self, e, Jt, J=None):
+        """:meth:`normal_equations` from ``J^T`` (n, K, 6) (and ``J``), C-ordered; and the
+        dense Jacobian (6 n, dim) when made (few variables), else None."""
         d1 = self._d1
         if self._dense:
-            Jd = np.bincount(self._jidx, J.ravel(), minlength=6 * self.n * d1).reshape(-1, d1)[:, :-1]
-            return Jd.T @ Jd, Jd.T @ e.ravel()
-        Jt = np.ascontiguousarray(J.transpose(0, 2, 1))  # contiguous: a faster product
-        H = np.bincount(self._hidx, (Jt @ J).ravel(), minlength=d1 * d1).reshape(d1, d1)
+            if self._unique:  # (padding entries, all zero, may land on one another)
+                Jd = np.zeros(6 * self.n * d1)
+                Jd[self._jidx] = Jt.ravel()
+            else:
+                Jd = np.bincount(self._jidx, Jt.ravel(), minlength=6 * self.n * d1)
+            Jd = Jd.reshape(-1, d1)[:, :-1]
+            return Jd.T @ Jd, Jd.T @ e.ravel(), Jd
+        if J is None:
+            J = np.ascontiguousarray(Jt.transpose(0, 2, 1))  # contiguous: a faster product
+        # pairs with a padding column go to a last, dropped entry: H is contiguous
+        dim = self.dim
+        H = np.bincount(self._hidx, (Jt @ J).ravel(), minlength=dim * dim + 1)[:-1].reshape(dim, dim)
         g = np.bincount(self._gidx, (Jt @ e[:, :, None]).ravel(), minlength=d1)
-        return H[:-1, :-1], g[:-1]
+        return H, g[:-1], None
 
     def linear_residuals(self, e, J, delta) -> np.ndarray:
         """``e + J delta``."""
         return e + (J @ np.append(delta, 0.0)[self.stack.cols][:, :, None])[:, :, 0]
+
+    def _linear_residuals_t(self, e, Jt, delta, Jd=None) -> np.ndarray:
+        """:meth:`linear_residuals` from ``J^T``, or from the dense Jacobian ``Jd``."""
+        if Jd is not None:
+            return Jd @ delta + e.ravel()
+        ext = np.concatenate((delta, _ZERO1))
+        return e + (ext[self.stack.cols][:, None, :] @ Jt)[:, 0, :]
 
     def retract(self, x, delta: np.ndarray):
         P, S = x
@@ -274,7 +441,7 @@ class PoseFit:
 
     def error(self, x) -> float:
         e, _ = self._evaluate(x)
-        return 0.5 * float(np.sum(e * e))
+        return 0.5 * _sq(e)
 
     def fit(self, vals: dict, max_iterations: int = 20, relative_tol: float = 1e-3,
             absolute_tol: float = 1e-5) -> dict:
@@ -283,32 +450,33 @@ class PoseFit:
         ``vals``; returns the fitted values of the chains' variables."""
         x = self.pack(vals)
         e, state = self._evaluate(x)
-        err = 0.5 * float(np.sum(e * e))
+        err = 0.5 * _sq(e)
         lam = 1e-5
         self.iterations = 0
+        diag = slice(None, None, self.dim + 1)
         for _ in range(max_iterations):
             if err <= 0:
                 break
-            J = self._jacobian(state)
-            H, g = self.normal_equations(e, J)
-            d = np.minimum(np.maximum(np.diag(H), 1e-6), 1e32)  # np.clip, faster
+            Jt, J = self._jacobians(state, not self._dense)
+            H, g, Jd = self._normal_t(e, Jt, J)
+            d = np.minimum(np.maximum(H.diagonal(), 1e-6), 1e32)  # np.clip, faster
             new = None
             while lam < 1e5:
                 A = H.copy()
-                A.flat[::self.dim + 1] += lam * d
-                delta = _cho_solve(A, g)
+                Ad = A.reshape(-1)[diag]  # a view of A's diagonal
+                Ad += lam * d
+                delta = _cho_solve(A, g, overwrite=True)
                 if delta is None:
                     lam *= 10.0
                     continue
                 delta = -delta
-                r = self.linear_residuals(e, J, delta)
-                lin_change = err - 0.5 * float(np.sum(r * r))
+                lin_change = err - 0.5 * _sq(self._linear_residuals_t(e, Jt, delta, Jd))
                 if lin_change >= 0:
                     xn = self.retract(x, delta)
                     en, staten = self._evaluate(xn)
-                    errn = 0.5 * float(np.sum(en * en))
+                    errn = 0.5 * _sq(en)
                     fidelity_ok = (err - errn) / lin_change > 1e-3 if lin_change > 1e-16 * err else True
-                    if fidelity_ok and np.isfinite(errn):
+                    if fidelity_ok and math.isfinite(errn):
                         new = (xn, en, staten, errn)
                         lam /= 10.0
                         break

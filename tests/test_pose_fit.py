@@ -219,3 +219,45 @@ def test_problem_chains_as_edge_terms(rig):
     if vals is not None:
         for ref, T in zip(p.refs, view_poses(p, vals), strict=True):
             assert np.allclose(T, evaluate_chain(p.chain(ref), vals, False)[0], atol=1e-12)
+
+
+def test_dense_normal_equations_scatter():
+    """Few variables, none twice in a chain: the dense J^T J is made by a scatter (no sum); it
+    equals the dense Jacobian's, as the summed one does when a key repeats."""
+    rng = np.random.default_rng(25)
+    vals, kinds = {}, {}
+    for k in (1, 2, 3):
+        vals[k], kinds[k] = rand_pose(rng).matrix(), "pose"
+    chains = [[Term("pose", inverse=True, key=1), Term("const", const=rand_pose(rng).matrix()),
+               Term("pose", key=2 + i % 2)] for i in range(12)]
+    seen = set()
+    for cs in (chains, chains + [[Term("pose", key=1), Term("pose", inverse=True, key=1)]]):
+        fit = PoseFit(cs, [rand_pose(rng).matrix() for _ in cs], 0.7, kinds)
+        assert fit._dense
+        seen.add(fit._unique)
+        e, J = fit.residuals(fit.pack(vals), True)
+        H, g = fit.normal_equations(e, J)
+        D = fit.dense(J).reshape(-1, fit.dim)
+        assert np.allclose(H, D.T @ D, atol=1e-10) and np.allclose(g, D.T @ e.ravel(), atol=1e-10)
+    assert seen == {True, False}
+
+
+def test_chain_stack_left_jacobian_and_left_factor():
+    """ChainStack.evaluate(left=L) gives L T with the same right-tangent Jacobian; jacobian(left=
+    True) is the left tangent, Ad(T) times the right one; se3_log_derivative(left=True) is
+    H(-xi)."""
+    from slrigid.factors.chain import adjoint_stack
+
+    rng = np.random.default_rng(26)
+    chains, vals, kinds = _stack_chains(rng)
+    st = ChainStack(chains)
+    x = st.pack(vals)
+    T, state = st.evaluate(x)
+    Lf = np.array([rand_pose(rng).matrix() for _ in chains])
+    T2, state2 = st.evaluate(x, Lf)
+    assert np.allclose(T2, Lf @ T, atol=1e-12)
+    Jr = st.jacobian(state)
+    assert np.allclose(st.jacobian(state2), Jr, atol=1e-10)
+    assert np.allclose(st.jacobian(state, left=True), adjoint_stack(T) @ Jr, atol=1e-10)
+    xi = rng.normal(size=(9, 6)) * [0.5, 0.5, 0.5, 2, 2, 2]
+    assert np.allclose(se3_log_derivative(xi, 0.4, left=True), se3_log_derivative(-xi, 0.4), atol=1e-12)
