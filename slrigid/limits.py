@@ -96,17 +96,29 @@ def parse_bytes(text: str) -> int | None:
 
 def available_bytes() -> int | None:
     """Memory available to this process [bytes] (MemAvailable, else physical), or None."""
-    try:
-        with open("/proc/meminfo", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
+    try:  # one unbuffered read (the field is in the first lines; a text file object costs more)
+        fd = os.open("/proc/meminfo", os.O_RDONLY)
+        try:
+            data = os.read(fd, 8192)
+        finally:
+            os.close(fd)
+        i = data.find(b"MemAvailable:")
+        if i >= 0:
+            return int(data[i + 13:data.index(b"\n", i)].split()[0]) * 1024
     except (OSError, ValueError, IndexError):
         pass
     try:
         return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
     except (ValueError, OSError, AttributeError):
         return None
+
+
+def _free_bytes() -> int:
+    """Free memory (MemFree, by ``sysconf``: no file to read; 0 when unknown)."""
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 0
 
 
 def memory_limit() -> tuple[int | None, str]:
@@ -148,6 +160,8 @@ def check_memory(problem=None, *, counts: dict | None = None, limit: int | None 
     need = estimate_bytes(dense_limit=MAX_DENSE, **c)
     source = "the given limit"
     if limit is None:
+        if ENV not in os.environ and need <= _free_bytes() // 2:
+            return need  # fits: MemAvailable is not below half of MemFree (reserves are ~1 %)
         limit, source = memory_limit()
     if limit is not None and need > limit:
         where = f"{problem.obs.source}: " if problem is not None else ""

@@ -195,6 +195,25 @@ def test_memory_limit_env_var_and_cli_exit_2(tmp_path, capsys, monkeypatch):
                                        "n_parameters": 10, "global_dim": 10}) > 0
 
 
+def test_memory_check_reads_meminfo_only_when_free_memory_is_short(monkeypatch):
+    """A solve that fits in half the free memory (sysconf) is accepted without reading
+    /proc/meminfo; otherwise MemAvailable decides, and refuses what does not fit."""
+    from slrigid import limits
+
+    monkeypatch.delenv(limits.ENV, raising=False)
+    counts = {"n_points": 1000, "jacobian_entries": 10**5, "n_parameters": 50, "global_dim": 20}
+    need = limits.estimate_bytes(**counts)
+    read = []
+    monkeypatch.setattr(limits, "available_bytes", lambda: read.append(1) or 10 * need)
+    monkeypatch.setattr(limits, "_free_bytes", lambda: 4 * need)
+    assert limits.check_memory(counts=counts) == need and not read
+    monkeypatch.setattr(limits, "_free_bytes", lambda: need)  # short: MemAvailable decides
+    assert limits.check_memory(counts=counts) == need and read
+    monkeypatch.setattr(limits, "available_bytes", lambda: need // 2)
+    with pytest.raises(limits.MemoryLimitError, match="the memory available"):
+        limits.check_memory(counts=counts)
+
+
 def test_memory_estimate_matches_the_problem_counts(stereo):
     from slrigid import limits
 
