@@ -289,7 +289,7 @@ def ax_xb_axes(A: np.ndarray, B: np.ndarray, tol_rot: float = 1e-2, rv=None, dof
         ab = rotvecs(np.concatenate([A[:, :3, :3], B[:, :3, :3]]))
         rv = ab[:n], ab[n:]
     al, be = rv
-    na, nb = np.linalg.norm(al, axis=1), np.linalg.norm(be, axis=1)
+    na, nb = np.sqrt(np.einsum("ni,ni->n", al, al)), np.sqrt(np.einsum("ni,ni->n", be, be))
     ok = (na > tol_rot) & (nb > tol_rot) & (np.abs(na - nb) < 0.2 * np.maximum(nb, tol_rot))
     if not ok.any():
         return None
@@ -307,7 +307,7 @@ def ax_xb_dofs(al: np.ndarray, be: np.ndarray, starts: np.ndarray, tol_rot: floa
     of rotation vectors at once: ``al``, ``be`` (n, 3), group ``g`` the rows from
     ``starts[g]`` to the next start. The singular values of the unit axes are taken as the
     square roots of the eigenvalues of their Gram matrix (the same up to rounding)."""
-    na, nb = np.linalg.norm(al, axis=1), np.linalg.norm(be, axis=1)
+    na, nb = np.sqrt(np.einsum("ni,ni->n", al, al)), np.sqrt(np.einsum("ni,ni->n", be, be))
     ok = (na > tol_rot) & (nb > tol_rot) & (np.abs(na - nb) < 0.2 * np.maximum(nb, tol_rot))
     bu = be / np.where(ok, nb, 1.0)[:, None] * ok[:, None]
     gram = np.add.reduceat((bu[:, :, None] * bu[:, None, :]).reshape(-1, 9), starts, axis=0)
@@ -315,7 +315,8 @@ def ax_xb_dofs(al: np.ndarray, be: np.ndarray, starts: np.ndarray, tol_rot: floa
     ev = np.linalg.eigvalsh(gram.reshape(-1, 3, 3))
     sv = np.sqrt(np.maximum(ev[:, ::-1], 0.0))
     spread = (cnt >= 2) & (sv[:, 1] > 0.05 * sv[:, 0])
-    return [None if c == 0 else (0 if sp else 2) for c, sp in zip(cnt, spread, strict=True)]
+    return [None if c == 0 else (0 if sp else 2)
+            for c, sp in zip(cnt.tolist(), spread.tolist(), strict=True)]
 
 
 def ax_xb_finish(axes) -> np.ndarray:
@@ -324,18 +325,17 @@ def ax_xb_finish(axes) -> np.ndarray:
     if dof == 0:
         R = project_rotation(al.T @ be)  # argmin sum |alpha - R beta|^2
     else:
-        ref = bu[0]
-        sgn = np.sign(bu @ ref)
-        b = (be * sgn[:, None]).sum(axis=0)
-        a = (al * sgn[:, None]).sum(axis=0)
-        b, a = b / np.linalg.norm(b), a / np.linalg.norm(a)
+        sgn = np.sign(bu @ bu[0])
+        b, a = sgn @ be, sgn @ al
+        b, a = b / math.sqrt(b @ b), a / math.sqrt(a @ a)
         v, c = _cross(b, a), float(b @ a)
-        if np.linalg.norm(v) < 1e-12:
+        nv = math.sqrt(v @ v)
+        if nv < 1e-12:
             R = np.eye(3) if c > 0 else rot_axis_angle(_any_perpendicular(b), np.pi)
         else:
-            R = rot_axis_angle(v / np.linalg.norm(v), float(np.arctan2(np.linalg.norm(v), c)))
+            R = _exp(np.concatenate([v * (math.atan2(nv, c) / nv), np.zeros(3)]))[:3, :3]
     M = A[:, :3, :3] - np.eye(3)
-    rhs = np.einsum("ij,kj->ki", R, B[:, :3, 3]) - A[:, :3, 3]
+    rhs = B[:, :3, 3] @ R.T - A[:, :3, 3]
     t, *_ = np.linalg.lstsq(M.reshape(-1, 3), rhs.reshape(-1), rcond=1e-6)
     return make_T(R, t)
 

@@ -494,9 +494,8 @@ class Propagator:
                         K = self._prod(G, m + 1, first, rows, rev=True)
                         Q = inv_T_stack(Qcur[rows])
                         rest = range(m, -1, -1)
-                    head = (p.inst, p.inv != rev)
-                    kid = [ids.setdefault((head, k), len(ids))
-                           for k in self._rest_keys(G, rows, rest, rev, set(unk.tolist()))]
+                    kid = self._rest_ids(G, rows, rest, rev, set(unk.tolist()),
+                                         (p.inst, p.inv != rev), ids)
                     chunks.append((P, Q, K, 2 * G.order[rows] + rev, kid))
         if not chunks:
             return False
@@ -544,11 +543,12 @@ class Propagator:
         self.est[best[0]] = best[2]
         return True
 
-    def _rest_keys(self, G: _Group, rows, rest, rev: bool, unk: set) -> list:
-        """Per row, the grouping key of the chain's rest beyond the second unknown: the
-        unknown positions as ``(instance, inverted)``, the known or estimated ones as their
-        matrices rounded to 1e-9 (the rest must be the same for two images to share an
-        equation): ``(per-position descriptor, the matrices' bytes)``."""
+    def _rest_ids(self, G: _Group, rows, rest, rev: bool, unk: set, head, ids: dict) -> np.ndarray:
+        """Per row, the number in ``ids`` (added in order of appearance) of its equation's
+        key: ``head`` and the chain's rest beyond the second unknown, the unknown positions
+        as ``(instance, inverted)``, the known or estimated ones as their matrices rounded to
+        1e-9 (the rest must be the same for two images to share an equation), as
+        ``(head, (per-position descriptor, the matrices' bytes))``."""
         desc, per_row, mats = [], [], []
         for k in rest:
             q = G.pos[k]
@@ -564,11 +564,17 @@ class Propagator:
         m = len(rows)
         raw = (np.round(np.stack(mats, axis=1), 9).reshape(m, -1) if mats
                else np.zeros((m, 0)))
-        if not per_row:
-            d = tuple(desc)
-            return [(d, x.tobytes()) for x in raw]
-        return [(tuple(per_row[v][j] if isinstance(v, int) else v for v in desc), raw[j].tobytes())
-                for j in range(m)]
+        if per_row:
+            return np.array([ids.setdefault((head, (tuple(per_row[v][j] if isinstance(v, int) else v
+                                                           for v in desc), raw[j].tobytes())),
+                                            len(ids)) for j in range(m)], int)
+        d = tuple(desc)
+        if raw.shape[1] == 0:
+            return np.full(m, ids.setdefault((head, (d, b"")), len(ids)))
+        rows_b = np.ascontiguousarray(raw).view(np.dtype((np.void, 8 * raw.shape[1]))).ravel()
+        uniq, inverse = np.unique(rows_b, return_inverse=True)  # the distinct rests
+        nums = np.array([ids.setdefault((head, (d, x.tobytes())), len(ids)) for x in uniq], int)
+        return nums[inverse.ravel()]
 
     # ------------------------------------------------------------------ driver
     def run(self, depth: int = 0) -> bool:
