@@ -569,12 +569,7 @@ class Propagator:
                                                            for v in desc), raw[j].tobytes())),
                                             len(ids)) for j in range(m)], int)
         d = tuple(desc)
-        if raw.shape[1] == 0:
-            return np.full(m, ids.setdefault((head, (d, b"")), len(ids)))
-        rows_b = np.ascontiguousarray(raw).view(np.dtype((np.void, 8 * raw.shape[1]))).ravel()
-        uniq, inverse = np.unique(rows_b, return_inverse=True)  # the distinct rests
-        nums = np.array([ids.setdefault((head, (d, x.tobytes())), len(ids)) for x in uniq], int)
-        return nums[inverse.ravel()]
+        return np.array([ids.setdefault((head, (d, x.tobytes())), len(ids)) for x in raw], int)
 
     # ------------------------------------------------------------------ driver
     def run(self, depth: int = 0) -> bool:
