@@ -375,10 +375,10 @@ def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
     if one_screw_axis(arrays[1], L):
         return None  # U and W are free to turn about that axis in opposite senses
     stack = (inv_T_stack(arrays[0]), arrays[1])
+    RMt = arrays[1][:, :3, :3].transpose(2, 0, 1).reshape(3, -1)  # [R_M1^T ... R_Mn^T]
 
     def start(RU, cost: bool = True):
-        RW = project_rotation(np.einsum("nji,jk,nkl->il", arrays[1][:, :3, :3], RU.T,
-                                        arrays[0][:, :3, :3]))
+        RW = project_rotation(RMt @ (RU.T @ arrays[0][:, :3, :3]).reshape(-1, 3))
         U, W = _pair_translations(RU, RW, arrays)
         if not cost:
             return None, U, W
