@@ -6,7 +6,8 @@ For each shared Caliber dataset, ``calibrate`` from the corners alone (``init="c
 from the file's hints (``init="hints"``), after one untimed call (imports); medians over the
 repeats of the initialisation seconds (problem build + kinematic estimation) and the LM
 seconds, and their ratio (the issue-3 target: initialisation under 25 % of LM; also the
-ratio of the fastest runs, the least disturbed on a shared machine), and where
+ratio of the fastest runs, the least disturbed on a shared machine, and the median over the
+runs of each run's own ratio, whose two parts shared the machine's state), and where
 the initialisation goes, stage by stage. Also says whether a cube-rotation guess was
 needed. ``--write`` replaces the ``init`` section of BENCHMARKS.md.
 """
@@ -43,6 +44,7 @@ def measure(name: str, mode: str, repeats: int) -> dict:
     return {
         "init": statistics.median(ti),
         "lm": statistics.median(tl),
+        "ratio_per_run": statistics.median(a / b for a, b in zip(ti, tl, strict=True)),
         "init_min": min(ti),
         "lm_min": min(tl),
         "stages": {k: statistics.median(v) for k, v in st.items()},
@@ -54,9 +56,9 @@ def measure(name: str, mode: str, repeats: int) -> dict:
 
 def table(repeats: int) -> str:
     rows = [
-        "| dataset | start | init s | LM s | init / LM | init / LM, fastest runs | LM iterations "
-        "| RMS px/coord | cube guess |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| dataset | start | init s | LM s | init / LM | init / LM, fastest runs "
+        "| init / LM, median per run | LM iterations | RMS px/coord | cube guess |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     split = [
         "| dataset | " + " | ".join(STAGES) + " | init total |",
@@ -67,7 +69,7 @@ def table(repeats: int) -> str:
             m = measure(name, mode, repeats)
             rows.append(
                 f"| {name} | {mode} | {m['init']:.4f} | {m['lm']:.4f} | {m['init'] / m['lm']:.0%} | "
-                f"{m['init_min'] / m['lm_min']:.0%} | "
+                f"{m['init_min'] / m['lm_min']:.0%} | {m['ratio_per_run']:.0%} | "
                 f"{m['iterations']} | {m['rms']:.5f} | {'yes' if m['guessed'] else 'no'} |"
             )
             if mode == "corners":
