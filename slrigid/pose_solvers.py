@@ -302,12 +302,15 @@ def ax_xb_axes(A: np.ndarray, B: np.ndarray, tol_rot: float = 1e-2, rv=None, dof
     return dof, (A, B, al, be, bu)
 
 
-def ax_xb_dofs(al: np.ndarray, be: np.ndarray, starts: np.ndarray, tol_rot: float = 1e-2) -> list:
+def ax_xb_dofs(al: np.ndarray | None, be: np.ndarray, starts: np.ndarray, tol_rot: float = 1e-2,
+               angles: np.ndarray | None = None) -> list:
     """The dof :func:`ax_xb_axes` finds (None: no rotational information) for many groups
     of rotation vectors at once: ``al``, ``be`` (n, 3), group ``g`` the rows from
-    ``starts[g]`` to the next start. The singular values of the unit axes are taken as the
-    square roots of the eigenvalues of their Gram matrix (the same up to rounding)."""
-    na, nb = np.sqrt(np.einsum("ni,ni->n", al, al)), np.sqrt(np.einsum("ni,ni->n", be, be))
+    ``starts[g]`` to the next start (``angles``: the norms of ``al``, which is then not
+    needed). The singular values of the unit axes are taken as the square roots of the
+    eigenvalues of their Gram matrix (the same up to rounding)."""
+    na = np.sqrt(np.einsum("ni,ni->n", al, al)) if angles is None else angles
+    nb = np.sqrt(np.einsum("ni,ni->n", be, be))
     ok = (na > tol_rot) & (nb > tol_rot) & (np.abs(na - nb) < 0.2 * np.maximum(nb, tol_rot))
     bu = be / np.where(ok, nb, 1.0)[:, None] * ok[:, None]
     gram = np.add.reduceat((bu[:, :, None] * bu[:, None, :]).reshape(-1, 9), starts, axis=0)

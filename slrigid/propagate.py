@@ -518,23 +518,27 @@ class Propagator:
         sizes = count[by_rank].tolist()
         todo = [keys[k][0] for k in by_rank.tolist()]  # (instance, inverted) per group
         P, Q, K = P[sel], Q[sel], K[sel]
-        # the relative motions of every group at once: A = G_a G_b^-1, B = K_a K_b^-1
+        # the relative motions of every group at once, A = G_a G_b^-1 and B = K_a K_b^-1: for
+        # the dof of each group only A's angle (from the trace) and B's rotation vector; the
+        # whole A and B, and A's rotation vectors, only of the group solved
         Gm = inv_T_stack(P) @ Q
         offsets = np.cumsum([0] + sizes[:-1])
         idx = [_pairings(size) for size in sizes]
         ia, ib = np.concatenate(idx, axis=1) + np.repeat(offsets, [x.shape[1] for x in idx])
-        A, B = Gm[ia] @ inv_T_stack(Gm)[ib], K[ia] @ inv_T_stack(K)[ib]
-        rv = rotvecs(np.concatenate([A[:, :3, :3], B[:, :3, :3]]))
-        na = len(A)
+        RG, RK = Gm[:, :3, :3], K[:, :3, :3]
+        cos = (np.einsum("nij,nij->n", RG[ia], RG[ib]) - 1.0) / 2.0
+        be = rotvecs(RK[ia] @ RK[ib].transpose(0, 2, 1))
         bounds = np.cumsum([0] + [pairs.shape[1] for pairs in idx])
-        dofs = ax_xb_dofs(rv[:na], rv[na:], bounds[:-1])
+        dofs = ax_xb_dofs(None, be, bounds[:-1], angles=np.arccos(np.clip(cos, -1.0, 1.0)))
         best = None
         for g, dof in enumerate(dofs):
             if dof is None or (best is not None and dof >= best[1]):
                 continue  # no rotational information, or no better than the best so far
-            sl = slice(bounds[g], bounds[g + 1])
+            a, b = ia[bounds[g]:bounds[g + 1]], ib[bounds[g]:bounds[g + 1]]
+            A, B = Gm[a] @ inv_T_stack(Gm[b]), K[a] @ inv_T_stack(K[b])
             inst, inv = todo[g]
-            X = ax_xb_finish(ax_xb_axes(A[sl], B[sl], rv=(rv[:na][sl], rv[na:][sl]), dof=dof))
+            X = ax_xb_finish(ax_xb_axes(A, B, rv=(rotvecs(A[:, :3, :3]), be[bounds[g]:bounds[g + 1]]),
+                                        dof=dof))
             best = (inst, dof, inv_T(X) if inv else X)
             if dof == 0:
                 break  # a fully determined edge found; take it
