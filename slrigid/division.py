@@ -309,15 +309,42 @@ def undistort(uv: np.ndarray, lam: float, c, S: float) -> np.ndarray:
 def radial_from_division(lam: float, radii: np.ndarray, f: float, S: float,
                          n_terms: int = 2) -> np.ndarray:
     """``k1 .. k_n`` of ``x_d = x_u (1 + k1 rho^2 + ...)`` (``rho = |x_u| / f``) matching the
-    division model ``lam`` at the distorted radii ``radii`` [units of S] (least squares)."""
+    division model ``lam`` at the distorted radii ``radii`` [units of S] (least squares).
+
+    By the normal equations (one Gram matrix of the rows ``rho^2, rho^4, b``), solved in
+    closed form for one or two terms (Cramer's rule; their condition number from the 2 x 2
+    matrix's eigenvalues, as ``np.linalg.cond``'s SVD gives it), ``np.linalg.lstsq`` on the
+    rows where that is 1e8 or more."""
     rd = np.asarray(radii, float)
-    ru = rd / (1.0 + lam * rd * rd)
-    rho2 = (ru * S / f) ** 2
-    A = np.stack([rho2 ** (i + 1) for i in range(n_terms)], axis=1)
-    b = lam * rd * rd
-    N = A.T @ A
-    with np.errstate(all="ignore"):
-        well = np.linalg.cond(N) < 1e8
-    if well:  # the normal equations: the same to rounding, without an SVD of (N, n) rows
-        return np.linalg.solve(N, A.T @ b)
-    return np.linalg.lstsq(A, b, rcond=None)[0]
+    W = np.empty((n_terms + 1, len(rd)))
+    b = W[n_terms]
+    np.multiply(lam, rd, out=b)
+    b *= rd  # lam rd^2
+    rho2 = W[0]
+    np.add(b, 1.0, out=rho2)
+    np.divide(rd, rho2, out=rho2)  # ru
+    rho2 *= S
+    rho2 /= f
+    rho2 *= rho2
+    for i in range(1, n_terms):
+        np.multiply(W[i - 1], rho2, out=W[i])
+    G = (W[:n_terms] @ W.T).tolist()  # [A'A | A'b]
+    if n_terms <= 2:
+        if n_terms == 1:
+            (a, r0), = G
+            if a > 0 and math.isfinite(a) and math.isfinite(r0):
+                return np.array([r0 / a])
+        else:
+            (a, c, r0), (_, d, r1) = G
+            det = a * d - c * c
+            tr = a + d
+            hi = 0.5 * (tr + math.hypot(a - d, 2.0 * c)) if math.isfinite(det + tr) else math.nan
+            if det > 0 and hi > 0 and hi * hi < 1e8 * det:  # cond = hi / (det / hi) < 1e8
+                return np.array([(d * r0 - c * r1) / det, (a * r1 - c * r0) / det])
+    else:
+        N = np.array(G)[:, :n_terms]
+        with np.errstate(all="ignore"):
+            well = np.linalg.cond(N) < 1e8
+        if well:
+            return np.linalg.solve(N, np.array(G)[:, n_terms])
+    return np.linalg.lstsq(W[:n_terms].T, b, rcond=None)[0]
