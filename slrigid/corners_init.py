@@ -34,6 +34,7 @@ solutions), ``SOLVEPNP_SQPNP`` on non-planar ones.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from itertools import accumulate
 
@@ -484,30 +485,50 @@ def _group_focals(H: np.ndarray, c: np.ndarray, group: np.ndarray, groups, ok=No
     over its views with a finite homography (``ok`` (V,), if given: those views, whose
     homographies must then all be finite); NaN for a group with fewer than 2. The least
     squares by the 2 x 2 normal equations of all groups at once (``lstsq`` for a group
-    whose normal matrix is near-singular)."""
+    whose normal matrix is near-singular).
+
+    :func:`_zhang_rows`' arithmetic; the normal equations from one Gram matrix per view of
+    its products ``P`` (3 components x 2 equations: ``[A | -rhs]'``), the rhs's sign dropped
+    (only ``|det / ...|`` is taken), and solved per group in Python floats (the same
+    operations as on arrays)."""
     V = len(H)
     if ok is None:
         ok = np.isfinite(H.reshape(V, 9) @ np.ones(9))
         H = np.where(ok[:, None, None], H, 0.0)
-    A, rhs = _zhang_rows(H, c)
     groups = list(groups)
-    W = (group[:, None] == np.array(groups)[None, :]) & ok[:, None]  # (V, G)
-    Ab = np.empty((V, 2, 3))  # [A, rhs]: its Gram holds A'A and A'rhs
-    Ab[:, :, :2], Ab[:, :, 2] = A, rhs
+    Hc = H[:, :, :2].copy()  # as _zhang_rows
+    Hc[:, :2] -= c[..., :, None] * Hc[:, 2:3]
+    U = Hc @ _ZHANG_U
+    with np.errstate(invalid="ignore", divide="ignore"):  # a zero (left-out) view
+        U /= np.sqrt(np.einsum("vkj,vkj->vj", U, U))[:, None]
+    P = U[:, :, 0::2] * U[:, :, 1::2]  # (V, 3, 2): a * b and d1 * d2, per component
     if not ok.all():  # (a zero homography's rows are NaN: 0 / 0)
-        Ab[~ok] = 0.0
-    N = (W.T.astype(np.float64) @ (np.swapaxes(Ab, 1, 2) @ Ab).reshape(V, 9)).reshape(-1, 3, 3)
-    n00, n01, n10, n11, b0, b1 = N[:, 0, 0], N[:, 0, 1], N[:, 1, 0], N[:, 1, 1], N[:, 0, 2], N[:, 1, 2]
-    det = n00 * n11 - n01 * n10
-    with np.errstate(all="ignore"):
-        fx, fy = np.sqrt(np.abs(det / np.array([n11 * b0 - n01 * b1, n00 * b1 - n10 * b0])))
-    f = ((fx + fy) / 2.0).tolist()
-    enough = (W.sum(axis=0) >= 2).tolist()
-    regular = (det > 1e-8 * n00 * n11).tolist()
+        P[~ok] = 0.0
+    W = (group[:, None] == np.array(groups)[None, :]) & ok[:, None]  # (V, G)
+    N = (W.T.astype(np.float64) @ (P @ np.swapaxes(P, 1, 2)).reshape(V, 9)).tolist()
+    count = W.sum(axis=0).tolist()
     out = {}
     for j, g in enumerate(groups):
-        out[g] = (f[j] if regular[j] else _zhang_solve(A[W[:, j]], rhs[W[:, j]])) if enough[j] else np.nan
+        if count[j] < 2:
+            out[g] = np.nan
+            continue
+        n00, n01, b0, n10, n11, b1 = N[j][:6]
+        det = n00 * n11 - n01 * n10
+        if det > 1e-8 * n00 * n11:
+            fx, fy = (math.sqrt(abs(_quotient(det, d)))
+                      for d in (n11 * b0 - n01 * b1, n00 * b1 - n10 * b0))
+            out[g] = (fx + fy) / 2.0
+        else:
+            Pj = P[W[:, j]]
+            out[g] = _zhang_solve(np.swapaxes(Pj[:, :2], 1, 2), -Pj[:, 2])
     return out
+
+
+def _quotient(a: float, b: float) -> float:
+    """``a / b`` as numpy divides floats (inf or NaN for ``b = 0``)."""
+    if b:
+        return a / b
+    return math.copysign(math.inf, a) * math.copysign(1.0, b) if a and a == a else math.nan
 
 
 @dataclass
