@@ -723,11 +723,14 @@ def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
     if len(groups) <= gid.max():  # not every lens of the batch
         sel = np.flatnonzero(np.isin(gid, groups))
         Q, X, m, gid, c = Q[sel], X[sel], m[sel], gid[sel], c[sel]
-    Sv = np.array([S[i] for i in gid])[:, None, None]
+    gl = gid.tolist()
+    views = {i: [] for i in groups}  # each lens's views
+    for v, i in enumerate(gl):
+        views[i].append(v)
+    Sv = np.array([S[i] for i in gl])[:, None, None]
     x = (X - c[..., None]) / Sv
     local = np.searchsorted(groups, gid)  # groups: increasing
-    sub = np.concatenate([np.flatnonzero(gid == i)[subsample(int((gid == i).sum()))]
-                          for i in groups])
+    sub = [v for i in groups for v in views[i][subsample(len(views[i]))]]
     lam = lambdas(*moments_padded(Q[sub], x[sub], m[sub]), local[sub], len(groups))
     lv = lam[local][:, None, None]
     r2 = (x * x).sum(axis=1, keepdims=True)
@@ -735,15 +738,20 @@ def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
     H, bad = _dlt(Q, und, m)
     fd = _group_focals(H, c, gid, groups, ~bad)
     radii = np.sqrt(r2[:, 0])
+    full = bool(m.all())
+    lams = lam.tolist()
     out = {}
     for j, i in enumerate(groups):
-        if not (np.isfinite(fd[i]) and fd[i] > 0):
+        if not (math.isfinite(fd[i]) and fd[i] > 0):
             out[i] = None
             continue
-        k = radial_from_division(lam[j], radii[gid == i][m[gid == i] > 0], fd[i], S[i],
-                                 n_terms=len(ks[i]))
-        out[i] = (float(fd[i]), dict(zip(ks[i], map(float, k), strict=True)), float(lam[j])) if (
-            np.all(np.isfinite(k))) else None
+        vi = views[i]
+        if vi == list(range(vi[0], vi[-1] + 1)):  # (the usual: a lens's views together)
+            vi = slice(vi[0], vi[-1] + 1)
+        rad = radii[vi].ravel() if full else radii[vi][m[vi] > 0]
+        k = radial_from_division(lams[j], rad, fd[i], S[i], n_terms=len(ks[i])).tolist()
+        out[i] = (float(fd[i]), dict(zip(ks[i], k, strict=True)), lams[j]) if (
+            all(map(math.isfinite, k))) else None
     return out
 
 
