@@ -159,6 +159,9 @@ def _block_index(k: int):
 
 
 _BLOCKS = {k: _block_index(k) for k in (2, 3)}
+# _blocks(G, 3) from G (V, 36) alone: its zero entries as G's first, times 0
+_DLT_M = np.where(_BLOCKS[3][0] == 36, 0, _BLOCKS[3][0])
+_DLT_SIGN = np.where(_BLOCKS[3][0] == 36, 0.0, _BLOCKS[3][1])
 
 
 def _blocks(G: np.ndarray, k: int) -> np.ndarray:
@@ -180,6 +183,9 @@ _DLT_TRACE = np.zeros(56)  # trace of _blocks(G, 3): 2 tr G0 + tr G3
 for _r, _w in ((2, 2.0), (5, 1.0), (6, 1.0)):
     _DLT_TRACE[8 * _r + _QQ[[0, 4, 8]]] += _w
 _I3 = np.eye(3).ravel()
+_EYE3 = np.eye(3)
+_ONES9 = np.ones(9)
+_ONES3 = np.ones(3)
 # adj(X)[i, j] = X[a] X[b] - X[c] X[d] (flattened 3 x 3; cofactors)
 _ADJ3 = np.array([[[3 * ((j + 1) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)],
                    [3 * ((j + 1) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)]],
@@ -199,7 +205,7 @@ def _inv3(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Y = X[:, _ADJ3]
     Z = Y[:, 0] * Y[:, 1]
     adj = Z[:, 0] - Z[:, 1]
-    det = (X[:, :3] * adj[:, ::3]) @ np.ones(3)
+    det = (X[:, :3] * adj[:, ::3]) @ _ONES3
     return adj / det[:, None], det
 
 
@@ -279,32 +285,28 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
     V, _, n = Q.shape
     ones = np.ones(n)
     cnt = m @ ones
-    full = not (cnt < n).any()
-    P = np.empty((V, 4, n))  # plane x, y, pixel u, v (contiguous: cheaper than a view of E)
-    P[:, :2] = Q[:, :2]
-    P[:, 2:] = X
+    full = not cnt.min() < n
+    P = np.concatenate((Q[:, :2], X), axis=1)  # plane x, y, pixel u, v (contiguous: cheaper than a view of E)
     with np.errstate(all="ignore"):  # a degenerate view gives inf / nan: dropped below
         c = (P @ ones if full else (P @ m[:, :, None])[..., 0]) / cnt[:, None]
         P -= c[..., None]
         if not full:
             P *= m[:, None]
         s = cnt[:, None] / (np.abs(P) @ ones)
-        bad = ~np.isfinite((c + s) @ np.ones(4))
         P *= s[..., None]
         E = np.empty((V, 10, n))
         E[:, 1:5] = P
         E[:, 5] = m
-        if bad.any():
-            c[bad], s[bad], E[bad] = 0.0, 1.0, 0.0
-            P[bad] = 0.0
         np.multiply(P, P, out=E[:, 6:10])
         np.multiply(P[:, 0], P[:, 1], out=E[:, 0])
         S = (E[:, 3:10] @ np.swapaxes(E[:, 0:8], 1, 2)).reshape(V, 56)
         d = S @ _DLT_TRACE
-        G = np.empty((V, 37))  # G0, G1, G2, G3 flattened; and a 0 for _blocks
-        G[:, :36] = S[:, _DLT_G]
+        # a degenerate view (no points, all at one point, inf / nan pixels): c or s is not
+        # finite, so neither are its normalised points, their sums and d; every step below
+        # is per view, and it gets the identity
+        bad = ~np.isfinite(d)
+        G = S[:, _DLT_G]  # G0, G1, G2, G3 flattened
         G[:, 27:36] += S[:, _DLT_VV]
-        G[:, 36] = 0.0
         eI = (1e-15 * d + 1e-300)[:, None] * _I3
         As = G[:, 0:9] + eI
         Ai, det = _inv3(As)
@@ -312,38 +314,37 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
         tr = As @ _I3
         # plane points (nearly) collinear: G0 (nearly) singular (its determinant / trace^3:
         # ~1/27 for a board, ~1/27 of the smallest / largest eigenvalue ratio when small)
-        lined = ~(det > COLLINEAR * tr * tr * tr) & ~bad
+        lined = ~((det > COLLINEAR * tr * tr * tr) | bad)
         B = G[:, 9:27].reshape(V, 2, 3, 3)
         Pm = Ai @ B  # Ai B1, Ai B2
         BP = (B @ Pm).reshape(V, 18)
         Si = _inv3(G[:, 27:36] + eI - BP[:, :9] - BP[:, 9:])[0].reshape(V, 3, 3)
         Pf = np.empty((V, 9, 3))
         Pf[:, :6] = Pm.reshape(V, 6, 3)
-        Pf[:, 6:] = np.eye(3)
+        Pf[:, 6:] = _EYE3
         y = Pf @ Si[:, :, 2:]  # Ms^-1 e9
         z = Pf @ (Si @ (np.swapaxes(Pf, 1, 2) @ y))  # Ms^-1 y
         z[:, :6] += (Ai @ y[:, :6].reshape(V, 2, 3, 1)).reshape(V, 6, 1)
-        x = z[..., 0] / np.sqrt(z[..., 0] * z[..., 0] @ np.ones(9))[:, None]
-        idx, sign = _BLOCKS[3]
-        M = G[:, idx] * sign
+        z = z[..., 0]
+        x = z / np.sqrt(z * z @ _ONES9)[:, None]
+        M = G[:, _DLT_M] * _DLT_SIGN  # _blocks(G, 3)
         Mx = (M @ x[..., None])[..., 0]
-        res = Mx - (x * Mx @ np.ones(9))[:, None] * x
-        off = ~(res * res @ np.ones(9) <= (1e-6 * d) ** 2) & ~bad
+        res = Mx - (x * Mx @ _ONES9)[:, None] * x
+        off = ~((res * res @ _ONES9 <= (1e-6 * d) ** 2) | bad)
         if off.any():
             x[off] = np.linalg.eigh(M[off])[1][..., 0]
         # H = Tx Hn Tq: Tq = diag(s_x, s_y, 1) [I, -c_q], Tx = [I, c_x] diag(1 / s_u, 1 / s_v, 1)
-        sq = np.ones((V, 1, 3))
-        sq[:, 0, :2] = s[:, :2]
-        H = x.reshape(V, 3, 3) * sq
+        H = x.reshape(V, 3, 3)
+        H[:, :, :2] *= s[:, None, :2]
         H[:, :, 2] -= (H[:, :, :2] @ c[:, :2, None])[..., 0]
         H[:, :2] /= s[:, 2:, None]
         H[:, :2] += c[:, 2:, None] * H[:, 2:]
         H /= H[:, 2:, 2:]
-    bad |= ~np.isfinite(H.reshape(V, 9) @ np.ones(9))
+        bad |= ~np.isfinite(H.reshape(V, 9) @ _ONES9)
     if lined.any():
         H[lined], bad[lined] = _dlt_9x9(Q[lined], X[lined], m[lined])
     if bad.any():
-        H[bad] = np.eye(3)
+        H[bad] = _EYE3
     return H, bad
 
 
