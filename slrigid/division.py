@@ -58,17 +58,20 @@ def moments_padded(Q: np.ndarray, x: np.ndarray, m: np.ndarray):
     (V, 2, n) image points relative to the distortion centre in units of ``S``, ``m`` (V, n)
     1 on the real points."""
     V, _, n = Q.shape
+    full = bool(m.all())  # (then every product with m below is exact: skipped)
     cnt = m.sum(axis=1)
-    mean = (Q[:, :2] * m[:, None]).sum(axis=2) / cnt[:, None]
+    mean = (Q[:, :2] if full else Q[:, :2] * m[:, None]).sum(axis=2) / cnt[:, None]
     q = np.empty_like(Q)
-    q[:, :2] = Q[:, :2] - mean[..., None]
+    np.subtract(Q[:, :2], mean[..., None], out=q[:, :2])
     d = np.sqrt(q[:, 0] ** 2 + q[:, 1] ** 2)
-    d = (d * m).sum(axis=1) / cnt
+    d = (d if full else d * m).sum(axis=1) / cnt
     with np.errstate(divide="ignore"):
         s = np.where(d > 0, np.sqrt(2.0) / d, 1.0)
-    q[:, :2] *= (s[:, None] * m)[:, None]  # normalised board points; zero columns = padding
+    # normalised board points; zero columns = padding
+    q[:, :2] *= (s[:, None] if full else s[:, None] * m)[:, None]
     q[:, 2] = m
-    x = x * m[:, None]
+    if not full:
+        x = x * m[:, None]
     r2 = x[:, 0] ** 2 + x[:, 1] ** 2
     # Every 3 x 3 block of the three matrices is a weighted Gram matrix sum_n w_n q_n q_n^T of
     # the board points, with the weights below (from the rows of A and B: the equation
@@ -81,25 +84,39 @@ def moments_padded(Q: np.ndarray, x: np.ndarray, m: np.ndarray):
     np.multiply(B[:, 3], r2[:, None], out=B[:, 4])
     np.multiply(B[:, 3], x[:, 0:1], out=B[:, 5])
     np.multiply(B[:, 3], x[:, 1:2], out=B[:, 6])
-    G = (B.reshape(V, 21, n) @ q.transpose(0, 2, 1)).reshape(V, 7, 3, 3)
-    one, gx, gy, gr2, gr4, gxr2, gyr2 = (G[:, i] for i in range(7))
-    M0 = np.zeros((V, 3, 3, 3, 3))  # [view, block row, block col, i, j]
-    M0[:, 0, 0] = M0[:, 1, 1] = one
-    M0[:, 0, 2] = M0[:, 2, 0] = -gx
-    M0[:, 1, 2] = M0[:, 2, 1] = -gy
-    M0[:, 2, 2] = gr2
-    AB = np.zeros_like(M0)  # A^T B
-    AB[:, 0, 0] = AB[:, 1, 1] = gr2
-    AB[:, 2, 0] = -gxr2
-    AB[:, 2, 1] = -gyr2
-    M2 = np.zeros_like(M0)
-    M2[:, 0, 0] = M2[:, 1, 1] = gr4
+    F = np.empty((V, 64))  # the Gram blocks one, gx, gy, gr2, gr4, gxr2, gyr2 (flattened); a 0
+    F[:, :63] = (B.reshape(V, 21, n) @ q.transpose(0, 2, 1)).reshape(V, 63)
+    F[:, 63] = 0.0
+    # M0 = [[one, 0, -gx], [0, one, -gy], [-gx, -gy, gr2]], A'B = [[gr2, 0, 0], [0, gr2, 0],
+    # [-gxr2, -gyr2, 0]], M1 = A'B + B'A, M2 = diag(gr4, gr4, 0) (3 x 3 blocks): gathered
+    idx, sign = _MOMENTS
+    M = F[:, idx] * sign  # (V, 4, 81): M0, A'B, (A'B)', M2
+    return (M[:, 0].reshape(V, 9, 9), (M[:, 1] + M[:, 2]).reshape(V, 9, 9),
+            M[:, 3].reshape(V, 9, 9))
 
-    def full(M):
-        return M.transpose(0, 1, 3, 2, 4).reshape(V, 9, 9)
 
-    AB = full(AB)
-    return full(M0), AB + AB.transpose(0, 2, 1), full(M2)
+def _moments_index():
+    """:data:`_MOMENTS`: where each entry of M0, A'B, (A'B)', M2 (flattened 9 x 9) is in
+    :func:`moments_padded`'s ``F`` (63: the zero), and its sign."""
+    blocks = [{(0, 0): 0, (1, 1): 0, (0, 2): -1, (2, 0): -1, (1, 2): -2, (2, 1): -2, (2, 2): 3},
+              {(0, 0): 3, (1, 1): 3, (2, 0): -5, (2, 1): -6},
+              None,
+              {(0, 0): 4, (1, 1): 4}]
+    idx, sign = np.full((4, 81), 63), np.ones((4, 81))
+    for k in range(4):
+        for r in range(9):
+            for c in range(9):
+                (a, i), (b, j) = divmod(r, 3), divmod(c, 3)
+                if k == 2:  # the transpose of A'B
+                    (a, i), (b, j) = (b, j), (a, i)
+                g = blocks[1 if k == 2 else k].get((a, b))
+                if g is not None:
+                    idx[k, 9 * r + c] = 9 * abs(g) + 3 * i + j
+                    sign[k, 9 * r + c] = -1.0 if g < 0 else 1.0
+    return idx, sign
+
+
+_MOMENTS = _moments_index()
 
 
 def subsample(n: int) -> slice:
