@@ -193,6 +193,9 @@ _HG_SCALE = np.array([0, 0, 2, 2, 2, 2, 1, 1])  # their normalisation: 0 beta_A,
 _HG_X = np.array([6 * i + j for i in (0, 1, 4) for j in (0, 1, 4)])  # block x of rows 2: x 2:
 _HG_Y = np.array([6 * i + j for i in (2, 3, 5) for j in (2, 3, 5)])  # block y
 _HG_T = np.array([0, 1, 4, 2, 3, 5])  # rows 2: as blocks x, y
+_HG_TR0, _HG_TR1 = np.array([0, 54]), np.array([9, 63])  # the scatters' diagonals
+_EYE2, _EYE3 = np.eye(2), np.eye(3)
+_ONES3, _ONES9, _ONES32 = np.ones(3), np.ones(9), np.ones(32)
 
 
 def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
@@ -222,7 +225,7 @@ def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
     mp = _psum(R[:, 2:6], w) / n[:, None]  # the products' means (mC1, ... but for the sign)
     Gm[:, 2:6, 2:6] -= n[:, None, None] * (mp[:, :, None] * mp[:, None, :])
     Gf = Gm.reshape(V, 64)
-    beta = np.sqrt(2 * n[:, None] / (Gf[:, [0, 54]] + Gf[:, [9, 63]]))  # (V, 2): A's, B's
+    beta = np.sqrt(2 * n[:, None] / (Gf[:, _HG_TR0] + Gf[:, _HG_TR1]))  # (V, 2): A's, B's
     sc = np.empty((V, 3))
     sc[:, :2] = beta
     sc[:, 2] = beta[:, 0] * beta[:, 1]
@@ -241,8 +244,9 @@ def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
     T = np.swapaxes(AM, 1, 2) @ AATi  # (V, 6, 2): (Pp M)^T; Pp = inv(A A^T) A
     D = (Gm[:, 2:, 2:] - T @ AM).reshape(V, 36)
     G = (D[:, _HG_X] + D[:, _HG_Y]).reshape(V, 3, 3)
-    ok &= np.isfinite(G.reshape(V, 9) @ np.ones(9))  # (NaN pixels: eigh would fail the whole batch)
-    G[~ok] = np.eye(3)
+    ok &= np.isfinite(G.reshape(V, 9) @ _ONES9)  # (NaN pixels: eigh would fail the whole batch)
+    if not ok.all():
+        G[~ok] = _EYE3
     h = _smallest_eigenvectors(G, ok)  # h7, h8, h9: D's right singular vector of its smallest singular value
     # Hn = [[-Bx h, -(mC1 h7 + mC2 h8)], [-By h, ...], [h]]; then H = TB Hn TAi (TAi: A's
     # normalisation, TB: B's undone); h1, h2, h4, h5, h7, h8 scaled by beta_A at once
@@ -288,9 +292,9 @@ def _smallest_eigenvectors(G: np.ndarray, ok: np.ndarray) -> np.ndarray:
     j = np.argmax(adj[:, ::4], axis=1)
     v = A @ (A @ (A @ np.take_along_axis(A, j[:, None, None], axis=2)))
     v = v[..., 0]
-    v /= np.sqrt(v * v @ np.ones(3))[:, None]
+    v /= np.sqrt(v * v @ _ONES3)[:, None]
     c1 = adj @ _TRACE3
-    far = ~((Gf[:, :3] * adj[:, ::3]) @ np.ones(3) * (Gf @ _TRACE3) < EIG_RATIO * c1 * c1) & ok
+    far = ~((Gf[:, :3] * adj[:, ::3]) @ _ONES3 * (Gf @ _TRACE3) < EIG_RATIO * c1 * c1) & ok
     if far.any():
         v[far] = np.linalg.eigh(G[far])[1][:, :, 0]
     return v
@@ -311,7 +315,7 @@ def _rotations(H: np.ndarray):
     w = pq / nrm[:, None, None]
     d = 1.0 / (1.0 + 1.0 / nrm)
     Rv = np.empty((V, 3, 3))
-    np.subtract(np.eye(2), d[:, None, None] * (w * np.swapaxes(w, 1, 2)), out=Rv[:, :2, :2])
+    np.subtract(_EYE2, d[:, None, None] * (w * np.swapaxes(w, 1, 2)), out=Rv[:, :2, :2])
     Rv[:, :2, 2:] = w
     np.negative(np.swapaxes(w, 1, 2), out=Rv[:, 2:, :2])
     Rv[:, 2, 2] = 1.0 - (w2 / (nrm * nrm)) * d
@@ -410,7 +414,7 @@ def solve_stacked(Q: np.ndarray, x: np.ndarray, m, counts: np.ndarray) -> tuple[
         err = _reprojection_errors(M, Q, x, m, nf)
     swap = err[:, 1] < err[:, 0]  # else (tie, NaN): OpenCV keeps the first solution first
     M = np.where(swap[:, None, None, None], M[:, ::-1], M)
-    ok = (counts >= 4) & ok_h & ok_r & np.isfinite(M.reshape(V, 32) @ np.ones(32))  # NaN / inf propagate
+    ok = (counts >= 4) & ok_h & ok_r & np.isfinite(M.reshape(V, 32) @ _ONES32)  # NaN / inf propagate
     return M, ok
 
 
