@@ -571,25 +571,54 @@ class PlaneFrames(dict):
                 if (ci, oi) not in self and len(P := np.asarray(ob.target_points, float))]
         if not todo:
             return
-        ends = list(accumulate(len(P) for _, P in todo))
-        starts = [0, *ends[:-1]]
+        counts = [len(P) for _, P in todo]
         P = np.concatenate([P for _, P in todo])
         z = P[:, 2]
-        flat = (np.minimum.reduceat(z, starts) == np.maximum.reduceat(z, starts)).tolist()
+        V, n = len(todo), counts[0]
+        if counts.count(n) == V:  # the usual: one point count (min / max: exact either way)
+            z = z.reshape(V, n)
+            flat = (z.min(axis=1) == z.max(axis=1)).tolist()
+            z0 = z[:, 0]
+        else:
+            ends = list(accumulate(counts))
+            starts = [0, *ends[:-1]]
+            flat = (np.minimum.reduceat(z, starts) == np.maximum.reduceat(z, starts)).tolist()
+            z0 = z[starts]
         Q = P.copy()
         Q[:, 2] = 0.0
-        T = np.repeat(_EYE4[None], len(todo), axis=0)
-        T[:, 2, 3] = z[starts]
+        T = np.repeat(_EYE4[None], V, axis=0)
+        T[:, 2, 3] = z0
+        if counts.count(n) == V:
+            Qs = Q.reshape(V, n, 3)
+            for (k, Pk), fl, Tk, Qk in zip(todo, flat, T, Qs, strict=True):
+                self[k] = (Tk, Qk) if fl else plane_frame(Pk)
+            # for padded(): the batch's plane points, by key (the fast path's frames only)
+            self._stack = (Qs, {k: v for v, ((k, _), fl) in enumerate(zip(todo, flat, strict=True)) if fl})
+            return
         for (k, Pk), a, b, fl, Tk in zip(todo, starts, ends, flat, T, strict=True):
             self[k] = (Tk, Q[a:b]) if fl else plane_frame(Pk)
+
+    _stack: tuple | None = None
 
     def padded(self, problem, keys: list):
         """The planar views ``keys`` as :func:`_padded` arrays (plane xy, pixels)."""
         obs = problem.obs.configurations
+        V = len(keys)
+        if self._stack is not None:  # every view in fill()'s last batch: its plane points
+            Qs, pos = self._stack
+            perm = [pos.get(k) for k in keys]
+            imgs = [obs[ci].observations[oi].image_points for ci, oi in keys]
+            n = Qs.shape[1]
+            if None not in perm and all(len(x) == n for x in imgs):
+                Q = np.empty((V, 3, n))
+                Q[:, :2] = Qs[perm][:, :, :2].transpose(0, 2, 1)
+                Q[:, 2] = 1.0
+                X = np.concatenate(imgs).reshape(V, n, 2).transpose(0, 2, 1)
+                return Q, np.ascontiguousarray(X, dtype=np.float64), np.ones((V, n))
         pts = [(self.get_frame(ci, oi, ob)[1], ob.image_points)
                for ci, oi in keys for ob in (obs[ci].observations[oi],)]
         counts = [len(x) for _, x in pts]
-        n, V = max(counts), len(keys)
+        n = max(counts)
         if min(counts) == n:  # the usual case: every view has every point
             Q = np.empty((V, 3, n))
             Q[:, :2] = np.concatenate([q for q, _ in pts]).reshape(V, n, -1)[:, :, :2].transpose(0, 2, 1)
@@ -620,7 +649,8 @@ class PlaneFrames(dict):
         of_cam = {c.name: g for g, cams in groups.items() for c in cams}
         planar = {g: [] for g in groups}
         out = {g: GroupStart(0, []) for g in groups}
-        items = [(ci, oi, ob) for ci, oi, _, ob in problem.obs.iter_observations()
+        items = [(ci, oi, ob) for ci, cfg in enumerate(problem.obs.configurations)
+                 for oi, ob in enumerate(cfg.observations)
                  if ob.camera in of_cam and len(ob.image_points) >= 4]
         self.fill(items)
         for ci, oi, ob in items:

@@ -144,3 +144,26 @@ def test_dlt_blocks_are_the_9x9_inverse_iteration():
     assert not bad.any() and not bad9.any()
     assert np.array_equal(H[2], H9[2])
     np.testing.assert_allclose(H, H9, rtol=1e-12, atol=1e-12 * np.abs(H9).max())
+
+
+@pytest.mark.parametrize("name", ["two_arm_gantry", "facing_devices"])
+def test_plane_frames_padded_from_fill_is_the_frames(name):
+    """``PlaneFrames.padded`` of views that ``fill`` batched (their plane points taken from
+    its stack, in any key order) gives exactly the arrays built from the frames one by one."""
+    from slrigid.corners_init import PlaneFrames
+    from slrigid.problem import Problem
+    from slrigid.readers import observations_from_dict, setup_from_dict
+    from slrigid.synth import make_rig
+
+    rig = make_rig(name, seed=0, noise_px=0.1)
+    s = setup_from_dict(rig["setup"])
+    p = Problem.build(s, observations_from_dict(rig["observations"], s))
+    items = [(ci, oi, ob) for ci, oi, _, ob in p.obs.iter_observations()]
+    keys = [(ci, oi) for ci, oi, _ in items][::-1]  # another order than fill's
+    batched, alone = PlaneFrames(), PlaneFrames()
+    batched.fill(items)
+    assert batched._stack is not None
+    for ci, oi, ob in items:
+        alone.get_frame(ci, oi, ob)
+    for a, b in zip(batched.padded(p, keys), alone.padded(p, keys), strict=True):
+        assert a.shape == b.shape and np.array_equal(a, b)
