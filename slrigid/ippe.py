@@ -194,6 +194,7 @@ _HG_X = np.array([6 * i + j for i in (0, 1, 4) for j in (0, 1, 4)])  # block x o
 _HG_Y = np.array([6 * i + j for i in (2, 3, 5) for j in (2, 3, 5)])  # block y
 _HG_T = np.array([0, 1, 4, 2, 3, 5])  # rows 2: as blocks x, y
 _HG_TR0, _HG_TR1 = np.array([0, 54]), np.array([9, 63])  # the scatters' diagonals
+_HG_ADJ2, _HG_ADJ2_SIGN = np.array([9, 1, 8, 0]), np.array([1.0, -1.0, -1.0, 1.0])  # adj of A's 2 x 2
 _EYE2, _EYE3 = np.eye(2), np.eye(3)
 _ONES3, _ONES9, _ONES32 = np.ones(3), np.ones(9), np.ones(32)
 
@@ -236,10 +237,7 @@ def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
     # both scatters have trace 2n: det / n^2 ~ 4 * (smaller / larger eigenvalue) when small
     tol = (4 * DEGENERATE) * n * n
     ok = (dA > tol) & (dB > tol)
-    AATi = np.empty((V, 2, 2))  # inv(A A^T), in closed form
-    AATi[:, 0, 0], AATi[:, 1, 1] = Gm[:, 1, 1], Gm[:, 0, 0]
-    AATi[:, 0, 1], AATi[:, 1, 0] = -Gm[:, 0, 1], -Gm[:, 1, 0]
-    AATi /= dA[:, None, None]
+    AATi = (Gf[:, _HG_ADJ2] * _HG_ADJ2_SIGN / dA[:, None]).reshape(V, 2, 2)  # inv(A A^T), in closed form
     AM = Gm[:, :2, 2:]  # (V, 2, 6): A M of both blocks (up to the sign of M)
     T = np.swapaxes(AM, 1, 2) @ AATi  # (V, 6, 2): (Pp M)^T; Pp = inv(A A^T) A
     D = (Gm[:, 2:, 2:] - T @ AM).reshape(V, 36)
@@ -332,9 +330,11 @@ def _rotations(H: np.ndarray):
     rt = Rt[:, :2, :2]
     np.divide(A, np.where(ok, gamma, 1.0)[:, None, None], out=rt)
     r00, r01, r10, r11 = rt[:, 0, 0], rt[:, 0, 1], rt[:, 1, 0], rt[:, 1, 1]
-    b0 = np.sqrt(np.maximum(1.0 - r00 * r00 - r10 * r10, 0.0))  # per column: sqrt(1 - rt0j^2 - rt1j^2)
-    b1 = np.sqrt(np.maximum(1.0 - r01 * r01 - r11 * r11, 0.0))
-    b1 = np.where(r00 * r01 + r10 * r11 > 0, -b1, b1)
+    sq = rt * rt
+    b = np.subtract(1.0, sq[:, 0])  # per column: sqrt(1 - rt0j^2 - rt1j^2)
+    b -= sq[:, 1]
+    np.sqrt(np.maximum(b, 0.0, out=b), out=b)
+    b0, b1 = b[:, 0], np.where(r00 * r01 + r10 * r11 > 0, -b[:, 1], b[:, 1])
     Rt[:, 2, 0], Rt[:, 2, 1] = b0, b1
     Rt[:, 0, 2] = b1 * r10 - b0 * r11
     Rt[:, 1, 2] = b0 * r01 - b1 * r00
