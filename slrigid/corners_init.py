@@ -243,30 +243,6 @@ def _dlt_9x9(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
     return H, bad
 
 
-def _smallest_eigenvector(M: np.ndarray, steps: int = 2) -> np.ndarray:
-    """Unit eigenvector of the smallest eigenvalue of each positive semi-definite matrix of
-    ``M`` (V, k, k): ``steps`` of inverse iteration from the last axis (a DLT's is near its
-    null space, the next eigenvalue 1e3 times larger or more), ``np.linalg.eigh`` for a
-    matrix where its residual is still over 1e-6 (one step: 1e-3) of its trace."""
-    k = M.shape[-1]
-    d = np.einsum("vii->v", M)
-    Ms = M + (1e-15 * d + 1e-300)[:, None, None] * np.eye(k)
-    x = np.zeros(M.shape[:2])
-    x[:, -1] = 1.0
-    try:
-        for _ in range(steps):
-            x = np.linalg.solve(Ms, x[..., None])[..., 0]
-            x /= np.sqrt(np.einsum("vi,vi->v", x, x))[:, None]
-    except np.linalg.LinAlgError:
-        return np.linalg.eigh(M)[1][..., 0]
-    Mx = (M @ x[..., None])[..., 0]
-    res = Mx - np.einsum("vi,vi->v", x, Mx)[:, None] * x
-    off = ~(np.einsum("vi,vi->v", res, res) <= ((1e-6 if steps > 1 else 1e-3) * d) ** 2)
-    if off.any():
-        x[off] = np.linalg.eigh(M[off])[1][..., 0]
-    return x
-
-
 def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
     """Normalised DLT of padded views (:func:`_padded`): ``(H (V, 3, 3) with H[2, 2] = 1,
     bad (V,))``; a degenerate view (bad) has the identity.
