@@ -44,6 +44,8 @@ float32's epsilon (``gamma is zero``), or when it has fewer than 4 points.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .factors.chain import inv_T_stack
@@ -114,17 +116,20 @@ def _undistort_rows(lenses: list) -> np.ndarray:
                                for K, d, x in lenses]).T
     counts = [len(x) for _, _, x in lenses]
     px = np.concatenate([x for _, _, x in lenses]).astype(np.float64, copy=False)
-    par = np.zeros((len(lenses), 9))  # per lens 1 / fx, 1 / fy, cx, cy, k1, k2, p1, p2, k3
-    for i, (K, d, _) in enumerate(lenses):
-        par[i, :4] = 1.0 / K[0, 0], 1.0 / K[1, 1], K[0, 2], K[1, 2]
+    rows = []  # per lens 1 / fx, 1 / fy, cx, cy, k1, k2, p1, p2, k3 (Python floats: the same values)
+    for K, d, _ in lenses:
+        (fx, _, cx), (_, fy, cy), _ = K.tolist()
+        r = [_reciprocal(fx), _reciprocal(fy), cx, cy]
         if d is not None:
-            par[i, 4:4 + np.size(d)] = np.ravel(d)
-    k1, k2, p1, p2, k3 = par[:, 4:].T  # per lens
-    distorted = bool(par[:, 4:].any())
-    tangential, cubic = bool(p1.any() or p2.any()), bool(k3.any())
+            r += np.ravel(d).tolist()
+        rows.append(r + [0.0] * (9 - len(r)))
+    par = np.array(rows)
+    ks = [r[4:] for r in rows]
+    distorted = any(any(k) for k in ks)
+    tangential, cubic = any(k[2] or k[3] for k in ks), any(k[4] for k in ks)
     # the denominator stays >= 1 - k1^2 / (4 k2) > 0 for every r^2 >= 0 when k2 > 0 and
     # k1^2 < 4 k2 (or k1, k2 >= 0): no icdist < 0 test needed
-    safe = not cubic and bool((((k1 >= 0) & (k2 >= 0)) | ((k2 > 0) & (k1 * k1 < 3.9 * k2))).all())
+    safe = not cubic and all((k1 >= 0 and k2 >= 0) or (k2 > 0 and k1 * k1 < 3.9 * k2) for k1, k2, *_ in ks)
     pxT = np.ascontiguousarray(px.T)
     if len(lenses) > 1:  # per point, (9, N)
         par = np.repeat(par.T, counts, axis=1)
@@ -170,6 +175,11 @@ def _undistort_rows(lenses: list) -> np.ndarray:
         if low is not None and (low < 0).any():
             X = np.where(low < 0, X0, X)
     return X
+
+
+def _reciprocal(x: float) -> float:
+    """``1.0 / x`` as numpy divides floats (inf for 0)."""
+    return 1.0 / x if x else math.copysign(math.inf, x)
 
 
 def normalized_points(K: np.ndarray, dist, image_points: list) -> list:
