@@ -34,6 +34,7 @@ solutions), ``SOLVEPNP_SQPNP`` on non-planar ones.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from itertools import accumulate
 
@@ -158,6 +159,9 @@ def _block_index(k: int):
 
 
 _BLOCKS = {k: _block_index(k) for k in (2, 3)}
+# _blocks(G, 3) from G (V, 36) alone: its zero entries as G's first, times 0
+_DLT_M = np.where(_BLOCKS[3][0] == 36, 0, _BLOCKS[3][0])
+_DLT_SIGN = np.where(_BLOCKS[3][0] == 36, 0.0, _BLOCKS[3][1])
 
 
 def _blocks(G: np.ndarray, k: int) -> np.ndarray:
@@ -179,6 +183,9 @@ _DLT_TRACE = np.zeros(56)  # trace of _blocks(G, 3): 2 tr G0 + tr G3
 for _r, _w in ((2, 2.0), (5, 1.0), (6, 1.0)):
     _DLT_TRACE[8 * _r + _QQ[[0, 4, 8]]] += _w
 _I3 = np.eye(3).ravel()
+_EYE3 = np.eye(3)
+_ONES9 = np.ones(9)
+_ONES3 = np.ones(3)
 # adj(X)[i, j] = X[a] X[b] - X[c] X[d] (flattened 3 x 3; cofactors)
 _ADJ3 = np.array([[[3 * ((j + 1) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)],
                    [3 * ((j + 1) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)]],
@@ -198,7 +205,7 @@ def _inv3(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Y = X[:, _ADJ3]
     Z = Y[:, 0] * Y[:, 1]
     adj = Z[:, 0] - Z[:, 1]
-    det = (X[:, :3] * adj[:, ::3]) @ np.ones(3)
+    det = (X[:, :3] * adj[:, ::3]) @ _ONES3
     return adj / det[:, None], det
 
 
@@ -236,30 +243,6 @@ def _dlt_9x9(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
     return H, bad
 
 
-def _smallest_eigenvector(M: np.ndarray, steps: int = 2) -> np.ndarray:
-    """Unit eigenvector of the smallest eigenvalue of each positive semi-definite matrix of
-    ``M`` (V, k, k): ``steps`` of inverse iteration from the last axis (a DLT's is near its
-    null space, the next eigenvalue 1e3 times larger or more), ``np.linalg.eigh`` for a
-    matrix where its residual is still over 1e-6 (one step: 1e-3) of its trace."""
-    k = M.shape[-1]
-    d = np.einsum("vii->v", M)
-    Ms = M + (1e-15 * d + 1e-300)[:, None, None] * np.eye(k)
-    x = np.zeros(M.shape[:2])
-    x[:, -1] = 1.0
-    try:
-        for _ in range(steps):
-            x = np.linalg.solve(Ms, x[..., None])[..., 0]
-            x /= np.sqrt(np.einsum("vi,vi->v", x, x))[:, None]
-    except np.linalg.LinAlgError:
-        return np.linalg.eigh(M)[1][..., 0]
-    Mx = (M @ x[..., None])[..., 0]
-    res = Mx - np.einsum("vi,vi->v", x, Mx)[:, None] * x
-    off = ~(np.einsum("vi,vi->v", res, res) <= ((1e-6 if steps > 1 else 1e-3) * d) ** 2)
-    if off.any():
-        x[off] = np.linalg.eigh(M[off])[1][..., 0]
-    return x
-
-
 def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
     """Normalised DLT of padded views (:func:`_padded`): ``(H (V, 3, 3) with H[2, 2] = 1,
     bad (V,))``; a degenerate view (bad) has the identity.
@@ -278,32 +261,28 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
     V, _, n = Q.shape
     ones = np.ones(n)
     cnt = m @ ones
-    full = not (cnt < n).any()
-    P = np.empty((V, 4, n))  # plane x, y, pixel u, v (contiguous: cheaper than a view of E)
-    P[:, :2] = Q[:, :2]
-    P[:, 2:] = X
+    full = not cnt.min() < n
+    P = np.concatenate((Q[:, :2], X), axis=1)  # plane x, y, pixel u, v (contiguous: cheaper than a view of E)
     with np.errstate(all="ignore"):  # a degenerate view gives inf / nan: dropped below
         c = (P @ ones if full else (P @ m[:, :, None])[..., 0]) / cnt[:, None]
         P -= c[..., None]
         if not full:
             P *= m[:, None]
         s = cnt[:, None] / (np.abs(P) @ ones)
-        bad = ~np.isfinite((c + s) @ np.ones(4))
         P *= s[..., None]
         E = np.empty((V, 10, n))
         E[:, 1:5] = P
         E[:, 5] = m
-        if bad.any():
-            c[bad], s[bad], E[bad] = 0.0, 1.0, 0.0
-            P[bad] = 0.0
         np.multiply(P, P, out=E[:, 6:10])
         np.multiply(P[:, 0], P[:, 1], out=E[:, 0])
         S = (E[:, 3:10] @ np.swapaxes(E[:, 0:8], 1, 2)).reshape(V, 56)
         d = S @ _DLT_TRACE
-        G = np.empty((V, 37))  # G0, G1, G2, G3 flattened; and a 0 for _blocks
-        G[:, :36] = S[:, _DLT_G]
+        # a degenerate view (no points, all at one point, inf / nan pixels): c or s is not
+        # finite, so neither are its normalised points, their sums and d; every step below
+        # is per view, and it gets the identity
+        bad = ~np.isfinite(d)
+        G = S[:, _DLT_G]  # G0, G1, G2, G3 flattened
         G[:, 27:36] += S[:, _DLT_VV]
-        G[:, 36] = 0.0
         eI = (1e-15 * d + 1e-300)[:, None] * _I3
         As = G[:, 0:9] + eI
         Ai, det = _inv3(As)
@@ -311,38 +290,37 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
         tr = As @ _I3
         # plane points (nearly) collinear: G0 (nearly) singular (its determinant / trace^3:
         # ~1/27 for a board, ~1/27 of the smallest / largest eigenvalue ratio when small)
-        lined = ~(det > COLLINEAR * tr * tr * tr) & ~bad
+        lined = ~((det > COLLINEAR * tr * tr * tr) | bad)
         B = G[:, 9:27].reshape(V, 2, 3, 3)
         Pm = Ai @ B  # Ai B1, Ai B2
         BP = (B @ Pm).reshape(V, 18)
         Si = _inv3(G[:, 27:36] + eI - BP[:, :9] - BP[:, 9:])[0].reshape(V, 3, 3)
         Pf = np.empty((V, 9, 3))
         Pf[:, :6] = Pm.reshape(V, 6, 3)
-        Pf[:, 6:] = np.eye(3)
+        Pf[:, 6:] = _EYE3
         y = Pf @ Si[:, :, 2:]  # Ms^-1 e9
         z = Pf @ (Si @ (np.swapaxes(Pf, 1, 2) @ y))  # Ms^-1 y
         z[:, :6] += (Ai @ y[:, :6].reshape(V, 2, 3, 1)).reshape(V, 6, 1)
-        x = z[..., 0] / np.sqrt(z[..., 0] * z[..., 0] @ np.ones(9))[:, None]
-        idx, sign = _BLOCKS[3]
-        M = G[:, idx] * sign
+        z = z[..., 0]
+        x = z / np.sqrt(z * z @ _ONES9)[:, None]
+        M = G[:, _DLT_M] * _DLT_SIGN  # _blocks(G, 3)
         Mx = (M @ x[..., None])[..., 0]
-        res = Mx - (x * Mx @ np.ones(9))[:, None] * x
-        off = ~(res * res @ np.ones(9) <= (1e-6 * d) ** 2) & ~bad
+        res = Mx - (x * Mx @ _ONES9)[:, None] * x
+        off = ~((res * res @ _ONES9 <= (1e-6 * d) ** 2) | bad)
         if off.any():
             x[off] = np.linalg.eigh(M[off])[1][..., 0]
         # H = Tx Hn Tq: Tq = diag(s_x, s_y, 1) [I, -c_q], Tx = [I, c_x] diag(1 / s_u, 1 / s_v, 1)
-        sq = np.ones((V, 1, 3))
-        sq[:, 0, :2] = s[:, :2]
-        H = x.reshape(V, 3, 3) * sq
+        H = x.reshape(V, 3, 3)
+        H[:, :, :2] *= s[:, None, :2]
         H[:, :, 2] -= (H[:, :, :2] @ c[:, :2, None])[..., 0]
         H[:, :2] /= s[:, 2:, None]
         H[:, :2] += c[:, 2:, None] * H[:, 2:]
         H /= H[:, 2:, 2:]
-    bad |= ~np.isfinite(H.reshape(V, 9) @ np.ones(9))
+        bad |= ~np.isfinite(H.reshape(V, 9) @ _ONES9)
     if lined.any():
         H[lined], bad[lined] = _dlt_9x9(Q[lined], X[lined], m[lined])
     if bad.any():
-        H[bad] = np.eye(3)
+        H[bad] = _EYE3
     return H, bad
 
 
@@ -484,30 +462,50 @@ def _group_focals(H: np.ndarray, c: np.ndarray, group: np.ndarray, groups, ok=No
     over its views with a finite homography (``ok`` (V,), if given: those views, whose
     homographies must then all be finite); NaN for a group with fewer than 2. The least
     squares by the 2 x 2 normal equations of all groups at once (``lstsq`` for a group
-    whose normal matrix is near-singular)."""
+    whose normal matrix is near-singular).
+
+    :func:`_zhang_rows`' arithmetic; the normal equations from one Gram matrix per view of
+    its products ``P`` (3 components x 2 equations: ``[A | -rhs]'``), the rhs's sign dropped
+    (only ``|det / ...|`` is taken), and solved per group in Python floats (the same
+    operations as on arrays)."""
     V = len(H)
     if ok is None:
         ok = np.isfinite(H.reshape(V, 9) @ np.ones(9))
         H = np.where(ok[:, None, None], H, 0.0)
-    A, rhs = _zhang_rows(H, c)
     groups = list(groups)
-    W = (group[:, None] == np.array(groups)[None, :]) & ok[:, None]  # (V, G)
-    Ab = np.empty((V, 2, 3))  # [A, rhs]: its Gram holds A'A and A'rhs
-    Ab[:, :, :2], Ab[:, :, 2] = A, rhs
+    Hc = H[:, :, :2].copy()  # as _zhang_rows
+    Hc[:, :2] -= c[..., :, None] * Hc[:, 2:3]
+    U = Hc @ _ZHANG_U
+    with np.errstate(invalid="ignore", divide="ignore"):  # a zero (left-out) view
+        U /= np.sqrt(np.einsum("vkj,vkj->vj", U, U))[:, None]
+    P = U[:, :, 0::2] * U[:, :, 1::2]  # (V, 3, 2): a * b and d1 * d2, per component
     if not ok.all():  # (a zero homography's rows are NaN: 0 / 0)
-        Ab[~ok] = 0.0
-    N = (W.T.astype(np.float64) @ (np.swapaxes(Ab, 1, 2) @ Ab).reshape(V, 9)).reshape(-1, 3, 3)
-    n00, n01, n10, n11, b0, b1 = N[:, 0, 0], N[:, 0, 1], N[:, 1, 0], N[:, 1, 1], N[:, 0, 2], N[:, 1, 2]
-    det = n00 * n11 - n01 * n10
-    with np.errstate(all="ignore"):
-        fx, fy = np.sqrt(np.abs(det / np.array([n11 * b0 - n01 * b1, n00 * b1 - n10 * b0])))
-    f = ((fx + fy) / 2.0).tolist()
-    enough = (W.sum(axis=0) >= 2).tolist()
-    regular = (det > 1e-8 * n00 * n11).tolist()
+        P[~ok] = 0.0
+    W = (group[:, None] == np.array(groups)[None, :]) & ok[:, None]  # (V, G)
+    N = (W.T.astype(np.float64) @ (P @ np.swapaxes(P, 1, 2)).reshape(V, 9)).tolist()
+    count = W.sum(axis=0).tolist()
     out = {}
     for j, g in enumerate(groups):
-        out[g] = (f[j] if regular[j] else _zhang_solve(A[W[:, j]], rhs[W[:, j]])) if enough[j] else np.nan
+        if count[j] < 2:
+            out[g] = np.nan
+            continue
+        n00, n01, b0, n10, n11, b1 = N[j][:6]
+        det = n00 * n11 - n01 * n10
+        if det > 1e-8 * n00 * n11:
+            fx, fy = (math.sqrt(abs(_quotient(det, d)))
+                      for d in (n11 * b0 - n01 * b1, n00 * b1 - n10 * b0))
+            out[g] = (fx + fy) / 2.0
+        else:
+            Pj = P[W[:, j]]
+            out[g] = _zhang_solve(np.swapaxes(Pj[:, :2], 1, 2), -Pj[:, 2])
     return out
+
+
+def _quotient(a: float, b: float) -> float:
+    """``a / b`` as numpy divides floats (inf or NaN for ``b = 0``)."""
+    if b:
+        return a / b
+    return math.copysign(math.inf, a) * math.copysign(1.0, b) if a and a == a else math.nan
 
 
 @dataclass
@@ -549,25 +547,54 @@ class PlaneFrames(dict):
                 if (ci, oi) not in self and len(P := np.asarray(ob.target_points, float))]
         if not todo:
             return
-        ends = list(accumulate(len(P) for _, P in todo))
-        starts = [0, *ends[:-1]]
+        counts = [len(P) for _, P in todo]
         P = np.concatenate([P for _, P in todo])
         z = P[:, 2]
-        flat = (np.minimum.reduceat(z, starts) == np.maximum.reduceat(z, starts)).tolist()
+        V, n = len(todo), counts[0]
+        if counts.count(n) == V:  # the usual: one point count (min / max: exact either way)
+            z = z.reshape(V, n)
+            flat = (z.min(axis=1) == z.max(axis=1)).tolist()
+            z0 = z[:, 0]
+        else:
+            ends = list(accumulate(counts))
+            starts = [0, *ends[:-1]]
+            flat = (np.minimum.reduceat(z, starts) == np.maximum.reduceat(z, starts)).tolist()
+            z0 = z[starts]
         Q = P.copy()
         Q[:, 2] = 0.0
-        T = np.repeat(_EYE4[None], len(todo), axis=0)
-        T[:, 2, 3] = z[starts]
+        T = np.repeat(_EYE4[None], V, axis=0)
+        T[:, 2, 3] = z0
+        if counts.count(n) == V:
+            Qs = Q.reshape(V, n, 3)
+            for (k, Pk), fl, Tk, Qk in zip(todo, flat, T, Qs, strict=True):
+                self[k] = (Tk, Qk) if fl else plane_frame(Pk)
+            # for padded(): the batch's plane points, by key (the fast path's frames only)
+            self._stack = (Qs, {k: v for v, ((k, _), fl) in enumerate(zip(todo, flat, strict=True)) if fl})
+            return
         for (k, Pk), a, b, fl, Tk in zip(todo, starts, ends, flat, T, strict=True):
             self[k] = (Tk, Q[a:b]) if fl else plane_frame(Pk)
+
+    _stack: tuple | None = None
 
     def padded(self, problem, keys: list):
         """The planar views ``keys`` as :func:`_padded` arrays (plane xy, pixels)."""
         obs = problem.obs.configurations
+        V = len(keys)
+        if self._stack is not None:  # every view in fill()'s last batch: its plane points
+            Qs, pos = self._stack
+            perm = [pos.get(k) for k in keys]
+            imgs = [obs[ci].observations[oi].image_points for ci, oi in keys]
+            n = Qs.shape[1]
+            if None not in perm and all(len(x) == n for x in imgs):
+                Q = np.empty((V, 3, n))
+                Q[:, :2] = Qs[perm][:, :, :2].transpose(0, 2, 1)
+                Q[:, 2] = 1.0
+                X = np.concatenate(imgs).reshape(V, n, 2).transpose(0, 2, 1)
+                return Q, np.ascontiguousarray(X, dtype=np.float64), np.ones((V, n))
         pts = [(self.get_frame(ci, oi, ob)[1], ob.image_points)
                for ci, oi in keys for ob in (obs[ci].observations[oi],)]
         counts = [len(x) for _, x in pts]
-        n, V = max(counts), len(keys)
+        n = max(counts)
         if min(counts) == n:  # the usual case: every view has every point
             Q = np.empty((V, 3, n))
             Q[:, :2] = np.concatenate([q for q, _ in pts]).reshape(V, n, -1)[:, :, :2].transpose(0, 2, 1)
@@ -598,7 +625,8 @@ class PlaneFrames(dict):
         of_cam = {c.name: g for g, cams in groups.items() for c in cams}
         planar = {g: [] for g in groups}
         out = {g: GroupStart(0, []) for g in groups}
-        items = [(ci, oi, ob) for ci, oi, _, ob in problem.obs.iter_observations()
+        items = [(ci, oi, ob) for ci, cfg in enumerate(problem.obs.configurations)
+                 for oi, ob in enumerate(cfg.observations)
                  if ob.camera in of_cam and len(ob.image_points) >= 4]
         self.fill(items)
         for ci, oi, ob in items:
@@ -702,11 +730,14 @@ def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
     if len(groups) <= gid.max():  # not every lens of the batch
         sel = np.flatnonzero(np.isin(gid, groups))
         Q, X, m, gid, c = Q[sel], X[sel], m[sel], gid[sel], c[sel]
-    Sv = np.array([S[i] for i in gid])[:, None, None]
+    gl = gid.tolist()
+    views = {i: [] for i in groups}  # each lens's views
+    for v, i in enumerate(gl):
+        views[i].append(v)
+    Sv = np.array([S[i] for i in gl])[:, None, None]
     x = (X - c[..., None]) / Sv
     local = np.searchsorted(groups, gid)  # groups: increasing
-    sub = np.concatenate([np.flatnonzero(gid == i)[subsample(int((gid == i).sum()))]
-                          for i in groups])
+    sub = [v for i in groups for v in views[i][subsample(len(views[i]))]]
     lam = lambdas(*moments_padded(Q[sub], x[sub], m[sub]), local[sub], len(groups))
     lv = lam[local][:, None, None]
     r2 = (x * x).sum(axis=1, keepdims=True)
@@ -714,15 +745,20 @@ def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
     H, bad = _dlt(Q, und, m)
     fd = _group_focals(H, c, gid, groups, ~bad)
     radii = np.sqrt(r2[:, 0])
+    full = bool(m.all())
+    lams = lam.tolist()
     out = {}
     for j, i in enumerate(groups):
-        if not (np.isfinite(fd[i]) and fd[i] > 0):
+        if not (math.isfinite(fd[i]) and fd[i] > 0):
             out[i] = None
             continue
-        k = radial_from_division(lam[j], radii[gid == i][m[gid == i] > 0], fd[i], S[i],
-                                 n_terms=len(ks[i]))
-        out[i] = (float(fd[i]), dict(zip(ks[i], map(float, k), strict=True)), float(lam[j])) if (
-            np.all(np.isfinite(k))) else None
+        vi = views[i]
+        if vi == list(range(vi[0], vi[-1] + 1)):  # (the usual: a lens's views together)
+            vi = slice(vi[0], vi[-1] + 1)
+        rad = radii[vi].ravel() if full else radii[vi][m[vi] > 0]
+        k = radial_from_division(lams[j], rad, fd[i], S[i], n_terms=len(ks[i])).tolist()
+        out[i] = (float(fd[i]), dict(zip(ks[i], k, strict=True)), lams[j]) if (
+            all(map(math.isfinite, k))) else None
     return out
 
 

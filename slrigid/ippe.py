@@ -44,6 +44,8 @@ float32's epsilon (``gamma is zero``), or when it has fewer than 4 points.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .factors.chain import inv_T_stack
@@ -114,17 +116,20 @@ def _undistort_rows(lenses: list) -> np.ndarray:
                                for K, d, x in lenses]).T
     counts = [len(x) for _, _, x in lenses]
     px = np.concatenate([x for _, _, x in lenses]).astype(np.float64, copy=False)
-    par = np.zeros((len(lenses), 9))  # per lens 1 / fx, 1 / fy, cx, cy, k1, k2, p1, p2, k3
-    for i, (K, d, _) in enumerate(lenses):
-        par[i, :4] = 1.0 / K[0, 0], 1.0 / K[1, 1], K[0, 2], K[1, 2]
+    rows = []  # per lens 1 / fx, 1 / fy, cx, cy, k1, k2, p1, p2, k3 (Python floats: the same values)
+    for K, d, _ in lenses:
+        (fx, _, cx), (_, fy, cy), _ = K.tolist()
+        r = [_reciprocal(fx), _reciprocal(fy), cx, cy]
         if d is not None:
-            par[i, 4:4 + np.size(d)] = np.ravel(d)
-    k1, k2, p1, p2, k3 = par[:, 4:].T  # per lens
-    distorted = bool(par[:, 4:].any())
-    tangential, cubic = bool(p1.any() or p2.any()), bool(k3.any())
+            r += np.ravel(d).tolist()
+        rows.append(r + [0.0] * (9 - len(r)))
+    par = np.array(rows)
+    ks = [r[4:] for r in rows]
+    distorted = any(any(k) for k in ks)
+    tangential, cubic = any(k[2] or k[3] for k in ks), any(k[4] for k in ks)
     # the denominator stays >= 1 - k1^2 / (4 k2) > 0 for every r^2 >= 0 when k2 > 0 and
     # k1^2 < 4 k2 (or k1, k2 >= 0): no icdist < 0 test needed
-    safe = not cubic and bool((((k1 >= 0) & (k2 >= 0)) | ((k2 > 0) & (k1 * k1 < 3.9 * k2))).all())
+    safe = not cubic and all((k1 >= 0 and k2 >= 0) or (k2 > 0 and k1 * k1 < 3.9 * k2) for k1, k2, *_ in ks)
     pxT = np.ascontiguousarray(px.T)
     if len(lenses) > 1:  # per point, (9, N)
         par = np.repeat(par.T, counts, axis=1)
@@ -172,6 +177,11 @@ def _undistort_rows(lenses: list) -> np.ndarray:
     return X
 
 
+def _reciprocal(x: float) -> float:
+    """``1.0 / x`` as numpy divides floats (inf for 0)."""
+    return 1.0 / x if x else math.copysign(math.inf, x)
+
+
 def normalized_points(K: np.ndarray, dist, image_points: list) -> list:
     """Every view's pixels (list of (n_i, 2)) in normalised coordinates, by ONE
     :func:`undistort` call."""
@@ -193,6 +203,10 @@ _HG_SCALE = np.array([0, 0, 2, 2, 2, 2, 1, 1])  # their normalisation: 0 beta_A,
 _HG_X = np.array([6 * i + j for i in (0, 1, 4) for j in (0, 1, 4)])  # block x of rows 2: x 2:
 _HG_Y = np.array([6 * i + j for i in (2, 3, 5) for j in (2, 3, 5)])  # block y
 _HG_T = np.array([0, 1, 4, 2, 3, 5])  # rows 2: as blocks x, y
+_HG_TR0, _HG_TR1 = np.array([0, 54]), np.array([9, 63])  # the scatters' diagonals
+_HG_ADJ2, _HG_ADJ2_SIGN = np.array([9, 1, 8, 0]), np.array([1.0, -1.0, -1.0, 1.0])  # adj of A's 2 x 2
+_EYE2, _EYE3 = np.eye(2), np.eye(3)
+_ONES3, _ONES9, _ONES32 = np.ones(3), np.ones(9), np.ones(32)
 
 
 def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
@@ -222,7 +236,7 @@ def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
     mp = _psum(R[:, 2:6], w) / n[:, None]  # the products' means (mC1, ... but for the sign)
     Gm[:, 2:6, 2:6] -= n[:, None, None] * (mp[:, :, None] * mp[:, None, :])
     Gf = Gm.reshape(V, 64)
-    beta = np.sqrt(2 * n[:, None] / (Gf[:, [0, 54]] + Gf[:, [9, 63]]))  # (V, 2): A's, B's
+    beta = np.sqrt(2 * n[:, None] / (Gf[:, _HG_TR0] + Gf[:, _HG_TR1]))  # (V, 2): A's, B's
     sc = np.empty((V, 3))
     sc[:, :2] = beta
     sc[:, 2] = beta[:, 0] * beta[:, 1]
@@ -233,16 +247,14 @@ def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
     # both scatters have trace 2n: det / n^2 ~ 4 * (smaller / larger eigenvalue) when small
     tol = (4 * DEGENERATE) * n * n
     ok = (dA > tol) & (dB > tol)
-    AATi = np.empty((V, 2, 2))  # inv(A A^T), in closed form
-    AATi[:, 0, 0], AATi[:, 1, 1] = Gm[:, 1, 1], Gm[:, 0, 0]
-    AATi[:, 0, 1], AATi[:, 1, 0] = -Gm[:, 0, 1], -Gm[:, 1, 0]
-    AATi /= dA[:, None, None]
+    AATi = (Gf[:, _HG_ADJ2] * _HG_ADJ2_SIGN / dA[:, None]).reshape(V, 2, 2)  # inv(A A^T), in closed form
     AM = Gm[:, :2, 2:]  # (V, 2, 6): A M of both blocks (up to the sign of M)
     T = np.swapaxes(AM, 1, 2) @ AATi  # (V, 6, 2): (Pp M)^T; Pp = inv(A A^T) A
     D = (Gm[:, 2:, 2:] - T @ AM).reshape(V, 36)
     G = (D[:, _HG_X] + D[:, _HG_Y]).reshape(V, 3, 3)
-    ok &= np.isfinite(G.reshape(V, 9) @ np.ones(9))  # (NaN pixels: eigh would fail the whole batch)
-    G[~ok] = np.eye(3)
+    ok &= np.isfinite(G.reshape(V, 9) @ _ONES9)  # (NaN pixels: eigh would fail the whole batch)
+    if not ok.all():
+        G[~ok] = _EYE3
     h = _smallest_eigenvectors(G, ok)  # h7, h8, h9: D's right singular vector of its smallest singular value
     # Hn = [[-Bx h, -(mC1 h7 + mC2 h8)], [-By h, ...], [h]]; then H = TB Hn TAi (TAi: A's
     # normalisation, TB: B's undone); h1, h2, h4, h5, h7, h8 scaled by beta_A at once
@@ -288,9 +300,9 @@ def _smallest_eigenvectors(G: np.ndarray, ok: np.ndarray) -> np.ndarray:
     j = np.argmax(adj[:, ::4], axis=1)
     v = A @ (A @ (A @ np.take_along_axis(A, j[:, None, None], axis=2)))
     v = v[..., 0]
-    v /= np.sqrt(v * v @ np.ones(3))[:, None]
+    v /= np.sqrt(v * v @ _ONES3)[:, None]
     c1 = adj @ _TRACE3
-    far = ~((Gf[:, :3] * adj[:, ::3]) @ np.ones(3) * (Gf @ _TRACE3) < EIG_RATIO * c1 * c1) & ok
+    far = ~((Gf[:, :3] * adj[:, ::3]) @ _ONES3 * (Gf @ _TRACE3) < EIG_RATIO * c1 * c1) & ok
     if far.any():
         v[far] = np.linalg.eigh(G[far])[1][:, :, 0]
     return v
@@ -311,7 +323,7 @@ def _rotations(H: np.ndarray):
     w = pq / nrm[:, None, None]
     d = 1.0 / (1.0 + 1.0 / nrm)
     Rv = np.empty((V, 3, 3))
-    np.subtract(np.eye(2), d[:, None, None] * (w * np.swapaxes(w, 1, 2)), out=Rv[:, :2, :2])
+    np.subtract(_EYE2, d[:, None, None] * (w * np.swapaxes(w, 1, 2)), out=Rv[:, :2, :2])
     Rv[:, :2, 2:] = w
     np.negative(np.swapaxes(w, 1, 2), out=Rv[:, 2:, :2])
     Rv[:, 2, 2] = 1.0 - (w2 / (nrm * nrm)) * d
@@ -328,9 +340,11 @@ def _rotations(H: np.ndarray):
     rt = Rt[:, :2, :2]
     np.divide(A, np.where(ok, gamma, 1.0)[:, None, None], out=rt)
     r00, r01, r10, r11 = rt[:, 0, 0], rt[:, 0, 1], rt[:, 1, 0], rt[:, 1, 1]
-    b0 = np.sqrt(np.maximum(1.0 - r00 * r00 - r10 * r10, 0.0))  # per column: sqrt(1 - rt0j^2 - rt1j^2)
-    b1 = np.sqrt(np.maximum(1.0 - r01 * r01 - r11 * r11, 0.0))
-    b1 = np.where(r00 * r01 + r10 * r11 > 0, -b1, b1)
+    sq = rt * rt
+    b = np.subtract(1.0, sq[:, 0])  # per column: sqrt(1 - rt0j^2 - rt1j^2)
+    b -= sq[:, 1]
+    np.sqrt(np.maximum(b, 0.0, out=b), out=b)
+    b0, b1 = b[:, 0], np.where(r00 * r01 + r10 * r11 > 0, -b[:, 1], b[:, 1])
     Rt[:, 2, 0], Rt[:, 2, 1] = b0, b1
     Rt[:, 0, 2] = b1 * r10 - b0 * r11
     Rt[:, 1, 2] = b0 * r01 - b1 * r00
@@ -410,7 +424,7 @@ def solve_stacked(Q: np.ndarray, x: np.ndarray, m, counts: np.ndarray) -> tuple[
         err = _reprojection_errors(M, Q, x, m, nf)
     swap = err[:, 1] < err[:, 0]  # else (tie, NaN): OpenCV keeps the first solution first
     M = np.where(swap[:, None, None, None], M[:, ::-1], M)
-    ok = (counts >= 4) & ok_h & ok_r & np.isfinite(M.reshape(V, 32) @ np.ones(32))  # NaN / inf propagate
+    ok = (counts >= 4) & ok_h & ok_r & np.isfinite(M.reshape(V, 32) @ _ONES32)  # NaN / inf propagate
     return M, ok
 
 
