@@ -204,28 +204,46 @@ class Problem:
 
     def _chain(self, ref: ObsRef) -> list[Term]:
         """:meth:`chain`'s memoised list itself (not to be modified)."""
-        key = (ref.config, tuple(ref.cam_path), tuple(ref.tgt_path))
+        cp, tp, ci = tuple(ref.cam_path), tuple(ref.tgt_path), ref.config
+        key = (ci, cp, tp)
         terms = self._chains.get(key)
         if terms is None:
-            for path, inverse in ((ref.cam_path, True), (ref.tgt_path, False)):
-                for f in path:
-                    if ("batched", f, inverse) not in self._edges:
+            edges = self._edges
+            seq = edges.get(("seq", cp, tp))  # the (frame, inverse) of the path's edges
+            if seq is None:
+                seq = [(f, True) for f in reversed(cp)] + [(f, False) for f in tp]
+                for f, inverse in seq:
+                    if ("batched", f, inverse) not in edges:
                         self._batch_edges(f, inverse)
-            terms = [self.edge_term(f, ref.config, True) for f in reversed(ref.cam_path)]
-            terms += [self.edge_term(f, ref.config, False) for f in ref.tgt_path]
+                edges[("seq", cp, tp)] = seq
+            get = edges.get
+            terms = [get((f, ci, inverse)) or self.edge_term(f, ci, inverse) for f, inverse in seq]
             terms = self._chains[key] = self._simplify(terms)
         return terms
 
     def _simplify(self, terms: list[Term]) -> list[Term]:
         """``factors.chain.simplify`` (the same terms), its identity test of an edge's
-        constant memoised (``_batch_edges`` makes those of a joint's in one go)."""
+        constant memoised (``_batch_edges`` makes those of a joint's in one go); ``terms``
+        itself when there is nothing to merge or drop."""
+        eyes = self._edges.get("eye")  # id(term) -> its constant is exactly I
+        if eyes is None:
+            eyes = self._edges["eye"] = {}
+
         def is_identity(t: Term) -> bool:
-            eye = self._edges.get(("eye", id(t)))
+            eye = eyes.get(id(t))
             if eye is None:
-                eye = self._edges[("eye", id(t))] = bool((t.const == _EYE4).all())
+                eye = eyes[id(t)] = bool((t.const == _EYE4).all())
             return eye
 
-        return simplify(terms, is_identity)
+        prev = False  # the previous term is a constant
+        for t in terms:
+            if t.kind == "const":
+                if prev or is_identity(t):
+                    return simplify(terms, is_identity)
+                prev = True
+            else:
+                prev = False
+        return terms
 
     def _batch_edges(self, frame: str, inverse: bool) -> None:
         """Fill the :meth:`edge_term` memo of ``(frame, inverse)`` in every configuration
@@ -242,6 +260,11 @@ class Problem:
             for ci in cis:
                 edges[(frame, ci, inverse)] = t
             return
+        if j.type == "casual":  # _edge_term's terms, the variables looked up once
+            by = self._by
+            for ci in cis:
+                edges[(frame, ci, inverse)] = Term("pose", inverse=inverse, key=by[("casual", frame, ci)].key)
+            return
         if (not j.is_scalar_joint or j.value == "unknown" or j.sigma is not None
                 or self.var("scale", frame) is not None):
             return
@@ -254,9 +277,12 @@ class Problem:
         if inverse:
             T = np.linalg.inv(T)
         eye = (T.reshape(-1, 16) == _EYE4.ravel()).all(axis=1).tolist()
+        eyes = edges.get("eye")
+        if eyes is None:
+            eyes = edges["eye"] = {}
         for ci, M, e in zip(cis, T, eye, strict=True):
             t = edges[(frame, ci, inverse)] = Term("const", const=M)
-            edges[("eye", id(t))] = e
+            eyes[id(t)] = e
 
     def chain_stack(self) -> ChainStack:
         """The chains of all observations (``refs`` order) as one ``ChainStack`` (batched
