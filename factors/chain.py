@@ -19,6 +19,7 @@ by ``G(theta) Exp(g d theta)`` where ``g = [axis, 0]`` (revolute) or ``[0, axis]
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import chain as _itertools_chain
 
 import numpy as np
 
@@ -97,6 +98,18 @@ class Term:
 
     def generator(self) -> np.ndarray:
         return joint_twist(self.kind, self.axis)
+
+    @classmethod
+    def constant(cls, M: np.ndarray) -> Term:
+        """``Term("const", const=M)``, made without the dataclass ``__init__`` (half its
+        cost; the other fields are the class defaults)."""
+        t = _new(cls)
+        t.kind = "const"
+        t.const = M
+        return t
+
+
+_new = object.__new__
 
 
 def joint_matrix(kind: str, axis: np.ndarray, theta: float) -> np.ndarray:
@@ -258,49 +271,45 @@ class ChainStack:
         pkeys, pidx = [], {}
         skeys, sidx = [], {}
         joints = []  # joint Term objects
-        # each position: 8 * (index inside its pool part) + the part (_POOL_*)
-        code: list[int] = []
-        pad = [_POOL_I] * m
-        tcode: dict = {}  # id(term) -> its code (chains share terms)
-        for terms in chains:
-            for t in terms:
-                c = tcode.get(id(t))
-                if c is None:
-                    kind = t.kind
-                    if kind == "pose":
-                        k = pidx.get(t.key)
-                        if k is None:
-                            k = pidx[t.key] = len(pkeys)
-                            pkeys.append(t.key)
-                        c = 8 * k + (_POOL_PI if t.inverse else _POOL_P)
-                    elif kind == "const":
-                        k = cid.get(id(t.const))
-                        if k is None:
-                            k = cid[id(t.const)] = len(consts)
-                            consts.append(t.const)
-                        c = 8 * k + _POOL_C
-                    else:
-                        for key in (t.key, t.scale_key):
-                            if key is not None and key not in sidx:
-                                sidx[key] = len(skeys)
-                                skeys.append(key)
-                        c = 8 * len(joints) + (_POOL_GI if t.inverse else _POOL_G)
-                        joints.append(t)
-                    tcode[id(t)] = c
-                code.append(c)
-            code += pad[len(terms):]
+        # each position: 8 * (index inside its pool part) + the part (_POOL_*); the terms
+        # (chains share them) coded once each, in order of first appearance
+        flat = list(_itertools_chain.from_iterable(chains))
+        ids = list(map(id, flat))
+        tcode: dict = {}  # id(term) -> its code
+        for i, t in dict(zip(ids, flat, strict=True)).items():
+            kind = t.kind
+            if kind == "const":
+                k = cid.get(id(t.const))
+                if k is None:
+                    k = cid[id(t.const)] = len(consts)
+                    consts.append(t.const)
+                tcode[i] = 8 * k + _POOL_C
+            elif kind == "pose":
+                k = pidx.get(t.key)
+                if k is None:
+                    k = pidx[t.key] = len(pkeys)
+                    pkeys.append(t.key)
+                tcode[i] = 8 * k + (_POOL_PI if t.inverse else _POOL_P)
+            else:
+                for key in (t.key, t.scale_key):
+                    if key is not None and key not in sidx:
+                        sidx[key] = len(skeys)
+                        skeys.append(key)
+                tcode[i] = 8 * len(joints) + (_POOL_GI if t.inverse else _POOL_G)
+                joints.append(t)
         self.pose_keys, self.scalar_keys = pkeys, skeys
         V, nS, nj = len(pkeys), len(skeys), len(joints)
         dim = self.dim = 6 * V + nS
-        head = np.zeros((1 + len(consts), 4, 4))
-        head[0] = np.eye(4)
-        if consts:
-            head[1:] = consts
-        self._head = head
-        self._eye = np.broadcast_to(np.eye(4), (n, 4, 4))
-        code = np.array(code, np.int64).reshape(n, m)
+        self._head = np.concatenate([_EYE4] + consts).reshape(-1, 4, 4)  # [I, constants]
+        flat_code = np.array(list(map(tcode.__getitem__, ids)), np.int64)
+        if len(flat_code) == n * m:  # no padding
+            code = flat_code.reshape(n, m)
+        else:  # padded with the identity (_POOL_I = 0)
+            code = np.zeros((n, m), np.int64)
+            code[np.arange(m) < np.array(list(map(len, chains)))[:, None]] = flat_code
         part, local = code & 7, code >> 3
-        offset = np.cumsum([0, 1, len(consts), V, V, nj])
+        nc = len(consts)
+        offset = np.array([0, 1, 1 + nc, 1 + nc + V, 1 + nc + 2 * V, 1 + nc + 2 * V + nj])  # cumsum
         self._pos = np.ascontiguousarray((offset[part] + local).T)  # (m, n)
         # joints: theta = s * q + offset, q = S[jq] or the known value, s = S[js] or 1
         self._nj = nj
@@ -323,32 +332,49 @@ class ChainStack:
         # slots, the variable terms of each chain in order: sp pose slots, then sj joint
         # slots (padding: the identity, sign 0, columns dim)
         is_p = (part == _POOL_P) | (part == _POOL_PI)
-        jvar = np.zeros(nj + 1, bool)
-        jvar[:nj] = (jq >= 0) | (js >= 0)
-        is_j = ((part == _POOL_G) | (part == _POOL_GI)) & jvar[np.where(part >= _POOL_G, local, nj)]
-        self.n_vars = is_p.sum(axis=1) + is_j.sum(axis=1)
-        sp = int(is_p.sum(axis=1).max(initial=0))
-        sj = int(is_j.sum(axis=1).max(initial=0))
+        n_p = is_p.sum(axis=1)
+        if nj:
+            jvar = np.zeros(nj + 1, bool)
+            jvar[:nj] = (jq >= 0) | (js >= 0)
+            is_j = ((part == _POOL_G) | (part == _POOL_GI)) & jvar[np.where(part >= _POOL_G, local, nj)]
+            n_j = is_j.sum(axis=1)
+            self.n_vars = n_p + n_j
+            sj = int(n_j.max(initial=0))
+        else:  # no joint: no joint slot
+            is_j, sj = None, 0
+            self.n_vars = n_p
+        sp = int(n_p.max(initial=0))
         self._sp, self._sj = sp, sj
         rows = np.arange(n)[:, None]
         slot_parts = []
         for mask, k in ((is_p, sp), (is_j, sj)):
+            if not k:  # no slot of the kind: the same empty arrays, without the work
+                none = np.zeros((n, 0), np.int64)
+                slot_parts.append((none, np.zeros((n, 0)), np.zeros((n, 0), bool), none))
+                continue
             j = np.argsort(~mask, axis=1, kind="stable")[:, :k]  # the slots' positions
             ok = mask[rows, j]
-            inv = (part[rows, j] == _POOL_PI) | (part[rows, j] == _POOL_GI)
+            pj = part[rows, j]
+            inv = (pj == _POOL_PI) | (pj == _POOL_GI)
             sel = np.where(ok, np.where(inv, j, j + 1) * n + rows, 0)
             sign = np.where(ok, np.where(inv, -1.0, 1.0), 0.0)
             slot_parts.append((sel, sign, ok, local[rows, j]))
         (psel, psign, pok, pl), (jsel, jsign, jok, jl) = slot_parts
-        self._sel = np.concatenate([psel, jsel], axis=1).ravel()
-        self._sign = np.concatenate([psign, jsign], axis=1).ravel()
         pc = np.where(pok[:, :, None], 6 * pl[:, :, None] + np.arange(6), dim).reshape(n, 6 * sp)
-        jl = np.where(jok, jl, 0)
-        self._jsl = jl
-        qc = np.where(jok & (jq[jl] >= 0), 6 * V + jq[jl], dim) if nj else jl
-        sc = np.where(jok & (js[jl] >= 0), 6 * V + js[jl], dim) if nj else jl
-        self._has_q, self._has_s = qc < dim, sc < dim
-        self.cols = np.concatenate([pc, np.stack([qc, sc], axis=2).reshape(n, 2 * sj)], axis=1)
+        if not sj:  # pose slots only
+            self._sel, self._sign = psel.ravel(), psign.ravel()
+            self._jsl = jl
+            self._has_q, self._has_s = np.zeros((n, 0), bool), np.zeros((n, 0), bool)
+            self.cols = pc
+        else:
+            self._sel = np.concatenate([psel, jsel], axis=1).ravel()
+            self._sign = np.concatenate([psign, jsign], axis=1).ravel()
+            jl = np.where(jok, jl, 0)
+            self._jsl = jl
+            qc = np.where(jok & (jq[jl] >= 0), 6 * V + jq[jl], dim) if nj else jl
+            sc = np.where(jok & (js[jl] >= 0), 6 * V + js[jl], dim) if nj else jl
+            self._has_q, self._has_s = qc < dim, sc < dim
+            self.cols = np.concatenate([pc, np.stack([qc, sc], axis=2).reshape(n, 2 * sj)], axis=1)
         self._slot_chain = np.repeat(np.arange(n), sp + sj)
 
     # ------------------------------------------------------------------ values
@@ -398,7 +424,7 @@ class ChainStack:
         F, q, s = self._pool(*x)
         n, m = self.n, self.m
         pre = np.empty((m + 1, n, 4, 4))  # pre[j] = M_0 ... M_{j-1}
-        pre[0] = self._eye if left is None else left
+        pre[0] = _EYE4 if left is None else left
         if m:
             pos = self._pos
             if left is None:

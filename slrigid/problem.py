@@ -280,8 +280,9 @@ class Problem:
         eyes = edges.get("eye")
         if eyes is None:
             eyes = edges["eye"] = {}
+        const = Term.constant
         for ci, M, e in zip(cis, T, eye, strict=True):
-            t = edges[(frame, ci, inverse)] = Term("const", const=M)
+            t = edges[(frame, ci, inverse)] = const(M)
             eyes[id(t)] = e
 
     def chain_stack(self) -> ChainStack:
