@@ -78,6 +78,17 @@ def inv_T_stack(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def inv_joint_stack(T: np.ndarray) -> np.ndarray:
+    """Inverses of a stack of revolute / prismatic joint matrices (..., 4, 4): a rotation
+    without translation, or a translation without rotation, so ``[R^T, -t]`` (exact where
+    ``np.linalg.inv`` is within an ulp; the zero translation of a rotation stays +0)."""
+    out = np.zeros(T.shape)
+    out[..., :3, :3] = np.swapaxes(T[..., :3, :3], -1, -2)
+    out[..., :3, 3] = 0.0 - T[..., :3, 3]
+    out[..., 3, 3] = 1.0
+    return out
+
+
 def rot_axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
     k = skew(axis)
     return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)

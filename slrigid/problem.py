@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .factors.chain import ChainStack, Term, simplify
+from .factors.chain import ChainStack, Term, inv_joint_stack, simplify
 from .factors.lens import get_model
 from .factors.reprojection import ReprojectionSpec
 from .factors.values import CAL3DS2, POSE, SCALAR, VECTOR
@@ -184,7 +184,7 @@ class Problem:
         sv = self.var("scale", frame)
         if qv is None and sv is None:
             T = scalar_joint_T(j, float(cfg.measured[frame]))
-            return Term("const", const=np.linalg.inv(T) if inverse else T)
+            return Term("const", const=inv_joint_stack(T) if inverse else T)
         return Term(
             j.type,
             inverse=inverse,
@@ -275,7 +275,7 @@ class Problem:
         q = 1.0 * np.array([float(cfgs[ci].measured[frame]) for ci in cis]) + j.offset
         T = scalar_joint_stack(j, q)
         if inverse:
-            T = np.linalg.inv(T)
+            T = inv_joint_stack(T)
         eye = (T.reshape(-1, 16) == _EYE4.ravel()).all(axis=1).tolist()
         eyes = edges.get("eye")
         if eyes is None:
