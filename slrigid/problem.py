@@ -248,7 +248,8 @@ class Problem:
     def _batch_edges(self, frame: str, inverse: bool) -> None:
         """Fill the :meth:`edge_term` memo of ``(frame, inverse)`` in every configuration
         using the frame at once where that is cheaper: one shared term for a fixed or rigid
-        edge; for a revolute / prismatic joint that is a constant (measured value, no sigma,
+        edge; a casual edge's pose terms in one loop; for a revolute / prismatic joint that
+        is a constant (measured value, no sigma,
         known scale), the matrices of all configurations together with ``_edge_term``'s
         arithmetic, and their identity tests (see :meth:`_simplify`)."""
         edges = self._edges  # add_variable clears the marks with the memo
@@ -257,13 +258,12 @@ class Problem:
         cis = self._used.get(frame, [])
         if j.type in ("fixed", "rigid"):
             t = self._edge_term(frame, cis[0], inverse) if cis else None
-            for ci in cis:
-                edges[(frame, ci, inverse)] = t
+            edges.update(dict.fromkeys([(frame, ci, inverse) for ci in cis], t))
             return
         if j.type == "casual":  # _edge_term's terms, the variables looked up once
             by = self._by
-            for ci in cis:
-                edges[(frame, ci, inverse)] = Term("pose", inverse=inverse, key=by[("casual", frame, ci)].key)
+            edges.update({(frame, ci, inverse): Term("pose", inverse=inverse,
+                                                     key=by[("casual", frame, ci)].key) for ci in cis})
             return
         if (not j.is_scalar_joint or j.value == "unknown" or j.sigma is not None
                 or self.var("scale", frame) is not None):
