@@ -223,8 +223,8 @@ class Problem:
 
     def _simplify(self, terms: list[Term]) -> list[Term]:
         """``factors.chain.simplify`` (the same terms), its identity test of an edge's
-        constant memoised (``_batch_edges`` makes those of a joint's in one go); ``terms``
-        itself when there is nothing to merge or drop."""
+        constant memoised (``_batch_edges`` makes those of a joint's in one go); without
+        two constants side by side, ``terms`` itself or without its identities."""
         eyes = self._edges.get("eye")  # id(term) -> its constant is exactly I
         if eyes is None:
             eyes = self._edges["eye"] = {}
@@ -235,14 +235,17 @@ class Problem:
                 eye = eyes[id(t)] = bool((t.const == _EYE4).all())
             return eye
 
-        prev = False  # the previous term is a constant
+        prev = drop = False  # the previous term is a constant; an I to drop
         for t in terms:
             if t.kind == "const":
-                if prev or is_identity(t):
+                if prev:
                     return simplify(terms, is_identity)
+                drop = drop or is_identity(t)
                 prev = True
             else:
                 prev = False
+        if drop:  # isolated identities: simplify drops them, merges nothing
+            return [t for t in terms if t.kind != "const" or not eyes[id(t)]]
         return terms
 
     def _batch_edges(self, frame: str, inverse: bool) -> None:
@@ -288,9 +291,47 @@ class Problem:
     def chain_stack(self) -> ChainStack:
         """The chains of all observations (``refs`` order) as one ``ChainStack`` (batched
         evaluation); memoised with the chains."""
-        st = self._chains.get("stack")  # add_variable clears it with the chains
-        if st is None or st.n != len(self.refs):
-            st = self._chains["stack"] = ChainStack([self._chain(r) for r in self.refs])
+        memo = self._chains
+        st = memo.get("stack")  # add_variable clears it with the chains
+        if st is not None and st.n == len(self.refs):
+            return st
+        # :meth:`_chain` of every ref, its common case inline: a path pair seen before (its
+        # edges batched), nothing for _simplify to merge or drop (constants apart, each
+        # tested for I before); anything else by _chain itself
+        edges = self._edges
+        get = edges.get
+        eyes = get("eye")  # the identity tests (see _simplify)
+        if eyes is None:
+            eyes = edges["eye"] = {}
+        test = eyes.get
+        chains = []
+        for r in self.refs:
+            cp, tp, ci = tuple(r.cam_path), tuple(r.tgt_path), r.config
+            key = (ci, cp, tp)
+            terms = memo.get(key)
+            if terms is None:
+                seq = get(("seq", cp, tp))
+                if seq is None:
+                    terms = self._chain(r)
+                else:
+                    terms = [get((f, ci, inverse)) or self.edge_term(f, ci, inverse) for f, inverse in seq]
+                    prev = drop = False  # the previous term is a constant; an I to drop
+                    for t in terms:
+                        if t.kind == "const":
+                            e = test(id(t))
+                            if prev or e is None:  # two constants to merge, or untested
+                                terms = self._simplify(terms)
+                                break
+                            drop = drop or e
+                            prev = True
+                        else:
+                            prev = False
+                    else:
+                        if drop:  # isolated identities: simplify drops them, merges nothing
+                            terms = [t for t in terms if t.kind != "const" or not eyes[id(t)]]
+                    memo[key] = terms
+            chains.append(terms)
+        st = memo["stack"] = ChainStack(chains)
         return st
 
     def spec(self, ref: ObsRef) -> ReprojectionSpec:

@@ -261,3 +261,34 @@ def test_chain_stack_left_jacobian_and_left_factor():
     assert np.allclose(st.jacobian(state, left=True), adjoint_stack(T) @ Jr, atol=1e-10)
     xi = rng.normal(size=(9, 6)) * [0.5, 0.5, 0.5, 2, 2, 2]
     assert np.allclose(se3_log_derivative(xi, 0.4, left=True), se3_log_derivative(-xi, 0.4), atol=1e-12)
+
+
+@pytest.mark.parametrize("rig", ["joints", "two_arm_gantry", "facing_devices", "adhoc_cluster"])
+def test_chain_stack_built_first_gives_the_chains(rig):
+    """chain_stack on a fresh Problem (its inline path: batched edges, isolated identities
+    dropped without simplify) gives simplify(_edge_term ...) per ref, value for value, and
+    the very term lists Problem.chain gives afterwards."""
+    from slrigid.problem import Problem
+    from slrigid.readers import observations_from_dict, setup_from_dict
+    from slrigid.synth import make_rig
+    from tests.test_joint_types import make_problem
+
+    rng = np.random.default_rng(25)
+    if rig == "joints":
+        p = make_problem(rng)
+    else:
+        r = make_rig(rig, seed=3, noise_px=0.5)
+        s = setup_from_dict(r["setup"])
+        p = Problem.build(s, observations_from_dict(r["observations"], s))
+    st = p.chain_stack()
+    assert st.n == len(p.refs) and p.chain_stack() is st
+    for ref, got in zip(p.refs, st.chains, strict=True):
+        want = simplify([p._edge_term(f, ref.config, True) for f in reversed(ref.cam_path)]
+                        + [p._edge_term(f, ref.config, False) for f in ref.tgt_path])
+        assert len(got) == len(want)
+        for a, b in zip(got, want, strict=True):
+            assert (a.kind, a.inverse, a.key, a.value, a.scale_key, a.offset) == (
+                b.kind, b.inverse, b.key, b.value, b.scale_key, b.offset)
+            assert (a.const is None and b.const is None) or np.array_equal(a.const, b.const)
+        again = p.chain(ref)
+        assert len(again) == len(got) and all(x is y for x, y in zip(again, got, strict=True))
