@@ -83,19 +83,26 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 _LOG_IDX = np.array([9, 2, 4, 6, 8, 1, 0, 5, 10, 3, 7, 11])
 
 
+# T.reshape(n, 16) columns as se3_log's rows: the antisymmetric pairs (R21, R02, R10 | R12,
+# R20, R01), the translation twice over (tx, ty, tz, tx, ty: the cross product's rotations as
+# slices), the diagonal
+_LOG_ROWS = np.array([9, 2, 4, 6, 8, 1, 3, 7, 11, 3, 7, 0, 5, 10])
+
+
 def se3_log(T: np.ndarray) -> np.ndarray:
     """``gtsam.Pose3.Logmap`` of a stack (n, 4, 4) -> (n, 6) ``[omega, v]``.
 
     The rotation part is :func:`so3_log`'s (its formulas, inlined);
     ``v = t - [w]x t / 2 + k [w]x^2 t`` with ``[w]x^2 t = w (w.t) - th^2 t`` and
     ``k = (1 - (th / 2) cot(th / 2)) / th^2`` (its series below th = 1e-3). Computed on the
-    entries as rows ``(16, n)`` (numpy's per-call cost is less on whole rows than on (n, 3)
-    blocks); near a half turn by :func:`_se3_log_any`."""
+    entries as rows ``(3, n)`` per vector (numpy's per-call cost is less on whole rows than
+    on (n, 3) blocks; each entry by the same operations as one row per component); near a
+    half turn by :func:`_se3_log_any`."""
     n = len(T)
     if not n:
         return np.empty((0, 6))
-    F = np.ascontiguousarray(T, dtype=float).reshape(n, 16).T.copy()  # F[4 i + j] = T[:, i, j]
-    th = np.arccos(np.minimum(np.maximum((F[0] + F[5] + F[10] - 1.0) * 0.5, -1.0), 1.0))
+    G = np.ascontiguousarray(T, dtype=float).reshape(n, 16).T[_LOG_ROWS]  # (14, n)
+    th = np.arccos(np.minimum(np.maximum((G[11] + G[12] + G[13] - 1.0) * 0.5, -1.0), 1.0))
     lo = th.min()
     if th.max() > np.pi - 1e-4:  # near a half turn somewhere: so3_log's axis from R + R^T
         return _se3_log_any(T)
@@ -106,11 +113,13 @@ def se3_log(T: np.ndarray) -> np.ndarray:
         f = np.where(tiny, 0.5, th / (2.0 * np.where(tiny, 1.0, s)))
     else:
         f = th / (2.0 * s)
-    wx = np.multiply(F[9] - F[6], f, out=out[0])
-    wy = np.multiply(F[2] - F[8], f, out=out[1])
-    wz = np.multiply(F[4] - F[1], f, out=out[2])
-    tx, ty, tz = F[3], F[7], F[11]
-    th2 = wx * wx + wy * wy + wz * wz
+    W5 = np.empty((5, n))  # wx, wy, wz, wx, wy
+    w = np.multiply(G[0:3] - G[3:6], f, out=W5[:3])
+    W5[3:] = W5[:2]
+    t5 = G[6:11]
+    t = t5[:3]
+    ww = w * w
+    th2 = ww[0] + ww[1] + ww[2]
     th = np.sqrt(th2)
     h = 0.5
     if lo < 1e-3 or th.min() < 1e-3:
@@ -123,12 +132,12 @@ def se3_log(T: np.ndarray) -> np.ndarray:
             k[tiny] = 0.0
     else:
         k = (1.0 - 0.5 * th / np.tan(0.5 * th)) / th2
-    wt = wx * tx + wy * ty + wz * tz
+    wt = w * t
+    wt = wt[0] + wt[1] + wt[2]
     kwt, kth = k * wt, k * th2
-    # v = t - [w]x t / 2 + k (w (w.t) - th^2 t)
-    np.add(tx - h * (wy * tz - wz * ty), kwt * wx - kth * tx, out=out[3])
-    np.add(ty - h * (wz * tx - wx * tz), kwt * wy - kth * ty, out=out[4])
-    np.add(tz - h * (wx * ty - wy * tx), kwt * wz - kth * tz, out=out[5])
+    # v = t - [w]x t / 2 + k (w (w.t) - th^2 t); [w]x t = (wy tz - wz ty, wz tx - wx tz, wx ty - wy tx)
+    np.add(t - h * (W5[1:4] * t5[2:5] - W5[2:5] * t5[1:4]), kwt * w - kth * t, out=out[3:])
+    out[:3] = w
     return out.T.copy()
 
 
