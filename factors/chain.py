@@ -278,7 +278,6 @@ class ChainStack:
         self.memo: dict = {}  # users' derived data of the stack (e.g. PoseFit's index maps)
         n = self.n = len(chains)
         m = self.m = max(map(len, chains), default=0)
-        consts, cid = [], {}
         pkeys, pidx = [], {}
         skeys, sidx = [], {}
         joints = []  # joint Term objects
@@ -287,14 +286,12 @@ class ChainStack:
         flat = list(_itertools_chain.from_iterable(chains))
         ids = list(map(id, flat))
         tcode: dict = {}  # id(term) -> its code
+        cterms, carrays = [], []  # the constant terms, their matrices
         for i, t in dict(zip(ids, flat, strict=True)).items():
             kind = t.kind
             if kind == "const":
-                k = cid.get(id(t.const))
-                if k is None:
-                    k = cid[id(t.const)] = len(consts)
-                    consts.append(t.const)
-                tcode[i] = 8 * k + _POOL_C
+                cterms.append(i)
+                carrays.append(t.const)
             elif kind == "pose":
                 k = pidx.get(t.key)
                 if k is None:
@@ -308,6 +305,21 @@ class ChainStack:
                         skeys.append(key)
                 tcode[i] = 8 * len(joints) + (_POOL_GI if t.inverse else _POOL_G)
                 joints.append(t)
+        # the constants: one pool entry per matrix (terms may share one), in order of first
+        # appearance
+        aids = list(map(id, carrays))
+        cid = dict.fromkeys(aids)
+        if len(cid) == len(aids):  # all distinct
+            consts = carrays
+            tcode.update(zip(cterms, range(_POOL_C, 8 * len(aids), 8), strict=True))
+        else:
+            for j, a in enumerate(aids):
+                if cid[a] is None:
+                    cid[a] = j  # the first term of the matrix
+            consts = [carrays[j] for j in cid.values()]
+            for k, a in enumerate(cid):
+                cid[a] = k  # its pool entry
+            tcode.update(zip(cterms, [8 * cid[a] + _POOL_C for a in aids], strict=True))
         self.pose_keys, self.scalar_keys = pkeys, skeys
         V, nS, nj = len(pkeys), len(skeys), len(joints)
         dim = self.dim = 6 * V + nS
