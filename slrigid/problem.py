@@ -175,7 +175,9 @@ class Problem:
         if j.type in ("fixed", "measured"):
             T = j.pose if j.type == "fixed" else cfg.measured[frame]
             T = np.eye(4) if T is None else np.asarray(T, dtype=float)
-            return Term("const", const=np.linalg.inv(T) if inverse else T)
+            if inverse:  # np.linalg.inv of I is I, bit for bit: not computed
+                T = np.eye(4) if (T == _EYE4).all() else np.linalg.inv(T)
+            return Term("const", const=T)
         if j.type == "rigid":
             return Term("pose", inverse=inverse, key=self.var("rigid", frame).key)
         if j.type == "casual":
