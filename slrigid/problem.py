@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .factors.chain import ChainStack, Term, simplify
+from .factors.chain import ChainStack, Term, inv_joint_stack, simplify
 from .factors.lens import get_model
 from .factors.reprojection import ReprojectionSpec
 from .factors.values import CAL3DS2, POSE, SCALAR, VECTOR
@@ -175,7 +175,9 @@ class Problem:
         if j.type in ("fixed", "measured"):
             T = j.pose if j.type == "fixed" else cfg.measured[frame]
             T = np.eye(4) if T is None else np.asarray(T, dtype=float)
-            return Term("const", const=np.linalg.inv(T) if inverse else T)
+            if inverse:  # np.linalg.inv of I is I, bit for bit: not computed
+                T = np.eye(4) if (T == _EYE4).all() else np.linalg.inv(T)
+            return Term("const", const=T)
         if j.type == "rigid":
             return Term("pose", inverse=inverse, key=self.var("rigid", frame).key)
         if j.type == "casual":
@@ -184,7 +186,7 @@ class Problem:
         sv = self.var("scale", frame)
         if qv is None and sv is None:
             T = scalar_joint_T(j, float(cfg.measured[frame]))
-            return Term("const", const=np.linalg.inv(T) if inverse else T)
+            return Term("const", const=inv_joint_stack(T) if inverse else T)
         return Term(
             j.type,
             inverse=inverse,
@@ -204,33 +206,55 @@ class Problem:
 
     def _chain(self, ref: ObsRef) -> list[Term]:
         """:meth:`chain`'s memoised list itself (not to be modified)."""
-        key = (ref.config, tuple(ref.cam_path), tuple(ref.tgt_path))
+        cp, tp, ci = tuple(ref.cam_path), tuple(ref.tgt_path), ref.config
+        key = (ci, cp, tp)
         terms = self._chains.get(key)
         if terms is None:
-            for path, inverse in ((ref.cam_path, True), (ref.tgt_path, False)):
-                for f in path:
-                    if ("batched", f, inverse) not in self._edges:
+            edges = self._edges
+            seq = edges.get(("seq", cp, tp))  # the (frame, inverse) of the path's edges
+            if seq is None:
+                seq = [(f, True) for f in reversed(cp)] + [(f, False) for f in tp]
+                for f, inverse in seq:
+                    if ("batched", f, inverse) not in edges:
                         self._batch_edges(f, inverse)
-            terms = [self.edge_term(f, ref.config, True) for f in reversed(ref.cam_path)]
-            terms += [self.edge_term(f, ref.config, False) for f in ref.tgt_path]
+                edges[("seq", cp, tp)] = seq
+            get = edges.get
+            terms = [get((f, ci, inverse)) or self.edge_term(f, ci, inverse) for f, inverse in seq]
             terms = self._chains[key] = self._simplify(terms)
         return terms
 
     def _simplify(self, terms: list[Term]) -> list[Term]:
         """``factors.chain.simplify`` (the same terms), its identity test of an edge's
-        constant memoised (``_batch_edges`` makes those of a joint's in one go)."""
+        constant memoised (``_batch_edges`` makes those of a joint's in one go); without
+        two constants side by side, ``terms`` itself or without its identities."""
+        eyes = self._edges.get("eye")  # id(term) -> its constant is exactly I
+        if eyes is None:
+            eyes = self._edges["eye"] = {}
+
         def is_identity(t: Term) -> bool:
-            eye = self._edges.get(("eye", id(t)))
+            eye = eyes.get(id(t))
             if eye is None:
-                eye = self._edges[("eye", id(t))] = bool((t.const == _EYE4).all())
+                eye = eyes[id(t)] = bool((t.const == _EYE4).all())
             return eye
 
-        return simplify(terms, is_identity)
+        prev = drop = False  # the previous term is a constant; an I to drop
+        for t in terms:
+            if t.kind == "const":
+                if prev:
+                    return simplify(terms, is_identity)
+                drop = drop or is_identity(t)
+                prev = True
+            else:
+                prev = False
+        if drop:  # isolated identities: simplify drops them, merges nothing
+            return [t for t in terms if t.kind != "const" or not eyes[id(t)]]
+        return terms
 
     def _batch_edges(self, frame: str, inverse: bool) -> None:
         """Fill the :meth:`edge_term` memo of ``(frame, inverse)`` in every configuration
         using the frame at once where that is cheaper: one shared term for a fixed or rigid
-        edge; for a revolute / prismatic joint that is a constant (measured value, no sigma,
+        edge; a casual edge's pose terms in one loop; for a revolute / prismatic joint that
+        is a constant (measured value, no sigma,
         known scale), the matrices of all configurations together with ``_edge_term``'s
         arithmetic, and their identity tests (see :meth:`_simplify`)."""
         edges = self._edges  # add_variable clears the marks with the memo
@@ -239,8 +263,12 @@ class Problem:
         cis = self._used.get(frame, [])
         if j.type in ("fixed", "rigid"):
             t = self._edge_term(frame, cis[0], inverse) if cis else None
-            for ci in cis:
-                edges[(frame, ci, inverse)] = t
+            edges.update(dict.fromkeys([(frame, ci, inverse) for ci in cis], t))
+            return
+        if j.type == "casual":  # _edge_term's terms, the variables looked up once
+            by = self._by
+            edges.update({(frame, ci, inverse): Term("pose", inverse=inverse,
+                                                     key=by[("casual", frame, ci)].key) for ci in cis})
             return
         if (not j.is_scalar_joint or j.value == "unknown" or j.sigma is not None
                 or self.var("scale", frame) is not None):
@@ -252,18 +280,60 @@ class Problem:
         q = 1.0 * np.array([float(cfgs[ci].measured[frame]) for ci in cis]) + j.offset
         T = scalar_joint_stack(j, q)
         if inverse:
-            T = np.linalg.inv(T)
+            T = inv_joint_stack(T)
         eye = (T.reshape(-1, 16) == _EYE4.ravel()).all(axis=1).tolist()
+        eyes = edges.get("eye")
+        if eyes is None:
+            eyes = edges["eye"] = {}
+        const = Term.constant
         for ci, M, e in zip(cis, T, eye, strict=True):
-            t = edges[(frame, ci, inverse)] = Term("const", const=M)
-            edges[("eye", id(t))] = e
+            t = edges[(frame, ci, inverse)] = const(M)
+            eyes[id(t)] = e
 
     def chain_stack(self) -> ChainStack:
         """The chains of all observations (``refs`` order) as one ``ChainStack`` (batched
         evaluation); memoised with the chains."""
-        st = self._chains.get("stack")  # add_variable clears it with the chains
-        if st is None or st.n != len(self.refs):
-            st = self._chains["stack"] = ChainStack([self._chain(r) for r in self.refs])
+        memo = self._chains
+        st = memo.get("stack")  # add_variable clears it with the chains
+        if st is not None and st.n == len(self.refs):
+            return st
+        # :meth:`_chain` of every ref, its common case inline: a path pair seen before (its
+        # edges batched), nothing for _simplify to merge or drop (constants apart, each
+        # tested for I before); anything else by _chain itself
+        edges = self._edges
+        get = edges.get
+        eyes = get("eye")  # the identity tests (see _simplify)
+        if eyes is None:
+            eyes = edges["eye"] = {}
+        test = eyes.get
+        chains = []
+        for r in self.refs:
+            cp, tp, ci = tuple(r.cam_path), tuple(r.tgt_path), r.config
+            key = (ci, cp, tp)
+            terms = memo.get(key)
+            if terms is None:
+                seq = get(("seq", cp, tp))
+                if seq is None:
+                    terms = self._chain(r)
+                else:
+                    terms = [get((f, ci, inverse)) or self.edge_term(f, ci, inverse) for f, inverse in seq]
+                    prev = drop = False  # the previous term is a constant; an I to drop
+                    for t in terms:
+                        if t.kind == "const":
+                            e = test(id(t))
+                            if prev or e is None:  # two constants to merge, or untested
+                                terms = self._simplify(terms)
+                                break
+                            drop = drop or e
+                            prev = True
+                        else:
+                            prev = False
+                    else:
+                        if drop:  # isolated identities: simplify drops them, merges nothing
+                            terms = [t for t in terms if t.kind != "const" or not eyes[id(t)]]
+                    memo[key] = terms
+            chains.append(terms)
+        st = memo["stack"] = ChainStack(chains)
         return st
 
     def spec(self, ref: ObsRef) -> ReprojectionSpec:
