@@ -91,9 +91,11 @@ def _pair_jacobian(U, W, eqs, L, ev=None) -> np.ndarray:
 
 
 #: relative decrease of the hand-eye cost below which its refinement stops: it only starts
-#: the pose-level fit and the solve (the shared facing phones: 3 iterations instead of 5;
-#: the ladybug: 9 instead of 14; the cost then within 1e-6 of its minimum)
-PAIR_TOL = 1e-6
+#: the pose-level fit and the solve (the shared facing phones: 2 iterations instead of 5 at
+#: 1e-10; the ladybug: 6 instead of 14). Measured at 1e-6 and 1e-4 on the shared datasets
+#: (every variant), the synthetic rigs and the robustness cases of tests/test_init_corners.py
+#: (seeds 1-2): the same LM iterations to the same RMS in all 37 solves
+PAIR_TOL = 1e-4
 
 
 def _pair_refine(U, W, eqs, L, iterations: int = 20, ev=None, J=None):
