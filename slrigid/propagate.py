@@ -120,11 +120,17 @@ class Propagator:
             if c:
                 self.Qs[n, : len(c)] = c
         self.choice = np.zeros(len(refs), int)
-        self.chains = [[(f, True) for f in reversed(r.cam_path)] + [(f, False) for f in r.tgt_path]
-                       for r in refs]
+        memo: dict = {}  # (camera path, target path) -> (chain, its signature)
+        self.chains = []  # per image: its chain's (frame, inverted), shared by equal paths
         by_sig = defaultdict(list)
-        for n, ch in enumerate(self.chains):
-            by_sig[tuple(ch)].append(n)
+        for n, r in enumerate(refs):
+            key = (tuple(r.cam_path), tuple(r.tgt_path))
+            c = memo.get(key)
+            if c is None:
+                ch = [(f, True) for f in reversed(key[0])] + [(f, False) for f in key[1]]
+                c = memo[key] = (ch, tuple(ch))
+            self.chains.append(c[0])
+            by_sig[c[1]].append(n)
         self._stacks: dict = {}
         self.groups = [self._group(list(sig), np.array(idx)) for sig, idx in by_sig.items()]
         self.where = {}  # item -> (group, row)
