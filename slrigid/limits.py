@@ -57,18 +57,22 @@ def estimate_bytes(*, n_points: int, jacobian_entries: int, n_parameters: int,
 def problem_counts(problem) -> dict:
     """The counts :func:`estimate_bytes` needs, from a built ``Problem`` (no graph)."""
     dims = {(v.role, v.name, v.config): v.dim for v in problem.variables}
+    per_config = {v.name for v in problem.variables if v.config is not None}
     group = {c.name: c.group for c in problem.setup.cameras}
-    chain_dim: dict = {}  # (configuration, camera, paths) -> parameters one corner touches
+    by_path: dict = {}  # (camera, paths) -> (parameters of its fixed variables, per-config frames)
     entries = 0
     configs = problem.obs.configurations
     for ref in problem.refs:
-        key = (ref.config, ref.camera, tuple(ref.cam_path), tuple(ref.tgt_path))
-        d = chain_dim.get(key)
-        if d is None:
-            d = chain_dim[key] = dims.get(("intrinsics", group[ref.camera], None), 0) + sum(
-                dims.get(("rigid", f, None), 0) + dims.get(("casual", f, ref.config), 0)
-                + dims.get(("value", f, ref.config), 0) + dims.get(("scale", f, None), 0)
-                for f in ref.cam_path + ref.tgt_path)
+        key = (ref.camera, tuple(ref.cam_path), tuple(ref.tgt_path))
+        c = by_path.get(key)
+        if c is None:
+            frames = ref.cam_path + ref.tgt_path
+            c = by_path[key] = (
+                dims.get(("intrinsics", group[ref.camera], None), 0)
+                + sum(dims.get(("rigid", f, None), 0) + dims.get(("scale", f, None), 0) for f in frames),
+                [f for f in frames if f in per_config])
+        d = c[0] + sum(dims.get(("casual", f, ref.config), 0) + dims.get(("value", f, ref.config), 0)
+                       for f in c[1])
         entries += 2 * len(configs[ref.config].observations[ref.index].image_points) * (d + 1)
     local: dict[int, int] = {}
     global_dim = 0
