@@ -115,15 +115,19 @@ class Problem:
         cam_frame = {c.name: c.frame for c in setup.cameras}
         tgt_frame = {t.name: t.frame for t in setup.targets}
         used: dict[str, list[int]] = {}
+        split: dict = {}  # (camera, target) -> (camera path, target path, their frames)
         for ci, oi, _cfg, ob in obs.iter_observations():
-            a = setup.path_from_world(cam_frame[ob.camera])
-            b = setup.path_from_world(tgt_frame[ob.target])
-            n = 0
-            while n < min(len(a), len(b)) and a[n] == b[n]:
-                n += 1
-            ref = ObsRef(ci, oi, ob.camera, ob.target, a[n:], b[n:])
+            c = split.get((ob.camera, ob.target))
+            if c is None:
+                a = setup.path_from_world(cam_frame[ob.camera])
+                b = setup.path_from_world(tgt_frame[ob.target])
+                n = 0
+                while n < min(len(a), len(b)) and a[n] == b[n]:
+                    n += 1
+                c = split[(ob.camera, ob.target)] = (a[n:], b[n:], a[n:] + b[n:])
+            ref = ObsRef(ci, oi, ob.camera, ob.target, list(c[0]), list(c[1]))
             p.refs.append(ref)
-            for f in ref.cam_path + ref.tgt_path:
+            for f in c[2]:
                 cfgs = used.setdefault(f, [])
                 if not cfgs or cfgs[-1] != ci:
                     cfgs.append(ci)
