@@ -219,7 +219,10 @@ def robust_picks_padded(C: np.ndarray, valid: np.ndarray, L: float, tol: float =
     d2 = tt[:, :, None] + tt[:, None, :] - 2.0 * (t @ t.transpose(0, 2, 1))
     D = np.arccos(np.clip(cos, -1.0, 1.0)) + np.sqrt(np.maximum(d2, 0.0)) / L
     D[~(valid[:, None, :] & valid[:, :, None])] = np.inf
-    per_group = D.reshape(n, G * A, G, A).min(axis=3)  # (problem, candidate, image): its closest
+    D4 = D.reshape(n, G * A, G, A)
+    per_group = D4[..., 0]  # (problem, candidate, image): the image's closest alternative
+    for a in range(1, A):  # (np.minimum per alternative: a reduction over so short an axis is slow)
+        per_group = np.minimum(per_group, D4[..., a])
     support = (per_group < tol).sum(axis=2) - 1  # minus the candidate's own group
     # most support, then the earlier alternative, then the earlier image
     rank = (-support * A + np.tile(np.arange(A), G)[None]) * (G * A) + np.arange(G * A)[None]
