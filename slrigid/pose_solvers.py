@@ -64,7 +64,7 @@ def _pair_residual(U, W, eqs, L) -> np.ndarray:
 def _so3_jr_inv(phi: np.ndarray) -> np.ndarray:
     """Inverse right Jacobians of SO(3) at rotation vectors (n, 3): ``log(R exp(d)) ~
     log(R) + Jr^-1 d``."""
-    th = np.linalg.norm(phi, axis=1)
+    th = np.sqrt(np.einsum("ni,ni->n", phi, phi))
     K = skew_stack(phi)
     small = th < 1e-4
     ts = np.where(small, 1.0, th)
@@ -176,7 +176,8 @@ def pose_distances(A: np.ndarray, B: np.ndarray, L: float) -> np.ndarray:
     """:func:`pose_distance` of each pair of two stacks (n, 4, 4)."""
     D = inv_T_stack(A) @ B
     ang = np.arccos(np.clip((np.trace(D[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1))
-    return ang + np.linalg.norm(D[:, :3, 3], axis=1) / L
+    t = D[:, :3, 3]
+    return ang + np.sqrt(np.einsum("ni,ni->n", t, t)) / L
 
 
 def robust_picks(problems: list[list[list[np.ndarray]]], L: float, tol: float = 0.15) -> list:
@@ -420,7 +421,7 @@ def one_screw_axis(M: np.ndarray, L: float, tol: float = 1e-9) -> bool:
     that line, so the pair is not determined (``solve_pair`` would find its Jacobian
     rank-deficient at the end)."""
     rv = rotvecs(M[:, :3, :3])
-    r = int(np.argmax(np.linalg.norm(rv, axis=1)))
+    r = int(np.argmax(np.einsum("ni,ni->n", rv, rv)))
     if np.linalg.norm(rv[r]) < 1e-6:
         return False  # translations only: not this case (two unknowns may still be free)
     C = M @ M[r] - M[r] @ M
