@@ -21,6 +21,20 @@ from slrigid.initialize import insert_value
 from tests.test_factors import make_chain, rand_pose
 
 
+def _rig_problem(rig: str, rng, seed: int):
+    """The random-joints problem of tests/test_joint_types, or a synthetic rig's (0.5 px)."""
+    from slrigid.problem import Problem
+    from slrigid.readers import observations_from_dict, setup_from_dict
+    from slrigid.synth import make_rig
+    from tests.test_joint_types import make_problem
+
+    if rig == "joints":
+        return make_problem(rng)
+    r = make_rig(rig, seed=seed, noise_px=0.5)
+    s = setup_from_dict(r["setup"])
+    return Problem.build(s, observations_from_dict(r["observations"], s))
+
+
 @pytest.mark.parametrize("scale", [1e-7, 1e-4, 0.3, 2.0, 3.1])
 def test_se3_maps_match_gtsam(scale):
     rng = np.random.default_rng(11)
@@ -194,18 +208,11 @@ def test_problem_chains_as_edge_terms(rig):
     """Problem.chain (edges of a frame made for all configurations at once, identity tests
     memoised) gives the terms of simplify(_edge_term ...), value for value; chain_stack and
     view_poses evaluate them as evaluate_chain."""
-    from slrigid.problem import Problem, view_poses
-    from slrigid.readers import observations_from_dict, setup_from_dict
-    from slrigid.synth import make_rig
-    from tests.test_joint_types import make_problem, random_values
+    from slrigid.problem import view_poses
+    from tests.test_joint_types import random_values
 
     rng = np.random.default_rng(24)
-    if rig == "joints":
-        p = make_problem(rng)
-    else:
-        r = make_rig(rig, seed=2, noise_px=0.5)
-        s = setup_from_dict(r["setup"])
-        p = Problem.build(s, observations_from_dict(r["observations"], s))
+    p = _rig_problem(rig, rng, seed=2)
     for ref in p.refs:
         want = simplify([p._edge_term(f, ref.config, True) for f in reversed(ref.cam_path)]
                         + [p._edge_term(f, ref.config, False) for f in ref.tgt_path])
@@ -268,18 +275,7 @@ def test_chain_stack_built_first_gives_the_chains(rig):
     """chain_stack on a fresh Problem (its inline path: batched edges, isolated identities
     dropped without simplify) gives simplify(_edge_term ...) per ref, value for value, and
     the very term lists Problem.chain gives afterwards."""
-    from slrigid.problem import Problem
-    from slrigid.readers import observations_from_dict, setup_from_dict
-    from slrigid.synth import make_rig
-    from tests.test_joint_types import make_problem
-
-    rng = np.random.default_rng(25)
-    if rig == "joints":
-        p = make_problem(rng)
-    else:
-        r = make_rig(rig, seed=3, noise_px=0.5)
-        s = setup_from_dict(r["setup"])
-        p = Problem.build(s, observations_from_dict(r["observations"], s))
+    p = _rig_problem(rig, np.random.default_rng(25), seed=3)
     st = p.chain_stack()
     assert st.n == len(p.refs) and p.chain_stack() is st
     for ref, got in zip(p.refs, st.chains, strict=True):
