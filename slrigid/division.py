@@ -132,37 +132,6 @@ def division_lambda(views: list[tuple[np.ndarray, np.ndarray]], c, S: float) -> 
     return float(lambdas(M0, M1, M2, np.zeros(len(views), int), 1)[0])
 
 
-def smallest_eigenpairs(M: np.ndarray, x: np.ndarray | None = None, steps: int = 2):
-    """``(value, unit vector)`` of the smallest eigenvalue of each positive semi-definite
-    matrix of ``M`` (V, k, k): the Rayleigh quotient after ``steps`` of inverse iteration
-    from ``x`` (V, k) (default: the last axis). The division model's matrices are
-    near-singular, the next eigenvalue 1e3 times larger or more, so a step moves the
-    quotient by a factor of that ratio squared less than the step before; with two steps,
-    ``np.linalg.eigh`` where the second still moved it by more than 1e-3 of it. One step from
-    the last axis: the value to ~1e-3."""
-    V, k = M.shape[:2]
-    d = np.einsum("vii->v", M)
-    if x is None:
-        x = np.zeros((V, k))
-        x[:, -1] = 1.0
-    Ms = M + (1e-15 * d + 1e-300)[:, None, None] * np.eye(k)
-    rq = []
-    try:
-        for _ in range(steps):
-            x = np.linalg.solve(Ms, x[..., None])[..., 0]
-            x /= np.sqrt(np.einsum("vi,vi->v", x, x))[:, None]
-            rq.append(np.einsum("vi,vij,vj->v", x, M, x))
-    except np.linalg.LinAlgError:
-        E, U = np.linalg.eigh(M)
-        return E[:, 0], U[:, :, 0]
-    if steps > 1:
-        off = ~(np.abs(rq[-2] - rq[-1]) <= 1e-3 * np.abs(rq[-1]) + 1e-15 * d)
-        if off.any():
-            E, U = np.linalg.eigh(M[off])
-            rq[-1][off], x[off] = E[:, 0], U[:, :, 0]
-    return rq[-1], x
-
-
 # The grid values near the grid's best are fitted by the polynomial of degree 6 through the 7
 # grid points around it (a window of the grid, shifted inward at the ends); the start is that
 # polynomial's minimum. _FIT[w] maps the GRID values to the coefficients of the polynomial's

@@ -136,18 +136,6 @@ def test_lambdas_of_several_lenses_at_once_are_each_lens_alone():
     np.testing.assert_allclose(together, alone, atol=1e-6)
 
 
-def test_smallest_eigenpairs_match_eigh():
-    from slrigid.division import smallest_eigenpairs
-
-    views, c, S = _noisy_views(-0.3, 6)
-    M0, M1, M2 = _moments(views, c, S)
-    M = M0 - 0.3 * M1 + 0.09 * M2
-    val, vec = smallest_eigenpairs(M)
-    E, U = np.linalg.eigh(M)
-    np.testing.assert_allclose(val, E[:, 0], rtol=1e-8, atol=1e-14 * np.trace(M, axis1=1, axis2=2).max())
-    np.testing.assert_allclose(np.abs(np.einsum("vi,vi->v", vec, U[:, :, 0])), 1.0, atol=1e-10)
-
-
 def _exact_minimum(M0, M1, M2, lo, hi):
     """The zero of the summed eigenvalues' derivative ``sum u'(M1 + 2 lam M2)u`` in [lo, hi]
     (``np.linalg.eigh``'s eigenvectors; the derivative increasing there), by bisection."""
