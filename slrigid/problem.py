@@ -227,26 +227,26 @@ class Problem:
             terms = self._chains[key] = self._simplify(terms)
         return terms
 
+    def _is_identity(self, t: Term) -> bool:
+        """Whether a constant term is exactly I (memoised by the term's id: the terms are
+        shared and never modified; ``_batch_edges`` tests a joint's in one go)."""
+        eyes = self._edges.setdefault("eye", {})
+        e = eyes.get(id(t))
+        if e is None:
+            e = eyes[id(t)] = bool((t.const == _EYE4).all())
+        return e
+
     def _simplify(self, terms: list[Term]) -> list[Term]:
-        """``factors.chain.simplify`` (the same terms), its identity test of an edge's
-        constant memoised (``_batch_edges`` makes those of a joint's in one go); without
+        """``factors.chain.simplify`` (the same terms) with :meth:`_is_identity`; without
         two constants side by side, ``terms`` itself or without its identities."""
-        eyes = self._edges.get("eye")  # id(term) -> its constant is exactly I
-        if eyes is None:
-            eyes = self._edges["eye"] = {}
-
-        def is_identity(t: Term) -> bool:
-            eye = eyes.get(id(t))
-            if eye is None:
-                eye = eyes[id(t)] = bool((t.const == _EYE4).all())
-            return eye
-
+        eyes = self._edges.setdefault("eye", {})
         prev = drop = False  # the previous term is a constant; an I to drop
         for t in terms:
             if t.kind == "const":
-                if prev:
-                    return simplify(terms, is_identity)
-                drop = drop or is_identity(t)
+                if prev:  # two constants to merge
+                    return simplify(terms, self._is_identity)
+                e = eyes.get(id(t))
+                drop = (self._is_identity(t) if e is None else e) or drop
                 prev = True
             else:
                 prev = False
@@ -286,9 +286,7 @@ class Problem:
         if inverse:
             T = inv_joint_stack(T)
         eye = (T.reshape(-1, 16) == _EYE4.ravel()).all(axis=1).tolist()
-        eyes = edges.get("eye")
-        if eyes is None:
-            eyes = edges["eye"] = {}
+        eyes = edges.setdefault("eye", {})  # the identity tests (see _is_identity)
         const = Term.constant
         for ci, M, e in zip(cis, T, eye, strict=True):
             t = edges[(frame, ci, inverse)] = const(M)
@@ -301,42 +299,7 @@ class Problem:
         st = memo.get("stack")  # add_variable clears it with the chains
         if st is not None and st.n == len(self.refs):
             return st
-        # :meth:`_chain` of every ref, its common case inline: a path pair seen before (its
-        # edges batched), nothing for _simplify to merge or drop (constants apart, each
-        # tested for I before); anything else by _chain itself
-        edges = self._edges
-        get = edges.get
-        eyes = get("eye")  # the identity tests (see _simplify)
-        if eyes is None:
-            eyes = edges["eye"] = {}
-        test = eyes.get
-        chains = []
-        for r in self.refs:
-            cp, tp, ci = tuple(r.cam_path), tuple(r.tgt_path), r.config
-            key = (ci, cp, tp)
-            terms = memo.get(key)
-            if terms is None:
-                seq = get(("seq", cp, tp))
-                if seq is None:
-                    terms = self._chain(r)
-                else:
-                    terms = [get((f, ci, inverse)) or self.edge_term(f, ci, inverse) for f, inverse in seq]
-                    prev = drop = False  # the previous term is a constant; an I to drop
-                    for t in terms:
-                        if t.kind == "const":
-                            e = test(id(t))
-                            if prev or e is None:  # two constants to merge, or untested
-                                terms = self._simplify(terms)
-                                break
-                            drop = drop or e
-                            prev = True
-                        else:
-                            prev = False
-                    else:
-                        if drop:  # isolated identities: simplify drops them, merges nothing
-                            terms = [t for t in terms if t.kind != "const" or not eyes[id(t)]]
-                    memo[key] = terms
-            chains.append(terms)
+        chains = [self._chain(r) for r in self.refs]
         st = memo["stack"] = ChainStack(chains)
         return st
 
