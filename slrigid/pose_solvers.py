@@ -377,34 +377,37 @@ def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
     starts refined. None when the refined Jacobian is rank-deficient (the middle motion does
     not determine U and W).
     """
-    if len(eqs) < 2:
-        return None
     arrays = eqs if isinstance(eqs, tuple) else (np.array([B for B, _ in eqs]),
                                                  np.array([M for _, M in eqs]))
+    n = len(arrays[0])  # equations (the tuple of stacks has length 2 whatever n is)
+    if n < 2:
+        return None
     if one_screw_axis(arrays[1], L):
         return None  # U and W are free to turn about that axis in opposite senses
     stack = (inv_T_stack(arrays[0]), arrays[1])
     RMt = arrays[1][:, :3, :3].transpose(2, 0, 1).reshape(3, -1)  # [R_M1^T ... R_Mn^T]
 
-    def start(RU, cost: bool = True):
+    def start(RU):
+        """U with rotation RU, W's rotation by chordal averaging, both translations by
+        least squares."""
         RW = project_rotation(RMt @ (RU.T @ arrays[0][:, :3, :3]).reshape(-1, 3))
-        U, W = _pair_translations(RU, RW, arrays)
-        if not cost:
-            return None, U, W
-        r = _pair_residual(U, W, stack, L)
-        return float(r @ r), U, W
+        return _pair_translations(RU, RW, arrays)
+
+    def cost(UW):
+        r = _pair_residual(*UW, stack, L)
+        return float(r @ r)
 
     best = None
     lin = _pair_linear(arrays)
     if lin is not None:
-        U, W = start(lin[0], cost=False)[1:]
+        U, W = start(lin[0])
         ev = _pair_eval(U, W, stack, L)
         J = _pair_jacobian(U, W, stack, L, ev)
         if _rank_deficient(J, DEGENERATE_AT_START):
             return None  # a structural freedom (e.g. one middle axis): at every point
         best = _pair_refine(U, W, stack, L, ev=ev, J=J)
-    if best is None or (thorough and best[2] > GOOD_FIT**2 * len(eqs)):
-        for _, U, W in sorted((start(R) for R in cube_rotations()), key=lambda c: c[0])[:3]:
+    if best is None or (thorough and best[2] > GOOD_FIT**2 * n):
+        for U, W in sorted((start(R) for R in cube_rotations()), key=cost)[:3]:
             cand = _pair_refine(U, W, stack, L)
             if best is None or cand[2] < best[2]:
                 best = cand

@@ -115,6 +115,25 @@ def test_solve_pair_refuses_a_middle_motion_about_one_axis():
     assert np.allclose(sol[0], U, atol=1e-6) and np.allclose(sol[1], W, atol=1e-6)
 
 
+def test_solve_pair_takes_stacks_as_it_takes_pairs(monkeypatch):
+    """``solve_pair`` of the tuple of stacks ``(B, M)`` is that of the list of pairs: the
+    count of equations is the stacks' length, not the tuple's (one equation: None; a fit
+    within GOOD_FIT per image of 6 equations tries no cube-rotation starts)."""
+    import slrigid.pose_solvers as ps
+
+    rng = np.random.default_rng(7)
+    U, W = _rand_pose(rng), _rand_pose(rng)
+    M = [_rand_pose(rng) for _ in range(6)]
+    B = [_near(rng, U @ m @ W, 14.0, 0.0) for m in M]  # noisy: cost / image ~ GOOD_FIT^2 / 2
+    cubes = []
+    monkeypatch.setattr(ps, "cube_rotations", lambda: cubes.append(1) or [np.eye(3)])
+    a = solve_pair(list(zip(B, M, strict=True)), 1.0)
+    b = solve_pair((np.array(B), np.array(M)), 1.0)
+    assert a is not None and b is not None and not cubes
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert solve_pair((np.array(B[:1]), np.array(M[:1])), 1.0) is None
+
+
 def _pair_linear_18(B, M):
     """The closed form of ``X B_o = M_o Z`` the long way: the null vector of the 18 x 18
     normal matrix of the stacked Kronecker rows."""
