@@ -59,6 +59,15 @@ def _pairings(n: int) -> np.ndarray:
     return out
 
 
+def closest_alternative(alts: np.ndarray, nalt: np.ndarray, pred: np.ndarray, L: float) -> np.ndarray:
+    """Per row, the index of its alternative (``alts`` (m, A, 4, 4), the first ``nalt`` of
+    each row valid) nearest its prediction ``pred`` (m, 4, 4) (:func:`pose_distances`)."""
+    m, A = alts.shape[:2]
+    d = pose_distances(alts.reshape(-1, 4, 4), np.repeat(pred, A, axis=0), L).reshape(m, A)
+    d[np.arange(A)[None] >= nalt[:, None]] = np.inf
+    return np.argmin(d, axis=1)
+
+
 class _Pos:
     """One position of a group's chain: ``kind`` "known" (``M`` the (m, 4, 4) matrices as the
     chain uses them, ``Mr`` the other orientation), "rigid" (``inst`` the edge's instance) or
@@ -301,11 +310,7 @@ class Propagator:
             if not len(rows):
                 continue
             T = self._prod(G, 0, len(G.pos), rows)
-            A = G.Q.shape[1]
-            d = pose_distances(G.Q[rows].reshape(-1, 4, 4),
-                               np.repeat(T, A, axis=0), self.L).reshape(len(rows), A)
-            d[np.arange(A)[None] >= G.nalt[rows][:, None]] = np.inf
-            self.choice[G.items[rows]] = np.argmin(d, axis=1)
+            self.choice[G.items[rows]] = closest_alternative(G.Q[rows], G.nalt[rows], T, self.L)
 
     # ------------------------------------------------------------------ rules
     def direct(self) -> bool:
@@ -442,18 +447,13 @@ class Propagator:
         for (u, w, inv_u, inv_w), (_, items, Bos, nalt, choice, Mid) in sorted(
                 stacked.items(), key=lambda kv: (-len(kv[1][0]), kv[1][0][0])):
             sol = None
-            m, A = Bos.shape[:2]
-            rows = np.arange(m)
+            rows = np.arange(len(Bos))
             for _ in range(3):  # solve; re-pick each image's PnP alternative; re-solve
                 sol = solve_pair((Bos[rows, choice], Mid), self.L, thorough=self.depth == 0)
                 if sol is None:
                     break
                 Us, Ws = sol
-                pred = Us @ Mid @ Ws  # each image's camera_T_target, predicted
-                d = pose_distances(Bos.reshape(-1, 4, 4), np.repeat(pred, A, axis=0),
-                                   self.L).reshape(m, A)
-                d[np.arange(A)[None] >= nalt[:, None]] = np.inf
-                new = np.argmin(d, axis=1)
+                new = closest_alternative(Bos, nalt, Us @ Mid @ Ws, self.L)
                 if (new == choice).all():
                     break
                 choice = new
