@@ -125,12 +125,16 @@ def _free_bytes() -> int:
         return 0
 
 
-def memory_limit() -> tuple[int | None, str]:
+def memory_limit(need: int | None = None) -> tuple[int | None, str]:
     """``(limit [bytes] or None for no limit, where it comes from)``: the environment
-    variable :data:`ENV` if set, else the memory available."""
+    variable :data:`ENV` if set, else the memory available. ``need``: the bytes to be
+    checked; when they fit in half the free memory (sysconf, no file read) the limit is
+    not looked up (None: MemAvailable is not below half of MemFree, reserves are ~1 %)."""
     env = os.environ.get(ENV)
     if env is not None:
         return parse_bytes(env), f"{ENV}={env}"
+    if need is not None and need <= _free_bytes() // 2:
+        return None, "the free memory"
     return available_bytes(), "the memory available"
 
 
@@ -141,8 +145,8 @@ READ_FACTOR = 6
 
 def check_file_memory(file: str, size: int) -> None:
     """Refuse to read a file whose parsed content would not fit (MemoryLimitError)."""
-    limit, source = memory_limit()
     need = READ_FACTOR * int(size)
+    limit, source = memory_limit(need)
     if limit is not None and need > limit:
         raise MemoryLimitError(
             f"{file}: reading this {_gb(int(size))} file would need about {_gb(need)} of memory "
@@ -164,9 +168,7 @@ def check_memory(problem=None, *, counts: dict | None = None, limit: int | None 
     need = estimate_bytes(dense_limit=MAX_DENSE, **c)
     source = "the given limit"
     if limit is None:
-        if ENV not in os.environ and need <= _free_bytes() // 2:
-            return need  # fits: MemAvailable is not below half of MemFree (reserves are ~1 %)
-        limit, source = memory_limit()
+        limit, source = memory_limit(need)
     if limit is not None and need > limit:
         where = f"{problem.obs.source}: " if problem is not None else ""
         raise MemoryLimitError(
