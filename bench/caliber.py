@@ -34,15 +34,15 @@ def camera_marginals(result):
 
 
 def _init_only(setup, obs, variant):
-    from slrigid.initialize import initial_values
-    from slrigid.problem import Problem
+    from slrigid.init.initialize import initial_values
+    from slrigid.model.problem import Problem
 
     return initial_values(Problem.build(setup.with_variant(variant), obs))
 
 
 def _lm_only(result):
     """LM alone from the same initial values, graph (pins included) and parameters."""
-    from slrigid.solve import SolveOptions, _run_lm, to_gtsam_values
+    from slrigid.solve.attempt import SolveOptions, _run_lm, to_gtsam_values
 
     o = SolveOptions()  # calibrate's LM settings (damping, lambda update, tolerances)
     vals = to_gtsam_values(result.problem, result.initial)

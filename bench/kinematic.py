@@ -20,7 +20,7 @@ import statistics
 from pathlib import Path
 
 from slrigid import load_observations, load_setup
-from slrigid.solve import SolveOptions, calibrate
+from slrigid.solve.attempt import SolveOptions, calibrate
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "datasets" / "caliber"

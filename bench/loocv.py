@@ -32,10 +32,10 @@ from pathlib import Path
 import numpy as np
 
 import slrigid
-from slrigid.compare import compare
-from slrigid.loocv import loocv
-from slrigid.readers import observations_from_dict, setup_from_dict, setup_to_dict, write_setup
-from slrigid.solve import SolveOptions
+from slrigid.analysis.compare import compare
+from slrigid.analysis.loocv import loocv
+from slrigid.io.readers import observations_from_dict, setup_from_dict, setup_to_dict, write_setup
+from slrigid.solve.attempt import SolveOptions
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "caliber"
 OPTS = SolveOptions(max_iterations=1000)
@@ -55,10 +55,10 @@ def gantry_axes_at(rig_name: str, seed: int, noise_px: float, angle_deg: float):
     """
     import copy
 
-    from slrigid import synth as sy
     from slrigid.factors.reprojection import reprojection_residual
-    from slrigid.problem import Problem
-    from slrigid.truth import values_from_truth
+    from slrigid.model.problem import Problem
+    from slrigid.sim import synth as sy
+    from slrigid.sim.truth import values_from_truth
 
     rig = sy.make_rig(rig_name, seed=seed, noise_px=0.0, variant="perpendicular")
     truth = rig["truth"]
@@ -200,7 +200,7 @@ def two_arm_compare(jobs: int) -> str:
 
 
 def synth(seeds: int, noise: float, jobs: int, method: str, rig_name: str = "spherical_gantry") -> str:
-    from slrigid.truth import values_from_truth
+    from slrigid.sim.truth import values_from_truth
 
     # the wrong (perpendicular) model of a 92 deg gantry can need more than LM's default 100
     # iterations to converge (spherical seed 10: 5.2 px RMS after 100)

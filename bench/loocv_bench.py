@@ -15,7 +15,7 @@ DATASETS = ("stereo_pair", "facing_devices", "spherical_gantry")
 
 def available() -> bool:
     try:
-        import slrigid.loocv  # noqa: F401
+        import slrigid.analysis.loocv  # noqa: F401
     except ImportError:
         return False
     return True
@@ -23,7 +23,7 @@ def available() -> bool:
 
 def run(repeats: int = 3, datasets=DATASETS) -> dict:
     import slrigid
-    from slrigid.loocv import loocv
+    from slrigid.analysis.loocv import loocv
 
     rows = []
     for name in datasets:

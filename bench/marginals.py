@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import slrigid
-from slrigid.uncertainty import Uncertainty
+from slrigid.analysis.uncertainty import Uncertainty
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "caliber"
 DATASETS = ("stereo_pair", "spherical_gantry", "two_arm_gantry", "facing_devices", "ladybug")

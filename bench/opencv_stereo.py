@@ -76,7 +76,7 @@ def _cross_starts(setup, obs, res, cv, objp, ip1, ip2, size, cams):
     import cv2
 
     import slrigid
-    from slrigid.factors.chain import inv_T
+    from slrigid.geometry import inv_T
 
     Ka, da = _K(res.intrinsics(cams[0]))
     Kb, db = _K(res.intrinsics(cams[1]))
@@ -107,7 +107,7 @@ def _cross_starts(setup, obs, res, cv, objp, ip1, ip2, size, cams):
 
 
 def cases(quick: bool = False):
-    from slrigid.synth import make_rig
+    from slrigid.sim.synth import make_rig
 
     from .rigs import rigid_rig
 
@@ -132,8 +132,8 @@ def run(repeats: int = 7, quick: bool = False) -> dict:
     import time
 
     import slrigid
-    from slrigid.readers import observations_from_dict, setup_from_dict
-    from slrigid.solve import SolveOptions
+    from slrigid.io.readers import observations_from_dict, setup_from_dict
+    from slrigid.solve.attempt import SolveOptions
 
     rows = []
     for label, rig in cases(quick):

@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from slrigid.factors.lens import get_model
-from slrigid.kinematics import inv_T, make_T, rot_axis_angle
+from slrigid.geometry import inv_T, make_T, rot_axis_angle
 
 SIZE = (1280, 960)
 MARGIN = 10.0
@@ -228,7 +228,7 @@ def load(rig: dict):
 
     Configurations are given as id -> pose; ``truth["frames"]`` is in the layout of
     ``slrigid.truth.values_from_truth``."""
-    from slrigid.readers import observations_from_dict, setup_from_dict
+    from slrigid.io.readers import observations_from_dict, setup_from_dict
 
     setup = setup_from_dict(rig["setup"])
     return setup, observations_from_dict(rig["observations"], setup)

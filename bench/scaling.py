@@ -48,8 +48,8 @@ def one(kind: str, a: int, b: int, repeats: int, init_hints: bool, timeout_init:
     import time
 
     import slrigid
-    from slrigid.problem import Problem
-    from slrigid.truth import perturb, values_from_truth
+    from slrigid.model.problem import Problem
+    from slrigid.sim.truth import perturb, values_from_truth
 
     from .rigs import load
 
@@ -72,7 +72,7 @@ def one(kind: str, a: int, b: int, repeats: int, init_hints: bool, timeout_init:
                rms=r.residuals["all"]["rms_px_per_coordinate"])
     out["per_iteration_s"] = out["lm_s"] / max(out["iterations"], 1)
     # LM alone, CPU-timed: the same graph (pins included), values and parameters as calibrate
-    from slrigid.solve import SolveOptions, _run_lm, to_gtsam_values
+    from slrigid.solve.attempt import SolveOptions, _run_lm, to_gtsam_values
 
     o = SolveOptions()  # calibrate's LM settings (damping, lambda update, tolerances)
     vals = to_gtsam_values(r.problem, init)
@@ -84,7 +84,7 @@ def one(kind: str, a: int, b: int, repeats: int, init_hints: bool, timeout_init:
     out["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(json.dumps(out), flush=True)  # the solve's figures, in case the initialiser is slow
     if init_hints:
-        from slrigid.initialize import initial_values
+        from slrigid.init.initialize import initial_values
 
         c0 = time.process_time()
         initial_values(Problem.build(setup, obs))

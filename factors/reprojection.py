@@ -15,7 +15,8 @@ from functools import partial
 
 import numpy as np
 
-from .chain import Term, chain_keys, evaluate_chain_left, skew
+from ..geometry import skew
+from .chain import Term, chain_keys, evaluate_chain_left
 from .lens import LensModel
 from .values import read_value
 

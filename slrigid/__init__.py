@@ -35,21 +35,21 @@ _map_factors_in_a_checkout()
 
 def load_setup(path):
     """Read a ``setup.yaml`` (format ``slrigid-setup/1``)."""
-    from .readers import load_setup as _f
+    from .io.readers import load_setup as _f
 
     return _f(path)
 
 
 def load_observations(path, setup=None):
     """Read an ``observations.json`` (format ``slrigid-observations/1``), checked against setup."""
-    from .readers import load_observations as _f
+    from .io.readers import load_observations as _f
 
     return _f(path, setup)
 
 
 def calibrate(setup, observations, variant=None, **options):
     """Solve a rig; returns a :class:`slrigid.solve.CalibrationResult`."""
-    from .solve import calibrate as _f
+    from .solve.attempt import calibrate as _f
 
     return _f(setup, observations, variant=variant, **options)
 

@@ -50,13 +50,13 @@ def prepare_outdir(outdir: str, files: list[str], force: bool) -> Path:
 
 def cmd_calibrate(args) -> int:
     from . import calibrate, load_observations, load_setup
-    from .report import check_sigma, input_record
+    from .analysis.report import check_sigma, input_record
 
     check_sigma(args.sigma)
     out = prepare_outdir(args.output, ["calibration.json"], args.force)
     setup = load_setup(args.setup)
     obs = load_observations(args.observations, setup)
-    from .solve import SolveOptions
+    from .solve.attempt import SolveOptions
 
     opts = SolveOptions(loss=args.loss, reject=args.reject,
                         max_iterations=args.max_iterations, init=args.init)
@@ -71,7 +71,7 @@ def cmd_calibrate(args) -> int:
 
 def cmd_check(args) -> int:
     from . import load_observations, load_setup
-    from .check import check
+    from .analysis.check import check
 
     setup = load_setup(args.setup)
     obs = load_observations(args.observations, setup)
@@ -88,7 +88,7 @@ def cmd_check(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from .synth import write_rig
+    from .sim.synth import write_rig
 
     path = write_rig(
         args.rig, args.output, seed=args.seed, noise_px=args.noise, overwrite=args.force
@@ -98,7 +98,7 @@ def cmd_synth(args) -> int:
 
 
 def _loocv_kwargs(args) -> dict:
-    from .solve import SolveOptions
+    from .solve.attempt import SolveOptions
 
     return {"method": args.method, "jobs": args.jobs, "scheduler": args.scheduler,
             "from_scratch": args.from_scratch, "progress": False if args.quiet else None,
@@ -107,7 +107,7 @@ def _loocv_kwargs(args) -> dict:
 
 def cmd_loocv(args) -> int:
     from . import load_observations, load_setup
-    from .loocv import loocv
+    from .analysis.loocv import loocv
 
     out = prepare_outdir(args.output, ["loocv.json"], args.force)
     setup = load_setup(args.setup)
@@ -121,7 +121,7 @@ def cmd_loocv(args) -> int:
 
 def cmd_compare(args) -> int:
     from . import load_observations, load_setup
-    from .compare import compare
+    from .analysis.compare import compare
 
     files = ["compare.json", "compare.md", "compare.png"]
     out = prepare_outdir(args.output, files, args.force)
@@ -138,7 +138,7 @@ def cmd_compare(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from .report import run_report
+    from .analysis.report import run_report
 
     return run_report(args)
 
@@ -202,8 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="overwrite an existing report")
     r.set_defaults(func=cmd_report)
 
-    from .detect import add_parser as add_detect_parser
-    from .export import add_parser as add_export_parser
+    from .io.detect import add_parser as add_detect_parser
+    from .io.export import add_parser as add_export_parser
 
     add_detect_parser(sub)
     add_export_parser(sub)

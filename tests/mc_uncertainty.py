@@ -26,13 +26,13 @@ if __name__ == "__main__":  # pragma: no cover - as a script, import this checko
 
 import numpy as np  # noqa: E402
 
+from slrigid.analysis.uncertainty import POSE_COMPONENTS  # noqa: E402
 from slrigid.factors.chain import chain_keys, evaluate_chain  # noqa: E402
-from slrigid.problem import Problem  # noqa: E402
-from slrigid.readers import observations_from_dict, setup_from_dict  # noqa: E402
-from slrigid.solve import SolveOptions, calibrate  # noqa: E402
-from slrigid.synth import make_rig  # noqa: E402
-from slrigid.truth import values_from_truth  # noqa: E402
-from slrigid.uncertainty import POSE_COMPONENTS  # noqa: E402
+from slrigid.io.readers import observations_from_dict, setup_from_dict  # noqa: E402
+from slrigid.model.problem import Problem  # noqa: E402
+from slrigid.sim.synth import make_rig  # noqa: E402
+from slrigid.sim.truth import values_from_truth  # noqa: E402
+from slrigid.solve.attempt import SolveOptions, calibrate  # noqa: E402
 
 OPTS = SolveOptions(check_rank=False, diagonal_damping=True)
 GRID = (6, 4)
@@ -42,7 +42,7 @@ def _memo_gauge():
     """Every draw solves the same structure from the same initial values (the truth), so
     the gauge analysis (``slrigid.gauge.analyse_gauge``, ~0.4 s on the gantry) is done once
     per rig and reused: the draws differ only in the image points."""
-    import slrigid.solve as solve
+    import slrigid.solve.attempt as solve
 
     if getattr(solve.analyse_gauge, "_mc_memo", False):
         return
@@ -169,7 +169,7 @@ def one_draw(rig: Rig, seed: int, noise_px: float, grid_cache: dict):
             ck = (cam.name, label)
             if ck not in grid_cache:
                 # the fixed points of the definition, placed with the truth
-                from slrigid.uncertainty import Uncertainty
+                from slrigid.analysis.uncertainty import Uncertainty
 
                 U, V = u.grid(cam.name, *GRID)
                 pts = np.column_stack([U.ravel(), V.ravel()])

@@ -62,9 +62,9 @@ def _eig_decision(Hn, rel):
 @pytest.mark.parametrize("seed", range(6))
 def test_fast_rank_check_never_accepts_what_eigh_refuses(seed):
     try:
-        from slrigid.check import _clearly_determined
+        from slrigid.analysis.check import _clearly_determined
     except ImportError:
-        from slrigid.solve import _clearly_determined
+        from slrigid.solve.attempt import _clearly_determined
 
     rng = np.random.default_rng(seed)
     n = 40
@@ -86,8 +86,8 @@ def test_fast_rank_check_never_accepts_what_eigh_refuses(seed):
 def test_bench_rigs_are_consistent_with_their_truth(which):
     import slrigid
     from bench.rigs import gantry_chain, load, rigid_rig
-    from slrigid.problem import Problem
-    from slrigid.truth import perturb, values_from_truth
+    from slrigid.model.problem import Problem
+    from slrigid.sim.truth import perturb, values_from_truth
 
     rig = rigid_rig(3, 4, noise_px=0.0) if which == "rigid" else gantry_chain(8, noise_px=0.0)
     setup, obs = load(rig)

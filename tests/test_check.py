@@ -10,11 +10,11 @@ import pytest
 import yaml
 
 from slrigid import load_observations, load_setup
-from slrigid.check import check
+from slrigid.analysis.check import check
 from slrigid.cli import main
 from slrigid.errors import UndeterminedError
-from slrigid.readers import observations_from_dict, setup_from_dict
-from slrigid.solve import SolveOptions, calibrate
+from slrigid.io.readers import observations_from_dict, setup_from_dict
+from slrigid.solve.attempt import SolveOptions, calibrate
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 

@@ -10,13 +10,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from slrigid import synth
+from slrigid.analysis.compare import compare, paired_difference
+from slrigid.analysis.loocv import Fold, loocv
 from slrigid.cli import main
-from slrigid.compare import compare, paired_difference
-from slrigid.loocv import Fold, loocv
-from slrigid.readers import observations_from_dict, setup_from_dict, write_observations, write_setup
-from slrigid.solve import SolveOptions
-from slrigid.truth import values_from_truth
+from slrigid.io.readers import observations_from_dict, setup_from_dict, write_observations, write_setup
+from slrigid.sim import synth
+from slrigid.sim.truth import values_from_truth
+from slrigid.solve.attempt import SolveOptions
 
 
 def _fake(res_list):

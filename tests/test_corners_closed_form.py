@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from slrigid.corners_init import homographies, plane_frame, zhang_focal
+from slrigid.init.corners import homographies, plane_frame, zhang_focal
 
 
 def _views(rng, n_views=8, f=900.0, size=(1280, 960), noise=0.3):
@@ -68,7 +68,7 @@ def test_a_views_homography_does_not_depend_on_its_batch():
 
 
 def test_group_focals_are_zhang_per_group():
-    from slrigid.corners_init import _group_focals
+    from slrigid.init.corners import _group_focals
 
     rng = np.random.default_rng(25)
     objs, imgs, size = _views(rng, n_views=9)
@@ -86,10 +86,10 @@ def test_group_focals_are_zhang_per_group():
 def test_narrow_lens_start_is_zhang_on_the_dlt_homographies():
     """The start of a narrow lens is Zhang's closed form on the normalised DLT's homographies
     (not refined: docs/kinematic_estimation.md); a wide lens is undistorted first."""
-    from slrigid.initialize import initial_intrinsics
-    from slrigid.problem import Problem
-    from slrigid.readers import observations_from_dict, setup_from_dict
-    from slrigid.synth import make_rig
+    from slrigid.init.initialize import initial_intrinsics
+    from slrigid.io.readers import observations_from_dict, setup_from_dict
+    from slrigid.model.problem import Problem
+    from slrigid.sim.synth import make_rig
 
     r = make_rig("stereo_pair", seed=1, noise_px=0.3)
     s = setup_from_dict(r["setup"])
@@ -113,7 +113,7 @@ def test_plane_frames_fill_is_plane_frame():
     with one z (its fast path), a tilted plane, a non-planar target."""
     from types import SimpleNamespace
 
-    from slrigid.corners_init import PlaneFrames
+    from slrigid.init.corners import PlaneFrames
 
     rng = np.random.default_rng(25)
     board = np.c_[rng.normal(size=(20, 2)), np.zeros(20)]
@@ -132,7 +132,7 @@ def test_plane_frames_fill_is_plane_frame():
 def test_dlt_blocks_are_the_9x9_inverse_iteration():
     """``_dlt``'s block inverse iteration gives the 9 x 9 one's homographies (``_dlt_9x9``), and
     a view with collinear plane points (no unique null vector) gets exactly the latter's."""
-    from slrigid.corners_init import _dlt, _dlt_9x9, _padded
+    from slrigid.init.corners import _dlt, _dlt_9x9, _padded
 
     rng = np.random.default_rng(26)
     objs, imgs, _ = _views(rng, n_views=6)
@@ -150,10 +150,10 @@ def test_dlt_blocks_are_the_9x9_inverse_iteration():
 def test_plane_frames_padded_from_fill_is_the_frames(name):
     """``PlaneFrames.padded`` of views that ``fill`` batched (their plane points taken from
     its stack, in any key order) gives exactly the arrays built from the frames one by one."""
-    from slrigid.corners_init import PlaneFrames
-    from slrigid.problem import Problem
-    from slrigid.readers import observations_from_dict, setup_from_dict
-    from slrigid.synth import make_rig
+    from slrigid.init.corners import PlaneFrames
+    from slrigid.io.readers import observations_from_dict, setup_from_dict
+    from slrigid.model.problem import Problem
+    from slrigid.sim.synth import make_rig
 
     rig = make_rig(name, seed=0, noise_px=0.1)
     s = setup_from_dict(rig["setup"])

@@ -15,16 +15,16 @@ import numpy as np
 import pytest
 import yaml
 
-from slrigid import degeneracy
 from slrigid.cli import main
 from slrigid.errors import SolveError, UndeterminedError
 from slrigid.factors.reprojection import reprojection_residual
-from slrigid.kinematics import make_T, rot_axis_angle
-from slrigid.problem import Problem
-from slrigid.readers import observations_from_dict, setup_from_dict
-from slrigid.solve import SolveOptions, calibrate
-from slrigid.synth import make_rig
-from slrigid.truth import values_from_truth
+from slrigid.geometry import make_T, rot_axis_angle
+from slrigid.io.readers import observations_from_dict, setup_from_dict
+from slrigid.model.problem import Problem
+from slrigid.sim.synth import make_rig
+from slrigid.sim.truth import values_from_truth
+from slrigid.solve import verdicts as degeneracy
+from slrigid.solve.attempt import SolveOptions, calibrate
 
 
 def load(setup_d, obs_d):

@@ -10,10 +10,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from slrigid.cli import main
-from slrigid.detect import DEFAULT_PATTERN, ImagePattern, detect_board, parse_board
 from slrigid.errors import InputError
-from slrigid.readers import load_observations, load_setup
-from slrigid.render import render_board, true_corners
+from slrigid.io.detect import DEFAULT_PATTERN, ImagePattern, detect_board, parse_board
+from slrigid.io.readers import load_observations, load_setup
+from slrigid.sim.render import render_board, true_corners
 
 K_TRUE = np.array([620.0, 615.0, 0.0, 322.4, 238.1, -0.27, 0.09, 0.0011, -0.0014])
 SIZE = (640, 480)
@@ -149,7 +149,7 @@ def test_chessboard_orientation_is_the_boards():
 
 def test_large_images_are_searched_downscaled():
     """The reduced-size search maps corners back with the half-pixel rule (same result)."""
-    from slrigid.detect import _detect_chessboard
+    from slrigid.io.detect import _detect_chessboard
 
     spec = parse_board(CHESS)
     rng = np.random.default_rng(9)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slrigid.division import _moments, division_lambda, radial_from_division, undistort
+from slrigid.init.division import _moments, division_lambda, radial_from_division, undistort
 
 
 def _explicit(q, uv, c, S):
@@ -82,10 +82,10 @@ def test_wide_lens_start_from_the_corners():
     """Synthetic ladybug (f 378 px, k1 -0.26 on 808 x 616): Zhang's pinhole f is biased long by
     the barrel distortion (401 px; on the real ladybug 781 against 378); undistorted by the
     division model it is within 2 %, with k1 near."""
-    from slrigid.initialize import initial_intrinsics
-    from slrigid.problem import Problem
-    from slrigid.readers import observations_from_dict, setup_from_dict
-    from slrigid.synth import make_rig
+    from slrigid.init.initialize import initial_intrinsics
+    from slrigid.io.readers import observations_from_dict, setup_from_dict
+    from slrigid.model.problem import Problem
+    from slrigid.sim.synth import make_rig
 
     rig = make_rig("ladybug", seed=0, noise_px=0.1)
     s = setup_from_dict(rig["setup"])
@@ -125,7 +125,7 @@ def test_lambda_search_is_the_dense_grid_minimum(lam, seed):
 
 
 def test_lambdas_of_several_lenses_at_once_are_each_lens_alone():
-    from slrigid.division import lambdas
+    from slrigid.init.division import lambdas
 
     lenses = [_noisy_views(lam, seed, n_views=n) for lam, seed, n in
               [(-0.4, 3, 8), (0.1, 4, 5), (-0.05, 5, 7)]]
@@ -172,7 +172,7 @@ def _two_basins(a, b, e_a, e_b, n_views=4, seed=0):
 def test_lambdas_finds_the_lower_of_two_minima(a, b):
     """Of two local minima the lower one (near ``a``), to 1e-6, though the other one (near
     ``b``) is nearer the middle of the range, where a local search would start."""
-    from slrigid.division import lambdas
+    from slrigid.init.division import lambdas
 
     M = _two_basins(a, b, 1e-3, 4e-3)
     grid = np.linspace(-1.5, 1.5, 601)
@@ -188,11 +188,11 @@ def test_lambdas_finds_the_lower_of_two_minima(a, b):
 
 def _rig_moments(monkeypatch, name):
     """The moments ``lambdas`` gets, per lens, from the corners start of a synthetic rig."""
-    import slrigid.division as division
-    from slrigid.initialize import initial_intrinsics
-    from slrigid.problem import Problem
-    from slrigid.readers import observations_from_dict, setup_from_dict
-    from slrigid.synth import make_rig
+    import slrigid.init.division as division
+    from slrigid.init.initialize import initial_intrinsics
+    from slrigid.io.readers import observations_from_dict, setup_from_dict
+    from slrigid.model.problem import Problem
+    from slrigid.sim.synth import make_rig
 
     calls = []
     lambdas = division.lambdas
@@ -212,7 +212,7 @@ def test_lambdas_newton_steps_reach_the_exact_minimum(monkeypatch, start):
     corners, a two-basin lens, and the lenses of synthetic rigs (whose eigenvectors turn fast
     with lam: there, the gradient without its correction for the eigenvectors' error misses
     by up to 1e-4)."""
-    import slrigid.division as division
+    import slrigid.init.division as division
 
     lenses = [_moments(*_noisy_views(lam, seed, n_views=n)) for lam, seed, n in
               [(-0.6, 1, 8), (-0.2, 2, 8), (0.15, 3, 6), (-0.45, 4, 8), (0.0, 5, 7)]]

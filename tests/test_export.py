@@ -14,9 +14,9 @@ import yaml
 import slrigid
 from slrigid.cli import main
 from slrigid.errors import InputError
-from slrigid.export import build_export, opencv_distortion, stereo_pair
 from slrigid.factors.lens import get_model
-from slrigid.solve import camera_T_target
+from slrigid.io.export import build_export, opencv_distortion, stereo_pair
+from slrigid.solve.attempt import camera_T_target
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "stereo_pair"
 
@@ -292,7 +292,7 @@ def test_export_bad_input(stereo, tmp_path, capsys):
 
 def _hint_free_stereo(model, fix, tmp_path):
     """data/stereo_pair solved with another lens model (hints dropped: they are Cal3DS2's)."""
-    from slrigid.readers import observations_from_dict, setup_from_dict
+    from slrigid.io.readers import observations_from_dict, setup_from_dict
 
     d = yaml.safe_load((DATA / "setup.yaml").read_text())
     for c in d["cameras"]:
@@ -354,7 +354,7 @@ def test_other_models_reproduced_by_opencv(model, fix, tmp_path, capsys):
 def test_cal3unified_is_the_mei_model_kalibr_omni_uses():
     """GTSAM's Cal3Unified == Mei's model (Kalibr omni + radtan): x / (z + xi |p|), radtan."""
     gtsam = pytest.importorskip("gtsam")
-    from slrigid.export import kalibr_camera
+    from slrigid.io.export import kalibr_camera
 
     p = dict(zip(("fx", "fy", "s", "cx", "cy", "k1", "k2", "p1", "p2", "xi"),
                  [400, 410, 0, 320, 240, -0.1, 0.02, 0.001, -0.002, 0.9], strict=True))

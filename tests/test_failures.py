@@ -16,19 +16,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import slrigid.solve
-from slrigid import degeneracy
+import slrigid.solve.attempt
 from slrigid.cli import main
 from slrigid.errors import SolveError
-from slrigid.kinematics import make_T
-from slrigid.problem import Problem
-from slrigid.readers import observations_from_dict, setup_from_dict
-from slrigid.solve import SolveOptions, calibrate
-from slrigid.synth import make_rig
-from slrigid.truth import perturb, values_from_truth
+from slrigid.geometry import make_T
+from slrigid.io.readers import observations_from_dict, setup_from_dict
+from slrigid.model.problem import Problem
+from slrigid.sim.synth import make_rig
+from slrigid.sim.truth import perturb, values_from_truth
+from slrigid.solve import verdicts as degeneracy
+from slrigid.solve.attempt import SolveOptions, calibrate
 
 DATA = Path(__file__).resolve().parents[1] / "data"
-CALIBRATE = slrigid.solve.calibrate
+CALIBRATE = slrigid.solve.attempt.calibrate
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +153,7 @@ def test_local_minimum_exit_1_when_restarts_fail(stereo, monkeypatch, tmp_path):
     def failing(*args, **kwargs):
         raise SolveError("restart failed (test)")
 
-    monkeypatch.setattr(slrigid.solve, "calibrate", failing)  # what finish() restarts with
+    monkeypatch.setattr(slrigid.solve.attempt, "calibrate", failing)  # what finish() restarts with
     with pytest.raises(SolveError, match="local minimum suspected") as info:
         CALIBRATE(s, o, initial=_local_minimum_start(stereo))
     assert "restart failed (test)" in str(info.value) and "last state" in str(info.value)
@@ -163,7 +163,7 @@ def test_local_minimum_exit_1_when_restarts_fail(stereo, monkeypatch, tmp_path):
 # --------------------------------------------------------------------------- memory limits
 def test_memory_estimate_refuses_a_huge_count_without_allocating():
     """10^9 corners and 6 x 10^6 parameters: refused from the counts alone."""
-    from slrigid import limits
+    from slrigid.model import limits
 
     counts = {"n_points": 10**9, "jacobian_entries": 2 * 10**9 * 19, "n_parameters": 6 * 10**6,
               "global_dim": 30, "local_dims": [6] * 10**6}
@@ -176,7 +176,7 @@ def test_memory_estimate_refuses_a_huge_count_without_allocating():
 
 
 def test_memory_limit_env_var_and_cli_exit_2(tmp_path, capsys, monkeypatch):
-    from slrigid import limits
+    from slrigid.model import limits
 
     src = DATA / "stereo_pair"
     monkeypatch.setenv(limits.ENV, "100M")
@@ -198,7 +198,7 @@ def test_memory_limit_env_var_and_cli_exit_2(tmp_path, capsys, monkeypatch):
 def test_memory_check_reads_meminfo_only_when_free_memory_is_short(monkeypatch):
     """A solve that fits in half the free memory (sysconf) is accepted without reading
     /proc/meminfo; otherwise MemAvailable decides, and refuses what does not fit."""
-    from slrigid import limits
+    from slrigid.model import limits
 
     monkeypatch.delenv(limits.ENV, raising=False)
     counts = {"n_points": 1000, "jacobian_entries": 10**5, "n_parameters": 50, "global_dim": 20}
@@ -215,7 +215,7 @@ def test_memory_check_reads_meminfo_only_when_free_memory_is_short(monkeypatch):
 
 
 def test_memory_estimate_matches_the_problem_counts(stereo):
-    from slrigid import limits
+    from slrigid.model import limits
 
     rig, s, o, p, tv = stereo
     c = limits.problem_counts(p)
@@ -228,7 +228,7 @@ def test_memory_estimate_matches_the_problem_counts(stereo):
 
 
 def test_input_file_beyond_memory_refused_before_reading(tmp_path, capsys, monkeypatch):
-    from slrigid import limits
+    from slrigid.model import limits
 
     src = DATA / "stereo_pair"
     monkeypatch.setenv(limits.ENV, "1G")  # reading 6 x a 600 MB file does not fit

@@ -37,8 +37,8 @@ from test_readers import SETUP as READER_SETUP
 
 from slrigid.cli import main
 from slrigid.errors import ConfigError, SlrigidError
-from slrigid.readers import load_observations, load_setup
-from slrigid.synth import make_rig
+from slrigid.io.readers import load_observations, load_setup
+from slrigid.sim.synth import make_rig
 
 CASE_SECONDS = 10.0  #: a single generated case longer than this counts as a hang
 COUNTS: dict[str, int] = {}

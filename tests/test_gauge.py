@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import slrigid
-from slrigid.gauge import analyse_gauge
-from slrigid.initialize import initial_values, scene_size
-from slrigid.problem import Problem
-from slrigid.solve import _ordering, build_graph, to_gtsam_values
+from slrigid.graph.gauge import analyse_gauge
+from slrigid.init.initialize import initial_values, scene_size
+from slrigid.model.problem import Problem
+from slrigid.solve.attempt import _ordering, build_graph, to_gtsam_values
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 EXPECTED = {"stereo_pair": 0, "spherical_gantry": 4, "two_arm_gantry": 6, "facing_devices": 0,

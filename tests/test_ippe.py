@@ -10,13 +10,26 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slrigid import initialize, load_observations, load_setup
-from slrigid.corners_init import PlaneFrames, camera_matrix, opencv_distortion, plane_frame, pose_candidates
-from slrigid.ippe import candidates, normalized_points, planar_pose_candidates, pose_candidates_cameras, solve
-from slrigid.kinematics import make_T, rot_axis_angle
-from slrigid.problem import Problem
-from slrigid.readers import observations_from_dict, setup_from_dict
-from slrigid.synth import RIGS, make_rig
+from slrigid import load_observations, load_setup
+from slrigid.geometry import make_T, rot_axis_angle
+from slrigid.init import initialize
+from slrigid.init.corners import (
+    PlaneFrames,
+    camera_matrix,
+    opencv_distortion,
+    plane_frame,
+    pose_candidates,
+)
+from slrigid.init.ippe import (
+    candidates,
+    normalized_points,
+    planar_pose_candidates,
+    pose_candidates_cameras,
+    solve,
+)
+from slrigid.io.readers import observations_from_dict, setup_from_dict
+from slrigid.model.problem import Problem
+from slrigid.sim.synth import RIGS, make_rig
 
 ROT_TOL, TRANS_TOL = 1e-6, 1e-6
 K0 = np.array([[800.0, 0.0, 319.5], [0.0, 790.0, 239.5], [0.0, 0.0, 1.0]])
@@ -254,7 +267,7 @@ def test_undistort_matches_opencv(dist):
     the image (OpenCV's icdist < 0 break)."""
     import cv2
 
-    from slrigid.ippe import undistort, undistort_many
+    from slrigid.init.ippe import undistort, undistort_many
 
     rng = np.random.default_rng(8)
     K = np.array([[800.0, 0.5, 640.0], [0.0, 810.0, 480.0], [0.0, 0.0, 1.0]])

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from slrigid.factors.lens import MODELS
-from slrigid.initialize import insert_value
-from slrigid.kinematics import make_T, rot_axis_angle
-from slrigid.model import (
+from slrigid.geometry import make_T, rot_axis_angle
+from slrigid.init.initialize import insert_value
+from slrigid.model.problem import Problem
+from slrigid.model.setup import (
     Camera,
     CameraInfo,
     Configuration,
@@ -21,8 +22,7 @@ from slrigid.model import (
     Setup,
     Target,
 )
-from slrigid.problem import Problem
-from slrigid.solve import BATCH, batches, build_graph, to_gtsam_values
+from slrigid.solve.attempt import BATCH, batches, build_graph, to_gtsam_values
 
 
 def pose(rng, rot=0.2, t=0.3):

@@ -7,8 +7,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from slrigid.factors.chain import ChainStack, Term, chain_keys, evaluate_chain, simplify
-from slrigid.factors.pose_residual import (
+from slrigid.factors.chain import Term, chain_keys, evaluate_chain, simplify
+from slrigid.factors.values import read_value
+from slrigid.init.chain_stack import ChainStack, chain_stack
+from slrigid.init.initialize import insert_value
+from slrigid.init.pose_fit import (
     PoseFit,
     make_pose_factor,
     pose_residual,
@@ -16,16 +19,14 @@ from slrigid.factors.pose_residual import (
     se3_log,
     se3_log_derivative,
 )
-from slrigid.factors.values import read_value
-from slrigid.initialize import insert_value
 from tests.test_factors import make_chain, rand_pose
 
 
 def _rig_problem(rig: str, rng, seed: int):
     """The random-joints problem of tests/test_joint_types, or a synthetic rig's (0.5 px)."""
-    from slrigid.problem import Problem
-    from slrigid.readers import observations_from_dict, setup_from_dict
-    from slrigid.synth import make_rig
+    from slrigid.io.readers import observations_from_dict, setup_from_dict
+    from slrigid.model.problem import Problem
+    from slrigid.sim.synth import make_rig
     from tests.test_joint_types import make_problem
 
     if rig == "joints":
@@ -208,7 +209,7 @@ def test_problem_chains_as_edge_terms(rig):
     """Problem.chain (edges of a frame made for all configurations at once, identity tests
     memoised) gives the terms of simplify(_edge_term ...), value for value; chain_stack and
     view_poses evaluate them as evaluate_chain."""
-    from slrigid.problem import view_poses
+    from slrigid.init.chain_stack import view_poses
     from tests.test_joint_types import random_values
 
     rng = np.random.default_rng(24)
@@ -253,7 +254,7 @@ def test_chain_stack_left_jacobian_and_left_factor():
     """ChainStack.evaluate(left=L) gives L T with the same right-tangent Jacobian; jacobian(left=
     True) is the left tangent, Ad(T) times the right one; se3_log_derivative(left=True) is
     H(-xi)."""
-    from slrigid.factors.chain import adjoint_stack
+    from slrigid.geometry import adjoint_stack
 
     rng = np.random.default_rng(26)
     chains, vals, kinds = _stack_chains(rng)
@@ -276,8 +277,8 @@ def test_chain_stack_built_first_gives_the_chains(rig):
     dropped without simplify) gives simplify(_edge_term ...) per ref, value for value, and
     the very term lists Problem.chain gives afterwards."""
     p = _rig_problem(rig, np.random.default_rng(25), seed=3)
-    st = p.chain_stack()
-    assert st.n == len(p.refs) and p.chain_stack() is st
+    st = chain_stack(p)
+    assert st.n == len(p.refs) and chain_stack(p) is st
     for ref, got in zip(p.refs, st.chains, strict=True):
         want = simplify([p._edge_term(f, ref.config, True) for f in reversed(ref.cam_path)]
                         + [p._edge_term(f, ref.config, False) for f in ref.tgt_path])

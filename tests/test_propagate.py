@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slrigid.factors.chain import inv_T
-from slrigid.kinematics import make_T, project_rotation, rot_axis_angle
-from slrigid.pose_solvers import average_pose_stacks, robust_picks, solve_pair
-from slrigid.problem import Problem, view_poses
-from slrigid.propagate import Propagator
-from slrigid.readers import observations_from_dict, setup_from_dict
-from slrigid.synth import RIGS, make_rig
-from slrigid.truth import values_from_truth
+from slrigid.geometry import inv_T, make_T, project_rotation, rot_axis_angle
+from slrigid.init.chain_stack import view_poses
+from slrigid.init.pose_solvers import average_pose_stacks, robust_picks, solve_pair
+from slrigid.init.propagate import Propagator
+from slrigid.io.readers import observations_from_dict, setup_from_dict
+from slrigid.model.problem import Problem
+from slrigid.sim.synth import RIGS, make_rig
+from slrigid.sim.truth import values_from_truth
 
 
 def _rand_pose(rng, deg=180.0, dist=1.0):
@@ -119,7 +119,7 @@ def test_solve_pair_takes_stacks_as_it_takes_pairs(monkeypatch):
     """``solve_pair`` of the tuple of stacks ``(B, M)`` is that of the list of pairs: the
     count of equations is the stacks' length, not the tuple's (one equation: None; a fit
     within GOOD_FIT per image of 6 equations tries no cube-rotation starts)."""
-    import slrigid.pose_solvers as ps
+    import slrigid.init.pose_solvers as ps
 
     rng = np.random.default_rng(7)
     U, W = _rand_pose(rng), _rand_pose(rng)
@@ -150,7 +150,7 @@ def _pair_linear_18(B, M):
 def test_pair_closed_form_is_the_null_vector_of_the_kronecker_rows():
     """``_pair_linear`` (a 9 x 9 SVD) gives the rotations of the 18 x 18 formulation, and
     the true U, W on exact data; ``_exp`` is Rodrigues' formula."""
-    from slrigid.pose_solvers import _exp, _pair_linear
+    from slrigid.init.pose_solvers import _exp, _pair_linear
 
     rng = np.random.default_rng(11)
     for n in (3, 6, 12):
@@ -217,7 +217,7 @@ def test_propagation_takes_the_consistent_pnp_alternative(name, wrong_first):
 
 
 def test_pair_jacobian_matches_central_differences():
-    from slrigid.pose_solvers import _exp, _pair_jacobian, _pair_residual
+    from slrigid.init.pose_solvers import _exp, _pair_jacobian, _pair_residual
 
     rng = np.random.default_rng(11)
     U, W = _rand_pose(rng, dist=50.0), _rand_pose(rng, dist=50.0)
@@ -243,7 +243,7 @@ def test_pair_jacobian_matches_central_differences():
 
 
 def test_one_screw_axis():
-    from slrigid.pose_solvers import one_screw_axis
+    from slrigid.init.pose_solvers import one_screw_axis
 
     rng = np.random.default_rng(12)
     X = _rand_pose(rng, dist=5.0)  # the joint's frame: its axis a line of any place

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import yaml
 
-from slrigid import readers
 from slrigid.errors import ConfigError, KinematicTreeError
-from slrigid.readers import (
+from slrigid.io import readers
+from slrigid.io.readers import (
     check_consistency,
     load_observations,
     load_setup,

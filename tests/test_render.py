@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slrigid.detect import parse_board
-from slrigid.render import render_board, true_corners, undistort_normalized
+from slrigid.io.detect import parse_board
+from slrigid.sim.render import render_board, true_corners, undistort_normalized
 
 K_DIST = np.array([610.0, 605.0, 0.0, 321.3, 242.7, -0.28, 0.11, 0.0012, -0.0009])
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from slrigid.cli import main
-from slrigid.synth import write_rig
+from slrigid.sim.synth import write_rig
 
 
 @pytest.fixture(scope="module")
@@ -129,7 +129,7 @@ def test_report_bad_sigma(calibrated, capsys):
 
 def test_write_report_api(tmp_path):
     import slrigid
-    from slrigid.report import write_report
+    from slrigid.analysis.report import write_report
 
     d = write_rig("stereo_pair", tmp_path / "rig", seed=5, noise_px=0.1)
     setup = slrigid.load_setup(d / "setup.yaml")

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 import yaml
 
-from slrigid import synth
 from slrigid.errors import InputError
+from slrigid.sim import synth
 
 #: configurations, observations, corners of each rig
 COUNTS = {
@@ -340,7 +340,7 @@ def test_same_tree_as_the_real_dataset(name):
 
 @pytest.mark.parametrize("name", synth.RIGS)
 def test_write_rig_round_trip(name, tmp_path):
-    readers = pytest.importorskip("slrigid.readers", reason="slrigid.readers is not written yet")
+    readers = pytest.importorskip("slrigid.io.readers", reason="slrigid.io.readers is not written yet")
     out = synth.write_rig(name, tmp_path / name, seed=0, noise_px=0.1)
     assert sorted(p.name for p in out.iterdir()) == sorted(synth._FILES)
     setup = readers.load_setup(out / "setup.yaml")

@@ -33,8 +33,8 @@ from scipy import stats
 import slrigid
 from slrigid.cli import main
 from slrigid.factors.chain import evaluate_chain
-from slrigid.solve import calibrate, to_gtsam_values
-from slrigid.synth import write_rig
+from slrigid.sim.synth import write_rig
+from slrigid.solve.attempt import calibrate, to_gtsam_values
 
 NOISE = 0.01
 RIGS = ("stereo_pair", "spherical_gantry")
@@ -334,10 +334,10 @@ def test_unknown_joint_values_get_sigmas_and_gauge_flags():
     degrees, and all of them are gauge-dependent (the angle's zero is a gauge freedom)."""
     import copy
 
-    from slrigid.problem import Problem
-    from slrigid.readers import observations_from_dict, setup_from_dict
-    from slrigid.synth import make_rig
-    from slrigid.truth import values_from_truth
+    from slrigid.io.readers import observations_from_dict, setup_from_dict
+    from slrigid.model.problem import Problem
+    from slrigid.sim.synth import make_rig
+    from slrigid.sim.truth import values_from_truth
 
     rig = make_rig("spherical_gantry", seed=1, noise_px=0.1)
     sd = copy.deepcopy(rig["setup"])

@@ -1,0 +1,1 @@
+"""Analysis layer: uncertainty, check, leave-one-out cross-validation, model comparison, reports."""

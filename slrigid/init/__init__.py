@@ -1,0 +1,1 @@
+"""Initialiser layer: initial values from the corners (closed forms, PnP, propagation, pose-level fit)."""

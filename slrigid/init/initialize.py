@@ -1,0 +1,265 @@
+"""Initial values of every variable: Caliber's kinematic estimation.
+
+Each observation's ``camera_T_target = Q`` (a hint, or PnP from its corners) is one
+equation on the tree edges of its chain. The unknown edge instances (a rigid edge; a casual
+edge or an unknown joint value in one configuration) are found in this order:
+
+1. **Direct** (Caliber's triangle closing): an observation whose chain has exactly one
+   unknown instance gives it, ``U = A^-1 Q B^-1``; the estimates of one instance from all
+   such observations are averaged (chordal mean of rotations, mean translation). Repeat.
+2. **Pairs** (hand-eye ``B_o = U M_o W``, Caliber's AX = XB family): when every chain has
+   two or more unknowns, observations whose only unknowns are the same two rigid edges
+   give both in closed form (rotations from the null space of the stacked linear
+   equations ``U^T B_o W^T = M_o`` rearranged as ``X B_o = M_o Z``, translations by least
+   squares), provided the known middle part ``M_o`` varies enough.
+3. **Guess**: if still stuck, one rigid edge is guessed from the 24 rotations of the cube
+   (zero translation), steps 1-2 are re-run for each guess, and the guess with the
+   smallest pose residual is kept. Then all edges are refined together by a pose-level
+   least-squares fit (Levenberg-Marquardt, ``factors.pose_residual.PoseFit``) to the hints.
+
+Unknown joint values are projected from their estimated transform; unknown gains start at 1.
+
+Where the hints come from (``mode``):
+
+- ``hints``: the observation file's ``initial`` intrinsics and ``initial_pose`` per image
+  (an error where they are missing);
+- ``corners``: ignore every hint; intrinsics by Zhang's closed form and every
+  ``camera_T_target`` by PnP (``slrigid.corners_init``);
+- ``auto`` (default): hints where given, corners elsewhere (per intrinsics group and per
+  image).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..errors import InputError
+from ..model.problem import Problem
+from .chain_stack import chain_stack
+from .corners import (
+    PlaneFrames,
+    camera_matrix,
+    intrinsics_from_corners,
+    opencv_distortion,
+    pose_candidates,
+)
+from .ippe import pose_candidates_cameras
+from .propagate import Propagator, joint_motion
+
+MODES = ("auto", "hints", "corners")
+
+
+def group_hint(problem: Problem, cams) -> dict | None:
+    for c in cams:
+        info = problem.obs.cameras.get(c.name)
+        if info is not None and info.initial:
+            return info.initial
+    return None
+
+
+def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames | None = None,
+                       distortion: bool = True) -> tuple[dict[int, np.ndarray], list[str]]:
+    """Intrinsics vector per group: from ``cameras.<name>.initial`` (first camera of the group
+    that has it) or from the corners, as ``mode`` says; and notes on how. ``planes``: a
+    memo of the targets' plane frames, shared with :func:`observation_poses`. ``distortion``
+    False: the corners' estimate is a pinhole one (no division-model distortion start)."""
+    out, notes = {}, []
+    if mode != "hints":  # the starts of every group from the corners, together
+        planes = PlaneFrames() if planes is None else planes
+        planes.estimate(problem, {g: cams for g, cams in problem.setup.groups().items()
+                                  if mode == "corners" or group_hint(problem, cams) is None},
+                        distortion)
+    for group, cams in problem.setup.groups().items():
+        var = problem.var("intrinsics", group)
+        hint = group_hint(problem, cams)
+        names = cams[0].param_names
+        if hint is not None and mode != "corners":
+            for req in ("fx", "fy", "cx", "cy"):
+                if req not in hint:
+                    raise InputError(
+                        f"{problem.obs.source}: cameras.{cams[0].name}.initial.{req}: missing "
+                        "(fx, fy, cx, cy are needed to start the solve)"
+                    )
+            out[var.key] = np.array([float(hint.get(n, 0.0)) for n in names])
+            continue
+        if mode == "hints":
+            raise InputError(
+                f"{problem.obs.source}: cameras.{cams[0].name}.initial: no initial intrinsics for "
+                f"camera(s) {', '.join(c.name for c in cams)} (initialisation mode `hints`; use "
+                "`auto` or `corners` to estimate them from the corners)"
+            )
+        out[var.key], note = intrinsics_from_corners(problem, group, cams, hint, planes,
+                                                     distortion=distortion)
+        notes.append(f"initial {note}")
+    return out, notes
+
+
+def observation_poses(problem: Problem, intr: dict, mode: str = "auto",
+                      planes: PlaneFrames | None = None) -> tuple[list, int]:
+    """Candidate ``camera_T_target`` per ``problem.refs`` entry (the hint, or PnP's solutions,
+    best first; [] if neither works), and the number of images posed by PnP.
+
+    The planar views (>= 4 points) of all cameras are posed in one batch by
+    :func:`slrigid.ippe.pose_candidates_cameras` (``SOLVEPNP_IPPE``'s answer, vectorised);
+    the others one by one by :func:`pose_candidates` (``SOLVEPNP_SQPNP``)."""
+    out: list = []
+    n_pnp = 0
+    planes = PlaneFrames() if planes is None else planes
+    lens = {}  # camera -> (K, OpenCV distortion)
+    planar: dict = {}  # camera -> ([index in out], [plane frame], [image points])
+
+    def lens_of(camera):
+        if camera not in lens:
+            cam = problem.setup.camera(camera)
+            vec = intr[problem.var("intrinsics", cam.group).key]
+            lens[camera] = (camera_matrix(vec, cam.param_names), opencv_distortion(vec, cam.param_names))
+        return lens[camera]
+
+    configs = problem.obs.configurations
+    for ref in problem.refs:
+        ob = configs[ref.config].observations[ref.index]
+        if ob.initial_pose is not None and mode != "corners":
+            out.append([np.asarray(ob.initial_pose, float)])
+            continue
+        if mode == "hints":
+            out.append([])
+            continue
+        frame = planes.get_frame(ref.config, ref.index, ob)
+        if frame[0] is not None and len(frame[1]) >= 4:
+            views = planar.get(ref.camera)
+            if views is None:
+                views = planar[ref.camera] = ([], [], [])
+            views[0].append(len(out))
+            views[1].append(frame)
+            views[2].append(ob.image_points)
+            out.append([])
+            continue
+        K, dist = lens_of(ref.camera)
+        cands = pose_candidates(K, dist, ob.target_points, ob.image_points, frame)
+        n_pnp += bool(cands)
+        out.append(cands)
+    if planar:
+        groups = [(*lens_of(cam), fr, imgs) for cam, (_, fr, imgs) in planar.items()]
+        where = [i for idx, _, _ in planar.values() for i in idx]
+        for i, cands in zip(where, pose_candidates_cameras(groups), strict=True):
+            out[i] = cands
+            n_pnp += bool(cands)
+    return out, n_pnp
+
+
+def scene_size(problem: Problem, values: dict | None = None, poses: list | None = None) -> float:
+    """Largest camera-target distance: from ``values`` (chains evaluated), else from the
+    per-image ``poses``, else the hints; the target extent x 5 when none is available."""
+    if values is not None:
+        st = chain_stack(problem)  # every chain at once
+        t = st.evaluate(st.pack(values))[0].reshape(-1, 4, 4)[:, :3, 3]
+    else:
+        if poses is None:
+            poses = [ob.initial_pose for _, _, _, ob in problem.obs.iter_observations()]
+        t = np.array([Q[:3, 3] for Q in poses if Q is not None], float).reshape(-1, 3)
+    d = np.sqrt(np.einsum("ni,ni->n", t, t))
+    ok = np.isfinite(d) & (d > 0)
+    if ok.any():  # the largest, as np.linalg.norm of the vector itself
+        return float(np.linalg.norm(t[np.flatnonzero(ok)[np.argmax(d[ok])]]))
+    ext = [np.ptp(ob.target_points, axis=0).max() for _, _, _, ob in problem.obs.iter_observations()]
+    return float(max(ext) * 5 if ext else 1.0)
+
+
+def initial_values(problem: Problem, L: float | None = None, mode: str = "auto",
+                   distortion: bool = True, timings: dict | None = None,
+                   ) -> tuple[dict, list[str]]:
+    """Initial numpy values of every variable (see the module text); and notes on how.
+    ``distortion``: see :func:`initial_intrinsics`. ``timings``: a dict that receives the
+    seconds of each stage (``intrinsics``, ``pnp``, ``propagation``, ``refine``)."""
+    if mode not in MODES:
+        raise InputError(f"initialisation mode {mode!r}: expected one of {', '.join(MODES)}")
+    clock = _Clock(timings)
+    planes = PlaneFrames()
+    init, notes = initial_intrinsics(problem, mode, planes, distortion)
+    clock("intrinsics")
+    poses, n_pnp = observation_poses(problem, init, mode, planes)
+    clock("pnp")
+    if n_pnp:
+        notes.append(f"initial camera_T_target of {n_pnp} image(s) by PnP from the corners")
+    L = scene_size(problem, poses=[c[0] if c else None for c in poses]) if L is None else L
+    prop = Propagator(problem, L, poses)
+    guessed = prop.run()
+    if not prop.complete():
+        missing = [
+            f"configurations[{r.config}].observations[{r.index}]"
+            for r, Q in zip(problem.refs, poses, strict=True)
+            if not Q and (r.cam_path or r.tgt_path)
+        ]
+        left = sorted({f"{f}" + ("" if c is None else f"@{problem.obs.configurations[c].id}")
+                       for f, c in prop.unknown_instances()})
+        where = "; ".join(missing[:3]) if missing else "the tree"
+        raise InputError(
+            f"{problem.obs.source}: cannot compute initial values of {', '.join(left[:6])}: no "
+            f"camera_T_target (hint or PnP) reaches them (missing at {where})"
+        )
+    prop.repick()
+    clock("propagation")
+    for v in problem.variables:
+        if v.role == "rigid":
+            init[v.key] = prop.est[(v.name, None)]
+        elif v.role == "casual":
+            init[v.key] = prop.est[(v.name, v.config)]
+        elif v.role == "value":
+            j = problem.setup.frame(v.name).joint
+            cfg = problem.obs.configurations[v.config]
+            if j.value == "unknown":
+                th = joint_motion(j, prop.est[(v.name, v.config)])
+                init[v.key] = float(th - j.offset)
+            else:
+                init[v.key] = float(cfg.measured[v.name])
+        elif v.role == "scale":
+            init[v.key] = 1.0
+    if guessed:
+        notes.append("initial values: a rigid edge was guessed (24 cube rotations)")
+    if guessed or n_pnp:
+        init = refine_poses(problem, init, L, prop.poses())
+        notes.append("initial values refined by a pose-level fit to the per-image poses")
+    clock("refine")
+    return init, notes
+
+
+class _Clock:
+    """Records into ``timings`` (if given) the seconds since the previous call, by name."""
+
+    def __init__(self, timings: dict | None):
+        self.timings = timings
+        self.t = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        if self.timings is not None:
+            t = time.perf_counter()
+            self.timings[name] = self.timings.get(name, 0.0) + t - self.t
+            self.t = t
+
+
+def refine_poses(problem: Problem, init: dict, L: float, poses: list) -> dict:
+    """Least-squares fit of all pose/joint variables to the per-image ``camera_T_target``
+    (the residual of ``factors.pose_residual``; Levenberg-Marquardt, at most 20 iterations,
+    relative tolerance 1e-3: a start for the real solve, not an estimate)."""
+    from .pose_fit import PoseFit
+
+    fit = PoseFit(chain_stack(problem), poses, L)
+    out = dict(init)
+    out.update(fit.fit(init, max_iterations=20, relative_tol=1e-3))
+    return out
+
+
+def insert_value(values, key: int, kind: str, x) -> None:
+    """Insert a numpy value into gtsam.Values as the variable kind wants."""
+    import gtsam
+
+    if kind == "pose":
+        values.insert(key, gtsam.Pose3(np.asarray(x, float)))
+    elif kind == "scalar":
+        values.insert(key, float(x))
+    elif kind == "cal3ds2":
+        values.insert(key, gtsam.Cal3DS2(np.asarray(x, float)))
+    else:
+        values.insert(key, np.asarray(x, float))

@@ -1,0 +1,779 @@
+"""Corner detection: board images -> ``observations.json`` (``slrigid detect``).
+
+See docs/detect.md. Conventions (docs/conventions.md): pixel ``(0, 0)`` is the centre of the
+top-left pixel (OpenCV's detectors use the same convention, so corners are written as
+returned); target points are in the board frame, ``z = 0`` on the board, in the length unit
+of the board spec.
+
+Boards (:func:`parse_board`):
+
+- ``chessboard:COLSxROWS:SQUARE``: COLS x ROWS *inner* corners (OpenCV's ``patternSize``).
+  Target point of corner ``(i, j)`` (column i, row j) is ``(i*SQUARE, j*SQUARE, 0)``: origin
+  at the first inner corner, x along a row, y down the columns. Corners come from
+  ``cv2.findChessboardCornersSB`` (``EXHAUSTIVE | ACCURACY | NORMALIZE_IMAGE``), with
+  ``cv2.findChessboardCorners`` plus ``cv2.cornerSubPix`` as the fallback. A chessboard has
+  no marked origin: only whole-board views are kept and the corner order is OpenCV's.
+- ``charuco:COLSxROWS:SQUARE:MARKER:DICT``: COLS x ROWS *squares* (``cv2.aruco.CharucoBoard``),
+  marker side ``MARKER``, dictionary ``DICT`` (an OpenCV name such as ``DICT_4X4_50``).
+  Target points are ``CharucoBoard.getChessboardCorners()`` (origin at the outer top-left
+  corner of the board). Partial views are kept with their corner ids (at least
+  :data:`MIN_CHARUCO_CORNERS` corners, not all on one line).
+
+Images map to (camera, configuration[, target]) through a pattern (:class:`ImagePattern`);
+the default is ``{camera}/{configuration}.*`` (one folder per camera).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError, InputError
+from ..model.setup import Setup
+
+__all__ = [
+    "DEFAULT_PATTERN",
+    "IMAGE_EXTENSIONS",
+    "MIN_CHARUCO_CORNERS",
+    "BoardSpec",
+    "Detection",
+    "DetectReport",
+    "ImagePattern",
+    "detect_board",
+    "detect_images",
+    "load_setup_with_boards",
+    "parse_board",
+]
+
+#: Folder per camera: IMAGES_DIR/<camera>/<configuration>.<ext>
+DEFAULT_PATTERN = "{camera}/{configuration}.*"
+#: File name endings read as images (case-insensitive); other files are ignored.
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
+#: Fewest ChArUco corners kept from a partial view (a homography needs 4).
+MIN_CHARUCO_CORNERS = 6
+
+_BOARD_HELP = ("expected chessboard:COLSxROWS:SQUARE (inner corners, e.g. chessboard:9x6:0.025) "
+               "or charuco:COLSxROWS:SQUARE:MARKER:DICT (squares, e.g. "
+               "charuco:7x5:0.04:0.03:DICT_4X4_50)")
+
+
+# ----------------------------------------------------------------------------- boards
+@dataclass(frozen=True)
+class BoardSpec:
+    """Geometry of a calibration board.
+
+    Attributes
+    ----------
+    kind : str
+        ``"chessboard"`` or ``"charuco"``.
+    cols, rows : int
+        Chessboard: inner corners per row / per column. ChArUco: squares.
+    square : float
+        Side of a square [length unit].
+    marker : float
+        ChArUco marker side [length unit] (0 for a chessboard).
+    dictionary : str
+        ChArUco: the OpenCV dictionary name (``DICT_4X4_50``); empty for a chessboard.
+    """
+
+    kind: str
+    cols: int
+    rows: int
+    square: float
+    marker: float = 0.0
+    dictionary: str = ""
+
+    @property
+    def text(self) -> str:
+        if self.kind == "chessboard":
+            return f"chessboard:{self.cols}x{self.rows}:{self.square:g}"
+        return (f"charuco:{self.cols}x{self.rows}:{self.square:g}:{self.marker:g}:"
+                f"{self.dictionary}")
+
+    @property
+    def n_corners(self) -> int:
+        if self.kind == "chessboard":
+            return self.cols * self.rows
+        return (self.cols - 1) * (self.rows - 1)
+
+    def target_points(self) -> np.ndarray:
+        """Board-frame points of every corner id, shape (n_corners, 3) [length unit]."""
+        if self.kind == "charuco":
+            return np.asarray(self.charuco_board().getChessboardCorners(), dtype=float)
+        j, i = np.mgrid[0 : self.rows, 0 : self.cols]
+        return np.column_stack([i.ravel() * self.square, j.ravel() * self.square,
+                                np.zeros(self.n_corners)])
+
+    def charuco_board(self):
+        """The ``cv2.aruco.CharucoBoard`` of a ChArUco spec."""
+        import cv2
+
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard((self.cols, self.rows), self.square, self.marker, d)
+
+    # texture used by the renderer: board coordinates <-> texel coordinates
+    def texture(self, px_per_square: int = 64, margin_squares: float = 1.0):
+        """A high-resolution picture of the board and its placement.
+
+        Returns
+        -------
+        image : ndarray (H, W) uint8
+        origin_px : (float, float)
+            Texel coordinates (pixel-centre convention) of the board-frame origin.
+        px_per_unit : float
+            Texels per length unit.
+        """
+        if self.kind == "charuco":
+            board = self.charuco_board()
+            for pps in range(px_per_square, px_per_square + 16):
+                # OpenCV 5.1's generateImage fails an ROI assertion for some sizes
+                m = int(round(margin_squares * pps))
+                size = (self.cols * pps + 2 * m, self.rows * pps + 2 * m)
+                try:
+                    img = board.generateImage(size, marginSize=m, borderBits=1)
+                except Exception:  # cv2.error
+                    continue
+                # the board's outer corner sits on the texel boundary at m (edge convention)
+                return img, (m - 0.5, m - 0.5), pps / self.square
+            raise ValueError(f"cv2 cannot draw {self.text} near {px_per_square} px/square")
+        m = int(round(margin_squares * px_per_square))
+        ppu = px_per_square / self.square
+        nsx, nsy = self.cols + 1, self.rows + 1  # squares
+        img = np.full((nsy * px_per_square + 2 * m, nsx * px_per_square + 2 * m), 255, np.uint8)
+        for sy in range(nsy):
+            for sx in range(nsx):
+                if (sx + sy) % 2 == 0:
+                    y0, x0 = m + sy * px_per_square, m + sx * px_per_square
+                    img[y0 : y0 + px_per_square, x0 : x0 + px_per_square] = 0
+        # the first inner corner (board origin) is one square in from the outer corner
+        return img, (m + px_per_square - 0.5, m + px_per_square - 0.5), ppu
+
+
+def _dictionary_names() -> list[str]:
+    import cv2
+
+    return sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and n.upper() == n)
+
+
+def parse_board(text: object, where: str = "--board") -> BoardSpec:
+    """Parse a board spec string (see the module docstring); InputError naming ``where``."""
+    if not isinstance(text, str):
+        raise InputError(f"{where}: {_BOARD_HELP}, got {text!r}")
+    parts = text.strip().split(":")
+    kind = parts[0].lower()
+    want = {"chessboard": 3, "charuco": 5}
+    if kind not in want or len(parts) != want[kind]:
+        raise InputError(f"{where}: {_BOARD_HELP}, got {text!r}")
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", parts[1])
+    if not m:
+        raise InputError(f"{where}: {text!r}: size {parts[1]!r} is not COLSxROWS (e.g. 9x6)")
+    cols, rows = int(m.group(1)), int(m.group(2))
+    least = 2 if kind == "chessboard" else 3
+    if cols < least or rows < least:
+        what = "inner corners" if kind == "chessboard" else "squares"
+        raise InputError(f"{where}: {text!r}: expected at least {least}x{least} {what}, "
+                         f"got {cols}x{rows}")
+
+    def length(s: str, name: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            v = math.nan
+        if not (math.isfinite(v) and v > 0):
+            raise InputError(f"{where}: {text!r}: {name} must be a positive number, got {s!r}")
+        return v
+
+    square = length(parts[2], "the square size")
+    if kind == "chessboard":
+        return BoardSpec("chessboard", cols, rows, square)
+    marker = length(parts[3], "the marker size")
+    if marker >= square:
+        raise InputError(f"{where}: {text!r}: the marker ({marker:g}) must be smaller than the "
+                         f"square ({square:g})")
+    name = parts[4].strip().upper()
+    if not name.startswith("DICT_"):
+        name = "DICT_" + name
+    names = _dictionary_names()
+    if name not in names:
+        raise InputError(f"{where}: {text!r}: unknown ArUco dictionary {parts[4]!r} (OpenCV "
+                         f"has {', '.join(names)})")
+    spec = BoardSpec("charuco", cols, rows, square, marker, name)
+    n_markers = (cols * rows) // 2
+    size = int(re.search(r"_(\d+)$", name).group(1)) if re.search(r"_(\d+)$", name) else None
+    if size is not None and n_markers > size:
+        raise InputError(f"{where}: {text!r}: a {cols}x{rows} ChArUco board needs {n_markers} "
+                         f"markers, more than the {size} of {name}")
+    try:
+        spec.charuco_board()
+    except Exception as e:  # cv2.error
+        raise InputError(f"{where}: {text!r}: OpenCV refuses the board: {e}") from None
+    return spec
+
+
+# ------------------------------------------------------------------------- detection
+@dataclass
+class Detection:
+    """Corners found in one image: ``ids`` index ``BoardSpec.target_points()``."""
+
+    ids: np.ndarray  # (N,) int
+    image_points: np.ndarray  # (N, 2) [px]
+    method: str
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    import cv2
+
+    if image.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        image = cv2.cvtColor(image, code)
+    if image.dtype != np.uint8:
+        image = cv2.normalize(image, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    return image
+
+
+def _window_for(spacing: float) -> int:
+    """Half-width of the cornerSubPix window: a quarter of the corner spacing, 2 to 7 px.
+
+    Measured on rendered images (docs/detect.md): with 30 px squares the RMS error falls
+    from 0.049 px (half-width 3) to 0.029 px (7); with 60 px squares half-widths above 7
+    get worse again (the lens curves the edges inside a large window).
+    """
+    return int(np.clip(round(spacing / 4.0), 2, 7))
+
+
+def _subpix_window(uv: np.ndarray, cols: int) -> int:
+    """:func:`_window_for` the smallest spacing between neighbours along the rows."""
+    grid = uv.reshape(-1, cols, 2)
+    d = np.hypot(*np.diff(grid, axis=1).reshape(-1, 2).T)
+    return _window_for(float(np.min(d)) if d.size else 8.0)
+
+
+def _subpix(gray: np.ndarray, corners: np.ndarray, cols: int) -> np.ndarray:
+    import cv2
+
+    w = _subpix_window(corners.reshape(-1, 2), cols)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    c = np.ascontiguousarray(corners, dtype=np.float32).reshape(-1, 1, 2)
+    return cv2.cornerSubPix(gray, c, (w, w), (-1, -1), crit)
+
+
+#: Chessboards are searched for on a copy downscaled to at most this many pixels per side
+#: (``findChessboardCornersSB`` takes tens of seconds on 12-megapixel images); the corners
+#: are then refined at full resolution.
+CHESSBOARD_SEARCH_SIDE = 2000
+
+
+def _detect_chessboard(gray: np.ndarray, spec: BoardSpec,
+                       search_side: int = CHESSBOARD_SEARCH_SIDE) -> Detection | None:
+    """``findChessboardCornersSB``, else the classic detector; ``cornerSubPix`` on both.
+
+    On rendered images (tests/test_detect.py) the SB corners alone were 0.14 px RMS off the
+    truth and about 0.03 px after ``cornerSubPix``, so both paths are refined. Images
+    larger than ``search_side`` are searched at a reduced size (``INTER_AREA``); a corner
+    found at ``u_small`` maps back to ``(u_small + 0.5) / scale - 0.5`` (pixel centres at
+    integers in both images) before the full-resolution refinement.
+    """
+    import cv2
+
+    scale = min(1.0, search_side / max(gray.shape))
+    small = gray
+    if scale < 1.0:
+        size_small = (max(1, round(gray.shape[1] * scale)), max(1, round(gray.shape[0] * scale)))
+        small = cv2.resize(gray, size_small, interpolation=cv2.INTER_AREA)
+        sx, sy = size_small[0] / gray.shape[1], size_small[1] / gray.shape[0]
+    size = (spec.cols, spec.rows)
+    flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+    ok, corners = cv2.findChessboardCornersSB(small, size, flags=flags)
+    method = "findChessboardCornersSB+cornerSubPix"
+    if not ok:
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+        ok, corners = cv2.findChessboardCorners(small, size, flags=flags)
+        if not ok:
+            return None
+        method = "findChessboardCorners+cornerSubPix"
+    if scale < 1.0:
+        c = np.asarray(corners, dtype=float).reshape(-1, 2)
+        c = np.column_stack([(c[:, 0] + 0.5) / sx - 0.5, (c[:, 1] + 0.5) / sy - 0.5])
+        corners = c
+        method += f" (searched at {small.shape[1]}x{small.shape[0]})"
+    corners = _subpix(gray, corners, spec.cols)
+    uv = _orient_chessboard(gray, np.asarray(corners, dtype=float).reshape(-1, 2), spec)
+    return Detection(np.arange(len(uv)), uv, method)
+
+
+def _patch_mean(gray: np.ndarray, p: np.ndarray, size: int) -> float:
+    import cv2
+
+    patch = cv2.getRectSubPix(gray, (size, size), (float(p[0]), float(p[1])))
+    return float(np.mean(patch))
+
+
+def _orient_chessboard(gray: np.ndarray, uv: np.ndarray, spec: BoardSpec) -> np.ndarray:
+    """Put OpenCV's corners in the board's order (see docs/detect.md).
+
+    1. Right-handed: the board's x (along a row) then y (down a column) turn like the
+       image's u then v (the board is seen from its printed side).
+    2. When ``cols + rows`` is odd the board has no 180-degree symmetry: the outer square
+       diagonal to corner 0 is the black one (as in ``BoardSpec.texture``).
+    """
+    grid = uv.reshape(spec.rows, spec.cols, 2)
+    ex, ey = grid[0, 1] - grid[0, 0], grid[1, 0] - grid[0, 0]
+    if ex[0] * ey[1] - ex[1] * ey[0] < 0:
+        grid = grid[::-1]
+    if (spec.cols + spec.rows) % 2 == 1:
+        c0 = grid[0, 0]
+        ex, ey = grid[0, 1] - c0, grid[1, 0] - c0
+        size = int(np.clip(min(np.hypot(*ex), np.hypot(*ey)) / 3, 1, 15))
+        dark = _patch_mean(gray, c0 - 0.5 * ex - 0.5 * ey, size)
+        light = _patch_mean(gray, c0 + 0.5 * ex - 0.5 * ey, size)
+        if dark > light:
+            grid = grid[::-1, ::-1]
+    return grid.reshape(-1, 2).copy()
+
+
+def _paint_out_markers(gray: np.ndarray, marker_corners, grow_px: float) -> np.ndarray:
+    """A copy of ``gray`` with every detected marker (grown by ``grow_px``) filled with the
+    grey level just outside it, so that the corners look like plain chessboard corners."""
+    import cv2
+
+    out = gray.copy()
+    h, w = gray.shape
+    for q in marker_corners:
+        q = np.asarray(q, dtype=float).reshape(4, 2)
+        c = q.mean(axis=0)
+        side = float(np.mean(np.hypot(*np.diff(np.vstack([q, q[:1]]), axis=0).T)))
+        if side <= 0:
+            continue
+        ring = c + (q - c) * (1 + 2 * (grow_px + 1) / side)
+        ring = np.vstack([ring, (ring + np.roll(ring, -1, axis=0)) / 2])
+        inside = (ring[:, 0] >= 0) & (ring[:, 0] <= w - 1) & (ring[:, 1] >= 0) & \
+                 (ring[:, 1] <= h - 1)
+        if not np.any(inside):
+            continue
+        r = np.rint(ring[inside]).astype(int)
+        level = int(np.median(gray[r[:, 1], r[:, 0]]))
+        poly = c + (q - c) * (1 + 2 * grow_px / side)
+        cv2.fillConvexPoly(out, np.rint(poly * 16).astype(np.int32), level,
+                           lineType=cv2.LINE_AA, shift=4)
+    return out
+
+
+def _detect_charuco(gray: np.ndarray, spec: BoardSpec, detector) -> Detection | None:
+    """``CharucoDetector``, then ``cornerSubPix`` on the image with the markers painted out.
+
+    The markers sit close to the corners (a margin of (square - marker)/2); painting them
+    out lets the refinement use the chessboard's window (:func:`_window_for`): on rendered
+    images that took the corners from 0.05-0.06 px RMS (detector alone) to 0.03 px. When
+    the margin is under 3 px the markers are left and the window shrinks to 0.65 x the
+    margin instead.
+    """
+    import cv2
+
+    ch_corners, ch_ids, marker_corners, _ = detector.detectBoard(gray)
+    if ch_ids is None or len(ch_ids) < MIN_CHARUCO_CORNERS:
+        return None
+    ids = np.asarray(ch_ids, dtype=int).ravel()
+    board = detector.getBoard()
+    if board.checkCharucoCornersCollinear(ids.reshape(-1, 1).astype(np.int32)):
+        return None
+    uv = np.asarray(ch_corners, dtype=float).reshape(-1, 2)
+    order = np.argsort(ids)
+    ids, uv = ids[order], uv[order]
+    n = spec.cols - 1
+    nxt = np.searchsorted(ids, ids + 1).clip(max=len(ids) - 1)
+    same_row = (ids[nxt] == ids + 1) & ((ids % n) != n - 1)
+    d = np.hypot(*(uv[nxt] - uv)[same_row].T)
+    spacing = float(np.min(d)) if d.size else 16.0
+    margin = spacing * (spec.square - spec.marker) / (2 * spec.square)
+    if margin >= 3.0 and marker_corners is not None and len(marker_corners):
+        image = _paint_out_markers(gray, marker_corners, min(1.0, 0.25 * margin))
+        w = _window_for(spacing)
+        method = "CharucoDetector+markers painted out+cornerSubPix"
+    else:
+        image = gray
+        w = int(np.clip(min(int(0.65 * margin), _window_for(spacing)), 2, 7))
+        method = "CharucoDetector+cornerSubPix"
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    c = np.ascontiguousarray(uv, dtype=np.float32).reshape(-1, 1, 2)
+    uv = np.asarray(cv2.cornerSubPix(image, c, (w, w), (-1, -1), crit), float).reshape(-1, 2)
+    return Detection(ids, uv, method)
+
+
+def detect_board(image: np.ndarray, spec: BoardSpec, detector=None) -> Detection | None:
+    """Find the board's corners in an image (gray or BGR); ``None`` if it is not found.
+
+    ``detector`` is an optional reusable ``cv2.aruco.CharucoDetector`` for ``spec``.
+    """
+    gray = _gray(image)
+    if spec.kind == "chessboard":
+        return _detect_chessboard(gray, spec)
+    if detector is None:
+        detector = _charuco_detector(spec)
+    return _detect_charuco(gray, spec, detector)
+
+
+def _charuco_detector(spec: BoardSpec):
+    import cv2
+
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    return cv2.aruco.CharucoDetector(spec.charuco_board(), cv2.aruco.CharucoParameters(),
+                                     params)
+
+
+# --------------------------------------------------------------------- image mapping
+class ImagePattern:
+    """Maps image paths (relative to the images folder, ``/``-separated) to keys.
+
+    ``{camera}`` matches a camera name of the setup, ``{target}`` a target name,
+    ``{configuration}`` any non-empty text without ``/``; ``*`` matches any text without
+    ``/``; everything else is literal. ``{configuration}`` and ``{camera}`` are required.
+    """
+
+    def __init__(self, pattern: str, cameras: Iterable[str], targets: Iterable[str]):
+        self.pattern = pattern
+        for ph in ("{camera}", "{configuration}"):
+            if pattern.count(ph) != 1:
+                raise InputError(f"--pattern {pattern!r}: expected {ph} exactly once")
+        if pattern.count("{target}") > 1:
+            raise InputError(f"--pattern {pattern!r}: {{target}} at most once")
+        leftover = re.sub(r"\{(camera|configuration|target)\}", "", pattern)
+        if "{" in leftover or "}" in leftover:
+            raise InputError(f"--pattern {pattern!r}: unknown placeholder (allowed: {{camera}}, "
+                             "{configuration}, {target})")
+        if pattern.startswith("/") or ".." in pattern.split("/"):
+            raise InputError(f"--pattern {pattern!r}: must be relative to the images folder")
+        self.has_target = "{target}" in pattern
+
+        def alt(names: Iterable[str]) -> str:
+            return "|".join(re.escape(n) for n in sorted(names, key=len, reverse=True))
+
+        subs = {"camera": f"(?P<camera>{alt(cameras)})",
+                "target": f"(?P<target>{alt(targets)})",
+                "configuration": r"(?P<configuration>[^/]+?)"}
+        out = []
+        for tok in re.split(r"(\{camera\}|\{configuration\}|\{target\}|\*)", pattern):
+            if tok == "*":
+                out.append(r"[^/]*")
+            elif tok.startswith("{") and tok.endswith("}"):
+                out.append(subs[tok[1:-1]])
+            else:
+                out.append(re.escape(tok))
+        self.regex = re.compile("".join(out))
+
+    def match(self, rel: str) -> dict[str, str] | None:
+        m = self.regex.fullmatch(rel)
+        return None if m is None else m.groupdict()
+
+
+def _natural_key(s: str):
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
+
+
+def list_images(images_dir: Path) -> list[str]:
+    """Relative ``/``-paths of the image files below ``images_dir`` (hidden ones skipped)."""
+    out = []
+    for root, dirs, files in os.walk(images_dir):
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        for f in files:
+            if f.startswith(".") or not f.lower().endswith(IMAGE_EXTENSIONS):
+                continue
+            out.append(Path(root, f).relative_to(images_dir).as_posix())
+    return sorted(out, key=_natural_key)
+
+
+@dataclass
+class ImageJob:
+    path: str  # relative to the images folder
+    camera: str
+    configuration: str
+    targets: tuple[str, ...]
+
+
+def map_images(images_dir: Path, setup: Setup, boards: Mapping[str, BoardSpec],
+               pattern: str = DEFAULT_PATTERN) -> list[ImageJob]:
+    """Assign every image below ``images_dir`` to a camera and configuration (InputError)."""
+    pat = ImagePattern(pattern, [c.name for c in setup.cameras], [t.name for t in setup.targets])
+    files = list_images(images_dir)
+    if not files:
+        raise InputError(f"{images_dir}: no image files ({', '.join(IMAGE_EXTENSIONS)}) found")
+    jobs: list[ImageJob] = []
+    seen: dict[tuple, str] = {}
+    for rel in files:
+        key = pat.match(rel)
+        if key is None:
+            raise InputError(
+                f"{images_dir / rel}: the image matches no camera/configuration of --pattern "
+                f"{pattern!r} (cameras: {', '.join(c.name for c in setup.cameras)}"
+                + (f"; targets: {', '.join(t.name for t in setup.targets)}" if pat.has_target
+                   else "") + ")")
+        if pat.has_target:
+            if key["target"] not in boards:
+                raise InputError(f"{images_dir / rel}: target {key['target']!r} has no board "
+                                 "geometry (give --board TARGET=SPEC or targets[].board)")
+            targets: tuple[str, ...] = (key["target"],)
+        else:
+            targets = tuple(boards)
+        for t in targets:
+            k = (key["camera"], key["configuration"], t)
+            if k in seen:
+                raise InputError(
+                    f"{images_dir / rel}: configuration {key['configuration']!r} is seen twice "
+                    f"by camera {key['camera']!r} (target {t!r}); the other image is "
+                    f"{images_dir / seen[k]}")
+            seen[k] = rel
+        jobs.append(ImageJob(rel, key["camera"], key["configuration"], targets))
+    return jobs
+
+
+# ---------------------------------------------------------------------- setup boards
+def load_setup_with_boards(path: str | os.PathLike) -> tuple[Setup, dict[str, BoardSpec]]:
+    """Read a setup file whose targets may carry ``board: SPEC`` (the board geometry).
+
+    The ``board`` keys are taken out before the strict setup reader sees the file.
+    """
+    from . import readers
+
+    file, text = readers._read_text(path, readers.MAX_SETUP_BYTES)
+    data = readers._parse_yaml(text, file)
+    boards: dict[str, BoardSpec] = {}
+    if isinstance(data, dict) and isinstance(data.get("targets"), list):
+        targets = []
+        for i, t in enumerate(data["targets"]):
+            if isinstance(t, dict) and "board" in t:
+                t = dict(t)
+                spec = parse_board(t.pop("board"), f"{file}: targets[{i}].board")
+                if isinstance(t.get("name"), str):
+                    boards[t["name"]] = spec
+            targets.append(t)
+        data = dict(data, targets=targets)
+    return readers.setup_from_dict(data, file), boards
+
+
+def resolve_boards(setup: Setup, from_setup: Mapping[str, BoardSpec],
+                   cli: Iterable[str]) -> dict[str, BoardSpec]:
+    """Boards per target: ``--board [TARGET=]SPEC`` (repeatable) over the setup's ``board``."""
+    boards = dict(from_setup)
+    names = [t.name for t in setup.targets]
+    for text in cli:
+        target, sep, spec = text.partition("=")
+        if not sep:
+            if len(names) != 1:
+                raise InputError(f"--board {text!r}: the setup has {len(names)} targets "
+                                 f"({', '.join(names)}): write --board TARGET=SPEC")
+            target, spec = names[0], text
+        target = target.strip()
+        if target not in names:
+            raise InputError(f"--board {text!r}: target {target!r} is not in {setup.source} "
+                             f"(targets: {', '.join(names)})")
+        boards[target] = parse_board(spec, f"--board {text!r}")
+    if not boards:
+        raise InputError("no board geometry: give --board SPEC (" + _BOARD_HELP + ") or "
+                         f"`board: SPEC` on the targets of {setup.source}")
+    return boards
+
+
+# ---------------------------------------------------------------------------- detect
+@dataclass
+class DetectReport:
+    """What :func:`detect_images` did."""
+
+    observations: dict  # FORMATS.md layout
+    n_images: int
+    n_detected: int
+    failed: list[tuple[str, str, str]] = field(default_factory=list)  # (image, target, why)
+    methods: dict[str, int] = field(default_factory=dict)
+
+
+def _read_image(path: Path):
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"{path}: cannot read the image (not an image OpenCV can decode)")
+    return img
+
+
+_DETECTORS: dict[BoardSpec, Any] = {}  # per process: CharucoDetector of each spec
+
+
+def _run_job(images_dir: Path, boards: dict[str, BoardSpec], sizes: dict[str, tuple],
+             source: str, reader: Callable[[Path], np.ndarray],
+             job: ImageJob) -> list[tuple[str, Detection | None]]:
+    """Read one image, check its size, detect each of its targets' boards."""
+    img = reader(images_dir / job.path)
+    h, w = img.shape[:2]
+    want = sizes[job.camera]
+    if (w, h) != want:
+        raise InputError(f"{images_dir / job.path}: image is {w}x{h} px but camera "
+                         f"{job.camera!r} has image_size {list(want)} in {source}")
+    gray = _gray(img)
+    out = []
+    for t in job.targets:
+        spec = boards[t]
+        if spec.kind == "charuco" and spec not in _DETECTORS:
+            _DETECTORS[spec] = _charuco_detector(spec)
+        out.append((t, detect_board(gray, spec, _DETECTORS.get(spec))))
+    return out
+
+
+def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[str, BoardSpec],
+                  pattern: str = DEFAULT_PATTERN,
+                  measured: Mapping[str, Mapping[str, Any]] | None = None,
+                  progress: bool | None = None,
+                  reader: Callable[[Path], np.ndarray] = _read_image,
+                  jobs_n: int = 1) -> DetectReport:
+    """Detect the boards in every image and build the observations (file layout, no hints).
+
+    Parameters
+    ----------
+    setup : Setup
+    images_dir : path
+    boards : mapping target -> BoardSpec
+    pattern : str
+        See :class:`ImagePattern`.
+    measured : mapping configuration id -> {frame: value}, optional
+        Measured joint values as written in observations.json (degrees, lengths, poses).
+    progress : bool or None
+        tqdm bar (None: only on a terminal).
+    reader : callable
+        Reads one image (a module-level function when ``jobs_n > 1``).
+    jobs_n : int
+        Worker processes (1: detect in this process).
+
+    Raises
+    ------
+    InputError
+        Unmatched image, configuration seen twice by a camera, unreadable image, image size
+        different from the setup's.
+    """
+    from tqdm import tqdm
+
+    images_dir = Path(images_dir)
+    if not images_dir.is_dir():
+        raise InputError(f"{images_dir}: not a folder")
+    jobs = map_images(images_dir, setup, boards, pattern)
+    points = {t: b.target_points() for t, b in boards.items()}
+    per_config: dict[str, list[dict]] = {}
+    report = DetectReport({}, len(jobs), 0)
+    sizes = {c.name: tuple(c.image_size) for c in setup.cameras}
+    work = partial(_run_job, images_dir, dict(boards), sizes, setup.source, reader)
+    disable = None if progress is None else not progress
+    if jobs_n > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=jobs_n) as pool:
+            found = list(tqdm(pool.map(work, jobs, chunksize=4), total=len(jobs),
+                              desc="detect", unit="image", disable=disable))
+    else:
+        found = [work(job) for job in tqdm(jobs, desc="detect", unit="image", disable=disable)]
+    for job, dets in zip(jobs, found, strict=True):
+        per_config.setdefault(job.configuration, [])
+        for t, det in dets:
+            if det is None:
+                report.failed.append((job.path, t, f"no {boards[t].kind} {boards[t].text} found"))
+                continue
+            report.n_detected += 1
+            report.methods[det.method] = report.methods.get(det.method, 0) + 1
+            per_config[job.configuration].append({
+                "camera": job.camera, "target": t, "image": job.path,
+                "image_points": det.image_points.tolist(),
+                "target_points": points[t][det.ids].tolist(),
+            })
+    configs = []
+    measured = dict(measured or {})
+    for cid in sorted(per_config, key=_natural_key):
+        if not per_config[cid]:
+            continue
+        cfg: dict[str, Any] = {"id": cid}
+        if cid in measured:
+            cfg["measured"] = dict(measured[cid])
+        cfg["observations"] = per_config[cid]
+        configs.append(cfg)
+    report.observations = {
+        "format": "slrigid-observations/1",
+        "cameras": {c.name: {"image_size": list(c.image_size)} for c in setup.cameras},
+        "configurations": configs,
+    }
+    return report
+
+
+def load_measured(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
+    """``--measured FILE``: YAML/JSON mapping configuration id -> {frame: value}."""
+    from . import readers
+
+    file, text = readers._read_text(path, readers.MAX_SETUP_BYTES)
+    data = readers._parse_yaml(text, file)  # JSON is YAML
+    if not isinstance(data, dict):
+        raise ConfigError(file, "", "expected a mapping: configuration id -> {frame: value}")
+    out = {}
+    for cid, vals in data.items():
+        if not isinstance(vals, dict):
+            raise ConfigError(file, str(cid), "expected a mapping frame -> measured value")
+        out[str(cid)] = vals
+    return out
+
+
+# ------------------------------------------------------------------------------- CLI
+def add_parser(sub) -> None:
+    """The ``slrigid detect`` subcommand (called by slrigid.cli.build_parser)."""
+    d = sub.add_parser("detect", help="detect board corners in images; write observations.json",
+                       description="Detect chessboard/ChArUco corners in the images below "
+                       "IMAGES_DIR and write observations.json (see docs/detect.md).")
+    d.add_argument("setup", metavar="SETUP", help="setup.yaml (format slrigid-setup/1); targets may carry "
+                   "`board: SPEC`")
+    d.add_argument("images", metavar="IMAGES_DIR", help="folder of images")
+    d.add_argument("-o", "--output", required=True, metavar="OBS",
+                   help="observations.json to write")
+    d.add_argument("--board", action="append", default=[], metavar="[TARGET=]SPEC",
+                   help="board geometry: chessboard:COLSxROWS:SQUARE (inner corners) or "
+                   "charuco:COLSxROWS:SQUARE:MARKER:DICT (squares); repeat per target")
+    d.add_argument("--pattern", default=DEFAULT_PATTERN,
+                   help="image path below IMAGES_DIR, with {camera}, {configuration} and "
+                   f"optional {{target}}; * matches any text (default {DEFAULT_PATTERN!r})")
+    d.add_argument("--measured", default=None, metavar="FILE",
+                   help="YAML/JSON: configuration id -> {frame: measured value} (degrees, "
+                   "lengths, poses as in observations.json)")
+    d.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (default 1)")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    d.set_defaults(func=cmd_detect)
+
+
+def cmd_detect(args) -> int:
+    """Run ``slrigid detect``: exit 0, or InputError (exit 2)."""
+    from .readers import observations_from_dict, write_observations
+
+    out = Path(args.output)
+    if out.exists() and not args.force:
+        raise InputError(f"-o {out}: exists; use --force to overwrite")
+    if out.is_dir():
+        raise InputError(f"-o {out}: is a folder (expected the observations.json to write)")
+    if args.jobs < 1:
+        raise InputError(f"--jobs {args.jobs}: expected a positive number of processes")
+    setup, from_setup = load_setup_with_boards(args.setup)
+    boards = resolve_boards(setup, from_setup, args.board)
+    measured = load_measured(args.measured) if args.measured else None
+    report = detect_images(setup, args.images, boards, args.pattern, measured,
+                           progress=False if args.quiet else None, jobs_n=args.jobs)
+    obs = observations_from_dict(report.observations, setup, file=str(out))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_observations(obs, out, setup)
+    print(f"slrigid detect: {report.n_images} images, {report.n_detected} board views found "
+          f"({obs.n_points} corners in {len(obs.configurations)} configurations)")
+    for method, n in sorted(report.methods.items()):
+        print(f"  {method}: {n}")
+    if report.failed:
+        print(f"  no board found in {len(report.failed)} image(s):")
+        for path, target, why in report.failed:
+            print(f"    {path} [{target}]: {why}")
+    print(f"  wrote {out}")
+    return 0

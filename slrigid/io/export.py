@@ -1,0 +1,496 @@
+"""Export ``OUTDIR/calibration.json`` for other tools (``slrigid export``); docs/export.md.
+
+Formats:
+
+- ``opencv``: an OpenCV FileStorage YAML (``opencv.yaml``) with, per camera,
+  ``camera_matrix`` and ``distortion_coefficients`` (``k1 k2 p1 p2 k3``, OpenCV's order), and
+  per pair of rigidly linked cameras ``R, T, E, F`` as ``cv2.stereoCalibrate`` returns them:
+  ``x2 = R x1 + T`` maps camera-1 coordinates to camera 2 (``R, T = camera2_T_camera1``),
+  ``E = [T]x R``, ``F = K2^-T E K1^-1`` scaled to ``F[2,2] = 1``.
+- ``kalibr``: ``camchain.yaml`` (``T_cn_cnm1`` = ``cam_n_T_cam_{n-1}`` in metres,
+  ``intrinsics``, ``distortion_model``/``distortion_coeffs``, ``resolution``).
+- ``json``: ``cameras.json`` with everything above for every model (no refusal).
+
+Cameras are *rigidly linked* when the frames between them (up to their lowest common
+ancestor) are all ``rigid`` or ``fixed``: then ``camera_j_T_camera_i`` is one constant.
+Pairs that are not rigidly linked (a casual, measured, revolute or prismatic joint between
+them) get no ``R, T``; their intrinsics are still exported and the command says why.
+
+Lens models map as follows (anything else is refused with a message naming the camera):
+
+======================  ==============================  ===============================
+slrigid model           OpenCV                          Kalibr
+======================  ==============================  ===============================
+Cal3DS2, s = 0          plumb_bob ``k1 k2 p1 p2 0``     pinhole + radtan ``k1 k2 p1 p2``
+radial6, k4=k5=k6=0     plumb_bob ``k1 k2 0 0 k3``      (needs k3 = 0 too) radtan
+Cal3Fisheye             fisheye ``k1..k4``, alpha=s/fx  pinhole + equidistant (s = 0)
+Cal3Unified, s = 0      refused (cv2.omnidir: contrib)  omni + radtan ``[xi fu fv pu pv]``
+======================  ==============================  ===============================
+
+Skew: ``cv2.projectPoints`` ignores ``camera_matrix[0][1]`` (checked in tests/test_export.py)
+and Kalibr has no skew, so a pinhole camera with ``s != 0`` is refused for both.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = [
+    "FORMATS",
+    "Export",
+    "build_export",
+    "load_calibration",
+    "write_export",
+]
+
+#: format name -> default output file
+FORMATS = {"opencv": "opencv.yaml", "kalibr": "camchain.yaml", "json": "cameras.json"}
+#: metres per unit, for Kalibr (lower-case unit names)
+METRES_PER_UNIT = {"m": 1.0, "meter": 1.0, "metre": 1.0, "meters": 1.0, "metres": 1.0,
+                   "cm": 0.01, "mm": 0.001, "inch": 0.0254, "inches": 0.0254, "in": 0.0254,
+                   "ft": 0.3048, "foot": 0.3048, "feet": 0.3048}
+_IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_\-]*\Z")
+
+
+# --------------------------------------------------------------------------- reading
+def load_calibration(path: str | os.PathLike) -> dict:
+    """Read a ``slrigid-calibration/1`` file; InputError naming the file otherwise."""
+    file = os.fsdecode(path)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except FileNotFoundError:
+        raise InputError(f"{file}: no such file (run `slrigid calibrate ... -o OUTDIR` "
+                         "first)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"{file}: cannot read calibration JSON: {e}") from None
+    if not isinstance(data, dict) or data.get("format") != "slrigid-calibration/1":
+        got = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise InputError(f"{file}: expected format 'slrigid-calibration/1', got {got!r}")
+    for k in ("cameras", "frames"):
+        if not isinstance(data.get(k), dict):
+            raise InputError(f"{file}: missing or malformed {k!r}")
+    data["_file"] = file
+    return data
+
+
+def _pose(d: Any, where: str) -> np.ndarray:
+    try:
+        T = np.eye(4)
+        T[:3, :3] = np.asarray(d["R"], dtype=float).reshape(3, 3)
+        T[:3, 3] = np.asarray(d["t"], dtype=float).reshape(3)
+    except (KeyError, TypeError, ValueError):
+        raise InputError(f"{where}: expected a pose {{R, t}}") from None
+    return T
+
+
+def _edge(cal: dict, frame: str, setup) -> np.ndarray | None:
+    """``parent_T_frame`` if the edge is rigid or fixed, else None."""
+    e = cal["frames"][frame]
+    where = f"{cal['_file']}: frames.{frame}"
+    if e.get("joint") == "rigid":
+        if "pose" not in e:
+            raise InputError(f"{where}: a rigid frame without 'pose' ({e.get('note', '')})")
+        return _pose(e["pose"], where)
+    if e.get("joint") == "fixed":
+        if "pose" in e:
+            return _pose(e["pose"], where)
+        if setup is None:
+            why = cal.get("_setup_note", "")
+            raise InputError(f"{where}: the frame has a fixed joint, whose pose calibration.json "
+                             f"does not record{why}: pass --setup SETUP.yaml")
+        j = setup.frame(frame).joint
+        return np.eye(4) if j.pose is None else np.asarray(j.pose, dtype=float)
+    return None
+
+
+def _rigid_root(cal: dict, frame: str, setup) -> tuple[str, np.ndarray, str]:
+    """Walk up while edges are rigid/fixed: ``(root, root_T_frame, blocking joint note)``."""
+    T = np.eye(4)
+    f = frame
+    seen = set()
+    while f != "world":
+        if f not in cal["frames"] or f in seen:
+            raise InputError(f"{cal['_file']}: frames: cannot walk from {frame!r} to world "
+                             f"(at {f!r})")
+        seen.add(f)
+        E = _edge(cal, f, setup)
+        if E is None:
+            return f, T, f"{cal['frames'][f].get('joint')} joint of frame {f!r}"
+        T = E @ T
+        f = cal["frames"][f]["parent"]
+    return "world", T, ""
+
+
+# --------------------------------------------------------------------------- models
+def _cam_params(cal: dict, name: str) -> tuple[str, dict[str, float], tuple[int, int]]:
+    c = cal["cameras"][name]
+    try:
+        p = {k: float(v) for k, v in c["intrinsics"].items()}
+        w, h = (int(x) for x in c["image_size"])
+        return str(c["model"]), p, (w, h)
+    except (KeyError, TypeError, ValueError):
+        raise InputError(f"{cal['_file']}: cameras.{name}: expected model, intrinsics and "
+                         "image_size") from None
+
+
+def camera_matrix(p: dict[str, float]) -> np.ndarray:
+    return np.array([[p["fx"], p.get("s", 0.0), p["cx"]], [0.0, p["fy"], p["cy"]],
+                     [0.0, 0.0, 1.0]])
+
+
+def opencv_distortion(name: str, model: str, p: dict[str, float]) -> tuple[str, np.ndarray]:
+    """``(distortion_model, coefficients)`` reproducing the model exactly in OpenCV."""
+    s = p.get("s", 0.0)
+    if model == "Cal3Fisheye":
+        return "fisheye", np.array([p["k1"], p["k2"], p["k3"], p["k4"]])
+    if model == "Cal3Unified":
+        raise InputError(f"camera {name!r}: model Cal3Unified (Mei) has no equivalent in "
+                         "OpenCV's main modules (cv2.omnidir is in opencv-contrib); use "
+                         "--format kalibr or json")
+    if s != 0.0:
+        raise InputError(f"camera {name!r}: skew s = {s:g} px, but cv2.projectPoints and "
+                         "cv2.undistort ignore camera_matrix[0][1], so OpenCV would project "
+                         "differently; calibrate with s fixed (the default) or use --format json")
+    if model == "Cal3DS2":
+        return "plumb_bob", np.array([p["k1"], p["k2"], p["p1"], p["p2"], 0.0])
+    if model == "radial6":
+        high = {k: p[k] for k in ("k4", "k5", "k6") if p[k] != 0.0}
+        if high:
+            terms = ", ".join(f"{k} = {v:g}" for k, v in high.items())
+            raise InputError(f"camera {name!r}: radial6 with {terms}: OpenCV's radial "
+                             "polynomial stops at r^6 (k3); use --format json")
+        return "plumb_bob", np.array([p["k1"], p["k2"], 0.0, 0.0, p["k3"]])
+    raise InputError(f"camera {name!r}: model {model!r} has no OpenCV export; use --format json")
+
+
+def kalibr_camera(name: str, model: str, p: dict[str, float]) -> dict:
+    """Kalibr's ``camera_model, intrinsics, distortion_model, distortion_coeffs``."""
+    s = p.get("s", 0.0)
+    if s != 0.0:
+        raise InputError(f"camera {name!r}: skew s = {s:g} px; Kalibr's camera models have no "
+                         "skew. Calibrate with s fixed (the default) or use --format json")
+    pin = [p["fx"], p["fy"], p["cx"], p["cy"]]
+    if model == "Cal3DS2":
+        return {"camera_model": "pinhole", "intrinsics": pin, "distortion_model": "radtan",
+                "distortion_coeffs": [p["k1"], p["k2"], p["p1"], p["p2"]]}
+    if model == "radial6":
+        high = {k: p[k] for k in ("k3", "k4", "k5", "k6") if p[k] != 0.0}
+        if high:
+            terms = ", ".join(f"{k} = {v:g}" for k, v in high.items())
+            raise InputError(f"camera {name!r}: radial6 with {terms}: Kalibr's radtan "
+                             "has k1, k2 only; use --format json")
+        return {"camera_model": "pinhole", "intrinsics": pin, "distortion_model": "radtan",
+                "distortion_coeffs": [p["k1"], p["k2"], 0.0, 0.0]}
+    if model == "Cal3Fisheye":
+        return {"camera_model": "pinhole", "intrinsics": pin, "distortion_model": "equidistant",
+                "distortion_coeffs": [p["k1"], p["k2"], p["k3"], p["k4"]]}
+    if model == "Cal3Unified":
+        return {"camera_model": "omni", "intrinsics": [p["xi"]] + pin,
+                "distortion_model": "radtan",
+                "distortion_coeffs": [p["k1"], p["k2"], p["p1"], p["p2"]]}
+    raise InputError(f"camera {name!r}: model {model!r} has no Kalibr export; use --format json")
+
+
+def _skew(t: np.ndarray) -> np.ndarray:
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
+def stereo_pair(K1: np.ndarray, K2: np.ndarray, c2_T_c1: np.ndarray) -> dict[str, np.ndarray]:
+    """``R, T, E, F`` as ``cv2.stereoCalibrate`` returns them for camera 1 -> camera 2."""
+    R, T = c2_T_c1[:3, :3], c2_T_c1[:3, 3]
+    E = _skew(T) @ R
+    F = np.linalg.inv(K2).T @ E @ np.linalg.inv(K1)
+    if abs(F[2, 2]) > 0:
+        F = F / F[2, 2]
+    return {"R": R.copy(), "T": T.reshape(3, 1).copy(), "E": E, "F": F}
+
+
+# ---------------------------------------------------------------------------- export
+@dataclass
+class Export:
+    """Everything the writers need, from one calibration.json."""
+
+    cal: dict
+    cameras: list[str]
+    groups: dict[str, list[str]]  # rigid root -> cameras (setup order)
+    root_T: dict[str, np.ndarray]  # camera -> rigid-root_T_camera
+    blocked: dict[str, str]  # camera -> why its group stops where it does
+    notes: list[str]
+
+    def pairs(self) -> list[tuple[str, str]]:
+        return [(a, b) for g in self.groups.values() for i, a in enumerate(g) for b in g[i + 1 :]]
+
+    def c2_T_c1(self, c1: str, c2: str) -> np.ndarray:
+        return np.linalg.inv(self.root_T[c2]) @ self.root_T[c1]
+
+
+def build_export(cal: dict, setup=None) -> Export:
+    """Group the cameras into rigidly linked sets (see the module docstring)."""
+    if setup is not None and cal.get("variant", "base") not in ("base", None):
+        setup = setup.with_variant(cal["variant"])
+    cameras = list(cal["cameras"])
+    groups: dict[str, list[str]] = {}
+    root_T, blocked = {}, {}
+    for name in cameras:
+        frame = cal["cameras"][name].get("frame", name)
+        root, T, why = _rigid_root(cal, frame, setup)
+        groups.setdefault(root, []).append(name)
+        root_T[name] = T
+        blocked[name] = why
+    notes = []
+    if len(groups) > 1:
+        notes.append(f"{len(groups)} sets of rigidly linked cameras; cameras in different "
+                     "sets get no R, T")
+        for root, g in groups.items():
+            who = f"camera {g[0]}" if len(g) == 1 else f"cameras {', '.join(g)}"
+            if root == "world":
+                notes.append(f"{who}: rigid/fixed joints up to the world")
+            else:
+                notes.append(f"{who}: rigid/fixed joints up to frame {root!r}, which the "
+                             f"{blocked[g[0]]} moves against the rest")
+    return Export(cal, cameras, groups, root_T, blocked, notes)
+
+
+def _fs_key(name: str, i: int) -> str:
+    return name if _IDENT.match(name) and name not in ("cameras", "pairs") else f"camera_{i}"
+
+
+def write_opencv(ex: Export, path: Path) -> None:
+    import cv2
+
+    cal = ex.cal
+    models = {n: _cam_params(cal, n) for n in ex.cameras}
+    dists = {n: opencv_distortion(n, m, p) for n, (m, p, _) in models.items()}
+    keys = {n: _fs_key(n, i) for i, n in enumerate(ex.cameras)}
+    tmp = path.with_name(f".{path.name}.tmp.yaml")
+    fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
+    try:
+        fs.write("format", "slrigid-export-opencv/1")
+        fs.write("setup", str(cal.get("setup", "")))
+        fs.write("variant", str(cal.get("variant", "base")))
+        fs.write("unit", str(cal.get("unit", "")))
+        fs.startWriteStruct("cameras", cv2.FileNode_SEQ)
+        for n in ex.cameras:
+            fs.write("", keys[n])
+        fs.endWriteStruct()
+        for n in ex.cameras:
+            model, p, (w, h) = models[n]
+            fs.startWriteStruct(keys[n], cv2.FileNode_MAP)
+            fs.write("name", n)
+            fs.write("model", model)
+            fs.write("image_width", w)
+            fs.write("image_height", h)
+            fs.write("camera_matrix", camera_matrix(p))
+            fs.write("distortion_model", dists[n][0])
+            fs.write("distortion_coefficients", dists[n][1].reshape(1, -1))
+            if dists[n][0] == "fisheye":
+                fs.write("fisheye_alpha", p.get("s", 0.0) / p["fx"])
+            fs.endWriteStruct()
+        fs.startWriteStruct("pairs", cv2.FileNode_SEQ)
+        for a, b in ex.pairs():
+            fs.write("", f"stereo_{keys[a]}_{keys[b]}")
+        fs.endWriteStruct()
+        for a, b in ex.pairs():
+            st = stereo_pair(camera_matrix(models[a][1]), camera_matrix(models[b][1]),
+                             ex.c2_T_c1(a, b))
+            fs.startWriteStruct(f"stereo_{keys[a]}_{keys[b]}", cv2.FileNode_MAP)
+            fs.write("camera1", keys[a])
+            fs.write("camera2", keys[b])
+            for k in ("R", "T", "E", "F"):
+                fs.write(k, st[k])
+            fs.endWriteStruct()
+    finally:
+        fs.release()
+    os.replace(tmp, path)
+
+
+def _metres_per_unit(cal: dict, unit_scale: float | None) -> float:
+    if unit_scale is not None:
+        return unit_scale
+    unit = str(cal.get("unit", "")).strip().lower()
+    if unit not in METRES_PER_UNIT:
+        raise InputError(f"{cal['_file']}: unit {cal.get('unit')!r} is not one slrigid knows "
+                         "in metres (Kalibr wants metres): pass --unit-scale METRES_PER_UNIT")
+    return METRES_PER_UNIT[unit]
+
+
+def kalibr_chains(ex: Export, unit_scale: float | None = None) -> list[tuple[list[str], dict]]:
+    """One camchain (cameras, YAML dict) per rigidly linked set, in setup order."""
+    scale = _metres_per_unit(ex.cal, unit_scale)
+    out = []
+    for g in ex.groups.values():
+        chain: dict[str, Any] = {}
+        for i, n in enumerate(g):
+            model, p, (w, h) = _cam_params(ex.cal, n)
+            entry: dict[str, Any] = {}
+            if i > 0:
+                T = ex.c2_T_c1(g[i - 1], n).copy()
+                T[:3, 3] *= scale
+                entry["T_cn_cnm1"] = T.tolist()
+            entry.update(kalibr_camera(n, model, p))
+            entry["resolution"] = [w, h]
+            entry["cam_overlaps"] = [j for j in range(len(g)) if j != i]
+            entry["rostopic"] = f"/{n}/image_raw"
+            chain[f"cam{i}"] = entry
+        out.append((g, chain))
+    return out
+
+
+def export_json(ex: Export) -> dict:
+    cal = ex.cal
+    cams = {}
+    for n in ex.cameras:
+        model, p, (w, h) = _cam_params(cal, n)
+        d: dict[str, Any] = {"model": model, "image_size": [w, h], "intrinsics": p,
+                             "camera_matrix": camera_matrix(p).tolist()}
+        try:
+            dm, coef = opencv_distortion(n, model, p)
+            d["opencv"] = {"distortion_model": dm, "distortion_coefficients": coef.tolist()}
+        except InputError as e:
+            d["opencv"] = {"refused": str(e)}
+        cams[n] = d
+    pairs = []
+    for a, b in ex.pairs():
+        st = stereo_pair(camera_matrix(_cam_params(cal, a)[1]),
+                         camera_matrix(_cam_params(cal, b)[1]), ex.c2_T_c1(a, b))
+        pairs.append({"camera1": a, "camera2": b,
+                      **{k: np.asarray(v).tolist() for k, v in st.items()}})
+    groups = [{"root": root, "cameras": {n: {"R": ex.root_T[n][:3, :3].tolist(),
+                                             "t": ex.root_T[n][:3, 3].tolist()} for n in g}}
+              for root, g in ex.groups.items()]
+    return {"format": "slrigid-export/1", "setup": cal.get("setup"),
+            "variant": cal.get("variant"), "unit": cal.get("unit"), "cameras": cams,
+            "rigid_groups": groups, "pairs": pairs, "notes": ex.notes,
+            "conventions": "R, T: x2 = R x1 + T (camera1 -> camera2, cv2.stereoCalibrate); "
+                           "rigid_groups: root_T_camera; pixel (0,0) = centre of the top-left "
+                           "pixel"}
+
+
+def _recorded_setup(cal: dict):
+    """The setup that ``slrigid calibrate`` recorded in ``inputs`` if it is unchanged, else
+    None (the reason is kept in ``cal["_setup_note"]`` for the error message)."""
+    import hashlib
+
+    from .readers import load_setup
+
+    inp = cal.get("inputs")
+    path = inp.get("setup") if isinstance(inp, dict) else None
+    if not isinstance(path, str):
+        return None
+    if not os.path.isfile(path):
+        cal["_setup_note"] = f" (its recorded setup {path} is gone)"
+        return None
+    with open(path, "rb") as fh:
+        digest = hashlib.sha256(fh.read()).hexdigest()
+    if inp.get("setup_sha256") not in (None, digest):
+        cal["_setup_note"] = f" (its recorded setup {path} has changed since)"
+        return None
+    try:
+        setup = load_setup(path)
+    except InputError as e:
+        cal["_setup_note"] = f" (its recorded setup does not load: {e})"
+        return None
+    if setup.name != cal.get("setup"):
+        cal["_setup_note"] = f" (its recorded setup {path} is of rig {setup.name!r})"
+        return None
+    return setup
+
+
+def write_export(outdir: str | os.PathLike, fmt: str, *, output: str | None = None,
+                 setup_path: str | None = None, force: bool = False,
+                 unit_scale: float | None = None) -> tuple[list[Path], Export]:
+    """Export ``outdir/calibration.json``; returns the files written and the Export."""
+    from ..cli import write_json_atomic
+
+    if fmt not in FORMATS:
+        raise InputError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
+    outdir = Path(outdir)
+    if not outdir.is_dir():
+        raise InputError(f"{outdir}: not a folder (expected the -o folder of slrigid calibrate)")
+    cal = load_calibration(outdir / "calibration.json")
+    setup = None
+    if setup_path is not None:
+        from .readers import load_setup
+
+        setup = load_setup(setup_path)
+        if setup.name != cal.get("setup"):
+            raise InputError(f"--setup {setup_path}: setup {setup.name!r}, but calibration.json "
+                             f"was made from {cal.get('setup')!r}")
+    if setup is None:
+        setup = _recorded_setup(cal)
+    ex = build_export(cal, setup)
+    target = Path(output) if output else outdir / FORMATS[fmt]
+    if fmt == "kalibr":
+        chains = kalibr_chains(ex, unit_scale)
+        if len(chains) == 1:
+            files = [(target, chains[0][1])]
+        else:
+            files = [(target.with_name(f"{target.stem}-{g[0]}{target.suffix}"), c)
+                     for g, c in chains]
+    else:
+        files = [(target, None)]
+    existing = [str(p) for p, _ in files if p.exists()]
+    if existing and not force:
+        raise InputError(f"{', '.join(existing)}: exists; use --force to overwrite")
+    for p, _ in files:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    if fmt == "opencv":
+        write_opencv(ex, target)
+    elif fmt == "json":
+        write_json_atomic(target, export_json(ex))
+    else:
+        import yaml
+
+        for p, chain in files:
+            p.write_text(yaml.safe_dump(chain, sort_keys=False, default_flow_style=None),
+                         encoding="utf-8")
+    return [p for p, _ in files], ex
+
+
+# ------------------------------------------------------------------------------- CLI
+def add_parser(sub) -> None:
+    """The ``slrigid export`` subcommand (called by slrigid.cli.build_parser)."""
+    e = sub.add_parser("export", help="export OUTDIR/calibration.json to OpenCV, Kalibr or JSON",
+                       description="Export the calibration of `slrigid calibrate -o OUTDIR` "
+                       "(see docs/export.md).")
+    e.add_argument("outdir", metavar="OUTDIR", help="folder holding calibration.json")
+    e.add_argument("--format", required=True, choices=tuple(FORMATS),
+                   help="opencv (FileStorage YAML), kalibr (camchain.yaml) or json")
+    e.add_argument("-o", "--output", default=None, metavar="FILE",
+                   help="file to write (default OUTDIR/" + ", ".join(
+                       f"{v} for {k}" for k, v in FORMATS.items()) + ")")
+    e.add_argument("--setup", default=None, metavar="SETUP",
+                   help="the setup.yaml, for fixed joints between cameras (calibration.json "
+                   "does not hold fixed poses); default: the setup recorded by calibrate, "
+                   "if unchanged")
+    e.add_argument("--unit-scale", type=float, default=None, metavar="METRES_PER_UNIT",
+                   help="kalibr: metres per length unit when the unit is not m/cm/mm/inch/ft")
+    e.add_argument("--force", action="store_true", help="overwrite existing output files")
+    e.set_defaults(func=cmd_export)
+
+
+def cmd_export(args) -> int:
+    """Run ``slrigid export``."""
+    if args.unit_scale is not None and not (math.isfinite(args.unit_scale)
+                                            and args.unit_scale > 0):
+        raise InputError(f"--unit-scale {args.unit_scale}: expected a positive number")
+    files, ex = write_export(args.outdir, args.format, output=args.output,
+                             setup_path=args.setup, force=args.force,
+                             unit_scale=args.unit_scale)
+    print(f"slrigid export: {len(ex.cameras)} cameras, {len(ex.pairs())} rigidly linked pairs")
+    for n in ex.notes:
+        print(f"  note: {n}")
+    for p in files:
+        print(f"  wrote {p}")
+    return 0

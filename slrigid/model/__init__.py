@@ -1,0 +1,2 @@
+"""Model layer: the rig (setup, observations), its kinematics, the problem's variables and
+chains, size limits."""
