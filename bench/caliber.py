@@ -42,11 +42,13 @@ def _init_only(setup, obs, variant):
 
 def _lm_only(result):
     """LM alone from the same initial values, graph (pins included) and parameters."""
-    from slrigid.solve.attempt import SolveOptions, _run_lm, to_gtsam_values
+    from slrigid.graph.build import to_gtsam_values
+    from slrigid.solve.attempt import run_lm
+    from slrigid.solve.options import SolveOptions
 
     o = SolveOptions()  # calibrate's LM settings (damping, lambda update, tolerances)
     vals = to_gtsam_values(result.problem, result.initial)
-    return _run_lm(result.graph, vals, o, o.diagonal_damping)[1]
+    return run_lm(result.graph, vals, o, o.diagonal_damping)[1]
 
 
 def run(repeats: int = 5, datasets=None) -> dict:

@@ -20,7 +20,8 @@ import statistics
 from pathlib import Path
 
 from slrigid import load_observations, load_setup
-from slrigid.solve.attempt import SolveOptions, calibrate
+from slrigid.driver import calibrate
+from slrigid.solve.options import SolveOptions
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "datasets" / "caliber"

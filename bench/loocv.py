@@ -35,7 +35,7 @@ import slrigid
 from slrigid.analysis.compare import compare
 from slrigid.analysis.loocv import loocv
 from slrigid.io.readers import observations_from_dict, setup_from_dict, setup_to_dict, write_setup
-from slrigid.solve.attempt import SolveOptions
+from slrigid.solve.options import SolveOptions
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "caliber"
 OPTS = SolveOptions(max_iterations=1000)

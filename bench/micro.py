@@ -30,9 +30,9 @@ def _best(f, number):
 def factor():
     import slrigid
     from slrigid.factors import reprojection as R
+    from slrigid.graph.build import to_gtsam_values
     from slrigid.init.initialize import initial_values
     from slrigid.model.problem import Problem
-    from slrigid.solve.attempt import to_gtsam_values
 
     for name in ("stereo_pair", "spherical_gantry", "two_arm_gantry", "ladybug"):
         d = SHARED / name
@@ -81,10 +81,10 @@ def blas():
 def solvers():
     import gtsam
 
+    from slrigid.graph.build import build_graph, to_gtsam_values
     from slrigid.graph.gauge import analyse_gauge
     from slrigid.model.problem import Problem
     from slrigid.sim.truth import perturb, values_from_truth
-    from slrigid.solve.attempt import build_graph, to_gtsam_values
 
     from .rigs import gantry_chain, load, rigid_rig
 
@@ -131,7 +131,7 @@ def lm():
     import gtsam
 
     import slrigid
-    from slrigid.solve.attempt import to_gtsam_values
+    from slrigid.graph.build import to_gtsam_values
 
     cases = [("stereo_pair", None), ("spherical_gantry", None),
              ("two_arm_gantry", "perpendicular_both"), ("ladybug", None), ("two_arm_gantry", None),

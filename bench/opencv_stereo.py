@@ -133,7 +133,7 @@ def run(repeats: int = 7, quick: bool = False) -> dict:
 
     import slrigid
     from slrigid.io.readers import observations_from_dict, setup_from_dict
-    from slrigid.solve.attempt import SolveOptions
+    from slrigid.solve.options import SolveOptions
 
     rows = []
     for label, rig in cases(quick):

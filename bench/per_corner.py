@@ -16,10 +16,10 @@ import gtsam
 
 import slrigid
 from slrigid.factors.reprojection import make_reprojection_factor
+from slrigid.graph.build import to_gtsam_values
 from slrigid.graph.gauge import analyse_gauge
 from slrigid.init.initialize import initial_values, scene_size
 from slrigid.model.problem import Problem
-from slrigid.solve.attempt import to_gtsam_values
 
 
 def solve(problem, init, per_corner: bool):
@@ -32,7 +32,7 @@ def solve(problem, init, per_corner: bool):
                 graph.add(make_reprojection_factor(s))
         else:
             graph.add(make_reprojection_factor(spec))
-    from slrigid.solve.attempt import build_graph
+    from slrigid.graph.build import build_graph
 
     extra, _ = build_graph(problem, init, analyse_gauge(problem, init, scene_size(problem)))
     for i in range(len(problem.refs), extra.size()):

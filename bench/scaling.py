@@ -72,12 +72,14 @@ def one(kind: str, a: int, b: int, repeats: int, init_hints: bool, timeout_init:
                rms=r.residuals["all"]["rms_px_per_coordinate"])
     out["per_iteration_s"] = out["lm_s"] / max(out["iterations"], 1)
     # LM alone, CPU-timed: the same graph (pins included), values and parameters as calibrate
-    from slrigid.solve.attempt import SolveOptions, _run_lm, to_gtsam_values
+    from slrigid.graph.build import to_gtsam_values
+    from slrigid.solve.attempt import run_lm
+    from slrigid.solve.options import SolveOptions
 
     o = SolveOptions()  # calibrate's LM settings (damping, lambda update, tolerances)
     vals = to_gtsam_values(r.problem, init)
     c0 = time.process_time()
-    _, lm_iterations, *_ = _run_lm(r.graph, vals, o, o.diagonal_damping)
+    _, lm_iterations, *_ = run_lm(r.graph, vals, o, o.diagonal_damping)
     out["lm_cpu_s"] = time.process_time() - c0
     out["lm_cpu_iterations"] = int(lm_iterations)
     out["per_iteration_cpu_s"] = out["lm_cpu_s"] / max(lm_iterations, 1)

@@ -165,9 +165,10 @@ def _batch_callback(specs, keys, kinds, this, values, H):
     return e
 
 
-def make_batch_factor(specs: list[ReprojectionSpec], gtsam=None):
+def make_batch_factor(specs: list[ReprojectionSpec], sigma: float = 1.0, gtsam=None):
     """One ``gtsam.CustomFactor`` for several images of one camera (see ``batch_residual``):
-    the same least-squares terms as one ``make_reprojection_factor`` per image."""
+    the same least-squares terms as one ``make_reprojection_factor`` per image, with
+    isotropic corner noise ``sigma`` [px]."""
     if gtsam is None:
         import gtsam
     keys = batch_keys(specs)
@@ -175,7 +176,7 @@ def make_batch_factor(specs: list[ReprojectionSpec], gtsam=None):
     for sp in specs:
         kinds.update(sp.key_kinds)
     m = 2 * sum(len(sp.image_points) for sp in specs)
-    noise = gtsam.noiseModel.Isotropic.Sigma(m, 1.0)
+    noise = gtsam.noiseModel.Isotropic.Sigma(m, sigma)
     return gtsam.CustomFactor(noise, keys, partial(_batch_callback, specs, keys, kinds))
 
 

@@ -1,4 +1,5 @@
-"""Reading slrigid variables out of ``gtsam.Values`` by kind (one place for the type switch)."""
+"""Factors layer: slrigid variables into and out of ``gtsam.Values`` by kind (one place for the
+type switch)."""
 
 from __future__ import annotations
 
@@ -18,3 +19,17 @@ def read_value(values, key: int, kind: str):
     if kind == VECTOR:
         return np.asarray(values.atVector(key), dtype=float)
     raise ValueError(f"unknown variable kind {kind!r}")
+
+
+def insert_value(values, key: int, kind: str, x) -> None:
+    """Insert a numpy value into gtsam.Values as the variable kind wants."""
+    import gtsam
+
+    if kind == POSE:
+        values.insert(key, gtsam.Pose3(np.asarray(x, float)))
+    elif kind == SCALAR:
+        values.insert(key, float(x))
+    elif kind == CAL3DS2:
+        values.insert(key, gtsam.Cal3DS2(np.asarray(x, float)))
+    else:
+        values.insert(key, np.asarray(x, float))

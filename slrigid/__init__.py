@@ -6,7 +6,7 @@ Python API::
     setup = slrigid.load_setup("data/stereo_pair/setup.yaml")
     obs = slrigid.load_observations("data/stereo_pair/observations.json", setup)
     result = slrigid.calibrate(setup, obs)
-    result.to_dict()            # the content of calibration.json
+    slrigid.calibration_dict(result)   # the content of calibration.json
 
 Conventions: docs/conventions.md.
 """
@@ -48,10 +48,19 @@ def load_observations(path, setup=None):
 
 
 def calibrate(setup, observations, variant=None, **options):
-    """Solve a rig; returns a :class:`slrigid.solve.CalibrationResult`."""
-    from .solve.attempt import calibrate as _f
+    """Solve a rig (``slrigid.driver.calibrate``); returns a
+    :class:`slrigid.solve.result.CalibrationResult`."""
+    from .driver import calibrate as _f
 
     return _f(setup, observations, variant=variant, **options)
+
+
+def calibration_dict(result, sigma=None):
+    """The content of calibration.json for a result of :func:`calibrate`, uncertainty block
+    included (``sigma`` [px]: the corner noise, estimated from the residuals when None)."""
+    from .analysis.uncertainty import calibration_dict as _f
+
+    return _f(result, sigma)
 
 
 __all__ = [
@@ -61,6 +70,7 @@ __all__ = [
     "SolveError",
     "UndeterminedError",
     "calibrate",
+    "calibration_dict",
     "load_observations",
     "load_setup",
 ]

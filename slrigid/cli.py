@@ -7,31 +7,12 @@ Exit codes: 0 success; 1 the solve failed (did not converge, diverged, non-finit
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 from .errors import InputError, SlrigidError, SolveError
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write JSON to ``path`` via a temporary file in the same folder and a rename."""
-    path = Path(path)
-    text = json.dumps(data, indent=1, allow_nan=False)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+from .io.atomic import write_json_atomic
 
 
 def prepare_outdir(outdir: str, files: list[str], force: bool) -> Path:
@@ -49,19 +30,21 @@ def prepare_outdir(outdir: str, files: list[str], force: bool) -> Path:
 
 
 def cmd_calibrate(args) -> int:
-    from . import calibrate, load_observations, load_setup
     from .analysis.report import check_sigma, input_record
+    from .analysis.uncertainty import calibration_dict
+    from .driver import calibrate
+    from .io.readers import load_observations, load_setup
 
     check_sigma(args.sigma)
     out = prepare_outdir(args.output, ["calibration.json"], args.force)
     setup = load_setup(args.setup)
     obs = load_observations(args.observations, setup)
-    from .solve.attempt import SolveOptions
+    from .solve.options import SolveOptions
 
     opts = SolveOptions(loss=args.loss, reject=args.reject,
                         max_iterations=args.max_iterations, init=args.init)
     result = calibrate(setup, obs, variant=args.variant, options=opts)
-    cal = result.to_dict(sigma=args.sigma)
+    cal = calibration_dict(result, sigma=args.sigma)
     cal["inputs"] = input_record(args)  # what `slrigid report` re-solves
     write_json_atomic(out / "calibration.json", cal)
     print(result.summary())
@@ -70,8 +53,8 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_check(args) -> int:
-    from . import load_observations, load_setup
     from .analysis.check import check
+    from .io.readers import load_observations, load_setup
 
     setup = load_setup(args.setup)
     obs = load_observations(args.observations, setup)
@@ -98,7 +81,7 @@ def cmd_synth(args) -> int:
 
 
 def _loocv_kwargs(args) -> dict:
-    from .solve.attempt import SolveOptions
+    from .solve.options import SolveOptions
 
     return {"method": args.method, "jobs": args.jobs, "scheduler": args.scheduler,
             "from_scratch": args.from_scratch, "progress": False if args.quiet else None,
@@ -106,8 +89,8 @@ def _loocv_kwargs(args) -> dict:
 
 
 def cmd_loocv(args) -> int:
-    from . import load_observations, load_setup
     from .analysis.loocv import loocv
+    from .io.readers import load_observations, load_setup
 
     out = prepare_outdir(args.output, ["loocv.json"], args.force)
     setup = load_setup(args.setup)
@@ -120,8 +103,8 @@ def cmd_loocv(args) -> int:
 
 
 def cmd_compare(args) -> int:
-    from . import load_observations, load_setup
     from .analysis.compare import compare
+    from .io.readers import load_observations, load_setup
 
     files = ["compare.json", "compare.md", "compare.png"]
     out = prepare_outdir(args.output, files, args.force)

@@ -1,210 +1,259 @@
-"""Robust solving: per-corner M-estimators and iterative outlier rejection.
+"""driver layer: ``calibrate``, the one driver that owns every re-solve of a rig.
 
-Losses (``SolveOptions(loss="huber:1.5")``, CLI ``--loss huber:1.5``)
---------------------------------------------------------------------
-``huber:K`` and ``cauchy:K`` are GTSAM's ``noiseModel.mEstimator.Huber`` / ``Cauchy`` with
-threshold ``K`` [px], applied **per corner** to the Euclidean length ``s`` of the corner's
-2-D residual (sigma 1 px): the cost is ``sum_j rho(s_j)``, exactly the cost of one GTSAM
-factor per corner with ``noiseModel.Robust.Create(mEstimator, Isotropic.Sigma(2, 1))``.
+It reads top to bottom:
 
-A per-image factor with a GTSAM robust noise model would give one weight to all corners
-of an image (from the norm of the image's stacked residual), so one bad corner would
-down-weight its whole image and the good corners with it. slrigid keeps one factor per
-image (40x faster than one factor per corner, BENCHMARKS.md) and robustifies inside it:
-the factor returns ``r_j = g(s_j) e_j`` with ``g(s) = sqrt(2 rho(s)) / s`` so that
-``0.5 |r_j|^2 = rho(s_j)``, and the exact Jacobian of ``r_j``,
-``g J_j + (g'(s)/s) e_j (e_j^T J_j)``. Its gradient is the M-estimator's exact gradient
-``rho'(s)/s J^T e``; its Gauss-Newton matrix is positive semi-definite (no Triggs
-correction needed). ``huber:K:image`` selects the one-weight-per-image variant
-(``gtsam.noiseModel.Robust`` on the per-image factor) for comparison.
+1. :func:`calibrate` parses the loss and picks the route: outlier rejection rounds
+   (``options.reject``), a robust loss (a Huber warm start for a redescending Cauchy loss,
+   one retry with the other LM damping on a hard failure), or the plain solve with
+   restarts.
+2. :func:`_solve` is one solve with its verdict: build the problem, find the initial values
+   (:func:`_initial_values`: the file's hints, the corners, or the staged start of
+   non-Cal3DS2 lenses), run one LM attempt (``solve.attempt.solve_once``), judge it
+   (``solve.verdicts.judge``: a typed :class:`~slrigid.solve.verdicts.Verdict`), then accept
+   it, restart (:func:`_restarts`) or raise.
+3. :func:`_restarts`: when a solve failed or looks like a local minimum, the same start with
+   the other LM damping, then the kinematic estimate from the corners alone (Zhang + PnP,
+   ``init="corners"``; from the file's hints if the first start was that), then the corners
+   with a pinhole start (``distortion_start=False``). A restart that passes replaces the
+   first result; two converged results that agree (relative error difference below
+   :data:`AGREE_REL`) but still look suspicious are accepted with a warning (the excess is
+   in the data: outliers, or a model that does not fit); so is the lower of two suspicious
+   optima from independent starts within :data:`NEAR_REL` of each other. When nothing
+   converges to an acceptable optimum the reason and the last state are raised.
 
-Cauchy's cost is not convex: a Cauchy solve from scratch (no ``initial``) starts at the
-Huber optimum with the same threshold (a note in the output says so).
+Outlier rejection (``SolveOptions(reject=4.0)``, CLI ``--reject [K]``), like mrcal's: solve;
+estimate the per-coordinate residual sigma robustly (``1.4826 * median |e|`` over the
+coordinates of the corners currently kept); reject every corner whose residual distance
+exceeds ``K`` sigma; re-solve from the previous optimum on the kept corners; repeat until the
+set of rejected corners does not change (each round re-tests every corner, so a corner
+wrongly rejected early comes back). Under Gaussian noise a corner passes ``K`` sigma with
+probability ``exp(-K^2 / 2)`` (3.4e-4 at the default K = 4); sigma has a floor of
+:data:`MIN_SIGMA` px, so noiseless synthetic data keep every corner. An image left with fewer
+than ``MIN_CORNERS`` corners is dropped as a whole. The result lists every rejected corner
+(``CalibrationResult.rejected``). See docs/robust.md.
 
-Outlier rejection (``SolveOptions(reject=4.0)``, CLI ``--reject [K]``)
---------------------------------------------------------------------
-Like mrcal's: solve; estimate the per-coordinate residual sigma robustly
-(``1.4826 * median |e|`` over the coordinates of the corners currently kept); reject
-every corner whose residual distance exceeds ``K`` sigma; re-solve from the previous
-optimum on the kept corners; repeat until the set of rejected corners does not change
-(each round re-tests every corner, so a corner wrongly rejected early comes back).
-Under Gaussian noise a corner passes ``K`` sigma with probability ``exp(-K^2 / 2)``
-(3.4e-4 at the default K = 4); sigma has a floor of 1e-3 px, so noiseless synthetic data
-keep every corner. An image left with fewer than 4 corners is dropped as a
-whole. The result lists every rejected corner (``CalibrationResult.rejected``,
-``calibration.json`` key ``rejected``). See docs/robust.md.
+Nothing here parses a message: attempts and verdicts are typed values, and a
+``SolveError`` carries its ``reason`` apart from the solver's last state.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
-from functools import partial
+import time
 
 import numpy as np
 
-from .errors import InputError, SolveError
-from .factors.reprojection import ReprojectionSpec, read_vals, reprojection_residual
+from .errors import InputError, SolveError, UndeterminedError
+from .factors.lens import from_cal3ds2
+from .factors.reprojection import reprojection_residual
+from .factors.robust import Loss, parse_loss, redescending
+from .init.initialize import group_hint, initial_values
+from .io.readers import check_consistency
+from .model.limits import check_memory
+from .model.problem import MIN_CORNERS, Problem
+from .model.setup import MODEL_PARAMS, Observations, Setup
+from .solve.attempt import solve_once
+from .solve.options import SolveOptions
+from .solve.result import CalibrationResult
+from .solve.verdicts import Verdict, judge, state
+from .stats import robust_sigma
 
-LOSSES = ("huber", "cauchy")
-MAD_TO_SIGMA = 1.4826  # sigma of a normal distribution / its median absolute deviation
-MIN_CORNERS = 4  # an image keeping fewer corners is dropped
-MIN_SIGMA = 1e-3  # [px] floor of the robust sigma: noiseless synthetic data keep every corner
-
-
-@dataclass(frozen=True)
-class Loss:
-    """A per-corner (or per-image) M-estimator with threshold ``scale`` [px]."""
-
-    kind: str
-    scale: float
-    per: str = "corner"  # "corner" or "image"
-
-    def __str__(self) -> str:
-        tail = ":image" if self.per == "image" else ""
-        return f"{self.kind}:{self.scale:g}{tail}"
-
-    # ------------------------------------------------------------ the functions
-    def rho(self, s: np.ndarray) -> np.ndarray:
-        """GTSAM's ``mEstimator.loss`` of residual lengths ``s`` >= 0 [px]."""
-        s = np.asarray(s, dtype=float)
-        k = self.scale
-        if self.kind == "huber":
-            return np.where(s <= k, 0.5 * s * s, k * s - 0.5 * k * k)
-        return 0.5 * k * k * np.log1p((s / k) ** 2)
-
-    def weight(self, s: np.ndarray) -> np.ndarray:
-        """GTSAM's ``mEstimator.weight``: ``rho'(s) / s``."""
-        s = np.asarray(s, dtype=float)
-        k = self.scale
-        if self.kind == "huber":
-            return np.where(s <= k, 1.0, k / np.maximum(s, k))
-        return k * k / (k * k + s * s)
-
-    def g_h(self, s: np.ndarray):
-        """``g(s) = sqrt(2 rho(s)) / s`` and ``h(s) = g'(s) / s`` (finite limits at 0)."""
-        s = np.asarray(s, dtype=float)
-        k = self.scale
-        if self.kind == "huber":
-            out = s > k
-            ss = np.where(out, s, 2.0 * k)  # any value > k where unused
-            q = np.sqrt(2.0 * k * ss - k * k)
-            g = np.where(out, q / ss, 1.0)
-            h = np.where(out, -k * (ss - k) / (ss**3 * q), 0.0)
-            return g, h
-        u = (s / k) ** 2
-        small = u < 1e-4
-        us = np.where(small, 1.0, u)
-        L = np.log1p(us)
-        g = np.where(small, 1.0 - u / 4.0, k * np.sqrt(L) / np.where(small, 1.0, s))
-        # h = (rho' s - 2 rho) / (s^3 sqrt(2 rho)), rho' s - 2 rho = k^2 (u/(1+u) - log1p(u))
-        num = k * k * (us / (1.0 + us) - L)
-        den = np.where(small, 1.0, s) ** 3 * k * np.sqrt(L)
-        h = np.where(small, (-0.5 + (2.0 / 3.0) * u) / (k * k), num / den)
-        return g, h
-
-    def gtsam_mestimator(self):
-        import gtsam
-
-        m = gtsam.noiseModel.mEstimator
-        return (m.Huber if self.kind == "huber" else m.Cauchy).Create(self.scale)
+AGREE_REL = 1e-6  #: two final errors this close (relative) are the same optimum
+#: two suspect optima from independent starts whose errors are this close (relative) are
+#: minima of a model that does not fit, not a bad start (a bad start's local minimum is
+#: 2-10x the optimum's error): the lower is kept, with a warning
+NEAR_REL = 1e-2
+MIN_SIGMA = 1e-3  #: [px] floor of the rejection's robust sigma: noiseless data keep every corner
+MAX_REJECTION_ROUNDS = 10
 
 
-def parse_loss(spec) -> Loss | None:
-    """``None``/``"none"``/``"l2"`` -> None; ``"huber:1.5"``, ``"cauchy:2"``, ``"huber:1.5:image"``.
+# ---------------------------------------------------------------------- the entry point
+def calibrate(
+    setup: Setup,
+    observations: Observations,
+    variant: str | None = None,
+    *,
+    initial: dict | None = None,
+    gauge_at: dict | None = None,
+    options: SolveOptions | None = None,
+) -> CalibrationResult:
+    """Solve every unknown of a rig by Levenberg-Marquardt on the reprojection error.
+
+    Parameters
+    ----------
+    setup, observations
+        As read by ``slrigid.load_setup`` / ``slrigid.load_observations``.
+    variant : str, optional
+        Name of a rigidity variant of the setup (``setup.variants``).
+    initial : dict, optional
+        ``key -> numpy value`` initial values (see ``Problem.variables``); by default they
+        come from the hints in the observations file, else from the corners.
+    gauge_at : dict, optional
+        Values at which the gauge pins are centred (default: the initial values). Tests
+        pass the truth so that a noiseless solve must land exactly on it.
+    options : SolveOptions, optional
 
     Raises
     ------
     InputError
-        Naming the bad part.
+        Bad or insufficient input (CLI exit 2); ``UndeterminedError`` when the data cannot
+        fix some unknown.
+    SolveError
+        The solve did not converge or produced non-finite values (CLI exit 1).
     """
-    if spec is None or isinstance(spec, Loss):
-        return spec
-    text = str(spec).strip()
-    if text.lower() in ("", "none", "l2", "squared"):
+    opts = options or SolveOptions()
+    loss = parse_loss(opts.loss)
+    if opts.reject is not None:
+        return _with_rejection(setup, observations, variant, initial, gauge_at, opts, loss)
+    if loss is not None and (opts.restart or (initial is None and redescending(loss))):
+        return _robust(setup, observations, variant, initial, gauge_at, opts, loss)
+    return _solve(setup, observations, variant, initial, gauge_at, opts, loss, warn_as=None)
+
+
+# ---------------------------------------------------------------------- one solve
+def _solve(setup: Setup, observations: Observations, variant: str | None, initial: dict | None,
+           gauge_at: dict | None, opts: SolveOptions, loss: Loss | None, *,
+           warn_as: Loss | None) -> CalibrationResult:
+    """One solve and its verdict: accepted, restarted (``opts.restart``), or raised.
+
+    ``warn_as``: the loss by which a suspected local minimum, returned as it is, is
+    explained (the robust routes); None for the plain warning."""
+    result, verdict, attempt_deferred = _attempt(setup, observations, variant, initial,
+                                                 gauge_at, opts, loss)
+    if verdict.accepted:
+        return result
+    if not opts.restart:
+        if verdict.failed:
+            raise _failure(result, verdict.failed)
+        result.warnings.append(_suspect_warning(verdict.suspect, warn_as))
+        return result
+    return _restarts(result, verdict, attempt_deferred, setup, observations, variant, initial,
+                     gauge_at, opts, loss)
+
+
+def _attempt(setup, observations, variant, initial, gauge_at, opts, loss):
+    """Problem, initial values, one LM attempt and its verdict:
+    ``(result, verdict, the rank refusal deferred at the initial values or None)``."""
+    s = setup.with_variant(variant)
+    check_consistency(s, observations)
+    started = time.perf_counter()
+    problem = Problem.build(s, observations)
+    check_memory(problem)  # refuse up front what would not fit (slrigid.model.limits)
+    stages = {"problem": time.perf_counter() - started}
+    if initial is None:
+        init, init_notes = _initial_values(problem, opts, stages)
+    else:
+        init, init_notes = dict(initial), ["initial values given by the caller"]
+    attempt = solve_once(problem, init, init_notes, variant=variant, gauge_at=gauge_at, loss=loss,
+                         options=opts, stages=stages, started=started)
+    verdict = judge(attempt, initial_given=initial is not None)
+    return attempt.result, verdict, attempt.deferred
+
+
+def _initial_values(problem: Problem, opts: SolveOptions, stages: dict):
+    """``(init, notes)``: the staged start where a lens needs it, else ``initial_values``."""
+    staged = _staged_start(problem, opts)
+    if staged is not None:
+        return staged
+    return initial_values(problem, mode=opts.init, distortion=opts.distortion_start,
+                          timings=stages)
+
+
+def _staged_start(problem: Problem, opts: SolveOptions):
+    """Initial values for a rig with non-Cal3DS2 lenses whose intrinsics come from the corners:
+    the same rig solved with Cal3DS2 lenses first (from the corners), its optimum converted
+    (``factors.lens.from_cal3ds2``; entries the setup fixes held at their initial value, else
+    0) and its poses kept. A zero-distortion start of a wide radial6 / fisheye lens does not
+    converge (the ladybug); None when no group needs this."""
+    setup, obs = problem.setup, problem.obs
+    ds2 = set(MODEL_PARAMS["Cal3DS2"])
+    staged = {g: cams for g, cams in setup.groups().items() if cams[0].model != "Cal3DS2"
+              and (opts.init == "corners" or group_hint(problem, cams) is None)}
+    if not staged or opts.init == "hints":
         return None
-    parts = text.split(":")
-    kind = parts[0].lower()
-    if kind not in LOSSES:
-        raise InputError(f"--loss {text}: unknown loss {parts[0]!r} (known: huber, cauchy, none; "
-                         "e.g. huber:1.5, a threshold in px)")
-    if len(parts) < 2 or not parts[1]:
-        raise InputError(f"--loss {text}: give the threshold in px, e.g. {kind}:1.5")
-    try:
-        scale = float(parts[1])
-    except ValueError:
-        raise InputError(f"--loss {text}: threshold {parts[1]!r} is not a number") from None
-    if not np.isfinite(scale) or scale <= 0:
-        raise InputError(f"--loss {text}: the threshold must be a positive number of px")
-    per = "corner"
-    if len(parts) == 3:
-        if parts[2] not in ("corner", "image"):
-            raise InputError(f"--loss {text}: {parts[2]!r}: expected 'corner' or 'image'")
-        per = parts[2]
-    elif len(parts) > 3:
-        raise InputError(f"--loss {text}: expected KIND:THRESHOLD[:corner|image]")
-    return Loss(kind, scale, per)
+    cams = tuple(
+        dataclasses.replace(c, model="Cal3DS2", fix=tuple(
+            sorted((set(c.fix) & ds2) | {"s"} | ({"p1", "p2"} if "p1" not in c.param_names else set()))))
+        if c.group in staged else c
+        for c in setup.cameras
+    )
+    first = calibrate(dataclasses.replace(setup, cameras=cams), obs, options=opts)
+    by_label = {(v.role, v.name, v.config): v.key for v in first.problem.variables}
+    init = {}
+    for v in problem.variables:
+        x = first.values[by_label[(v.role, v.name, v.config)]]
+        if v.role == "intrinsics" and v.name in staged:
+            cam = staged[v.name][0]
+            x = from_cal3ds2(cam.model, x)
+            hint = group_hint(problem, staged[v.name]) or {}
+            for i, n in enumerate(cam.param_names):
+                if n in cam.fix:
+                    x[i] = float(hint.get(n, 0.0))
+        init[v.key] = x
+    names = ", ".join(f"{g} ({c[0].model})" for g, c in staged.items())
+    return init, [f"initial values: the rig solved first with Cal3DS2 lenses for {names} "
+                  f"(RMS {first.residuals['all']['rms_px_per_coordinate']:.4g} px per coordinate), "
+                  "converted and refined", *first.notes]
 
 
-# ---------------------------------------------------------------------- the factor
-def robustify(e: np.ndarray, jac: dict | None, loss: Loss):
-    """Per-corner robust residual ``r_j = g(s_j) e_j`` and its exact Jacobians.
+def _failure(result: CalibrationResult, reason: str, tail: str = "") -> SolveError:
+    """The error of a failed solve: the reason, the last state, what else was tried."""
+    if not tail and result.warnings:
+        tail = f"; degenerate geometry: {'; '.join(result.warnings)}"
+    return SolveError(f"{reason}; {state(result)}{tail}",
+                      {"solver": result.solver, "residuals": result.residuals}, reason=reason)
 
-    ``e`` is the stacked ``[u0, v0, u1, v1, ...]`` residual [px]; ``jac`` key -> (2N, d).
-    ``0.5 |r|^2 = sum_j loss.rho(|e_j|)``.
+
+def _suspect_warning(suspect: str | None, loss: Loss | None) -> str:
+    """The warning of a suspected local minimum returned as it is. With a loss, residuals far
+    above the noise floor are the outliers the loss is there for: it says so instead."""
+    if loss is None:
+        return f"local minimum suspected: {suspect}"
+    return (f"with the robust loss {loss}, outliers remain in the residuals (a local "
+            f"minimum only if the inliers fit badly; --reject lists them): {suspect}")
+
+
+# ---------------------------------------------------------------------- robust routes
+def _once(setup, observations, variant, initial, gauge_at, opts: SolveOptions, loss):
+    """One solve without the local-minimum restarts of :func:`_restarts`.
+
+    Its local-minimum test compares the raw residual RMS with a robust sigma, which gross
+    outliers always fail: with a loss, or before rejection, that is the data, not a local
+    minimum (the result keeps a warning instead of restarting and refusing). A hard
+    failure (LM not converged, diverged) is retried once with the other LM damping.
     """
-    E = e.reshape(-1, 2)
-    s = np.hypot(E[:, 0], E[:, 1])
-    g, h = loss.g_h(s)
-    r = (E * g[:, None]).reshape(-1)
-    if jac is None:
-        return r, None
-    n = len(s)
-    out = {}
-    hE = h[:, None] * E  # (N, 2)
-    for k, J in jac.items():
-        J3 = J.reshape(n, 2, -1)
-        eJ = np.einsum("ni,nid->nd", E, J3)
-        Jr = g[:, None, None] * J3 + hE[:, :, None] * eJ[:, None, :]
-        out[k] = Jr.reshape(2 * n, -1)
-    return r, out
+    quiet = dataclasses.replace(opts, restart=False)
+    try:
+        return _solve(setup, observations, variant, initial, gauge_at, quiet, loss, warn_as=loss)
+    except SolveError as first:
+        if not opts.restart:
+            raise
+        other = dataclasses.replace(quiet, diagonal_damping=not quiet.diagonal_damping)
+        try:
+            res = _solve(setup, observations, variant, initial, gauge_at, other, loss, warn_as=loss)
+        except SolveError:
+            raise first from None
+        res.notes.append(f"restarted with the other LM damping: the first solve failed: {first}")
+        return res
 
 
-def _robust_callback(spec: ReprojectionSpec, keys: list[int], loss: Loss, this, values, H):
-    vals = read_vals(spec, values)
-    want = H is not None
-    e, jac = reprojection_residual(spec, vals, want)
-    r, jr = robustify(e, jac, loss)
-    if want:
-        for i, k in enumerate(keys):
-            H[i] = jr[k]
-    return r
+def _robust(setup, observations, variant, initial, gauge_at, opts: SolveOptions, loss: Loss | None):
+    """One solve on the robust route; a redescending loss from scratch starts at the Huber
+    optimum of the same threshold."""
+    if not (redescending(loss) and initial is None):
+        return _once(setup, observations, variant, initial, gauge_at, opts, loss)
+    huber = Loss("huber", loss.scale, loss.per)
+    warm = _once(setup, observations, variant, None, gauge_at,
+                 dataclasses.replace(opts, loss=str(huber)), huber)
+    res = _once(setup, observations, variant, warm.values,
+                gauge_at if gauge_at is not None else warm.initial, opts, loss)
+    res.initial = warm.initial
+    res.notes = list(warm.notes) + [f"{loss} solve started at the {huber} optimum "
+                                    f"({warm.solver['iterations']} LM iterations)"]
+    return res
 
 
-def make_robust_reprojection_factor(spec: ReprojectionSpec, loss: Loss):
-    """A per-image reprojection factor with the loss per corner (or per image, GTSAM's)."""
-    import gtsam
-
-    from .factors.reprojection import make_reprojection_factor
-
-    n = 2 * len(spec.image_points)
-    if loss.per == "image":
-        noise = gtsam.noiseModel.Robust.Create(
-            loss.gtsam_mestimator(), gtsam.noiseModel.Isotropic.Sigma(n, 1.0)
-        )
-        return make_reprojection_factor(spec, noise=noise)
-    keys = spec.keys
-    noise = gtsam.noiseModel.Isotropic.Sigma(n, 1.0)
-    return gtsam.CustomFactor(noise, keys, partial(_robust_callback, spec, keys, loss))
-
-
-# ---------------------------------------------------------------------- rejection
-def robust_sigma(e: np.ndarray) -> float:
-    """Per-coordinate sigma from the median absolute residual coordinate."""
-    e = np.asarray(e, dtype=float)
-    return float(MAD_TO_SIGMA * np.median(np.abs(e))) if len(e) else 0.0
-
-
+# ---------------------------------------------------------------------- outlier rejection
 def _subset(obs, keep: dict):
     """Observations keeping, per (config, index), the corners where ``keep`` is True."""
     cfgs = []
@@ -245,74 +294,15 @@ def _all_residuals(full, res):
     return out
 
 
-def redescending(loss: Loss | None) -> bool:
-    """True for losses whose cost is not convex (Cauchy): they get a Huber warm start."""
-    return loss is not None and loss.kind == "cauchy"
-
-
-def _once(setup, observations, variant, initial, gauge_at, opts):
-    """``calibrate`` without the local-minimum restarts of ``slrigid.degeneracy.finish``.
-
-    Its local-minimum test compares the raw residual RMS with a robust sigma, which gross
-    outliers always fail: with a loss, or before rejection, that is the data, not a local
-    minimum (the result keeps a warning instead of restarting and refusing). A hard
-    failure (LM not converged, diverged) is retried once with the other LM damping.
+def _with_rejection(setup, observations, variant, initial, gauge_at, opts: SolveOptions,
+                    loss: Loss | None, max_rounds: int = MAX_REJECTION_ROUNDS) -> CalibrationResult:
+    """Iterative outlier rejection at ``opts.reject`` = K sigma (module text), each round a
+    robust-route solve (:func:`_robust`, :func:`_once`). Returns the final result (solved on
+    the kept corners; its residual statistics are over them) with ``rejected`` (one dict per
+    rejected corner: configuration, camera, target, image, corner index in the observation,
+    residual [px] at the final optimum, reason) and ``rejection`` (settings, sigma, rounds).
     """
-    from .solve.attempt import calibrate
-
-    quiet = dataclasses.replace(opts, restart=False) if hasattr(opts, "restart") else opts
-    try:
-        return calibrate(setup, observations, variant, initial=initial, gauge_at=gauge_at,
-                         options=quiet)
-    except SolveError as first:
-        if not getattr(opts, "restart", False):
-            raise
-        other = dataclasses.replace(quiet, diagonal_damping=not quiet.diagonal_damping)
-        try:
-            res = calibrate(setup, observations, variant, initial=initial, gauge_at=gauge_at,
-                            options=other)
-        except SolveError:
-            raise first from None
-        res.notes.append(f"restarted with the other LM damping: the first solve failed: {first}")
-        return res
-
-
-def _solve_warm(setup, observations, variant, initial, gauge_at, opts, loss):
-    """One solve; a redescending loss from scratch starts at the Huber optimum (same K)."""
-    if not (redescending(loss) and initial is None):
-        return _once(setup, observations, variant, initial, gauge_at, opts)
-    huber = Loss("huber", loss.scale, loss.per)
-    warm = _once(setup, observations, variant, None, gauge_at,
-                 dataclasses.replace(opts, loss=str(huber)))
-    res = _once(setup, observations, variant, warm.values,
-                gauge_at if gauge_at is not None else warm.initial, opts)
-    res.initial = warm.initial
-    res.notes = list(warm.notes) + [f"{loss} solve started at the {huber} optimum "
-                                    f"({warm.solver['iterations']} LM iterations)"]
-    return res
-
-
-def calibrate_robust(setup, observations, variant=None, *, initial=None, gauge_at=None,
-                     options=None, max_rounds: int = 10):
-    """``calibrate`` with a warm-started redescending loss and/or outlier rejection.
-
-    ``options.loss`` Cauchy without ``initial``: solved first with Huber at the same
-    threshold, then with Cauchy from there. ``options.reject`` = K: iterative rejection at
-    K sigma (module docstring). Returns the final :class:`~slrigid.solve.CalibrationResult`
-    (solved on the kept corners; its residual statistics are over them) with ``rejected``
-    (one dict per rejected corner: configuration, camera, target, image, corner index in
-    the observation, residual [px] at the final optimum, reason) and ``rejection``
-    (settings, sigma, rounds) filled in when rejection ran.
-    """
-    from .model.problem import Problem
-    from .solve.attempt import SolveOptions
-
-    opts = options or SolveOptions()
-    loss = parse_loss(opts.loss)
     inner = dataclasses.replace(opts, reject=None)
-    if opts.reject is None:
-        return _explain(_solve_warm(setup, observations, variant, initial, gauge_at, inner, loss),
-                        loss)
     try:
         k = float(opts.reject)
     except (TypeError, ValueError):
@@ -320,7 +310,7 @@ def calibrate_robust(setup, observations, variant=None, *, initial=None, gauge_a
     if not np.isfinite(k) or k <= 0:
         raise InputError(f"--reject {opts.reject}: the threshold must be a positive number of sigmas")
     s = setup.with_variant(variant)
-    first = _solve_warm(setup, observations, variant, initial, gauge_at, inner, loss)
+    first = _robust(setup, observations, variant, initial, gauge_at, inner, loss)
     full = Problem.build(s, observations)
     shape = {(r.config, r.index): len(observations.configurations[r.config].observations[r.index]
                                       .image_points) for r in full.refs}
@@ -359,7 +349,7 @@ def calibrate_robust(setup, observations, variant=None, *, initial=None, gauge_a
         if missing:  # cannot happen (the kept problem's variables are a subset)
             raise SolveError(f"outlier rejection: no value for {', '.join(missing)}")
         g_at = _map_values(first.problem, gauge_at, sp) if gauge_at is not None else None
-        res = _once(setup, sub, variant, init, g_at or None, inner)
+        res = _once(setup, sub, variant, init, g_at or None, inner, loss)
     E = _all_residuals(full, res)
     rejected = []
     cfgs = observations.configurations
@@ -392,20 +382,86 @@ def calibrate_robust(setup, observations, variant=None, *, initial=None, gauge_a
     if not stable:
         res.warnings.append(f"outlier rejection did not settle in {max_rounds} rounds; the last "
                             "round's rejections are reported")
-    return _explain(res, loss)
-
-
-def _explain(res, loss):
-    """With a loss, residuals far above the noise floor are the outliers the loss is there
-    for: say so instead of "local minimum suspected" (the test itself is unchanged)."""
-    if loss is None:
-        return res
-    prefix = "local minimum suspected: "
-    res.warnings = [f"with the robust loss {loss}, outliers remain in the residuals (a local "
-                    f"minimum only if the inliers fit badly; --reject lists them): "
-                    f"{w[len(prefix):]}" if w.startswith(prefix) else w for w in res.warnings]
     return res
 
 
-__all__ = ["Loss", "parse_loss", "robustify", "make_robust_reprojection_factor",
-           "calibrate_robust", "robust_sigma", "redescending"]
+# ---------------------------------------------------------------------- restarts
+def _has_hints(observations: Observations) -> bool:
+    """Any initial value in the file: a camera's intrinsics or an image's pose."""
+    return (any(c.initial for c in observations.cameras.values())
+            or any(ob.initial_pose is not None for _, _, _, ob in observations.iter_observations()))
+
+
+def _restart_plans(initial: dict | None, first_initial: dict, observations: Observations,
+                   opts: SolveOptions):
+    """``(label, initial values, option changes, independent of the first start?)`` of the
+    restarts after a solve from ``first_initial`` (``initial``: the caller's values, if any)."""
+    plans = [("the same start with the other LM damping", first_initial,
+              dict(diagonal_damping=not opts.diagonal_damping), False)]
+    # (with no hints in the file, `auto` was the corners start itself: not a second one)
+    if initial is not None or opts.init == "hints" or (
+            opts.init == "auto" and _has_hints(observations)):
+        plans.append(("the initial values from the corners alone", None, dict(init="corners"), True))
+    elif _has_hints(observations):
+        plans.append(("the initial values from the file's hints", None, dict(init="hints"), True))
+    if opts.distortion_start:
+        # a different closed-form start: Zhang's pinhole estimate (a model that does not fit
+        # can have minima close to each other; which one a start falls into is chance)
+        plans.append(("the corners alone with a pinhole start (no distortion estimate)", None,
+                      dict(init="corners", distortion_start=False), True))
+    return plans
+
+
+def _restarts(first: CalibrationResult, verdict: Verdict, singular_start, setup, observations,
+              variant, initial, gauge_at, opts: SolveOptions, loss) -> CalibrationResult:
+    """Restart a failed or suspicious solve; accept a better one or raise (module text)."""
+    hard, soft = verdict.failed, verdict.suspect
+    why_first = f"failed: {hard}" if hard else f"looked like a local minimum: {soft}"
+    candidates = [] if hard else [first]  # converged, not diverged, but suspicious
+    failures = []
+    for label, start, change, independent in _restart_plans(initial, first.initial, observations,
+                                                            opts):
+        alt_opts = dataclasses.replace(opts, restart=False, **change)
+        try:
+            alt, alt_verdict, _ = _attempt(setup, observations, variant, start, gauge_at,
+                                           alt_opts, loss)
+        except SolveError as e:  # (non-finite values)
+            failures.append(f"from {label}: {e.reason}")
+            continue
+        except InputError as e:  # the restart's own initialisation failed
+            failures.append(f"from {label}: {e}")
+            continue
+        if alt_verdict.failed:
+            failures.append(f"from {label}: {alt_verdict.failed}")
+            continue
+        alt.notes.append(f"restarted from {label}: the first solve {why_first}")
+        if alt_verdict.accepted:
+            return alt
+        for other in candidates if independent else []:  # agreement of independent starts
+            e0, e1 = other.solver["final_error"], alt.solver["final_error"]
+            best = other if e0 <= e1 else alt
+            if abs(e1 - e0) <= AGREE_REL * max(e0, e1) + 1e-12:  # the same optimum twice
+                best.warnings.append(f"{best.suspect}; two independent starts reach the same "
+                                     "optimum, so the excess is in the data (outliers, or a "
+                                     "model that does not fit the rig)")
+                return best
+            if abs(e1 - e0) <= NEAR_REL * max(e0, e1):
+                best.warnings.append(
+                    f"{best.suspect}; two independent starts reach different optima of nearly "
+                    f"equal error ({min(e0, e1):.6g} kept, {max(e0, e1):.6g}): several minima "
+                    "this far above the noise floor point to a model that does not fit the rig "
+                    "(or outliers), not to a bad start")
+                return best
+        candidates.append(alt)
+    reason = hard or f"local minimum suspected: {soft}"
+    tail = f"; restarts did not help: {'; '.join(failures)}" if failures else ""
+    if first.warnings:
+        tail += f"; degenerate geometry: {'; '.join(first.warnings)}"
+    if len(candidates) > 1:
+        errs = ", ".join(f"{c.solver['final_error']:.6g}" for c in candidates)
+        tail += f"; the starts reached different optima (errors {errs}), none near the noise floor"
+    if singular_start is not None and hard and not candidates:
+        # singular at the start and no start settles: the data leave it undetermined
+        raise UndeterminedError(f"{singular_start} (and no solve settled: {reason})")
+    raise SolveError(f"{reason}; {state(first)}{tail}",
+                     {"solver": first.solver, "residuals": first.residuals}, reason=reason)

@@ -38,6 +38,9 @@ class UndeterminedError(InputError):
 class SolveError(SlrigidError, RuntimeError):
     """The solver did not converge, diverged or produced non-finite values (exit 1)."""
 
-    def __init__(self, message: str, state: dict | None = None):
+    def __init__(self, message: str, state: dict | None = None, *, reason: str | None = None):
         self.state = state or {}
+        #: why the solve failed, without the solver's last state (the whole message when the
+        #: two are not told apart): what a restart reports of a failed attempt
+        self.reason = message if reason is None else reason
         super().__init__(message)

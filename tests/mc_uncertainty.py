@@ -26,13 +26,14 @@ if __name__ == "__main__":  # pragma: no cover - as a script, import this checko
 
 import numpy as np  # noqa: E402
 
-from slrigid.analysis.uncertainty import POSE_COMPONENTS  # noqa: E402
+from slrigid.analysis.uncertainty import POSE_COMPONENTS, uncertainty_of  # noqa: E402
+from slrigid.driver import calibrate  # noqa: E402
 from slrigid.factors.chain import chain_keys, evaluate_chain  # noqa: E402
 from slrigid.io.readers import observations_from_dict, setup_from_dict  # noqa: E402
 from slrigid.model.problem import Problem  # noqa: E402
 from slrigid.sim.synth import make_rig  # noqa: E402
 from slrigid.sim.truth import values_from_truth  # noqa: E402
-from slrigid.solve.attempt import SolveOptions, calibrate  # noqa: E402
+from slrigid.solve.options import SolveOptions
 
 OPTS = SolveOptions(check_rank=False, diagonal_damping=True)
 GRID = (6, 4)
@@ -157,7 +158,7 @@ def one_draw(rig: Rig, seed: int, noise_px: float, grid_cache: dict):
     rng = np.random.default_rng(seed)
     res = calibrate(rig.setup, rig.noisy(rng, noise_px), initial=rig.truth, gauge_at=rig.truth,
                     options=OPTS)
-    u = res.uncertainty()
+    u = uncertainty_of(res)
     if u.error:
         raise RuntimeError(u.error)
     out = {"sigma": u.sigma, "dof": u.dof, "n_eff": u.n_eff, "two_n": 2 * u.n_points,
@@ -242,7 +243,7 @@ class LinearModel:
     @classmethod
     def make(cls, rig: Rig) -> LinearModel:
         res = calibrate(rig.setup, rig.obs, initial=rig.truth, gauge_at=rig.truth, options=OPTS)
-        u = res.uncertainty(sigma=1.0)
+        u = uncertainty_of(res, sigma=1.0)
         J = u.J[: u.n_res].toarray()
         prec = np.zeros(u.n_cols)
         for pn in res.gauge.pins:

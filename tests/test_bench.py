@@ -62,9 +62,9 @@ def _eig_decision(Hn, rel):
 @pytest.mark.parametrize("seed", range(6))
 def test_fast_rank_check_never_accepts_what_eigh_refuses(seed):
     try:
-        from slrigid.analysis.check import _clearly_determined
+        from slrigid.graph.rank import _clearly_determined
     except ImportError:
-        from slrigid.solve.attempt import _clearly_determined
+        from slrigid.graph.rank import _clearly_determined
 
     rng = np.random.default_rng(seed)
     n = 40

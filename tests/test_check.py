@@ -12,9 +12,10 @@ import yaml
 from slrigid import load_observations, load_setup
 from slrigid.analysis.check import check
 from slrigid.cli import main
+from slrigid.driver import calibrate
 from slrigid.errors import UndeterminedError
 from slrigid.io.readers import observations_from_dict, setup_from_dict
-from slrigid.solve.attempt import SolveOptions, calibrate
+from slrigid.solve.options import SolveOptions
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 

@@ -16,7 +16,7 @@ from slrigid.cli import main
 from slrigid.io.readers import observations_from_dict, setup_from_dict, write_observations, write_setup
 from slrigid.sim import synth
 from slrigid.sim.truth import values_from_truth
-from slrigid.solve.attempt import SolveOptions
+from slrigid.solve.options import SolveOptions
 
 
 def _fake(res_list):

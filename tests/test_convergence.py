@@ -20,12 +20,12 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 import pytest
 
+from slrigid.driver import calibrate
 from slrigid.errors import SlrigidError, SolveError
 from slrigid.io.readers import observations_from_dict, setup_from_dict
 from slrigid.model.problem import Problem
 from slrigid.sim.synth import RIGS, make_rig
 from slrigid.sim.truth import perturb, values_from_truth
-from slrigid.solve.attempt import calibrate
 
 ROT_DEG, TRANS_FRAC = 10.0, 0.2
 

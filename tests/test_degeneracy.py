@@ -16,6 +16,7 @@ import pytest
 import yaml
 
 from slrigid.cli import main
+from slrigid.driver import calibrate
 from slrigid.errors import SolveError, UndeterminedError
 from slrigid.factors.reprojection import reprojection_residual
 from slrigid.geometry import make_T, rot_axis_angle
@@ -24,7 +25,7 @@ from slrigid.model.problem import Problem
 from slrigid.sim.synth import make_rig
 from slrigid.sim.truth import values_from_truth
 from slrigid.solve import verdicts as degeneracy
-from slrigid.solve.attempt import SolveOptions, calibrate
+from slrigid.solve.options import SolveOptions
 
 
 def load(setup_d, obs_d):

@@ -12,11 +12,12 @@ import pytest
 import yaml
 
 import slrigid
+from slrigid.analysis.uncertainty import calibration_dict
 from slrigid.cli import main
 from slrigid.errors import InputError
 from slrigid.factors.lens import get_model
 from slrigid.io.export import build_export, opencv_distortion, stereo_pair
-from slrigid.solve.attempt import camera_T_target
+from slrigid.solve.result import camera_T_target
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "stereo_pair"
 
@@ -28,7 +29,7 @@ def stereo(tmp_path_factory):
     obs = slrigid.load_observations(DATA / "observations.json", setup)
     result = slrigid.calibrate(setup, obs)
     out = tmp_path_factory.mktemp("stereo")
-    (out / "calibration.json").write_text(json.dumps(result.to_dict()))
+    (out / "calibration.json").write_text(json.dumps(calibration_dict(result)))
     return out, result
 
 
@@ -49,7 +50,7 @@ def _calibrated(rig, tmp_path):
     setup = slrigid.load_setup(data / "setup.yaml")
     result = slrigid.calibrate(setup, slrigid.load_observations(data / "observations.json",
                                                                 setup))
-    (tmp_path / "calibration.json").write_text(json.dumps(result.to_dict()))
+    (tmp_path / "calibration.json").write_text(json.dumps(calibration_dict(result)))
     return tmp_path, result, data / "setup.yaml"
 
 
@@ -306,7 +307,7 @@ def _hint_free_stereo(model, fix, tmp_path):
         for ob in cfg["observations"]:
             ob.pop("initial_pose", None)
     result = slrigid.calibrate(setup, observations_from_dict(o, setup))
-    (tmp_path / "calibration.json").write_text(json.dumps(result.to_dict()))
+    (tmp_path / "calibration.json").write_text(json.dumps(calibration_dict(result)))
     return result
 
 

@@ -205,11 +205,11 @@ def test_batch_factor_equals_one_factor_per_image():
     the per-image residuals stacked and their Jacobians in its keys' columns, zero rows where
     an image does not use a key; the graph errors agree."""
     from slrigid.factors.reprojection import batch_keys, batch_residual
+    from slrigid.graph.build import BATCH, batches, build_graph, to_gtsam_values
     from slrigid.io.readers import observations_from_dict, setup_from_dict
     from slrigid.model.problem import Problem
     from slrigid.sim.synth import make_rig
     from slrigid.sim.truth import values_from_truth
-    from slrigid.solve.attempt import BATCH, batches, build_graph, to_gtsam_values
 
     rig = make_rig("two_arm_gantry", seed=3, noise_px=0.3)  # chains through joints and scales
     s = setup_from_dict(rig["setup"])

@@ -2,7 +2,7 @@
 
 Cases: LM not converged (iteration cap), non-finite values in the graph, a diverged
 (mirrored) solution with corners behind the camera, and a local minimum (recognised by the
-residual test of slrigid.degeneracy without the truth; recovered by a restart, or exit 1
+residual test of slrigid.solve.verdicts without the truth; recovered by a restart, or exit 1
 when the restarts fail too).
 """
 
@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import slrigid.solve.attempt
+import slrigid.driver
 from slrigid.cli import main
+from slrigid.driver import calibrate
 from slrigid.errors import SolveError
 from slrigid.geometry import make_T
 from slrigid.io.readers import observations_from_dict, setup_from_dict
@@ -25,10 +26,9 @@ from slrigid.model.problem import Problem
 from slrigid.sim.synth import make_rig
 from slrigid.sim.truth import perturb, values_from_truth
 from slrigid.solve import verdicts as degeneracy
-from slrigid.solve.attempt import SolveOptions, calibrate
+from slrigid.solve.options import SolveOptions
 
 DATA = Path(__file__).resolve().parents[1] / "data"
-CALIBRATE = slrigid.solve.attempt.calibrate
 
 
 @pytest.fixture(scope="module")
@@ -150,12 +150,19 @@ def test_local_minimum_exit_1_when_restarts_fail(stereo, monkeypatch, tmp_path):
     """Restarts that fail leave the local minimum refused with its reason (exit 1)."""
     rig, s, o, p, tv = stereo
 
-    def failing(*args, **kwargs):
-        raise SolveError("restart failed (test)")
+    first_attempt = slrigid.driver._attempt
+    calls = []
 
-    monkeypatch.setattr(slrigid.solve.attempt, "calibrate", failing)  # what finish() restarts with
+    def restarts_fail(*args, **kwargs):  # the first attempt as it is, every restart fails
+        calls.append(args)
+        if len(calls) > 1:
+            raise SolveError("restart failed (test)")
+        return first_attempt(*args, **kwargs)
+
+    monkeypatch.setattr(slrigid.driver, "_attempt", restarts_fail)
     with pytest.raises(SolveError, match="local minimum suspected") as info:
-        CALIBRATE(s, o, initial=_local_minimum_start(stereo))
+        calibrate(s, o, initial=_local_minimum_start(stereo))
+    assert len(calls) > 1  # the restarts ran
     assert "restart failed (test)" in str(info.value) and "last state" in str(info.value)
     assert json.dumps(info.value.state["solver"])  # the last state travels with the error
 
@@ -269,5 +276,5 @@ def test_has_hints_counts_intrinsics_and_poses(stereo):
         for c in o.configurations))
     bare = dataclasses.replace(no_poses, cameras={n: dataclasses.replace(c, initial=None)
                                                   for n, c in o.cameras.items()})
-    assert degeneracy._has_hints(o) and degeneracy._has_hints(no_poses)
-    assert not degeneracy._has_hints(bare)
+    assert slrigid.driver._has_hints(o) and slrigid.driver._has_hints(no_poses)
+    assert not slrigid.driver._has_hints(bare)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import slrigid
+from slrigid.graph.build import build_graph, ordering, to_gtsam_values
 from slrigid.graph.gauge import analyse_gauge
 from slrigid.init.initialize import initial_values, scene_size
 from slrigid.model.problem import Problem
-from slrigid.solve.attempt import _ordering, build_graph, to_gtsam_values
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 EXPECTED = {"stereo_pair": 0, "spherical_gantry": 4, "two_arm_gantry": 6, "facing_devices": 0,
@@ -20,7 +20,7 @@ EXPECTED = {"stereo_pair": 0, "spherical_gantry": 4, "two_arm_gantry": 6, "facin
 
 
 def small_eigs(problem, graph, vals, L):
-    H, _ = graph.linearize(vals).hessian(_ordering(problem))
+    H, _ = graph.linearize(vals).hessian(ordering(problem))
     s = []
     for v in problem.variables:
         s += [1, 1, 1, L, L, L] if v.kind == "pose" else [1.0] * v.dim

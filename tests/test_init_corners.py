@@ -15,13 +15,14 @@ import numpy as np
 import pytest
 
 from slrigid import load_observations, load_setup
+from slrigid.driver import calibrate
 from slrigid.errors import InputError
 from slrigid.factors.reprojection import reprojection_residual
 from slrigid.io.readers import observations_from_dict, setup_from_dict
 from slrigid.model.problem import Problem
 from slrigid.sim.synth import make_rig
 from slrigid.sim.truth import values_from_truth
-from slrigid.solve.attempt import SolveOptions, calibrate
+from slrigid.solve.options import SolveOptions
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 SYNTH = ["stereo_pair", "spherical_gantry", "stereo_tablet", "two_arm_gantry", "facing_devices",

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from slrigid.factors.lens import MODELS
+from slrigid.factors.values import insert_value
 from slrigid.geometry import make_T, rot_axis_angle
-from slrigid.init.initialize import insert_value
+from slrigid.graph.build import BATCH, batches, build_graph, to_gtsam_values
 from slrigid.model.problem import Problem
 from slrigid.model.setup import (
     Camera,
@@ -22,7 +23,6 @@ from slrigid.model.setup import (
     Setup,
     Target,
 )
-from slrigid.solve.attempt import BATCH, batches, build_graph, to_gtsam_values
 
 
 def pose(rng, rot=0.2, t=0.3):

@@ -21,13 +21,13 @@ import pytest
 import yaml
 
 from slrigid.cli import main
+from slrigid.driver import calibrate
 from slrigid.factors.lens import MODELS
 from slrigid.factors.reprojection import reprojection_residual
 from slrigid.io.readers import observations_from_dict, setup_from_dict
 from slrigid.model.problem import Problem
 from slrigid.sim.synth import make_rig
 from slrigid.sim.truth import values_from_truth
-from slrigid.solve.attempt import calibrate
 
 FISHEYE = np.array([400.0, 390.0, 0.3, 320.0, 240.0, 0.05, -0.02, 0.003, -0.001])
 UNIFIED = np.array([700.0, 690.0, 0.3, 320.0, 240.0, -0.1, 0.02, 1e-3, -2e-3, 0.8])
@@ -335,7 +335,7 @@ def test_ladybug_radial6_hint_free_via_cal3ds2(shared_dir, tmp_path):
     optimum with ``from_cal3ds2`` and solve radial6 from there: Caliber's residual again."""
     import slrigid
     from slrigid.factors.lens import from_cal3ds2
-    from slrigid.solve.attempt import SolveOptions
+    from slrigid.solve.options import SolveOptions
 
     d = shared_dir / "ladybug"
     s0 = slrigid.load_setup(d / "setup.yaml")

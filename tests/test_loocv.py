@@ -13,11 +13,12 @@ import pytest
 
 from slrigid.analysis.loocv import loocv
 from slrigid.cli import main
+from slrigid.driver import calibrate
 from slrigid.factors.lens import get_model
 from slrigid.io.readers import observations_from_dict, setup_from_dict, write_observations, write_setup
 from slrigid.sim import synth
 from slrigid.sim.truth import values_from_truth
-from slrigid.solve.attempt import calibrate, camera_T_target
+from slrigid.solve.result import camera_T_target
 
 CALIBER_LOOCV = {  # published experimental LOOCV RMS per coordinate (resultBars.m)
     "stereo_pair": 0.141,

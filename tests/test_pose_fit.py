@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 
 from slrigid.factors.chain import Term, chain_keys, evaluate_chain, simplify
-from slrigid.factors.values import read_value
+from slrigid.factors.values import insert_value, read_value
 from slrigid.init.chain_stack import ChainStack, chain_stack
-from slrigid.init.initialize import insert_value
 from slrigid.init.pose_fit import (
     PoseFit,
     make_pose_factor,

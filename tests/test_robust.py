@@ -21,15 +21,16 @@ import pytest
 import yaml
 
 from slrigid.cli import main
-from slrigid.driver import Loss, make_robust_reprojection_factor, parse_loss, robustify
+from slrigid.driver import calibrate
 from slrigid.errors import SolveError
 from slrigid.factors.lens import MODELS
 from slrigid.factors.reprojection import ReprojectionSpec, make_reprojection_factor, reprojection_residual
+from slrigid.factors.robust import Loss, make_robust_reprojection_factor, parse_loss, robustify
 from slrigid.io.readers import observations_from_dict, setup_from_dict
 from slrigid.model.problem import Problem
 from slrigid.sim.synth import make_rig
 from slrigid.sim.truth import values_from_truth
-from slrigid.solve.attempt import SolveOptions, calibrate
+from slrigid.solve.options import SolveOptions
 
 LOSSES = [Loss("huber", 1.5), Loss("cauchy", 0.7)]
 

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 import slrigid
+from slrigid.driver import calibrate
 from slrigid.model.problem import Problem
 from slrigid.sim.synth import RIGS, write_rig
 from slrigid.sim.truth import perturb, values_from_truth
-from slrigid.solve.attempt import calibrate
 
 
 def rot_err(A, B):

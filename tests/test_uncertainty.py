@@ -24,17 +24,23 @@ Statistical bands are the ones that hold for the number of draws:
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from mc_uncertainty import OPTS, LinearModel, Rig, block_error, run_parallel, statistics
 from scipy import stats
 
 import slrigid
+from slrigid.analysis.uncertainty import calibration_dict, uncertainty_of
 from slrigid.cli import main
+from slrigid.driver import calibrate
 from slrigid.factors.chain import evaluate_chain
+from slrigid.graph.build import to_gtsam_values
 from slrigid.sim.synth import write_rig
-from slrigid.solve.attempt import calibrate, to_gtsam_values
+
+ROOT = Path(__file__).resolve().parents[1]
 
 NOISE = 0.01
 RIGS = ("stereo_pair", "spherical_gantry")
@@ -119,7 +125,7 @@ def test_monte_carlo_errors_are_first_order_exact(rig):
     for seed in range(3):
         res = calibrate(r.setup, r.noisy(np.random.default_rng(seed), NOISE), initial=r.truth,
                         gauge_at=r.truth, options=OPTS)
-        u = res.uncertainty(sigma=NOISE)
+        u = uncertainty_of(res, sigma=NOISE)
         step = res.graph.linearize(tv).optimize()  # Gauss-Newton from the truth
         d = np.zeros(u.n_cols)
         for v in r.problem.variables:
@@ -142,7 +148,7 @@ def test_effective_parameters_equal_jacobian_rank(rig):
     r = Rig.make(rig)
     res = calibrate(r.setup, r.noisy(np.random.default_rng(0), NOISE), initial=r.truth,
                     gauge_at=r.truth)
-    u = res.uncertainty()
+    u = uncertainty_of(res)
     J = u.J[: u.n_res].toarray()
     J = J / np.linalg.norm(J, axis=0)
     s = np.linalg.svd(J, compute_uv=False)
@@ -163,7 +169,7 @@ def _gantry():
 def test_marginals_agree_with_scaled_dense_inverse():
     """gtsam.Marginals and the fallback (scaled sparse LU) give the same covariances."""
     r, res = _gantry()
-    u = res.uncertainty()
+    u = uncertainty_of(res)
     assert u.engine == "gtsam.Marginals"
     keys = [v.key for v in res.problem.variables]
     C1 = u.cov(keys)
@@ -180,7 +186,7 @@ def test_marginals_agree_with_scaled_dense_inverse():
 
 def test_gauge_flags_and_fixed_entries():
     r, res = _gantry()
-    out = res.to_dict()["uncertainty"]
+    out = calibration_dict(res)["uncertainty"]
     assert "error" not in out
     sig = out["cameras"]["camera"]["sigma"]
     assert sig["s"] == 0 and sig["p1"] == 0 and sig["p2"] == 0
@@ -198,12 +204,12 @@ def test_stereo_relative_pose_is_the_variable_and_gauge_free():
     r = Rig.make("stereo_pair")
     res = calibrate(r.setup, r.noisy(np.random.default_rng(5), NOISE), initial=r.truth,
                     gauge_at=r.truth)
-    u = res.uncertainty()
+    u = uncertainty_of(res)
     pr = u.relative_pose("camera1", "camera2")
     assert pr.gauge_invariant
     pv = u.variable_pose(res.problem.var("rigid", "camera2"))  # camera1 is the world
     np.testing.assert_allclose(pr.cov, pv.cov, rtol=1e-9, atol=1e-15)
-    d = res.to_dict()["uncertainty"]
+    d = calibration_dict(res)["uncertainty"]
     rel = d["relative"]["camera1"]["camera2"]
     assert rel["sigma_distance"] > 0 and rel["gauge_invariant"] is True
     assert d["gauge"]["gauge_referenced_frames"] == []
@@ -219,7 +225,7 @@ def test_projection_jacobian_matches_finite_differences():
     import gtsam
 
     r, res = _gantry()
-    u = res.uncertainty()
+    u = uncertainty_of(res)
     cam = "camera"
     U, V = u.grid(cam, 4, 3)
     pts = np.column_stack([U.ravel(), V.ravel()])
@@ -256,30 +262,30 @@ def test_projection_jacobian_matches_finite_differences():
 
 def test_relative_pose_bad_frames():
     r, res = _gantry()
-    u = res.uncertainty()
+    u = uncertainty_of(res)
     with pytest.raises(slrigid.InputError, match="no frame"):
         u.relative_pose("camera", "nowhere")
     with pytest.raises(slrigid.InputError, match="configuration"):
         u.relative_pose("camera", "board", 999)
     with pytest.raises(slrigid.InputError, match="sigma"):
-        res.uncertainty(-1.0)
+        uncertainty_of(res, -1.0)
 
 
 def test_given_sigma_scales_covariances():
     r, res = _gantry()
-    a = res.uncertainty()
-    b = res.uncertainty(2 * a.sigma)
+    a = uncertainty_of(res)
+    b = uncertainty_of(res, 2 * a.sigma)
     assert b.sigma_given and not a.sigma_given
     ka, kb = a.intrinsics_sigma("camera"), b.intrinsics_sigma("camera")
     assert kb["fx"] == pytest.approx(2 * ka["fx"], rel=1e-9)
-    d = res.to_dict(sigma=0.5)["uncertainty"]
+    d = calibration_dict(res, sigma=0.5)["uncertainty"]
     assert d["noise_sigma_source"] == "given" and d["noise_sigma_px"] == 0.5
 
 
 def test_relative_truth_chain_consistent():
     """``relative_chain`` evaluated at the optimum is the reported pose."""
     r, res = _gantry()
-    u = res.uncertainty()
+    u = uncertainty_of(res)
     for a, b, ci in (("camera", "board", 3), ("world", "camera", 0), ("arm", "board", 5)):
         T, _ = evaluate_chain(u.relative_chain(a, b, ci), res.values, want_jac=False)
         np.testing.assert_allclose(u.relative_pose(a, b, ci).T, T)
@@ -294,7 +300,7 @@ def test_real_datasets_uncertainty_block(shared_dir, name):
     setup = slrigid.load_setup(d / "setup.yaml")
     obs = slrigid.load_observations(d / "observations.json", setup)
     res = slrigid.calibrate(setup, obs)
-    out = res.to_dict()["uncertainty"]
+    out = calibration_dict(res)["uncertainty"]
     assert "error" not in out, out.get("error")
     assert out["noise_sigma_source"] == "estimated"
     rms = res.residuals["all"]["rms_px_per_coordinate"]
@@ -352,7 +358,7 @@ def test_unknown_joint_values_get_sigmas_and_gauge_flags():
     truth["frames"]["arm_rotation"] = {"values": meas}
     tv = values_from_truth(Problem.build(setup, obs), truth)
     res = calibrate(setup, obs, initial=tv, gauge_at=tv)
-    d = res.to_dict()["uncertainty"]
+    d = calibration_dict(res)["uncertainty"]
     assert "error" not in d and d["gauge"]["dof"] == res.gauge.dof == 5
     e = d["frames"]["arm_rotation"]
     sig = e["sigma_values_deg"]
@@ -360,3 +366,53 @@ def test_unknown_joint_values_get_sigmas_and_gauge_flags():
     assert sorted(e["gauge_dependent_values"]) == sorted(sig)
     assert "arm_rotation" in d["gauge"]["gauge_referenced_frames"]
     assert d["cameras"]["camera"]["sigma"]["fx"] > 0
+
+
+def _with_encoder_sigma(folder, tmp_path, sigma_deg=0.05):
+    """The rig of ``folder`` with ``sigma_deg`` on every measured revolute joint."""
+    raw = yaml.safe_load((folder / "setup.yaml").read_text())
+    for frame in raw["frames"]:
+        joint = frame["joint"]
+        if isinstance(joint, dict) and joint.get("type") == "revolute" and joint.get("angle") == "measured":
+            joint["sigma_deg"] = sigma_deg
+    (tmp_path / "setup.yaml").write_text(yaml.safe_dump(raw))
+    setup = slrigid.load_setup(tmp_path / "setup.yaml")
+    assert all(f.joint.sigma is not None for f in setup.frames if f.joint.type == "revolute")
+    return setup, slrigid.load_observations(folder / "observations.json", setup)
+
+
+def _assert_engines_agree(res):
+    """gtsam.Marginals and the numpy engine (the scaled factorisation of the same Hessian)
+    give the same covariances: as correlations, the pinned coordinates aside."""
+    u = uncertainty_of(res)
+    assert u.n_encoder_rows > 0
+    assert u.engine == "gtsam.Marginals", u.engine_note
+    variables = res.problem.variables
+    keys = [v.key for v in variables]
+    starts = np.concatenate([[0], np.cumsum([v.dim for v in variables])])
+    C1 = u.cov(keys)
+    C2 = u._cov_numpy(keys, starts)
+    first = {v.key: int(a) for v, a in zip(variables, starts[:-1], strict=True)}
+    pinned = [first[pn["key"]] + r for pn in res.gauge.pins for r in pn["rows"]]
+    keep = np.setdiff1d(np.arange(len(C1)), pinned)
+    C1, C2 = C1[np.ix_(keep, keep)], C2[np.ix_(keep, keep)]
+    d = np.sqrt(np.maximum(np.diag(C2), 1e-300))
+    np.testing.assert_allclose(C1 / np.outer(d, d), C2 / np.outer(d, d), atol=2e-6)
+    np.testing.assert_allclose(np.diag(C1)[d > 0], np.diag(C2)[d > 0], rtol=1e-4)
+
+
+def test_encoder_sigma_marginals_engine_synthetic(tmp_path):
+    """Encoder ``sigma_deg`` on the gantry's joints: the Marginals graph is the solve's own
+    builder with the pixel noise. (Sliced from the batched solve graph, it lost the
+    intrinsics holds, encoder priors and gauge pins, and the block fell back to numpy.)"""
+    setup, obs = _with_encoder_sigma(ROOT / "data" / "spherical_gantry", tmp_path)
+    _assert_engines_agree(calibrate(setup, obs))
+
+
+def test_encoder_sigma_marginals_engine_shared_gantry(shared_dir, tmp_path):
+    """The issue's reproduction: the shared spherical gantry, ``sigma_deg: 0.05`` on both
+    joints, reported "numpy" before the fix."""
+    setup, obs = _with_encoder_sigma(shared_dir / "spherical_gantry", tmp_path)
+    res = calibrate(setup, obs)
+    assert calibration_dict(res)["uncertainty"]["engine"] == "gtsam.Marginals"
+    _assert_engines_agree(res)

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..errors import InputError, SolveError, UndeterminedError
 from ..model.setup import Observations, Setup
-from ..solve.attempt import SolveOptions
+from ..solve.options import SolveOptions
 from .loocv import LoocvResult, loocv
 
 FORMAT = "slrigid-compare/1"

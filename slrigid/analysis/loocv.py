@@ -47,9 +47,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..driver import calibrate
 from ..errors import InputError, SolveError, UndeterminedError
 from ..model.setup import Observations, Setup
-from ..solve.attempt import CalibrationResult, SolveOptions, calibrate, residual_stats
+from ..solve.options import SolveOptions
+from ..solve.result import CalibrationResult
+from ..stats import residual_stats
 
 FORMAT = "slrigid-loocv/1"
 METHODS = ("exact", "fast")
@@ -324,7 +327,7 @@ def _run_exact(ctx: FoldContext, jobs: int, scheduler, progress, desc: str):
         if scheduler is not None:  # a connected distributed.Client
             from . import parallel
 
-            for r in parallel.dask_map_folds(scheduler, ctx, n):
+            for r in parallel.dask_map_folds(scheduler, run_fold_1thread, ctx, n):
                 results[r["i"]] = r
                 bar.update(1)
             executor = f"dask {scheduler.scheduler.address}"
@@ -359,7 +362,7 @@ def _fast_folds(full: CalibrationResult, specs, names, progress, desc) -> list[d
 
     from ..factors.reprojection import reprojection_residual
     from ..factors.values import read_value
-    from ..solve.attempt import _ordering
+    from ..graph.build import ordering
 
     p = full.problem
     offs, off = {}, 0
@@ -368,7 +371,7 @@ def _fast_folds(full: CalibrationResult, specs, names, progress, desc) -> list[d
         off += v.dim
     n = off
     lin = full.graph.linearize(full.gtsam_values)
-    H, eta = lin.hessian(_ordering(p))
+    H, eta = lin.hessian(ordering(p))
     eta = np.asarray(eta, dtype=float).ravel()
     d = 1.0 / np.sqrt(np.maximum(np.diag(H), 1e-300))  # Jacobi scaling for the factorisation
     Hs = H * d[:, None] * d[None, :]
@@ -513,7 +516,7 @@ def loocv(
     # folds start at the full optimum, but LM with tight tolerances can crawl along a flat
     # valley (the spherical gantry needs up to ~250 iterations): allow more iterations
     fold_opts = dataclasses.replace(opts, max_iterations=max(opts.max_iterations, FOLD_MAX_ITERATIONS))
-    if not from_scratch and "restart" in {f.name for f in dataclasses.fields(SolveOptions)}:
+    if not from_scratch:
         # a warm start is the point: no multi-start restarts, and a fold of a poorly fitting
         # model is kept (with the solver's warning) rather than refused as a local minimum
         fold_opts = dataclasses.replace(fold_opts, restart=False)

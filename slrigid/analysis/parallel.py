@@ -109,13 +109,12 @@ def connect(address: str):
         raise InputError(f"--scheduler {address}: cannot connect to a Dask scheduler ({e})") from e
 
 
-def dask_map_folds(client, ctx, n: int):
-    """Yield ``run_fold(ctx, i)`` for ``i`` in ``range(n)``, computed on the cluster."""
+def dask_map_folds(client, fold, ctx, n: int):
+    """Yield ``fold(ctx, i)`` for ``i`` in ``range(n)``, computed on the cluster (``fold`` a
+    module-level function the workers can import, e.g. ``loocv.run_fold_1thread``)."""
     from distributed import as_completed
 
-    from .loocv import run_fold_1thread
-
     shared = client.scatter(ctx, broadcast=True)
-    futures = client.map(run_fold_1thread, [shared] * n, list(range(n)), pure=False)
+    futures = client.map(fold, [shared] * n, list(range(n)), pure=False)
     for fut in as_completed(futures, loop=client.loop):
         yield fut.result()

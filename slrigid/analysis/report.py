@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from .uncertainty import uncertainty_of
 
 REPORT_FILES = ("report.md", "report.json")
 
@@ -64,7 +65,7 @@ def input_record(args) -> dict:
 
 
 def _option_names() -> list[str]:
-    from ..solve.attempt import SolveOptions
+    from ..solve.options import SolveOptions
 
     return list(SolveOptions.__dataclass_fields__)
 
@@ -87,8 +88,9 @@ def _read_calibration(outdir: Path) -> dict:
 
 def report_from_outdir(outdir, setup_path=None, observations_path=None):
     """Re-solve the calibration of ``outdir``; returns ``(result, calibration_dict)``."""
+    from ..driver import calibrate
     from ..io.readers import load_observations, load_setup
-    from ..solve.attempt import SolveOptions, calibrate
+    from ..solve.options import SolveOptions
 
     outdir = Path(outdir)
     cal = _read_calibration(outdir)
@@ -169,12 +171,12 @@ def per_camera_residuals(result, unc) -> dict:
 
 def write_report(result, outdir, sigma: float | None = None, grid: int = 32) -> list[Path]:
     """Write report.md, report.json and the plots of ``result`` into ``outdir``."""
-    from ..cli import write_json_atomic
+    from ..io.atomic import write_json_atomic, write_text_atomic
     from .plots import histogram_plot, residual_plot, uncertainty_plot
 
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    unc = result.uncertainty(sigma)
+    unc = uncertainty_of(result, sigma)
     block = unc.to_dict()
     written: list[Path] = []
     res = per_camera_residuals(result, unc)
@@ -213,9 +215,7 @@ def write_report(result, outdir, sigma: float | None = None, grid: int = 32) -> 
     }
     write_json_atomic(outdir / "report.json", data)
     md = _markdown(result, unc, block, proj, plots)
-    tmp = outdir / ".report.md.tmp"
-    tmp.write_text(md, encoding="utf-8")
-    os.replace(tmp, outdir / "report.md")
+    write_text_atomic(outdir / "report.md", md)
     return [outdir / "report.md", outdir / "report.json", *written]
 
 

@@ -1,4 +1,5 @@
-"""Uncertainty of a calibration: noise level, marginals, relative poses, projection.
+"""analysis layer: uncertainty of a calibration: noise level, marginals, relative poses,
+projection.
 
 Everything is computed at the optimum of a :class:`slrigid.solve.CalibrationResult`,
 in the first-order (Gauss-Newton) approximation, with ``gtsam.Marginals`` on the
@@ -54,7 +55,9 @@ from ..errors import InputError
 from ..factors.chain import Term, chain_keys, evaluate_chain, simplify
 from ..factors.lens import get_model
 from ..factors.reprojection import reprojection_residual
+from ..graph.build import build_graph
 from ..model.setup import WORLD
+from ..solve.result import CalibrationResult, camera_T_target
 
 #: Column-vector order of a reported pose: rotation in the parent frame, then translation.
 POSE_COMPONENTS = ("rot_x", "rot_y", "rot_z", "t_x", "t_y", "t_z")
@@ -78,8 +81,6 @@ def _block_R(R: np.ndarray) -> np.ndarray:
 
 def _scene_size(result) -> float:
     """Median camera-target distance at the optimum (length unit), for unit scaling."""
-    from ..solve.attempt import camera_T_target
-
     p = result.problem
     d = []
     for ref in p.refs[:200]:
@@ -316,20 +317,12 @@ class Uncertainty:
         self.n_res = n_res
 
     def _graph_with_sigma(self):
-        """The solve's graph with reprojection noise ``self.sigma`` (used with encoder priors)."""
-        import gtsam
-
-        from ..factors.reprojection import make_reprojection_factor
-        from ..solve.attempt import build_graph
-
-        g0, specs = build_graph(self.problem, self.values, self.result.gauge, self.values)
-        g = gtsam.NonlinearFactorGraph()
-        for spec in specs:
-            noise = gtsam.noiseModel.Isotropic.Sigma(2 * len(spec.image_points), self.sigma)
-            g.add(make_reprojection_factor(spec, noise=noise))
-        for i in range(len(specs), g0.size()):
-            g.add(g0.at(i))
-        return g
+        """The solve's graph with reprojection noise ``self.sigma`` (used with encoder priors,
+        whose own sigmas set their weight against the corners): the same builder as the
+        solve's, with the noise as an argument."""
+        graph, _ = build_graph(self.problem, self.values, self.result.gauge, self.values,
+                               pixel_sigma=self.sigma)
+        return graph
 
     def _gauge_basis(self):
         """Gauge null space of the data Hessian in free tangent columns: (n_cols, k)."""
@@ -615,8 +608,6 @@ class Uncertainty:
         return out
 
     def typical_distance(self, camera: str) -> float:
-        from ..solve.attempt import camera_T_target
-
         p = self.problem
         d = []
         for ref in p.refs:
@@ -833,9 +824,31 @@ class Uncertainty:
         return out
 
 
-def compute(result, sigma: float | None = None) -> Uncertainty:
-    """The :class:`Uncertainty` of a calibration result (``sigma`` [px] or estimated)."""
-    return Uncertainty(result, sigma)
+def uncertainty_of(result: CalibrationResult, sigma: float | None = None) -> Uncertainty:
+    """The :class:`Uncertainty` of a calibration result (``sigma`` [px] per coordinate, or
+    estimated from the residuals when None), computed once per sigma and kept with it."""
+    cache = result.cache.setdefault("uncertainty", {})
+    if sigma not in cache:
+        cache[sigma] = Uncertainty(result, sigma)
+    return cache[sigma]
 
 
-__all__ = ["Uncertainty", "PoseUncertainty", "ProjectionUncertainty", "compute", "unproject"]
+def uncertainty_block(result: CalibrationResult, sigma: float | None = None) -> dict:
+    """The ``uncertainty`` block of calibration.json; an ``error`` entry, never a raise (the
+    calibration itself is still valid), except for a bad ``sigma`` (``InputError``)."""
+    try:
+        return uncertainty_of(result, sigma).to_dict()
+    except InputError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the calibration itself is still valid
+        return {"error": f"uncertainty not computed: {type(exc).__name__}: {exc}"}
+
+
+def calibration_dict(result: CalibrationResult, sigma: float | None = None) -> dict:
+    """The content of calibration.json: the result's own dict and its uncertainty block
+    (``sigma`` [px]: the given corner noise, else estimated)."""
+    return {**result.to_dict(), "uncertainty": uncertainty_block(result, sigma)}
+
+
+__all__ = ["Uncertainty", "PoseUncertainty", "ProjectionUncertainty", "calibration_dict",
+           "uncertainty_block", "uncertainty_of", "unproject"]

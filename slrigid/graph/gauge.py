@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..factors.chain import joint_matrix, joint_twist
+from ..factors.priors import make_pin_factor
 from ..geometry import adjoint, inv_T
 from ..model.problem import Problem
 from ..model.setup import WORLD
@@ -314,9 +315,10 @@ def analyse_gauge(problem: Problem, init: dict, scene_size: float, pin_sigma: fl
     return report
 
 
-def add_pins(graph, report: GaugeReport, init: dict, gtsam=None):
-    """Add the pinning priors of a gauge report to a factor graph."""
-    from ..factors.priors import make_pin_factor
-
+def add_pins(graph, report: GaugeReport, init: dict, scale: float = 1.0):
+    """Add the pinning priors of a gauge report to a factor graph, their sigmas times
+    ``scale``."""
     for p in report.pins:
-        graph.add(make_pin_factor(p["key"], p["kind"], init[p["key"]], p["rows"], p["sigma"]))
+        graph.add(make_pin_factor(p["key"], p["kind"], init[p["key"]], p["rows"],
+                                  np.asarray(p["sigma"], dtype=float) * scale
+                                  if scale != 1.0 else p["sigma"]))

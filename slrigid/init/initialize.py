@@ -249,17 +249,3 @@ def refine_poses(problem: Problem, init: dict, L: float, poses: list) -> dict:
     out = dict(init)
     out.update(fit.fit(init, max_iterations=20, relative_tol=1e-3))
     return out
-
-
-def insert_value(values, key: int, kind: str, x) -> None:
-    """Insert a numpy value into gtsam.Values as the variable kind wants."""
-    import gtsam
-
-    if kind == "pose":
-        values.insert(key, gtsam.Pose3(np.asarray(x, float)))
-    elif kind == "scalar":
-        values.insert(key, float(x))
-    elif kind == "cal3ds2":
-        values.insert(key, gtsam.Cal3DS2(np.asarray(x, float)))
-    else:
-        values.insert(key, np.asarray(x, float))

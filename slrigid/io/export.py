@@ -411,7 +411,7 @@ def write_export(outdir: str | os.PathLike, fmt: str, *, output: str | None = No
                  setup_path: str | None = None, force: bool = False,
                  unit_scale: float | None = None) -> tuple[list[Path], Export]:
     """Export ``outdir/calibration.json``; returns the files written and the Export."""
-    from ..cli import write_json_atomic
+    from .atomic import write_json_atomic
 
     if fmt not in FORMATS:
         raise InputError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")

@@ -33,6 +33,9 @@ from .setup import WORLD, Observations, Setup
 _EYE4 = np.eye(4)
 
 
+MIN_CORNERS = 4  #: corners a view needs to fix a planar board's pose (fewer: warned, or dropped)
+
+
 @dataclass
 class Variable:
     """One GTSAM variable.
@@ -324,6 +327,12 @@ class Problem:
             else:
                 n += v.dim
         return n
+
+
+def where(problem: Problem, ref) -> str:
+    """Where an observation is, in words: its index in the file and what it sees."""
+    cid = problem.obs.configurations[ref.config].id
+    return f"configurations[{ref.config}].observations[{ref.index}] ({ref.camera} sees {ref.target} in {cid})"
 
 
 def require(cond: bool, message: str) -> None:

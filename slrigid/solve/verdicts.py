@@ -1,6 +1,6 @@
-"""Degenerate geometry, and solves that failed or landed in a local minimum.
+"""solve layer: the verdict on an attempt: degenerate geometry, failure, suspected local minimum.
 
-Two kinds of checks run around the LM solve of :func:`slrigid.calibrate`
+Two kinds of checks run around each LM attempt of :func:`slrigid.driver.calibrate`
 (docs/robustness.md has the reasoning and the measured figures):
 
 **Degenerate geometry** (:func:`geometry_warnings`, functions of the problem and the values
@@ -22,14 +22,16 @@ The same detectors explain refusals: when the rank check finds directions the da
 undetermined (an exactly fronto-parallel camera, collinear corners on a board seen once),
 the ``UndeterminedError`` (exit 2) carries the detectors' findings. A rank failure at the
 initial values may come from the initial point alone (a corner near zero depth makes the
-Jacobian-normalised Hessian singular; seen from perturbed starts), so :func:`rank_check`
-defers it and :func:`finish` repeats the check at the end point of the solve: it refuses
+Jacobian-normalised Hessian singular; seen from perturbed starts), so the attempt
+(``solve.attempt.solve_once``) defers it and :func:`judge` repeats the check at the end
+point of the solve: it refuses
 when the end point is rank-deficient too, or when a detector finds degenerate geometry
 there (noise can lift an exact degeneracy just above the rank threshold). A joint that
 never moves is not a refusal: the gauge analysis finds the extra freedom (the links on both
 sides trade along the axis) and pins it.
 
-**Failed solves** (:func:`solution_failure`), turned into :class:`SolveError` (exit 1):
+**Failed solves** (:func:`hard_failure`, :func:`residual_test`; a :class:`SolveError`, exit 1,
+when the driver cannot do better):
 LM not converged (iteration cap, damping at its bound), non-finite values, a corner behind
 its camera at the solution (a mirrored, "diverged" solution), a camera-target distance
 above :data:`RUNAWAY` times the scene size (runaway), and a suspected local minimum: the
@@ -40,31 +42,28 @@ optimum with Gaussian corner noise both ratios are 1.0 +- a few % (1.0-1.16 on t
 synthetic rigs); on the five real Caliber datasets they are at most 1.27 and 2.32; local
 minima of the synthetic rigs give 2.4-3.7 and 5.5-17.
 
-When a solve fails, :func:`finish` restarts it (at most once per kind): the same start with
-the other LM damping, then the kinematic estimate from the corners alone (Zhang + PnP,
-``init="corners"``; from the file's hints if the first start was that), then the corners
-with a pinhole start (``distortion_start=False``: no division-model distortion). A restart whose
-converged error is lower replaces the first result; two converged results that agree
-(relative error difference below :data:`AGREE_REL`) but still look suspicious are accepted
-with a warning (the excess is in the data: outliers, or a model that does not fit); so is
-the lower of two suspicious optima from independent starts within :data:`NEAR_REL` of each
-other (a model that does not fit can have several nearby minima). When
-nothing converges to an acceptable optimum the reason and the last state are raised.
+The verdict is a typed :class:`Verdict` (``failed`` / ``suspect`` reasons); what follows
+from it (accept, restart, refuse) is the driver's (``slrigid.driver``).
 """
 
 from __future__ import annotations
 
-import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError, SolveError, UndeterminedError
+from ..errors import UndeterminedError
+from ..factors.reprojection import reprojection_residual
+from ..graph.rank import undetermined_error
 from ..init.chain_stack import view_poses
-from ..model.problem import Problem
+from ..init.initialize import scene_size
+from ..model.problem import MIN_CORNERS, Problem, where
+from ..stats import robust_sigma
+from .attempt import Attempt
+from .result import CalibrationResult
 
 FRONTO_PARALLEL_DEG = 5.0  #: all views of a camera closer to square-on than this: warn
 EDGE_ON_DEG = 80.0  #: a board seen further than this from square-on: warn
-MIN_CORNERS = 4  #: fewer corners in a view: warn (a planar pose needs 4, P3P is ambiguous)
 COLLINEAR_REL = 1e-3  #: second singular value / first of the target points below this
 STILL_DEG = 0.5  #: a revolute joint moving less than this over all configurations [deg]
 STILL_REL = 1e-3  #: a prismatic joint moving less than this x the scene size
@@ -110,11 +109,6 @@ def _views(problem: Problem, values: dict):
         yield ref, ob, T, angle
 
 
-def _where(problem: Problem, ref) -> str:
-    cid = problem.obs.configurations[ref.config].id
-    return f"configurations[{ref.config}].observations[{ref.index}] ({ref.camera} sees {ref.target} in {cid})"
-
-
 def fronto_parallel(problem: Problem, values: dict) -> list[str]:
     """Cameras (intrinsics groups) whose views all see the board plane nearly parallel to
     the image plane (tilt = angle between the board normal and the optical axis)."""
@@ -154,7 +148,7 @@ def edge_on(problem: Problem, values: dict) -> list[str]:
     out = []
     for ref, _, _, angle in _views(problem, values):
         if angle is not None and angle > EDGE_ON_DEG:
-            out.append(f"{_where(problem, ref)}: the board is seen {angle:.1f} deg from square-on "
+            out.append(f"{where(problem, ref)}: the board is seen {angle:.1f} deg from square-on "
                        f"(more than {EDGE_ON_DEG:g}, nearly edge-on): its corners crowd onto a "
                        "line and carry little information on its pose")
     return out
@@ -167,7 +161,7 @@ def few_corners(problem: Problem, values: dict | None = None) -> list[str]:
         ob = problem.obs.configurations[ref.config].observations[ref.index]
         n = len(ob.image_points)
         if n < MIN_CORNERS:
-            out.append(f"{_where(problem, ref)}: only {n} corner{'s' if n != 1 else ''} (fewer "
+            out.append(f"{where(problem, ref)}: only {n} corner{'s' if n != 1 else ''} (fewer "
                        f"than {MIN_CORNERS}): too few to fix the board's pose in this view")
     return out
 
@@ -183,18 +177,16 @@ def collinear(problem: Problem, values: dict | None = None) -> list[str]:
             None, np.linalg.svd(ob.target_points - ob.target_points.mean(0), compute_uv=False))
         s = np.concatenate([np.atleast_1d(s), np.zeros(2)])
         if s[0] == 0:
-            out.append(f"{_where(problem, ref)}: all {len(ob.target_points)} target points "
+            out.append(f"{where(problem, ref)}: all {len(ob.target_points)} target points "
                        "coincide: the view carries no information on rotation")
         elif s[1] <= COLLINEAR_REL * s[0]:
-            out.append(f"{_where(problem, ref)}: the {len(ob.target_points)} target points are "
+            out.append(f"{where(problem, ref)}: the {len(ob.target_points)} target points are "
                        "collinear: the rotation about their line is not seen in this view")
     return out
 
 
 def still_joints(problem: Problem, values: dict) -> list[str]:
     """Revolute/prismatic joints whose value hardly changes over the configurations."""
-    from ..init.initialize import scene_size
-
     out = []
     L = None
     used = problem.used_configs
@@ -242,31 +234,9 @@ def geometry_warnings(problem: Problem, values: dict, detectors=DETECTORS) -> li
     return out
 
 
-# --------------------------------------------------------------------------- rank check
-def rank_check(problem: Problem, graph, vals, L: float, init: dict) -> UndeterminedError | None:
-    """The rank check at the initial values: None when it passes, else the error, which
-    :func:`finish` re-checks at the end point of the solve (a far-off initial point can be
-    rank-deficient by itself) and raises with the degeneracies found there."""
-    from .attempt import check_determined
-
-    try:
-        check_determined(problem, graph, vals, L)
-    except UndeterminedError as err:
-        return err
-    return None
-
-
 # --------------------------------------------------------------------------- failures
-def robust_sigma(e: np.ndarray) -> float:
-    """``1.4826 * median |e|``: the corner noise sigma [px] if most residuals are noise."""
-    e = np.asarray(e, dtype=float)
-    return float(1.4826 * np.median(np.abs(e))) if len(e) else 0.0
-
-
 def residual_test(result) -> str | None:
     """The local-minimum test (module text): None, or what is suspicious."""
-    from ..factors.reprojection import reprojection_residual
-
     problem, values = result.problem, result.values
     es = []
     for spec in problem.specs():
@@ -282,7 +252,7 @@ def residual_test(result) -> str | None:
     if rms <= RMS_RATIO * sigma and len(bad) == 0:
         return None
     worst = sorted(bad, key=lambda i: -view[i])[:3]
-    names = ", ".join(f"{_where(problem, problem.refs[i])} {view[i]:.3g} px" for i in worst)
+    names = ", ".join(f"{where(problem, problem.refs[i])} {view[i]:.3g} px" for i in worst)
     txt = (f"residuals far above the noise floor: RMS {rms:.4g} px per coordinate against a "
            f"robust sigma of {sigma:.4g} px (ratio {rms / sigma:.2f}, limit {RMS_RATIO:g})")
     if len(bad):
@@ -312,147 +282,60 @@ def hard_failure(result, termination: str, L0: float) -> str | None:
     return None
 
 
-def nonfinite_report(problem: Problem, specs, init: dict, iterations: int, initial_error: float,
-                     final_error: float) -> str:
-    """Why the graph error is not finite: the variables holding NaN/inf at the start, or the
-    views whose residuals are not finite there (e.g. a corner at zero depth)."""
-    from ..factors.reprojection import reprojection_residual
+# --------------------------------------------------------------------------- the verdict
+@dataclass(frozen=True)
+class Verdict:
+    """The verdict on one attempt: ``failed`` says why it failed (not converged, diverged),
+    ``suspect`` why its optimum looks like a local minimum; both None: accepted."""
 
-    bad_vars = [v.label(problem) for v in problem.variables
-                if not np.all(np.isfinite(np.asarray(init[v.key], dtype=float)))]
-    bad_views = []
-    if not bad_vars:
-        for ref, spec in zip(problem.refs, specs, strict=True):
-            with np.errstate(all="ignore"):
-                e, _ = reprojection_residual(spec, {k: init[k] for k in spec.keys}, want_jac=False)
-            if not np.all(np.isfinite(e)):
-                bad_views.append(_where(problem, ref))
-    if bad_vars:
-        why = f"non-finite initial values of {', '.join(bad_vars[:5])}"
-    elif bad_views:
-        why = f"non-finite residuals at the start in {', '.join(bad_views[:3])}"
-    else:
-        why = "the values became non-finite during the iterations"
-    return (f"NaN in the graph: {why}; last state: {iterations} iterations, error "
-            f"{initial_error:.6g} -> {final_error:.6g}")
+    failed: str | None = None
+    suspect: str | None = None
+
+    @property
+    def accepted(self) -> bool:
+        return self.failed is None and self.suspect is None
 
 
-def _state(result) -> str:
+def judge(attempt: Attempt, *, initial_given: bool) -> Verdict:
+    """The verdict on ``attempt``; adds the degenerate-geometry warnings to its result and
+    sets ``result.suspect``.
+
+    A rank failure at the initial values (``attempt.deferred``) is re-checked at the end
+    point: when LM converged, the end point rank-deficient too, or degenerate geometry
+    found there, is a refusal; when LM did not settle from our own initial values
+    (``initial_given`` False), an end point rank-deficient too is one.
+
+    Raises
+    ------
+    UndeterminedError
+        The data leave some unknown undetermined (with the degeneracies found).
+    """
+    result = attempt.result
+    # the geometry of an end point LM did not settle at says nothing about the data
+    converged = attempt.termination == "converged"
+    geometry = geometry_warnings(result.problem, result.values,
+                                 DETECTORS if converged else DATA_DETECTORS)
+    refusal = attempt.deferred
+    if refusal is not None and (converged or not initial_given):
+        at_end = undetermined_error(result.problem, result.graph, result.gtsam_values,
+                                    attempt.scene_size)
+        if at_end is not None:
+            refusal = at_end
+        elif not converged or not geometry:
+            refusal = None  # a rank-deficient start alone: not the data's fault
+        if refusal is not None:
+            raise UndeterminedError(str(refusal) + (". Degenerate data: " + "; ".join(geometry)
+                                                    if geometry else ""))
+    result.warnings += geometry
+    failed = hard_failure(result, attempt.termination, attempt.scene_size)
+    suspect = None if failed else residual_test(result)
+    result.suspect = suspect
+    return Verdict(failed=failed, suspect=suspect)
+
+
+def state(result: CalibrationResult) -> str:
+    """The last state of a solve, for an error message."""
     s, r = result.solver, result.residuals["all"]
     return (f"last state: {s['iterations']} iterations, {s['termination']}, error "
             f"{s['initial_error']:.6g} -> {s['final_error']:.6g}, RMS "
             f"{r['rms_px_per_coordinate']:.4g} px per coordinate over {r['n_points']} corners")
-
-
-def _has_hints(observations) -> bool:
-    """Any initial value in the file: a camera's intrinsics or an image's pose."""
-    return (any(c.initial for c in observations.cameras.values())
-            or any(ob.initial_pose is not None for _, _, _, ob in observations.iter_observations()))
-
-
-def finish(result, termination: str, *, deferred: UndeterminedError | None, L0: float,
-           setup, observations, variant, initial, gauge_at, options):
-    """Accept ``result``, or restart and accept a better one, or raise (module text).
-
-    ``deferred`` is a rank-check failure at the initial values (see :func:`rank_check`).
-    With ``options.restart`` False (the restarts themselves) a hard failure raises and a
-    suspected local minimum is returned with a warning (``result.suspect`` says why)."""
-    from .attempt import calibrate, check_determined
-
-    # the geometry of an end point LM did not settle at says nothing about the data
-    converged = termination == "converged"
-    geometry = geometry_warnings(result.problem, result.values,
-                                 DETECTORS if converged else DATA_DETECTORS)
-    singular_start = deferred
-    if deferred is not None and converged:  # the initial point was rank-deficient: the end?
-        try:
-            check_determined(result.problem, result.graph, result.gtsam_values, L0)
-        except UndeterminedError as err:
-            deferred = err
-        else:
-            deferred = deferred if geometry else None  # degenerate data, not a bad start
-        if deferred is not None:
-            raise UndeterminedError(str(deferred) + (". Degenerate data: " + "; ".join(geometry)
-                                                     if geometry else "")) from None
-    elif deferred is not None and initial is None:
-        # our own initial values, rank-deficient, and LM did not settle: if the end point is
-        # rank-deficient too, the data leave it undetermined (no restarts: they cannot help)
-        try:
-            check_determined(result.problem, result.graph, result.gtsam_values, L0)
-        except UndeterminedError as err:
-            raise UndeterminedError(str(err) + (". Degenerate data: " + "; ".join(geometry)
-                                                if geometry else "")) from None
-    result.warnings += geometry
-    hard = hard_failure(result, termination, L0)
-    soft = None if hard else residual_test(result)
-    result.suspect = soft
-    if hard is None and soft is None:
-        return result
-    if not getattr(options, "restart", True):
-        if hard:
-            geo = f"; degenerate geometry: {'; '.join(result.warnings)}" if result.warnings else ""
-            raise SolveError(f"{hard}; {_state(result)}{geo}",
-                             {"solver": result.solver, "residuals": result.residuals})
-        result.warnings.append(f"local minimum suspected: {soft}")
-        return result
-    # (label, calibrate keywords, option changes, independent of the first start?)
-    plans = [("the same start with the other LM damping", dict(initial=result.initial),
-              dict(diagonal_damping=not options.diagonal_damping), False)]
-    # (with no hints in the file, `auto` was the corners start itself: not a second one)
-    if initial is not None or options.init == "hints" or (
-            options.init == "auto" and _has_hints(observations)):
-        plans.append(("the initial values from the corners alone", dict(initial=None),
-                      dict(init="corners"), True))
-    elif _has_hints(observations):
-        plans.append(("the initial values from the file's hints", dict(initial=None),
-                      dict(init="hints"), True))
-    if getattr(options, "distortion_start", False):
-        # a different closed-form start: Zhang's pinhole estimate (a model that does not fit
-        # can have minima close to each other; which one a start falls into is chance)
-        plans.append(("the corners alone with a pinhole start (no distortion estimate)",
-                      dict(initial=None), dict(init="corners", distortion_start=False), True))
-    why_first = f"failed: {hard}" if hard else f"looked like a local minimum: {soft}"
-    candidates = [] if hard else [result]  # converged, not diverged, but suspicious
-    failures = []
-    for label, kw, change, independent in plans:
-        opts = dataclasses.replace(options, restart=False, **change)
-        try:
-            alt = calibrate(setup, observations, variant, gauge_at=gauge_at, options=opts, **kw)
-        except SolveError as e:
-            failures.append(f"from {label}: {str(e).split('; last state')[0]}")
-            continue
-        except InputError as e:  # the restart's own initialisation failed
-            failures.append(f"from {label}: {e}")
-            continue
-        alt.notes.append(f"restarted from {label}: the first solve {why_first}")
-        if alt.suspect is None:
-            return alt
-        alt.warnings = [w for w in alt.warnings if not w.startswith("local minimum suspected")]
-        for other in candidates if independent else []:  # agreement of independent starts
-            e0, e1 = other.solver["final_error"], alt.solver["final_error"]
-            best = other if e0 <= e1 else alt
-            if abs(e1 - e0) <= AGREE_REL * max(e0, e1) + 1e-12:  # the same optimum twice
-                best.warnings.append(f"{best.suspect}; two independent starts reach the same "
-                                     "optimum, so the excess is in the data (outliers, or a "
-                                     "model that does not fit the rig)")
-                return best
-            if abs(e1 - e0) <= NEAR_REL * max(e0, e1):
-                best.warnings.append(
-                    f"{best.suspect}; two independent starts reach different optima of nearly "
-                    f"equal error ({min(e0, e1):.6g} kept, {max(e0, e1):.6g}): several minima "
-                    "this far above the noise floor point to a model that does not fit the rig "
-                    "(or outliers), not to a bad start")
-                return best
-        candidates.append(alt)
-    first = hard or f"local minimum suspected: {soft}"
-    tail = f"; restarts did not help: {'; '.join(failures)}" if failures else ""
-    if result.warnings:
-        tail += f"; degenerate geometry: {'; '.join(result.warnings)}"
-    if candidates and len(candidates) > 1:
-        errs = ", ".join(f"{c.solver['final_error']:.6g}" for c in candidates)
-        tail += f"; the starts reached different optima (errors {errs}), none near the noise floor"
-    if singular_start is not None and hard and not candidates:
-        # singular at the start and no start settles: the data leave it undetermined
-        raise UndeterminedError(f"{singular_start} (and no solve settled: {first})")
-    raise SolveError(f"{first}; {_state(result)}{tail}",
-                     {"solver": result.solver, "residuals": result.residuals})

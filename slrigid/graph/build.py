@@ -1,0 +1,88 @@
+"""Graph layer: the GTSAM factor graph of a problem (reprojection factors, holds, encoder
+priors, gauge pins) and its values."""
+
+from __future__ import annotations
+
+from ..factors.priors import make_pin_factor
+from ..factors.reprojection import make_batch_factor
+from ..factors.robust import Loss, make_robust_reprojection_factor
+from ..factors.values import insert_value, read_value
+from ..model.problem import Problem
+from .gauge import GaugeReport, add_pins
+
+BATCH = 4  # images per reprojection factor (1, 4, 8, 16 compared: BENCHMARKS.md speed notes)
+
+
+def batches(specs: list, size: int) -> list[list]:
+    """``specs`` in groups of up to ``size`` images of one camera (the same intrinsics key,
+    lens model and free mask), in their order: each group becomes one vectorised factor
+    (``factors.reprojection.make_batch_factor``)."""
+    groups: dict = {}
+    for sp in specs:
+        groups.setdefault((sp.calib_key, sp.model.name, sp.free_mask.tobytes()), []).append(sp)
+    return [g[i:i + size] for g in groups.values() for i in range(0, len(g), size)]
+
+
+def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_at: dict | None = None,
+                loss: Loss | None = None, pixel_sigma: float = 1.0):
+    """The factor graph: reprojection factors, fixed-intrinsics holds, encoder priors, pins.
+
+    ``pixel_sigma`` [px] scales the noise of every factor but the encoder priors (whose sigmas
+    are the encoders' own): the reprojection factors, the holds and the gauge pins. The solve
+    uses 1 (its cost in px^2); the uncertainty's Marginals graph with encoder priors passes
+    the estimated corner noise, which is the graph of the solve with its covariance scaled by
+    sigma^2 where there are no encoder priors. A robust ``loss`` needs ``pixel_sigma`` 1."""
+    import gtsam
+
+    graph = gtsam.NonlinearFactorGraph()
+    specs = problem.specs()
+    if loss is None:
+        for batch in batches(specs, BATCH):
+            graph.add(make_batch_factor(batch, sigma=pixel_sigma))
+    else:
+        if pixel_sigma != 1.0:
+            raise ValueError("a robust loss is defined on 1 px corner noise")
+        for spec in specs:
+            graph.add(make_robust_reprojection_factor(spec, loss))
+    # hold fixed intrinsics entries exactly: their Jacobian columns are zero, so a unit
+    # prior at the initial value gives them a zero step and no coupling.
+    for group, cams in problem.setup.groups().items():
+        cam = cams[0]
+        var = problem.var("intrinsics", group)
+        rows = [i for i, n in enumerate(cam.param_names) if n in cam.fix]
+        if rows:
+            graph.add(make_pin_factor(var.key, var.kind, init[var.key], rows, pixel_sigma))
+    # encoder noise: measured joint values with sigma become variables with a prior
+    for v in problem.variables:
+        if v.role != "value":
+            continue
+        j = problem.setup.frame(v.name).joint
+        if j.value == "measured" and j.sigma is not None:
+            q = float(problem.obs.configurations[v.config].measured[v.name])
+            graph.add(make_pin_factor(v.key, "scalar", q, [0], j.sigma))
+    if gauge is not None:
+        add_pins(graph, gauge, init if pin_at is None else pin_at, scale=pixel_sigma)
+    return graph, specs
+
+
+def to_gtsam_values(problem: Problem, init: dict):
+    import gtsam
+
+    vals = gtsam.Values()
+    for v in problem.variables:
+        insert_value(vals, v.key, v.kind, init[v.key])
+    return vals
+
+
+def from_gtsam_values(problem: Problem, vals) -> dict:
+    return {v.key: read_value(vals, v.key, v.kind) for v in problem.variables}
+
+
+def ordering(problem: Problem):
+    """The variables in ``problem.variables`` order, as a ``gtsam.Ordering``."""
+    import gtsam
+
+    o = gtsam.Ordering()
+    for v in problem.variables:
+        o.push_back(v.key)
+    return o
