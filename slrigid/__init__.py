@@ -1,4 +1,4 @@
-"""slrigid: calibrate camera rigs described as kinematic trees, solved with GTSAM.
+"""api layer: slrigid calibrates camera rigs described as kinematic trees, solved with GTSAM.
 
 Python API::
 

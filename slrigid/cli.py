@@ -1,4 +1,4 @@
-"""The ``slrigid`` command line.
+"""cli layer: the ``slrigid`` command line.
 
 Exit codes: 0 success; 1 the solve failed (did not converge, diverged, non-finite);
 2 bad input (malformed file, inconsistent setup, undetermined problem, bad option).

@@ -1,4 +1,4 @@
-"""Exception hierarchy of slrigid.
+"""foundation layer: the exception hierarchy of slrigid (input errors exit 2, solve errors 1).
 
 Every error a user can cause by bad input is a :class:`SlrigidError`; the CLI maps
 :class:`InputError` (and subclasses) to exit code 2 and :class:`SolveError` to exit code 1.

@@ -1,4 +1,4 @@
-"""Compare competing rigidity models (setup variants) by leave-one-out cross-validation.
+"""analysis layer: compare competing rigidity models (setup variants) by leave-one-out CV.
 
 For each variant: the full-solve residual, the pooled LOOCV prediction RMS
 (:func:`slrigid.loocv.loocv`), the number of free parameters, and AIC/BIC. Variants are

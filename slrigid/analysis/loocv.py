@@ -1,4 +1,4 @@
-"""Leave-one-out cross-validation (LOOCV) of a rig model.
+"""analysis layer: leave-one-out cross-validation (LOOCV) of a rig model.
 
 The unit left out is one observation: one camera image of one target in one configuration
 (Caliber's unit, CALIBER-NOTES.md section 5). For each observation ``i`` the model is

@@ -1,4 +1,4 @@
-"""Running LOOCV folds on a Dask distributed cluster.
+"""analysis layer: running LOOCV folds on a Dask distributed cluster.
 
 The fold function is :func:`slrigid.loocv.run_fold`, the same one the serial run and the
 local process pool use, so a cluster run gives the same numbers. The fold context (setup,

@@ -1,4 +1,4 @@
-"""PNG plots of the report (matplotlib, Agg backend: no display needed)."""
+"""analysis layer: PNG plots of the report (matplotlib, Agg backend: no display needed)."""
 
 from __future__ import annotations
 

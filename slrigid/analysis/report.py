@@ -1,4 +1,4 @@
-"""``slrigid report OUTDIR``: an uncertainty report of a calibration, with plots.
+"""analysis layer: ``slrigid report OUTDIR``, an uncertainty report of a calibration, with plots.
 
 The report needs what calibration.json does not hold (every corner's residual, the full
 covariance), so it **re-solves** the calibration from the inputs that ``slrigid

@@ -1,4 +1,4 @@
-"""Gauge freedoms of a kinematic tree, and their minimal fixing.
+"""graph layer: gauge freedoms of a kinematic tree, and their minimal fixing.
 
 A gauge freedom is a change of variables that leaves every prediction unchanged. In a
 kinematic tree each one is a re-definition of the coordinates of some frames: frame ``F``

@@ -1,4 +1,4 @@
-"""Corner detection: board images -> ``observations.json`` (``slrigid detect``).
+"""io layer: corner detection, board images -> ``observations.json`` (``slrigid detect``).
 
 See docs/detect.md. Conventions (docs/conventions.md): pixel ``(0, 0)`` is the centre of the
 top-left pixel (OpenCV's detectors use the same convention, so corners are written as

@@ -1,4 +1,4 @@
-"""Export ``OUTDIR/calibration.json`` for other tools (``slrigid export``); docs/export.md.
+"""io layer: export ``calibration.json`` for other tools (``slrigid export``); docs/export.md.
 
 Formats:
 

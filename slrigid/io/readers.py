@@ -1,4 +1,4 @@
-"""Read and write ``setup.yaml`` and ``observations.json`` (FORMATS.md, format version 1).
+"""io layer: read and write ``setup.yaml`` and ``observations.json`` (FORMATS.md, version 1).
 
 Conventions (docs/conventions.md): the files hold angles in degrees, the model
 (:mod:`slrigid.model`) holds radians; lengths stay in the dataset's unit; poses are

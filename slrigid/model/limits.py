@@ -1,4 +1,4 @@
-"""Resource limits: refuse a solve that would not fit in memory, before building the graph.
+"""model layer: resource limits: refuse a solve that would not fit in memory, before the graph.
 
 :func:`estimate_bytes` estimates the peak memory of a solve from the counts alone (corners,
 observations, variables), without building anything:

@@ -1,4 +1,4 @@
-"""The estimation problem of a rig: its variables, chains, and GTSAM factor graph.
+"""model layer: the estimation problem of a rig: its variables (the GTSAM keys) and chains.
 
 A :class:`Problem` is built from a setup (with any variant applied) and observations. It
 owns the single authority for GTSAM keys (:class:`Variable` records, looked up by role,

@@ -1,4 +1,4 @@
-"""In-memory model of a rig (setup) and of what its cameras saw (observations).
+"""model layer: the in-memory rig (setup) and what its cameras saw (observations).
 
 Pure numpy: nothing here imports gtsam. Conventions (docs/conventions.md):
 

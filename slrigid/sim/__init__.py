@@ -1,1 +1,1 @@
-"""Simulation layer: synthetic rigs, rendered board images and their ground truth."""
+"""sim layer: synthetic rigs, rendered board images and their ground truth."""

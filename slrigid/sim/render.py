@@ -1,4 +1,4 @@
-"""Synthetic board images from a known Cal3DS2 camera, for testing the corner detector.
+"""sim layer: synthetic board images from a known Cal3DS2 camera, for testing the corner detector.
 
 Each output pixel is traced back through the exact lens model: its pixel coordinates are
 un-skewed, un-distorted (Newton's method on GTSAM's Cal3DS2 distortion, to 1e-12), turned

@@ -1,4 +1,4 @@
-"""Synthetic versions of the seven rigs of Caliber (Liu, Marschner, Snavely; IJCV 2016).
+"""sim layer: synthetic versions of the seven rigs of Caliber (Liu, Marschner, Snavely; IJCV 2016).
 
 Each rig has the tree shape and roughly the counts of the paper's experiment (the Caliber
 notes, section 1.5, and the real datasets' SETUP.md files). A rig

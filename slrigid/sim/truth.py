@@ -1,4 +1,4 @@
-"""Variable values from a synthetic rig's ``truth.json`` (tests, benchmarks, Monte Carlo)."""
+"""sim layer: variable values from a synthetic rig's ``truth.json``, and perturbed starts."""
 
 from __future__ import annotations
 
