@@ -1,4 +1,4 @@
-"""Reprojection of all corners of one image through a kinematic chain.
+"""factors layer: reprojection of all corners of one image through a kinematic chain.
 
 Residual (stacked per corner, x then y) ``e = project(K, camera_T_target * P_j) - uv_j``
 [px], whitened by an isotropic sigma (1 px by default, so the factor error is

@@ -1,4 +1,4 @@
-"""Initial values of every variable: Caliber's kinematic estimation.
+"""init layer: initial values of every variable: Caliber's kinematic estimation.
 
 Each observation's ``camera_T_target = Q`` (a hint, or PnP from its corners) is one
 equation on the tree edges of its chain. The unknown edge instances (a rigid edge; a casual
