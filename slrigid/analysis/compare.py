@@ -53,7 +53,7 @@ class VariantRow:
         rss = N * res["rms_px_per_coordinate"] ** 2
         ll = N * math.log(max(rss, 1e-300) / N)
         sse = [f.sse for f in lo.predicted]
-        n_coord = sum(len(f.residuals) for f in lo.predicted)
+        n_coord = sum(len(f.residuals) for f in lo.predicted if f.residuals is not None)
         F = len(sse)
         mse = sum(sse) / n_coord if n_coord else float("nan")
         se_mse = math.sqrt(F) * float(np.std(sse, ddof=1)) / n_coord if F > 1 else float("nan")
@@ -84,9 +84,9 @@ def paired_difference(a: LoocvResult, b: LoocvResult) -> dict:
     fb = {f.index: f for f in b.predicted}
     common = sorted(set(fa) & set(fb))
     d = np.array([fa[i].sse - fb[i].sse for i in common], dtype=float)
-    n = sum(len(fa[i].residuals) for i in common)
+    n = sum(len(r) for i in common if (r := fa[i].residuals) is not None)
     F = len(common)
-    out = {"n_paired_folds": F, "n_coordinates": n}
+    out: dict[str, float] = {"n_paired_folds": F, "n_coordinates": n}
     if F < 2 or n == 0:
         out.update(mse_difference=float("nan"), standard_error=float("nan"), z=float("nan"))
         return out
@@ -245,6 +245,7 @@ def compare(
     for a in good:
         for b in good:
             if a is not b:
+                assert a.loocv is not None and b.loocv is not None  # ok rows
                 cmp_.pairs.append({"a": a.variant, "b": b.variant,
                                    **paired_difference(a.loocv, b.loocv)})
     if not good:

@@ -107,6 +107,13 @@ class Fold:
         return d
 
 
+def _stats(f: Fold) -> dict:
+    """The residual statistics of a predicted fold (which has residuals)."""
+    stats = f.stats
+    assert stats is not None, f"fold {f.index} ({f.status}) has no residuals"
+    return stats
+
+
 @dataclass
 class LoocvResult:
     """Outcome of :func:`loocv`; ``to_dict()`` is ``loocv.json``."""
@@ -133,7 +140,7 @@ class LoocvResult:
 
     @property
     def pooled(self) -> dict:
-        rs = [f.residuals for f in self.predicted]
+        rs = [f.residuals for f in self.predicted if f.residuals is not None]
         return residual_stats(np.concatenate(rs)) if rs else {"n_points": 0}
 
     @property
@@ -144,15 +151,15 @@ class LoocvResult:
     @property
     def worst(self) -> Fold | None:
         p = self.predicted
-        return max(p, key=lambda f: f.stats["rms_px_per_coordinate"]) if p else None
+        return max(p, key=lambda f: _stats(f)["rms_px_per_coordinate"]) if p else None
 
     def to_dict(self, with_residuals: bool = True) -> dict:
         w = self.worst
         worst = None
         if w is not None:
             worst = w.ident()
-            worst.update({k: w.stats[k] for k in ("n_points", "rms_px_per_coordinate",
-                                                  "max_abs_px_per_coordinate")})
+            worst.update({k: _stats(w)[k] for k in ("n_points", "rms_px_per_coordinate",
+                                                    "max_abs_px_per_coordinate")})
         full = self.full
         return {
             "format": FORMAT,
@@ -194,9 +201,10 @@ class LoocvResult:
                 f" max |e| {p['max_abs_px_per_coordinate']:.4f}"
             )
             w = self.worst
+            assert w is not None  # points were predicted
             lines.append(
                 f"  worst: #{w.index} {w.camera} sees {w.target} in {w.configuration} "
-                f"({w.image}): RMS/coord {w.stats['rms_px_per_coordinate']:.4f} px"
+                f"({w.image}): RMS/coord {_stats(w)['rms_px_per_coordinate']:.4f} px"
             )
         r = self.full.residuals["all"]["rms_px_per_coordinate"]
         lines.append(f"  full-solve residual RMS/coord {r:.5f} px")
@@ -270,7 +278,7 @@ def run_fold(ctx: FoldContext, i: int) -> dict:
                 raise RuntimeError("reduced problem changed between builds")
             vals = {}
             for k in ctx.specs[i].keys:
-                vals[k] = res.values[res.problem.var(*ctx.names[k]).key]
+                vals[k] = res.values[res.problem.key(*ctx.names[k])]
             e, _ = reprojection_residual(ctx.specs[i], vals, want_jac=False)
             out["residuals"] = np.asarray(e, dtype=float)
             out["iterations"] = int(res.solver["iterations"])
@@ -305,6 +313,7 @@ def _pool_init(ctx: FoldContext) -> None:
 
 
 def _pool_fold(i: int) -> dict:
+    assert _CTX is not None  # set by _pool_init
     return run_fold(_CTX, i)
 
 
@@ -374,8 +383,9 @@ def _fast_folds(full: CalibrationResult, specs, names, progress, desc) -> list[d
     Hs = H * d[:, None] * d[None, :]
     try:
         cho = sla.cho_factor(Hs, lower=True, check_finite=True)
-    except np.linalg.LinAlgError as e:
-        raise SolveError(f"fast LOOCV: the Hessian of the full problem is not positive definite ({e})") from e
+    except np.linalg.LinAlgError as err:
+        raise SolveError("fast LOOCV: the Hessian of the full problem is not positive definite "
+                         f"({err})") from err
     # variables used by each fold's chain, and by how many folds
     users: dict[int, int] = {}
     for sp in specs:

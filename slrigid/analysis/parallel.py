@@ -21,7 +21,8 @@ _GET = ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
 
 def _openblas_libs() -> list:
     """(get, set) function pairs of every OpenBLAS loaded in this process (Linux)."""
-    out, seen = [], set()
+    out: list[tuple] = []
+    seen: set[str] = set()
     try:
         with open("/proc/self/maps", encoding="utf-8") as fh:
             paths = {ln.split()[-1] for ln in fh if "openblas" in ln.lower() and "/" in ln}

@@ -207,7 +207,8 @@ def parse_board(text: object, where: str = "--board") -> BoardSpec:
                          f"has {', '.join(names)})")
     spec = BoardSpec("charuco", cols, rows, square, marker, name)
     n_markers = (cols * rows) // 2
-    size = int(re.search(r"_(\d+)$", name).group(1)) if re.search(r"_(\d+)$", name) else None
+    m = re.search(r"_(\d+)$", name)
+    size = int(m.group(1)) if m else None
     if size is not None and n_markers > size:
         raise InputError(f"{where}: {text!r}: a {cols}x{rows} ChArUco board needs {n_markers} "
                          f"markers, more than the {size} of {name}")

@@ -386,7 +386,7 @@ def _recorded_setup(cal: dict):
 
     inp = cal.get("inputs")
     path = inp.get("setup") if isinstance(inp, dict) else None
-    if not isinstance(path, str):
+    if not isinstance(inp, dict) or not isinstance(path, str):
         return None
     if not os.path.isfile(path):
         cal["_setup_note"] = f" (its recorded setup {path} is gone)"
@@ -431,6 +431,7 @@ def write_export(outdir: str | os.PathLike, fmt: str, *, output: str | None = No
         setup = _recorded_setup(cal)
     ex = build_export(cal, setup)
     target = Path(output) if output else outdir / FORMATS[fmt]
+    files: list[tuple[Path, dict | None]]  # (file, its Kalibr camchain)
     if fmt == "kalibr":
         chains = kalibr_chains(ex, unit_scale)
         if len(chains) == 1:

@@ -37,7 +37,7 @@ import networkx as nx
 import numpy as np
 import yaml
 from yaml.events import AliasEvent
-from yaml.nodes import MappingNode, ScalarNode
+from yaml.nodes import MappingNode, Node, ScalarNode
 
 from ..errors import ConfigError, KinematicTreeError
 from ..model.limits import check_file_memory
@@ -320,9 +320,8 @@ class _Checker:
         return x
 
     def image_size(self, v: object, path: str) -> tuple[int, int]:
-        ok = isinstance(v, list) and len(v) == 2
-        ok = ok and all(type(x) is int and 0 < x <= MAX_IMAGE_SIDE for x in v)
-        if not ok:
+        if not (isinstance(v, list) and len(v) == 2
+                and all(type(x) is int and 0 < x <= MAX_IMAGE_SIDE for x in v)):
             found = f"[{', '.join(_describe(x) for x in v)}]" if isinstance(v, list) else _describe(v)
             self.fail(path, f"expected 2 positive integers [width, height] of at most "
                             f"{MAX_IMAGE_SIDE} px, got {found}")
@@ -388,7 +387,7 @@ class _Checker:
 
     def pose(self, v: object, path: str) -> np.ndarray:
         """``{R, t}`` -> 4x4 homogeneous matrix."""
-        self.mapping(v, path, required=("R", "t"))
+        v = self.mapping(v, path, required=("R", "t"))
         T = np.eye(4)
         T[:3, :3] = self.rotation(v["R"], _key(path, "R"))
         T[:3, 3] = self.vector(v["t"], _key(path, "t"), 3)
@@ -511,7 +510,7 @@ class _StrictLoader(yaml.SafeLoader):
                 what = f"invalid {node.tag.rsplit(':', 1)[-1]} value {str(node.value)[:40]!r}"
             raise ConfigError(self.file, path, f"{what} (at {where})") from None
 
-    def construct_mapping(self, node, deep=False):  # noqa: D102 (PyYAML hook)
+    def construct_mapping(self, node: Node, deep: bool = False) -> dict:  # noqa: D102 (PyYAML hook)
         if isinstance(node, MappingNode):
             path = self._mapping_paths.get(id(node), "")
             seen: dict[object, int] = {}
@@ -863,7 +862,7 @@ def _read_cameras(c: _Checker, v: object, known: list[str]) -> list[Camera]:
 
 
 def _read_variants(c: _Checker, v: object, known: list[str]) -> dict[str, dict[str, Joint]]:
-    c.mapping(v, "variants", optional=None)
+    v = c.mapping(v, "variants", optional=None)
     out: dict[str, dict[str, Joint]] = {}
     for vname, over in v.items():
         p = _key("variants", vname)
@@ -966,6 +965,7 @@ def _read_measured(c: _Checker, x: object, path: str, frame: str,
     if isinstance(x, dict):
         T = c.pose(x, path)
         if kinds is not None:
+            assert setup is not None  # kinds are the setup's
             k = kinds.get(frame) or c.fail(path, _not_measured(setup, frame, reading=True))
             if "measured" not in k:
                 c.fail(path, f"frame {frame!r} has a {'/'.join(sorted(k))} joint: expected a "
@@ -979,6 +979,7 @@ def _read_measured(c: _Checker, x: object, path: str, frame: str,
         c.fail(path, "a numeric measured value is degrees for a revolute joint and a length "
                      "for a prismatic one, so it needs the setup: use "
                      "load_observations(path, setup)")
+    assert setup is not None  # kinds are the setup's
     k = kinds.get(frame) or c.fail(path, _not_measured(setup, frame, reading=True))
     if "revolute" in k and "prismatic" in k:
         c.fail(path, f"frame {frame!r} is revolute in one variant and prismatic in another, "
@@ -1006,8 +1007,8 @@ def _not_measured(setup: Setup, frame: str, reading: bool = False) -> str:
 
 def _read_observation(c: _Checker, ob: object, p: str,
                       cameras: dict[str, CameraInfo]) -> Observation:
-    c.mapping(ob, p, required=("camera", "target", "image_points", "target_points"),
-              optional=("image", "initial_pose"))
+    ob = c.mapping(ob, p, required=("camera", "target", "image_points", "target_points"),
+                   optional=("image", "initial_pose"))
     cam = c.name(ob["camera"], f"{p}.camera", "a camera name")
     if cam not in cameras:
         c.fail(f"{p}.camera", f"camera {cam!r} is not listed under 'cameras' (listed: "
@@ -1163,6 +1164,7 @@ def _joint_to_file(j: Joint) -> str | dict:
     if not j.is_scalar_joint:
         return j.type
     revolute = j.type == "revolute"
+    assert j.axis is not None  # a revolute / prismatic joint's
     out: dict[str, Any] = {"type": j.type, "axis": [float(x) for x in j.axis],
                            "angle" if revolute else "position": j.value}
     if j.offset:
@@ -1226,7 +1228,7 @@ def observations_to_dict(obs: Observations, setup: Setup | None = None) -> dict:
                 raise ConfigError(obs.source, _key(f"configurations[{i}].measured", fname),
                                   f"cannot write a numeric measured value: {why} whether it is "
                                   "an angle (written in degrees) or a length")
-            measured[fname] = _deg(val) if "revolute" in k else float(val)
+            measured[fname] = _deg(float(val)) if "revolute" in k else float(val)
         observations = []
         for ob in cfg.observations:
             d = {"camera": ob.camera, "target": ob.target}

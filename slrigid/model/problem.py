@@ -74,10 +74,11 @@ class Problem:
     variables: list[Variable] = field(default_factory=list)
     refs: list[ObsRef] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)  # modelling choices said in the output
-    _by: dict = field(default_factory=dict)
+    _by: dict[tuple[str, str, int | None], Variable] = field(default_factory=dict)
     _next: dict = field(default_factory=dict)
     _chains: dict = field(default_factory=dict, repr=False)  # chain() memo (see there)
     _edges: dict = field(default_factory=dict, repr=False)  # edge_term() memo
+    _used: dict[str, list[int]] = field(default_factory=dict, repr=False, compare=False)  # by build()
 
     # ------------------------------------------------------------------ keys
     def _new_key(self, ch: str) -> int:
@@ -98,6 +99,10 @@ class Problem:
 
     def var(self, role: str, name: str, config: int | None = None) -> Variable | None:
         return self._by.get((role, name, config))
+
+    def key(self, role: str, name: str, config: int | None = None) -> int:
+        """The key of a variable that exists (a ``KeyError`` if it does not)."""
+        return self._by[(role, name, config)].key
 
     @property
     def kinds(self) -> dict[int, str]:
@@ -184,9 +189,9 @@ class Problem:
                 T = np.eye(4) if (T == _EYE4).all() else np.linalg.inv(T)
             return Term("const", const=T)
         if j.type == "rigid":
-            return Term("pose", inverse=inverse, key=self.var("rigid", frame).key)
+            return Term("pose", inverse=inverse, key=self.key("rigid", frame))
         if j.type == "casual":
-            return Term("pose", inverse=inverse, key=self.var("casual", frame, ci).key)
+            return Term("pose", inverse=inverse, key=self.key("casual", frame, ci))
         qv = self.var("value", frame, ci)
         sv = self.var("scale", frame)
         if qv is None and sv is None:
@@ -234,6 +239,7 @@ class Problem:
         eyes = self._edges.setdefault("eye", {})
         e = eyes.get(id(t))
         if e is None:
+            assert t.const is not None  # a constant term
             e = eyes[id(t)] = bool((t.const == _EYE4).all())
         return e
 
@@ -301,7 +307,7 @@ class Problem:
         terms = self.chain(ref)
         spec = ReprojectionSpec(
             terms=terms,
-            calib_key=self.var("intrinsics", cam.group).key,
+            calib_key=self.key("intrinsics", cam.group),
             model=model,
             image_points=ob.image_points,
             target_points=ob.target_points,

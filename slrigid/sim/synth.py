@@ -621,9 +621,9 @@ def _setup_dict(rig: _Rig) -> dict:
         if c.group:
             d["intrinsics"] = c.group
         cams.append(d)
-    setup = {"format": "slrigid-setup/1", "name": rig.name, "unit": rig.unit,
-             "frames": [dict(f) for f in rig.frames], "cameras": cams,
-             "targets": [{"name": t, "frame": t} for t in rig.boards]}
+    setup: dict[str, Any] = {"format": "slrigid-setup/1", "name": rig.name, "unit": rig.unit,
+                             "frames": [dict(f) for f in rig.frames], "cameras": cams,
+                             "targets": [{"name": t, "frame": t} for t in rig.boards]}
     if rig.variants:
         setup["variants"] = rig.variants
     return setup

@@ -20,12 +20,14 @@ def values_from_truth(problem: Problem, truth: dict) -> dict:
         if v.role == "rigid":
             out[v.key] = _pose(truth["frames"][v.name]["pose"])
         elif v.role == "casual":
+            assert v.config is not None  # a per-configuration variable
             out[v.key] = _pose(truth["frames"][v.name]["poses"][cfgs[v.config].id])
         elif v.role == "intrinsics":
             cam = problem.setup.groups()[v.name][0]
             intr = truth["intrinsics"].get(v.name) or truth["intrinsics"][cam.name]
             out[v.key] = np.array([float(intr.get(n, 0.0)) for n in cam.param_names])
         elif v.role == "value":
+            assert v.config is not None  # a per-configuration variable
             fr = truth["frames"].get(v.name, {})
             vals = fr.get("values")
             if vals is not None:
