@@ -172,14 +172,12 @@ def make_robust_reprojection_factor(spec: ReprojectionSpec, loss: Loss):
     import gtsam
 
     n = 2 * len(spec.image_points)
+    unit = gtsam.noiseModel.Isotropic.Sigma(n, 1.0)
     if loss.per == "image":
-        noise = gtsam.noiseModel.Robust.Create(
-            loss.gtsam_mestimator(), gtsam.noiseModel.Isotropic.Sigma(n, 1.0)
-        )
-        return make_reprojection_factor(spec, noise=noise)
+        robust = gtsam.noiseModel.Robust.Create(loss.gtsam_mestimator(), unit)
+        return make_reprojection_factor(spec, noise=robust)
     keys = spec.keys
-    noise = gtsam.noiseModel.Isotropic.Sigma(n, 1.0)
-    return gtsam.CustomFactor(noise, keys, partial(_robust_callback, spec, keys, loss))
+    return gtsam.CustomFactor(unit, keys, partial(_robust_callback, spec, keys, loss))
 
 
 def redescending(loss: Loss | None) -> bool:

@@ -6,7 +6,7 @@ Python API::
     setup = slrigid.load_setup("data/stereo_pair/setup.yaml")
     obs = slrigid.load_observations("data/stereo_pair/observations.json", setup)
     result = slrigid.calibrate(setup, obs)
-    slrigid.calibration_dict(result)   # the content of calibration.json
+    result.to_dict()            # the content of calibration.json
 
 Conventions: docs/conventions.md.
 """
@@ -49,10 +49,12 @@ def load_observations(path, setup=None):
 
 def calibrate(setup, observations, variant=None, **options):
     """Solve a rig (``slrigid.driver.calibrate``); returns a
-    :class:`slrigid.solve.result.CalibrationResult`."""
+    :class:`slrigid.analysis.uncertainty.Calibration`: the result with ``uncertainty()`` and
+    a ``to_dict()`` that is calibration.json."""
+    from .analysis.uncertainty import Calibration
     from .driver import calibrate as _f
 
-    return _f(setup, observations, variant=variant, **options)
+    return Calibration.of(_f(setup, observations, variant=variant, **options))
 
 
 def calibration_dict(result, sigma=None):

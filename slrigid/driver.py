@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import Any
 
 import numpy as np
 
@@ -104,7 +105,8 @@ def calibrate(
     opts = options or SolveOptions()
     loss = parse_loss(opts.loss)
     if opts.reject is not None:
-        return _with_rejection(setup, observations, variant, initial, gauge_at, opts, loss)
+        return _with_rejection(setup, observations, variant, initial, gauge_at, opts, loss,
+                               opts.reject)
     if loss is not None and (opts.restart or (initial is None and redescending(loss))):
         return _robust(setup, observations, variant, initial, gauge_at, opts, loss)
     return _solve(setup, observations, variant, initial, gauge_at, opts, loss, warn_as=None)
@@ -240,7 +242,7 @@ def _once(setup, observations, variant, initial, gauge_at, opts: SolveOptions, l
 def _robust(setup, observations, variant, initial, gauge_at, opts: SolveOptions, loss: Loss | None):
     """One solve on the robust route; a redescending loss from scratch starts at the Huber
     optimum of the same threshold."""
-    if not (redescending(loss) and initial is None):
+    if loss is None or not redescending(loss) or initial is not None:
         return _once(setup, observations, variant, initial, gauge_at, opts, loss)
     huber = Loss("huber", loss.scale, loss.per)
     warm = _once(setup, observations, variant, None, gauge_at,
@@ -295,7 +297,8 @@ def _all_residuals(full, res):
 
 
 def _with_rejection(setup, observations, variant, initial, gauge_at, opts: SolveOptions,
-                    loss: Loss | None, max_rounds: int = MAX_REJECTION_ROUNDS) -> CalibrationResult:
+                    loss: Loss | None, reject: float,
+                    max_rounds: int = MAX_REJECTION_ROUNDS) -> CalibrationResult:
     """Iterative outlier rejection at ``opts.reject`` = K sigma (module text), each round a
     robust-route solve (:func:`_robust`, :func:`_once`). Returns the final result (solved on
     the kept corners; its residual statistics are over them) with ``rejected`` (one dict per
@@ -304,7 +307,7 @@ def _with_rejection(setup, observations, variant, initial, gauge_at, opts: Solve
     """
     inner = dataclasses.replace(opts, reject=None)
     try:
-        k = float(opts.reject)
+        k = float(reject)
     except (TypeError, ValueError):
         raise InputError(f"--reject {opts.reject!r}: not a number of sigmas") from None
     if not np.isfinite(k) or k <= 0:
@@ -396,8 +399,9 @@ def _restart_plans(initial: dict | None, first_initial: dict, observations: Obse
                    opts: SolveOptions):
     """``(label, initial values, option changes, independent of the first start?)`` of the
     restarts after a solve from ``first_initial`` (``initial``: the caller's values, if any)."""
-    plans = [("the same start with the other LM damping", first_initial,
-              dict(diagonal_damping=not opts.diagonal_damping), False)]
+    plans: list[tuple[str, dict | None, dict[str, Any], bool]] = [
+        ("the same start with the other LM damping", first_initial,
+         dict(diagonal_damping=not opts.diagonal_damping), False)]
     # (with no hints in the file, `auto` was the corners start itself: not a second one)
     if initial is not None or opts.init == "hints" or (
             opts.init == "auto" and _has_hints(observations)):

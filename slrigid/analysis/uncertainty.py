@@ -47,6 +47,7 @@ Projection uncertainty (per camera, mrcal-style, any tree)
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -654,12 +655,12 @@ class Uncertainty:
         p = self.problem
         cam = p.setup.camera(camera)
         model = get_model(cam.model)
-        K = np.asarray(values[p.var("intrinsics", cam.group).key], float)
-        acc = 0.0
+        K = np.asarray(values[p.key("intrinsics", cam.group)], float)
+        acc: np.ndarray | float = 0.0
         for terms, pa in zip(chains, fixed, strict=True):
             T, _ = evaluate_chain(terms, values, want_jac=False)
             acc = acc + (pa @ T[:3, :3].T if inf else pa @ T[:3, :3].T + T[:3, 3])
-        pc = acc / len(chains)
+        pc = np.asarray(acc) / len(chains)
         uv, _, _ = model.project(K, pc, want_jac=False)
         return uv
 
@@ -788,7 +789,7 @@ class Uncertainty:
         for c in p.setup.cameras:
             if not any(r.camera == c.name for r in p.refs):
                 continue
-            entry = {"sigma": self.intrinsics_sigma(c.name)}
+            entry: dict[str, dict] = {"sigma": self.intrinsics_sigma(c.name)}
             pr = {}
             for label, dist in (("typical", None), ("infinity", np.inf)):
                 pr[label] = self.projection(c.name, dist, nx=projection_grid).summary()
@@ -847,8 +848,26 @@ def uncertainty_block(result: CalibrationResult, sigma: float | None = None) -> 
 def calibration_dict(result: CalibrationResult, sigma: float | None = None) -> dict:
     """The content of calibration.json: the result's own dict and its uncertainty block
     (``sigma`` [px]: the given corner noise, else estimated)."""
-    return {**result.to_dict(), "uncertainty": uncertainty_block(result, sigma)}
+    return {**CalibrationResult.to_dict(result), "uncertainty": uncertainty_block(result, sigma)}
 
 
-__all__ = ["Uncertainty", "PoseUncertainty", "ProjectionUncertainty", "calibration_dict",
+class Calibration(CalibrationResult):
+    """What ``slrigid.calibrate`` returns: the solve's :class:`CalibrationResult` with its
+    analysis, ``uncertainty()`` and a ``to_dict()`` that is calibration.json (uncertainty
+    block included)."""
+
+    @classmethod
+    def of(cls, result: CalibrationResult) -> Calibration:
+        return cls(**{f.name: getattr(result, f.name) for f in dataclasses.fields(result)})
+
+    def uncertainty(self, sigma: float | None = None) -> Uncertainty:
+        """Covariances at the optimum (``sigma`` [px], estimated when None); kept per sigma."""
+        return uncertainty_of(self, sigma)
+
+    def to_dict(self, sigma: float | None = None) -> dict:
+        """calibration.json; ``sigma`` [px]: the given corner noise for the uncertainty block."""
+        return calibration_dict(self, sigma)
+
+
+__all__ = ["Calibration", "Uncertainty", "PoseUncertainty", "ProjectionUncertainty", "calibration_dict",
            "uncertainty_block", "uncertainty_of", "unproject"]

@@ -48,17 +48,17 @@ def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_at:
     # prior at the initial value gives them a zero step and no coupling.
     for group, cams in problem.setup.groups().items():
         cam = cams[0]
-        var = problem.var("intrinsics", group)
+        key = problem.key("intrinsics", group)
         rows = [i for i, n in enumerate(cam.param_names) if n in cam.fix]
         if rows:
-            graph.add(make_pin_factor(var.key, var.kind, init[var.key], rows, pixel_sigma))
+            graph.add(make_pin_factor(key, problem.kinds[key], init[key], rows, pixel_sigma))
     # encoder noise: measured joint values with sigma become variables with a prior
     for v in problem.variables:
         if v.role != "value":
             continue
         j = problem.setup.frame(v.name).joint
         if j.value == "measured" and j.sigma is not None:
-            q = float(problem.obs.configurations[v.config].measured[v.name])
+            q = float(problem.obs.configurations[v.config_index].measured[v.name])
             graph.add(make_pin_factor(v.key, "scalar", q, [0], j.sigma))
     if gauge is not None:
         add_pins(graph, gauge, init if pin_at is None else pin_at, scale=pixel_sigma)

@@ -73,7 +73,7 @@ def joint_generator(joint) -> np.ndarray:
 
 def _describe_twists(W: np.ndarray, L: float) -> list[str]:
     """Words for a basis of twists ``W`` (6, m) in one frame's coordinates."""
-    out = []
+    out: list[str] = []
     m = W.shape[1]
     if m == 0:
         return out
@@ -252,7 +252,7 @@ def analyse_gauge(problem: Problem, init: dict, scene_size: float, pin_sigma: fl
 
     # ------------------------------------------------ column-pivoted QR on Nv^T
     A = (Nv * weights[:, None]).T.copy()  # k x n
-    chosen = []
+    chosen: list[int] = []
     Q = []
     for _ in range(k):
         norms = np.linalg.norm(A, axis=0)

@@ -129,7 +129,7 @@ def describe_null_space(problem: Problem, N: np.ndarray, vals) -> tuple[list[str
                                                                             "along")):
                 P = B[rows]
                 sv = np.linalg.svd(P, compute_uv=False)
-                r = int(np.sum(sv > 1e-3 * max(np.linalg.norm(B), 1e-300)))
+                r = int(np.sum(sv > 1e-3 * max(float(np.linalg.norm(B)), 1e-300)))
                 if r == 0:
                     continue
                 if r == 1:

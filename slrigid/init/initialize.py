@@ -32,6 +32,7 @@ Where the hints come from (``mode``):
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
@@ -72,7 +73,7 @@ def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames
                                   if mode == "corners" or group_hint(problem, cams) is None},
                         distortion)
     for group, cams in problem.setup.groups().items():
-        var = problem.var("intrinsics", group)
+        key = problem.key("intrinsics", group)
         hint = group_hint(problem, cams)
         names = cams[0].param_names
         if hint is not None and mode != "corners":
@@ -82,7 +83,7 @@ def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames
                         f"{problem.obs.source}: cameras.{cams[0].name}.initial.{req}: missing "
                         "(fx, fy, cx, cy are needed to start the solve)"
                     )
-            out[var.key] = np.array([float(hint.get(n, 0.0)) for n in names])
+            out[key] = np.array([float(hint.get(n, 0.0)) for n in names])
             continue
         if mode == "hints":
             raise InputError(
@@ -90,7 +91,7 @@ def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames
                 f"camera(s) {', '.join(c.name for c in cams)} (initialisation mode `hints`; use "
                 "`auto` or `corners` to estimate them from the corners)"
             )
-        out[var.key], note = intrinsics_from_corners(problem, group, cams, hint, planes,
+        out[key], note = intrinsics_from_corners(problem, group, cams, hint, planes,
                                                      distortion=distortion)
         notes.append(f"initial {note}")
     return out, notes
@@ -108,7 +109,8 @@ def observation_poses(problem: Problem, intr: dict, mode: str = "auto",
     n_pnp = 0
     planes = PlaneFrames() if planes is None else planes
     lens = {}  # camera -> (K, OpenCV distortion)
-    planar: dict = {}  # camera -> ([index in out], [plane frame], [image points])
+    # camera -> ([index in out], [plane frame], [image points])
+    planar: dict[str, tuple[list[int], list, list[np.ndarray]]] = {}
 
     def lens_of(camera):
         if camera not in lens:
@@ -177,7 +179,8 @@ def initial_values(problem: Problem, L: float | None = None, mode: str = "auto",
         raise InputError(f"initialisation mode {mode!r}: expected one of {', '.join(MODES)}")
     clock = _Clock(timings)
     planes = PlaneFrames()
-    init, notes = initial_intrinsics(problem, mode, planes, distortion)
+    intrinsics, notes = initial_intrinsics(problem, mode, planes, distortion)
+    init: dict[int, Any] = dict(intrinsics)  # key -> 4x4 pose, parameter vector or float
     clock("intrinsics")
     poses, n_pnp = observation_poses(problem, init, mode, planes)
     clock("pnp")
@@ -208,7 +211,7 @@ def initial_values(problem: Problem, L: float | None = None, mode: str = "auto",
             init[v.key] = prop.est[(v.name, v.config)]
         elif v.role == "value":
             j = problem.setup.frame(v.name).joint
-            cfg = problem.obs.configurations[v.config]
+            cfg = problem.obs.configurations[v.config_index]
             if j.value == "unknown":
                 th = joint_motion(j, prop.est[(v.name, v.config)])
                 init[v.key] = float(th - j.offset)

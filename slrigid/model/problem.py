@@ -51,6 +51,14 @@ class Variable:
     config: int | None = None
     dim: int = 6
 
+    @property
+    def config_index(self) -> int:
+        """The configuration index of a per-configuration variable (a casual pose, a joint
+        value); a ``ValueError`` for one that is not per configuration."""
+        if self.config is None:
+            raise ValueError(f"{self.role} {self.name} is not a per-configuration variable")
+        return self.config
+
     def label(self, problem: Problem | None = None) -> str:
         if self.config is None:
             return f"{self.role} {self.name}"

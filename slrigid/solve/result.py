@@ -4,6 +4,7 @@ uncertainty block) and the residual statistics of a problem at given values."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -36,8 +37,8 @@ class CalibrationResult:
     variant: str | None = None
     notes: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
-    graph: object = None  # gtsam.NonlinearFactorGraph (with gauge pins)
-    gtsam_values: object = None
+    graph: Any = None  # gtsam.NonlinearFactorGraph (with gauge pins)
+    gtsam_values: Any = None  # gtsam.Values at the optimum
     rejected: list | None = None  # outlier rejection: the rejected corners (slrigid.driver)
     rejection: dict | None = None  # outlier rejection: settings, sigma, rounds
     #: why the local-minimum test suspects this optimum (``verdicts.residual_test``), or None
@@ -52,7 +53,7 @@ class CalibrationResult:
 
     def intrinsics(self, camera: str) -> dict[str, float]:
         cam = self.setup.camera(camera)
-        vec = self.values[self.problem.var("intrinsics", cam.group).key]
+        vec = self.values[self.problem.key("intrinsics", cam.group)]
         return {n: float(x) for n, x in zip(cam.param_names, vec, strict=True)}
 
     def edge(self, frame: str, config: int = 0) -> np.ndarray:
@@ -60,9 +61,9 @@ class CalibrationResult:
         p = self.problem
         j = self.setup.frame(frame).joint
         if j.type == "rigid":
-            return self.values[p.var("rigid", frame).key]
+            return self.values[p.key("rigid", frame)]
         if j.type == "casual":
-            return self.values[p.var("casual", frame, config).key]
+            return self.values[p.key("casual", frame, config)]
         cfg = p.obs.configurations[config]
         if j.type == "fixed":
             return np.eye(4) if j.pose is None else np.asarray(j.pose)
@@ -92,10 +93,10 @@ class CalibrationResult:
                 out[f.name] = entry
                 continue
             if j.type == "rigid":
-                entry["pose"] = pose_dict(self.values[p.var("rigid", f.name).key])
+                entry["pose"] = pose_dict(self.values[p.key("rigid", f.name)])
             elif j.type == "casual":
                 entry["poses"] = {
-                    cfgs[v.config].id: pose_dict(self.values[v.key])
+                    cfgs[v.config_index].id: pose_dict(self.values[v.key])
                     for v in p.variables
                     if v.role == "casual" and v.name == f.name
                 }
@@ -103,7 +104,7 @@ class CalibrationResult:
                 unit = "deg" if j.type == "revolute" else "length"
                 conv = np.degrees if j.type == "revolute" else float
                 vals = {
-                    cfgs[v.config].id: float(conv(self.values[v.key]))
+                    cfgs[v.config_index].id: float(conv(self.values[v.key]))
                     for v in p.variables
                     if v.role == "value" and v.name == f.name
                 }
