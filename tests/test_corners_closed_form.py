@@ -1,4 +1,4 @@
-"""The numpy homographies and Zhang closed form of ``slrigid.corners_init`` against OpenCV's
+"""The numpy homographies and Zhang closed form of ``slrigid.init.corners`` against OpenCV's
 ``findHomography`` / ``initCameraMatrix2D``, and the plane frame's fast path."""
 
 from __future__ import annotations
@@ -132,13 +132,14 @@ def test_plane_frames_fill_is_plane_frame():
 def test_dlt_blocks_are_the_9x9_inverse_iteration():
     """``_dlt``'s block inverse iteration gives the 9 x 9 one's homographies (``_dlt_9x9``), and
     a view with collinear plane points (no unique null vector) gets exactly the latter's."""
-    from slrigid.init.corners import _dlt, _dlt_9x9, _padded
+    from slrigid.init.corners import _dlt, _dlt_9x9
+    from slrigid.init.views import padded_views
 
     rng = np.random.default_rng(26)
     objs, imgs, _ = _views(rng, n_views=6)
     d = np.arange(8) * 30.0
     objs[2], imgs[2] = np.c_[d, 0.5 * d + 3.0], imgs[2][:8]  # one diagonal line of the board
-    Q, X, m = _padded(objs, imgs)
+    Q, X, m = padded_views(objs, imgs)
     H, bad = _dlt(Q, X, m)
     H9, bad9 = _dlt_9x9(Q, X, m)
     assert not bad.any() and not bad9.any()
@@ -148,8 +149,8 @@ def test_dlt_blocks_are_the_9x9_inverse_iteration():
 
 @pytest.mark.parametrize("name", ["two_arm_gantry", "facing_devices"])
 def test_plane_frames_padded_from_fill_is_the_frames(name):
-    """``PlaneFrames.padded`` of views that ``fill`` batched (their plane points taken from
-    its stack, in any key order) gives exactly the arrays built from the frames one by one."""
+    """``PlaneFrames.padded`` of views that ``fill`` batched (in any key order) gives exactly
+    the arrays built from the frames one by one."""
     from slrigid.init.corners import PlaneFrames
     from slrigid.io.readers import observations_from_dict, setup_from_dict
     from slrigid.model.problem import Problem
@@ -162,7 +163,6 @@ def test_plane_frames_padded_from_fill_is_the_frames(name):
     keys = [(ci, oi) for ci, oi, _ in items][::-1]  # another order than fill's
     batched, alone = PlaneFrames(), PlaneFrames()
     batched.fill(items)
-    assert batched._stack is not None
     for ci, oi, ob in items:
         alone.get_frame(ci, oi, ob)
     for a, b in zip(batched.padded(p, keys), alone.padded(p, keys), strict=True):

@@ -1,4 +1,4 @@
-"""Initial intrinsics and per-image poses from the corners alone (no hints).
+"""Initialiser layer: initial intrinsics and per-image poses from the corners alone (no hints).
 
 This is the first half of Caliber's kinematic estimation: every observation gets its own
 ``camera_T_target`` before anything is known about the tree.
@@ -42,6 +42,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import inv_T, make_T
+from .views import block_matrix, inv3, padded_views, point_sums, row_sums
 
 PLANAR_TOL = 1e-4
 _EYE4 = np.eye(4)
@@ -112,19 +113,6 @@ def _dlt_focal(target_points: np.ndarray, image_points: np.ndarray) -> float | N
     return float(f) if np.isfinite(f) and f > 0 else None
 
 
-def _padded(objs: list, imgs: list):
-    """Views padded to one length, point index last: ``Q`` (V, 3, n) homogeneous plane
-    points (padding ``[0, 0, 1]``), ``X`` (V, 2, n) pixels (padding 0), ``m`` (V, n) 1 on
-    the real points, 0 on the padding."""
-    V, n = len(objs), max(len(q) for q in objs)
-    Q, X, m = np.zeros((V, 3, n)), np.zeros((V, 2, n)), np.zeros((V, n))
-    Q[:, 2] = 1.0
-    for i, (q, x) in enumerate(zip(objs, imgs, strict=True)):
-        k = len(q)
-        Q[i, :2, :k], X[i, :, :k], m[i, :k] = q.T, x.T, 1.0
-    return Q, X, m
-
-
 def _gram(a: np.ndarray, u: np.ndarray, v: np.ndarray, R: np.ndarray | None = None,
           B: np.ndarray | None = None):
     """``sum_n w_n a_n a_n'`` of ``a`` (V, 3, n) for the weights ``1, u, v, u^2 + v^2``
@@ -144,69 +132,54 @@ def _gram(a: np.ndarray, u: np.ndarray, v: np.ndarray, R: np.ndarray | None = No
     return G[:, :12].reshape(V, 4, 3, 3), G[:, 12:]
 
 
-def _block_index(k: int):
-    """Where each entry of :func:`_blocks`'s matrix is in ``[G.ravel(), 0]`` (index 36: the
-    zero) and its sign."""
-    idx, sign = np.full((6 + k, 6 + k), 36), np.ones((6 + k, 6 + k))
-    for i in range(6 + k):
-        for j in range(6 + k):
-            (bi, ii), (bj, jj) = divmod(i, 3), divmod(j, 3)
-            if bi == bj:  # G0, G0, G3
-                idx[i, j] = (27 if bi == 2 else 0) + 3 * ii + jj
-            elif 2 in (bi, bj):  # -G1, -G2 and their transposes
-                idx[i, j], sign[i, j] = 9 * (1 + min(bi, bj)) + 3 * ii + jj, -1.0
-    return idx, sign
-
-
-_BLOCKS = {k: _block_index(k) for k in (2, 3)}
-# _blocks(G, 3) from G (V, 36) alone: its zero entries as G's first, times 0
-_DLT_M = np.where(_BLOCKS[3][0] == 36, 0, _BLOCKS[3][0])
-_DLT_SIGN = np.where(_BLOCKS[3][0] == 36, 0.0, _BLOCKS[3][1])
-
-
 def _blocks(G: np.ndarray, k: int) -> np.ndarray:
-    """``[[G0, 0, -G1], [0, G0, -G2], [-G1', -G2', G3]]`` (V, 6 + k, 6 + k), the last block
+    """``[[G0, 0, -G1], [0, G0, -G2], [-G1, -G2, G3]]`` (V, 6 + k, 6 + k), the last block
     row / column cut to ``k``, from the Gram matrices ``G`` (V, 4, 3, 3) of :func:`_gram`:
-    the normal matrix of a homography's equation rows ``[a, 0, -u a]``, ``[0, a, -v a]``."""
-    idx, sign = _BLOCKS[k]
-    flat = np.zeros((len(G), 37))
-    flat[:, :36] = G.reshape(len(G), 36)
-    return flat[:, idx] * sign
+    the normal matrix of a homography's equation rows ``[a, 0, -u a]``, ``[0, a, -v a]``
+    (symmetric: each weighted Gram matrix is, but for rounding; it is used as it comes, not
+    transposed, below the diagonal)."""
+    G0, G1, G2, G3 = np.moveaxis(G, 1, 0)
+    M = block_matrix([[G0, None, -G1], [None, G0, -G2], [-G1, -G2, G3]])
+    return M if k == 3 else np.ascontiguousarray(M[:, :6 + k, :6 + k])
 
 
-# _dlt's work rows E: 0 xy, 1 x, 2 y, 3 u, 4 v, 5 m, 6 xx, 7 yy, 8 uu, 9 vv (normalised; m: the
-# mask, the homogeneous 1); its sums S = E[3:10] @ E[0:8]' (7 x 8, flattened: 8 * row + column)
-_QQ = np.array([6, 0, 1, 0, 7, 2, 1, 2, 5])  # columns of [x, y, 1][x, y, 1]' (row-major)
-_DLT_G = np.array([8 * r + _QQ for r in (2, 0, 1, 5)]).ravel()  # G0 (weight 1), G1 (u), G2 (v), uu part of G3
-_DLT_VV = 8 * 6 + _QQ  # vv part of G3
-_DLT_TRACE = np.zeros(56)  # trace of _blocks(G, 3): 2 tr G0 + tr G3
-for _r, _w in ((2, 2.0), (5, 1.0), (6, 1.0)):
-    _DLT_TRACE[8 * _r + _QQ[[0, 4, 8]]] += _w
-_I3 = np.eye(3).ravel()
+def _dlt_sums_index() -> tuple[list[str], np.ndarray]:
+    """:func:`_dlt`'s names of its product rows ``E`` and, for its sums ``S`` (V, 7, 8) over
+    points of ``E[3:10] E[0:8]'``, the (3, 3) columns of ``S`` that hold ``q q'`` for the
+    normalised plane point ``q = (x, y, 1)``: ``S[:, w][:, QQ]`` is ``sum_n w_n q_n q_n'`` for the
+    weight row ``w`` (``1`` is the mask, the homogeneous coordinate: 0 on the padding)."""
+    rows = ["xy", "x", "y", "u", "v", "1", "xx", "yy", "uu", "vv"]
+    products = rows[0:8]
+    qq = [["xx", "xy", "x"], ["xy", "yy", "y"], ["x", "y", "1"]]
+    return rows, np.array([[products.index(e) for e in row] for row in qq])
+
+
+_E_ROWS, _QQ = _dlt_sums_index()
+_WEIGHT = {w: i for i, w in enumerate(_E_ROWS[3:10])}  #: the rows of _dlt's S: its weights
+
+
+def _trace_weights() -> np.ndarray:
+    """``tr M = 2 tr G0 + tr G3`` of :func:`_dlt`'s normal matrix ``M = _blocks(G, 3)``, as
+    weights (7, 8) on its sums ``S`` (``G3``: the weights ``uu`` and ``vv`` together)."""
+    w = np.zeros((7, 8))
+    for weight, factor in (("1", 2.0), ("uu", 1.0), ("vv", 1.0)):
+        w[_WEIGHT[weight], np.diagonal(_QQ)] += factor
+    return w
+
+
+_TRACE_M = _trace_weights()
 _EYE3 = np.eye(3)
-_ONES9 = np.ones(9)
-_ONES3 = np.ones(3)
-# adj(X)[i, j] = X[a] X[b] - X[c] X[d] (flattened 3 x 3; cofactors)
-_ADJ3 = np.array([[[3 * ((j + 1) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)],
-                   [3 * ((j + 1) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)]],
-                  [[3 * ((j + 2) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)],
-                   [3 * ((j + 2) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)]]])
+
+
+def _trace(X: np.ndarray) -> np.ndarray:
+    """Traces of a stack of square matrices (..., k, k)."""
+    return np.trace(X, axis1=-2, axis2=-1)
 
 
 #: :func:`_dlt` takes a view's plane points for collinear when the determinant of their
 #: normalised scatter ``G0`` is below this times its trace cubed (the block inverse's error
 #: then ~1e-16 / COLLINEAR / 27, still rounding-level)
 COLLINEAR = 1e-6
-
-
-def _inv3(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverses of flattened 3 x 3 matrices ``X`` (V, 9), by the adjugate; and their
-    determinants."""
-    Y = X[:, _ADJ3]
-    Z = Y[:, 0] * Y[:, 1]
-    adj = Z[:, 0] - Z[:, 1]
-    det = (X[:, :3] * adj[:, ::3]) @ _ONES3
-    return adj / det[:, None], det
 
 
 def _dlt_9x9(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
@@ -244,7 +217,7 @@ def _dlt_9x9(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
 
 
 def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
-    """Normalised DLT of padded views (:func:`_padded`): ``(H (V, 3, 3) with H[2, 2] = 1,
+    """Normalised DLT of padded views (:func:`.views.padded_views`): ``(H (V, 3, 3) with H[2, 2] = 1,
     bad (V,))``; a degenerate view (bad) has the identity.
 
     The null vector of the normal matrix ``M = _blocks(G, 3)`` (``G``: the Gram matrices of
@@ -261,52 +234,52 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
     V, _, n = Q.shape
     ones = np.ones(n)
     cnt = m @ ones
-    full = not cnt.min() < n
+    w = ones if not cnt.min() < n else m  # the weights of the points' sums
     P = np.concatenate((Q[:, :2], X), axis=1)  # plane x, y, pixel u, v (contiguous: cheaper than a view of E)
     with np.errstate(all="ignore"):  # a degenerate view gives inf / nan: dropped below
-        c = (P @ ones if full else (P @ m[:, :, None])[..., 0]) / cnt[:, None]
+        c = point_sums(P, w) / cnt[:, None]
         P -= c[..., None]
-        if not full:
+        if w is m:
             P *= m[:, None]
-        s = cnt[:, None] / (np.abs(P) @ ones)
+        s = cnt[:, None] / point_sums(np.abs(P), ones)
         P *= s[..., None]
-        E = np.empty((V, 10, n))
-        E[:, 1:5] = P
-        E[:, 5] = m
-        np.multiply(P, P, out=E[:, 6:10])
-        np.multiply(P[:, 0], P[:, 1], out=E[:, 0])
-        S = (E[:, 3:10] @ np.swapaxes(E[:, 0:8], 1, 2)).reshape(V, 56)
-        d = S @ _DLT_TRACE
+        E = np.empty((V, 10, n))  # the rows _E_ROWS: products of the normalised coordinates
+        E[:, 1:5] = P  # x, y, u, v
+        E[:, 5] = m  # 1
+        np.multiply(P, P, out=E[:, 6:10])  # xx, yy, uu, vv
+        np.multiply(P[:, 0], P[:, 1], out=E[:, 0])  # xy
+        S = E[:, 3:10] @ np.swapaxes(E[:, 0:8], 1, 2)  # (V, 7, 8): sums of weights x products
+        qq = S[:, :, _QQ]  # (V, 7, 3, 3): sum_n w_n q_n q_n' for each weight w
+        G0, G1, G2 = qq[:, _WEIGHT["1"]], qq[:, _WEIGHT["u"]], qq[:, _WEIGHT["v"]]
+        G3 = qq[:, _WEIGHT["uu"]] + qq[:, _WEIGHT["vv"]]
+        d = row_sums((S * _TRACE_M).reshape(V, 56))  # tr M (one sum: row_sums)
         # a degenerate view (no points, all at one point, inf / nan pixels): c or s is not
         # finite, so neither are its normalised points, their sums and d; every step below
         # is per view, and it gets the identity
         bad = ~np.isfinite(d)
-        G = S[:, _DLT_G]  # G0, G1, G2, G3 flattened
-        G[:, 27:36] += S[:, _DLT_VV]
-        eI = (1e-15 * d + 1e-300)[:, None] * _I3
-        As = G[:, 0:9] + eI
-        Ai, det = _inv3(As)
-        Ai = Ai.reshape(V, 1, 3, 3)
-        tr = As @ _I3
+        eI = (1e-15 * d + 1e-300)[:, None, None] * _EYE3
+        As = G0 + eI
+        Ai, det = inv3(As)
+        tr = _trace(As)
         # plane points (nearly) collinear: G0 (nearly) singular (its determinant / trace^3:
         # ~1/27 for a board, ~1/27 of the smallest / largest eigenvalue ratio when small)
         lined = ~((det > COLLINEAR * tr * tr * tr) | bad)
-        B = G[:, 9:27].reshape(V, 2, 3, 3)
-        Pm = Ai @ B  # Ai B1, Ai B2
-        BP = (B @ Pm).reshape(V, 18)
-        Si = _inv3(G[:, 27:36] + eI - BP[:, :9] - BP[:, 9:])[0].reshape(V, 3, 3)
-        Pf = np.empty((V, 9, 3))
+        B = np.stack([G1, G2], axis=1)  # (V, 2, 3, 3)
+        Pm = Ai[:, None] @ B  # Ai B1, Ai B2
+        BP = B @ Pm
+        Si = inv3(G3 + eI - BP[:, 0] - BP[:, 1])[0]
+        Pf = np.empty((V, 9, 3))  # P = [Ai B1; Ai B2; I]
         Pf[:, :6] = Pm.reshape(V, 6, 3)
         Pf[:, 6:] = _EYE3
         y = Pf @ Si[:, :, 2:]  # Ms^-1 e9
         z = Pf @ (Si @ (np.swapaxes(Pf, 1, 2) @ y))  # Ms^-1 y
-        z[:, :6] += (Ai @ y[:, :6].reshape(V, 2, 3, 1)).reshape(V, 6, 1)
+        z[:, :6] += (Ai[:, None] @ y[:, :6].reshape(V, 2, 3, 1)).reshape(V, 6, 1)
         z = z[..., 0]
-        x = z / np.sqrt(z * z @ _ONES9)[:, None]
-        M = G[:, _DLT_M] * _DLT_SIGN  # _blocks(G, 3)
+        x = z / np.sqrt(row_sums(z * z))[:, None]
+        M = _blocks(np.stack([G0, G1, G2, G3], axis=1), 3)
         Mx = (M @ x[..., None])[..., 0]
-        res = Mx - (x * Mx @ _ONES9)[:, None] * x
-        off = ~((res * res @ _ONES9 <= (1e-6 * d) ** 2) | bad)
+        res = Mx - row_sums(x * Mx)[:, None] * x
+        off = ~((row_sums(res * res) <= (1e-6 * d) ** 2) | bad)
         if off.any():
             x[off] = np.linalg.eigh(M[off])[1][..., 0]
         # H = Tx Hn Tq: Tq = diag(s_x, s_y, 1) [I, -c_q], Tx = [I, c_x] diag(1 / s_u, 1 / s_v, 1)
@@ -316,7 +289,7 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
         H[:, :2] /= s[:, 2:, None]
         H[:, :2] += c[:, 2:, None] * H[:, 2:]
         H /= H[:, 2:, 2:]
-        bad |= ~np.isfinite(H.reshape(V, 9) @ _ONES9)
+        bad |= ~np.isfinite(H).all(axis=(1, 2))
     if lined.any():
         H[lined], bad[lined] = _dlt_9x9(Q[lined], X[lined], m[lined])
     if bad.any():
@@ -356,7 +329,7 @@ GN_GAIN = 1e-4
 
 def _refine(H: np.ndarray, bad: np.ndarray, Q: np.ndarray, X: np.ndarray, m: np.ndarray,
             iterations: int) -> np.ndarray:
-    """Gauss-Newton on the reprojection error of padded views (:func:`_padded`) from ``H``,
+    """Gauss-Newton on the reprojection error of padded views (:func:`.views.padded_views`) from ``H``,
     each view until a step no longer lowers its error by more than :data:`GN_GAIN` of it,
     at most ``iterations`` steps; NaN for the ``bad`` views. The damping is relative to
     each diagonal entry (pixel and board units differ by orders of magnitude)."""
@@ -364,6 +337,7 @@ def _refine(H: np.ndarray, bad: np.ndarray, Q: np.ndarray, X: np.ndarray, m: np.
     V, _, n = Q.shape
     mm = m[:, None]
     B = np.empty((V, 15, n))  # work space of _gram: a, u a, v a, (u^2 + v^2) a, residuals
+    diag = np.arange(8)  # the diagonal of the 8 x 8 normal matrices: A[:, diag, diag]
 
     def project(H):
         P = H @ Q
@@ -386,14 +360,14 @@ def _refine(H: np.ndarray, bad: np.ndarray, Q: np.ndarray, X: np.ndarray, m: np.
             A = _blocks(G, 2)
             g = np.concatenate([Ga[:, 0], Ga[:, 1], -Ga[:, 2, :2]], axis=1)
             A[~active] = np.eye(8)
-            d = np.einsum("vii->vi", A)
-            d += 1e-12 * d + (1e-24 * d.sum(1))[:, None]
+            d = A[:, diag, diag]
+            A[:, diag, diag] = d + (1e-12 * d + (1e-24 * d.sum(1))[:, None])
             try:
                 dh = np.linalg.solve(A, -g[..., None])[..., 0]
             except np.linalg.LinAlgError:
                 break
             dh[~active] = 0.0
-            Hn = H.reshape(V, 9).copy()
+            Hn = H.reshape(V, 9).copy()  # row-major: dh moves all but H[2, 2]
             Hn[:, :8] += dh
             Hn = Hn.reshape(V, 3, 3)
             wn, uvn, rn, cn = project(Hn)
@@ -418,7 +392,7 @@ def homographies(objs: list, imgs: list, iterations: int = 10) -> np.ndarray:
     here, at most ``iterations`` steps per view, ``iterations`` 0: the DLT alone; OpenCV:
     Levenberg-Marquardt, 10).
     """
-    Q, X, m = _padded(objs, imgs)
+    Q, X, m = padded_views(objs, imgs)
     H, bad = _dlt(Q, X, m)
     return _refine(H, bad, Q, X, m, iterations)
 
@@ -426,15 +400,24 @@ def homographies(objs: list, imgs: list, iterations: int = 10) -> np.ndarray:
 _ZHANG_U = np.array([[1.0, 0.0, 0.5, 0.5], [0.0, 1.0, 0.5, -0.5]])  # (a, b) -> a, b, (a + b) / 2, (a - b) / 2
 
 
+def _zhang_products(H: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Zhang's two equations per view, as the products ``P`` (V, 3, 2): component ``k`` of
+    ``a * b`` and of ``d1 * d2`` (columns), ``a``, ``b`` the homography's first two columns
+    with the principal point ``c`` ((2,) or (V, 2)) taken out and ``d1, d2 = (a +- b) / 2``
+    their diagonals, each of the four normalised; components 0, 1 multiply ``1 / fx^2``,
+    ``1 / fy^2``, component 2 is minus the right-hand side. NaN for a zero homography."""
+    Hc = np.array(H, float)[:, :, :2]
+    Hc[:, :2] -= np.asarray(c, float)[..., :, None] * Hc[:, 2:3]
+    U = Hc @ _ZHANG_U  # (V, 3 components, 4): a, b and the diagonals (exact: * 0.5)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a zero (left-out) view
+        U /= np.sqrt(np.einsum("vkj,vkj->vj", U, U))[:, None]
+    return np.stack([U[..., 0] * U[..., 1], U[..., 2] * U[..., 3]], axis=-1)
+
+
 def _zhang_rows(H: np.ndarray, c: np.ndarray):
     """Zhang's two equations per view in ``(1 / fx^2, 1 / fy^2)``: ``A`` (V, 2, 2) and ``rhs``
     (V, 2), from homographies (V, 3, 3) and principal points ``c`` ((2,) or (V, 2))."""
-    H = np.array(H, float)
-    H[:, :2, :2] -= np.asarray(c, float)[..., :, None] * H[:, 2:3, :2]
-    U = H[:, :, :2] @ _ZHANG_U  # (V, 3 components, 4): a, b and the diagonals (exact: * 0.5)
-    with np.errstate(invalid="ignore", divide="ignore"):  # a zero (left-out) view
-        U /= np.sqrt(np.einsum("vkj,vkj->vj", U, U))[:, None]
-    P = U[:, :, 0::2] * U[:, :, 1::2]  # (V, 3, 2): a * b and d1 * d2, per component
+    P = _zhang_products(H, c)
     return np.swapaxes(P[:, :2], 1, 2), -P[:, 2]
 
 
@@ -470,26 +453,22 @@ def _group_focals(H: np.ndarray, c: np.ndarray, group: np.ndarray, groups, ok=No
     operations as on arrays)."""
     V = len(H)
     if ok is None:
-        ok = np.isfinite(H.reshape(V, 9) @ np.ones(9))
+        ok = np.isfinite(H).all(axis=(1, 2))
         H = np.where(ok[:, None, None], H, 0.0)
     groups = list(groups)
-    Hc = H[:, :, :2].copy()  # as _zhang_rows
-    Hc[:, :2] -= c[..., :, None] * Hc[:, 2:3]
-    U = Hc @ _ZHANG_U
-    with np.errstate(invalid="ignore", divide="ignore"):  # a zero (left-out) view
-        U /= np.sqrt(np.einsum("vkj,vkj->vj", U, U))[:, None]
-    P = U[:, :, 0::2] * U[:, :, 1::2]  # (V, 3, 2): a * b and d1 * d2, per component
+    P = _zhang_products(H, c)
     if not ok.all():  # (a zero homography's rows are NaN: 0 / 0)
         P[~ok] = 0.0
     W = (group[:, None] == np.array(groups)[None, :]) & ok[:, None]  # (V, G)
-    N = (W.T.astype(np.float64) @ (P @ np.swapaxes(P, 1, 2)).reshape(V, 9)).tolist()
+    # per group, sum over its views of [A | -rhs]' [A | -rhs] (3 x 3)
+    N = (W.T.astype(np.float64) @ (P @ np.swapaxes(P, 1, 2)).reshape(V, 9)).reshape(-1, 3, 3).tolist()
     count = W.sum(axis=0).tolist()
     out = {}
     for j, g in enumerate(groups):
         if count[j] < 2:
             out[g] = np.nan
             continue
-        n00, n01, b0, n10, n11, b1 = N[j][:6]
+        (n00, n01, b0), (n10, n11, b1), _ = N[j]
         det = n00 * n11 - n01 * n10
         if det > 1e-8 * n00 * n11:
             fx, fy = (math.sqrt(abs(_quotient(det, d)))
@@ -568,47 +547,16 @@ class PlaneFrames(dict):
             Qs = Q.reshape(V, n, 3)
             for (k, Pk), fl, Tk, Qk in zip(todo, flat, T, Qs, strict=True):
                 self[k] = (Tk, Qk) if fl else plane_frame(Pk)
-            # for padded(): the batch's plane points, by key (the fast path's frames only)
-            self._stack = (Qs, {k: v for v, ((k, _), fl) in enumerate(zip(todo, flat, strict=True)) if fl})
             return
         for (k, Pk), a, b, fl, Tk in zip(todo, starts, ends, flat, T, strict=True):
             self[k] = (Tk, Q[a:b]) if fl else plane_frame(Pk)
 
-    _stack: tuple | None = None
-
     def padded(self, problem, keys: list):
-        """The planar views ``keys`` as :func:`_padded` arrays (plane xy, pixels)."""
+        """The planar views ``keys`` as :func:`.views.padded_views` arrays (plane xy, pixels)."""
         obs = problem.obs.configurations
-        V = len(keys)
-        if self._stack is not None:  # every view in fill()'s last batch: its plane points
-            Qs, pos = self._stack
-            perm = [pos.get(k) for k in keys]
-            imgs = [obs[ci].observations[oi].image_points for ci, oi in keys]
-            n = Qs.shape[1]
-            if None not in perm and all(len(x) == n for x in imgs):
-                Q = np.empty((V, 3, n))
-                Q[:, :2] = Qs[perm][:, :, :2].transpose(0, 2, 1)
-                Q[:, 2] = 1.0
-                X = np.concatenate(imgs).reshape(V, n, 2).transpose(0, 2, 1)
-                return Q, np.ascontiguousarray(X, dtype=np.float64), np.ones((V, n))
         pts = [(self.get_frame(ci, oi, ob)[1], ob.image_points)
                for ci, oi in keys for ob in (obs[ci].observations[oi],)]
-        counts = [len(x) for _, x in pts]
-        n = max(counts)
-        if min(counts) == n:  # the usual case: every view has every point
-            Q = np.empty((V, 3, n))
-            Q[:, :2] = np.concatenate([q for q, _ in pts]).reshape(V, n, -1)[:, :, :2].transpose(0, 2, 1)
-            Q[:, 2] = 1.0
-            X = np.concatenate([x for _, x in pts]).reshape(V, n, 2).transpose(0, 2, 1)
-            return Q, np.ascontiguousarray(X, dtype=np.float64), np.ones((V, n))
-        Q, X = np.zeros((V, 3, n)), np.zeros((V, 2, n))
-        Q[:, 2] = 1.0
-        for k in set(counts):  # the views of each point count together
-            sel = [i for i, c in enumerate(counts) if c == k]
-            q = np.concatenate([pts[i][0] for i in sel]).reshape(len(sel), k, -1)
-            x = np.concatenate([pts[i][1] for i in sel]).reshape(len(sel), k, 2)
-            Q[sel, :2, :k], X[sel, :, :k] = q[:, :, :2].transpose(0, 2, 1), x.transpose(0, 2, 1)
-        return Q, X, (np.arange(n)[None, :] < np.array(counts)[:, None]).astype(np.float64)
+        return padded_views([q[:, :2] for q, _ in pts], [x for _, x in pts])
 
     def estimate(self, problem, groups: dict, distortion: bool = True) -> dict:
         """:class:`GroupStart` of each intrinsics group of ``groups`` (name -> cameras),

@@ -1,4 +1,4 @@
-"""Radial distortion from planar views in closed form: the one-parameter division model.
+"""Initialiser layer: radial distortion from planar views in closed form (the division model).
 
 Zhang's closed form assumes a pinhole camera. On a wide lens the barrel distortion bends the
 board's image, each homography absorbs it as a smaller image of the board, and the focal
@@ -28,6 +28,8 @@ import math
 
 import numpy as np
 
+from .views import block_matrix, padded_views
+
 LAM_BOUND = 1.5  #: |lam| searched [1 / half-diagonal^2]; -1 folds the image corner to 0
 GRID = 9  #: coarse grid points over [-LAM_BOUND, LAM_BOUND]
 MAX_VIEWS = 8  #: views used (evenly spread over the list): lam is a property of the lens
@@ -35,21 +37,9 @@ NEWTON_STEPS = 8  #: at most, after the grid
 LAM_STEP = 1e-4  #: Newton stops after a step below this on every lens (the next: ~its square)
 
 
-def _padded(views: list[tuple[np.ndarray, np.ndarray]]):
-    """``views`` padded to one length, point index last: ``Q`` (V, 3, n) homogeneous board
-    points (padding ``[0, 0, 1]``), ``X`` (V, 2, n) pixels (padding 0), ``m`` (V, n)."""
-    V, n = len(views), max(len(q) for q, _ in views)
-    Q, X, m = np.zeros((V, 3, n)), np.zeros((V, 2, n)), np.zeros((V, n))
-    Q[:, 2] = 1.0
-    for i, (q, uv) in enumerate(views):
-        k = len(q)
-        Q[i, :2, :k], X[i, :, :k], m[i, :k] = q.T, uv.T, 1.0
-    return Q, X, m
-
-
 def _moments(views: list[tuple[np.ndarray, np.ndarray]], c: np.ndarray, S: float):
     """Per view the 9 x 9 matrices ``M0, M1, M2`` (stacked: (V, 9, 9) each)."""
-    Q, X, m = _padded(views)
+    Q, X, m = padded_views([q for q, _ in views], [uv for _, uv in views])
     return moments_padded(Q, (X - np.asarray(c, float)[:, None]) / S, m)
 
 
@@ -76,7 +66,7 @@ def moments_padded(Q: np.ndarray, x: np.ndarray, m: np.ndarray):
     # Every 3 x 3 block of the three matrices is a weighted Gram matrix sum_n w_n q_n q_n^T of
     # the board points, with the weights below (from the rows of A and B: the equation
     # pairs  y (h3 q) - (1 + lam r2)(h2 q) = 0  and  (1 + lam r2)(h1 q) - x (h3 q) = 0).
-    B = np.empty((V, 7, 3, n))
+    B = np.empty((V, 7, 3, n))  # the board points times each weight: 1, x, y, r2, r4, x r2, y r2
     B[:, 0] = q
     np.multiply(q, x[:, 0:1], out=B[:, 1])
     np.multiply(q, x[:, 1:2], out=B[:, 2])
@@ -84,39 +74,14 @@ def moments_padded(Q: np.ndarray, x: np.ndarray, m: np.ndarray):
     np.multiply(B[:, 3], r2[:, None], out=B[:, 4])
     np.multiply(B[:, 3], x[:, 0:1], out=B[:, 5])
     np.multiply(B[:, 3], x[:, 1:2], out=B[:, 6])
-    F = np.empty((V, 64))  # the Gram blocks one, gx, gy, gr2, gr4, gxr2, gyr2 (flattened); a 0
-    F[:, :63] = (B.reshape(V, 21, n) @ q.transpose(0, 2, 1)).reshape(V, 63)
-    F[:, 63] = 0.0
-    # M0 = [[one, 0, -gx], [0, one, -gy], [-gx, -gy, gr2]], A'B = [[gr2, 0, 0], [0, gr2, 0],
-    # [-gxr2, -gyr2, 0]], M1 = A'B + B'A, M2 = diag(gr4, gr4, 0) (3 x 3 blocks): gathered
-    idx, sign = _MOMENTS
-    M = F[:, idx] * sign  # (V, 4, 81): M0, A'B, (A'B)', M2
-    return (M[:, 0].reshape(V, 9, 9), (M[:, 1] + M[:, 2]).reshape(V, 9, 9),
-            M[:, 3].reshape(V, 9, 9))
-
-
-def _moments_index():
-    """:data:`_MOMENTS`: where each entry of M0, A'B, (A'B)', M2 (flattened 9 x 9) is in
-    :func:`moments_padded`'s ``F`` (63: the zero), and its sign."""
-    blocks = [{(0, 0): 0, (1, 1): 0, (0, 2): -1, (2, 0): -1, (1, 2): -2, (2, 1): -2, (2, 2): 3},
-              {(0, 0): 3, (1, 1): 3, (2, 0): -5, (2, 1): -6},
-              None,
-              {(0, 0): 4, (1, 1): 4}]
-    idx, sign = np.full((4, 81), 63), np.ones((4, 81))
-    for k in range(4):
-        for r in range(9):
-            for c in range(9):
-                (a, i), (b, j) = divmod(r, 3), divmod(c, 3)
-                if k == 2:  # the transpose of A'B
-                    (a, i), (b, j) = (b, j), (a, i)
-                g = blocks[1 if k == 2 else k].get((a, b))
-                if g is not None:
-                    idx[k, 9 * r + c] = 9 * abs(g) + 3 * i + j
-                    sign[k, 9 * r + c] = -1.0 if g < 0 else 1.0
-    return idx, sign
-
-
-_MOMENTS = _moments_index()
+    gram = (B.reshape(V, 21, n) @ q.transpose(0, 2, 1)).reshape(V, 7, 3, 3)  # one product for all
+    one, gx, gy, gr2, gr4, gxr2, gyr2 = np.moveaxis(gram, 1, 0)
+    # (each weighted Gram block is symmetric but for rounding: used as it comes, never
+    # transposed, in M0 and A'B)
+    M0 = block_matrix([[one, None, -gx], [None, one, -gy], [-gx, -gy, gr2]])
+    AB = block_matrix([[gr2, None, None], [None, gr2, None], [-gxr2, -gyr2, None]])  # A'B
+    M2 = block_matrix([[gr4, None, None], [None, gr4, None], [None, None, None]])
+    return M0, AB + np.swapaxes(AB, 1, 2), M2
 
 
 def subsample(n: int) -> slice:
@@ -139,8 +104,8 @@ def division_lambda(views: list[tuple[np.ndarray, np.ndarray]], c, S: float) -> 
 _GRID = np.linspace(-LAM_BOUND, LAM_BOUND, GRID)
 _GRID_L = _GRID.tolist()
 _SPACING = _GRID_L[1] - _GRID_L[0]
-_LG = _GRID[:, None, None, None]
-_LAST = np.eye(9)[:, 8:]  # the last axis, a column
+_E9 = np.eye(9)[:, 8:]  #: the last axis e_9, as a column (9, 1)
+_DIAG9 = np.arange(9)  #: the diagonal of a 9 x 9 matrix: M[:, _DIAG9, _DIAG9]
 
 
 def _fit_matrices() -> np.ndarray:
@@ -154,7 +119,12 @@ def _fit_matrices() -> np.ndarray:
 
 
 _FIT = _fit_matrices()
-_COLS = np.array([2.0, 1.0])
+
+
+def _window(k: int) -> int:
+    """The centre of the window of 7 grid points around grid point ``k`` (shifted inward at
+    the grid's ends): its polynomial is ``_FIT[_window(k) - 3]``."""
+    return min(max(k, 3), GRID - 4)
 
 
 def _start(k: int, f: list, fit: list) -> float:
@@ -167,7 +137,7 @@ def _start(k: int, f: list, fit: list) -> float:
     curv = cm - 2.0 * c0 + cp
     t = 0.5 * (cm - cp) / curv if curv > 0 else 0.0
     t = t if -1.0 <= t <= 1.0 else 0.0
-    j = min(max(k, 3), GRID - 4)  # the window's centre
+    j = _window(k)
     b0, b1, b2, b3, b4, b5, c0, c1, c2, c3, c4 = fit
     s = t + (k - j)
     for _ in range(8):
@@ -210,12 +180,13 @@ def lambdas(M0: np.ndarray, M1: np.ndarray, M2: np.ndarray, group: np.ndarray, n
     (where that first order is not enough)."""
     V = len(group)
     member = np.eye(n_groups)[group]  # (V, G)
-    shift = 1e-14 * M0.reshape(V, 81)[:, ::10].sum(axis=1)  # keeps the solves regular
+    shift = 1e-14 * np.trace(M0, axis1=1, axis2=2)  # keeps the solves regular
     M0s = M0.copy()
-    M0s.reshape(V, 81)[:, ::10] += shift[:, None]
+    M0s[:, _DIAG9, _DIAG9] += shift[:, None]
     # the grid: the Rayleigh quotient z_9 / z'z of z = (M0s + ...)^-1 e_9 (of M + shift I: the
     # shift is the same at every grid point, and 4e-5 or less of the eigenvalues on the rigs)
-    z = np.linalg.solve(M0s + _LG * (M1 + _LG * M2), _LAST)  # (GRID, V, 9, 1)
+    lg = _GRID[:, None, None, None]
+    z = np.linalg.solve(M0s + lg * (M1 + lg * M2), _E9)  # (GRID, V, 9, 1)
     vals = (z[:, :, 8, 0] / np.einsum("gvij,gvij->gv", z, z)) @ member  # (GRID, G)
     i = np.argmin(vals, axis=0)
     x = z[i[group], np.arange(V)]  # (V, 9, 1) warm starts
@@ -227,24 +198,21 @@ def lambdas(M0: np.ndarray, M1: np.ndarray, M2: np.ndarray, group: np.ndarray, n
         lo.append(_GRID_L[max(k - 1, 0)])
         hi.append(_GRID_L[min(k + 1, GRID - 1)])
         inner = 0 < k < GRID - 1
-        lam.append(_start(k, f, fits[min(max(k, 3), GRID - 4) - 3][g]) if inner else _GRID_L[k])
+        lam.append(_start(k, f, fits[_window(k) - 3][g]) if inner else _GRID_L[k])
     # Newton's steps
-    DD = np.empty((V, 2, 9, 9))  # D, M2
-    DD[:, 1] = M2
-    T = np.empty((V, 9, 9))
+    D, T = np.empty((V, 9, 9)), np.empty((V, 9, 9))
     K = np.zeros((V, 10, 10))  # the bordered matrix
     Ms = K[:, :9, :9]
-    diag = K.reshape(V, 100)[:, 0:89:11]
     R = np.zeros((V, 10, 2))  # its right-hand sides: M u, D u (their u-components do not count)
     inverse = True
     try:
         for _ in range(NEWTON_STEPS):
             lc = np.array(lam)[group][:, None, None]
             np.multiply(lc, M2, out=T)
-            np.add(M1, T, out=DD[:, 0])
-            np.multiply(lc, DD[:, 0], out=Ms)
+            np.add(M1, T, out=D)
+            np.multiply(lc, D, out=Ms)
             Ms += M0s  # M + shift I
-            DD[:, 0] += T  # D
+            D += T  # M1 + 2 lam M2
             if inverse:  # z = Ms^-1 x, u = z / |z|: Ms u = x / |z|, mu + shift = z'x / z'z
                 z = np.linalg.solve(Ms, x)
                 zz = np.einsum("vij,vij->v", z, z)
@@ -256,13 +224,16 @@ def lambdas(M0: np.ndarray, M1: np.ndarray, M2: np.ndarray, group: np.ndarray, n
                 u = x * (np.einsum("vij,vij->v", x, x) ** -0.5)[:, None, None]
                 R[:, :9, :1] = Ms @ u
                 mu = np.einsum("vi,vi->v", R[:, :9, 0], u[:, :, 0])
-            DU = DD @ u[:, None]  # (V, 2, 9, 1): D u, M2 u
-            q = np.einsum("vkij,vij->vk", DU, u)  # mu', u'M2u
-            diag -= mu[:, None]  # M - mu
+            Du = D @ u
+            q = np.stack([np.einsum("vij,vij->v", Du, u),  # mu'
+                          np.einsum("vij,vij->v", M2 @ u, u)], axis=1)  # u'M2u
+            Ms[:, _DIAG9, _DIAG9] -= mu[:, None]  # M - mu
             K[:, :9, 9] = K[:, 9, :9] = u[:, :, 0]
-            R[:, :9, 1] = DU[:, 0, :, 0]
+            R[:, :9, 1] = Du[:, :, 0]
             Y = np.linalg.solve(K, R)[:, :9]  # (M - mu)^+ (rho, r)
-            q -= np.einsum("vi,vik->vk", R[:, :9, 1], Y) * _COLS
+            rY = np.einsum("vi,vik->vk", R[:, :9, 1], Y)  # r'(M - mu)^+ (rho, r)
+            q[:, 0] -= 2.0 * rY[:, 0]  # mu' corrected for the error in u
+            q[:, 1] -= rY[:, 1]  # mu'' / 2
             cost = (mu @ member).tolist()  # F + the shifts
             d1, d2 = (q.T @ member).tolist()  # F', F'' / 2
             new = []

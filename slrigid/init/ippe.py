@@ -1,4 +1,4 @@
-"""Planar PnP of many views at once: OpenCV's ``SOLVEPNP_IPPE``, vectorised over views.
+"""Initialiser layer: IPPE planar pose (OpenCV's ``SOLVEPNP_IPPE``) vectorised over views.
 
 ``cv2.solvePnPGeneric(..., flags=cv2.SOLVEPNP_IPPE)`` (OpenCV's ``modules/3d/src/solvepnp.cpp``
 and ``ippe.cpp``, ``IPPE::PoseSolver::solveGeneric``; Collins and Bartoli, IJCV 2014) does,
@@ -49,6 +49,7 @@ import math
 import numpy as np
 
 from ..geometry import inv_T_stack
+from .views import adjugate3, det2, det3_by_adjugate, inv2, pad_points, point_mask, point_sums
 
 DEGENERATE = 1e-12  #: smallest/largest eigenvalue ratio of a view's 2x2 point scatter
 _FLT_EPS = float(np.finfo(np.float32).eps)
@@ -59,25 +60,15 @@ def stack(points: list) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     (x row, y row; padding 0), the mask ``m`` (V, n_max) (1.0 for a real point; None when
     every view has n_max points) and ``counts`` (V,)."""
     counts = np.array([len(p) for p in points], dtype=np.intp)
-    if len(points) and (counts == counts[0]).all():
-        P = np.asarray(points, np.float64).reshape(len(points), counts[0], -1)[..., :2]
-        return np.ascontiguousarray(P.transpose(0, 2, 1)), None, counts
     flat = np.concatenate([np.asarray(p, np.float64).reshape(len(p), -1)[:, :2] for p in points]) \
         if len(points) else np.zeros((0, 2))
-    P, m = stack_flat(flat, counts)
-    return P, m, counts
+    return pad_points(flat, counts), _mask_or_none(counts), counts
 
 
-def stack_flat(flat: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """:func:`stack` of the views' points given end to end (``flat`` (sum counts, 2))."""
-    V = len(counts)
-    nmax = int(counts.max()) if V else 0
-    if V and (counts == nmax).all():
-        return np.ascontiguousarray(flat.reshape(V, nmax, 2).transpose(0, 2, 1)), None
-    m = np.arange(nmax)[None, :] < np.asarray(counts)[:, None]
-    P = np.zeros((V, nmax, 2))
-    P[m] = flat
-    return np.ascontiguousarray(P.transpose(0, 2, 1)), m.astype(np.float64)
+def _mask_or_none(counts: np.ndarray) -> np.ndarray | None:
+    """The (V, n_max) float mask of the real points; None when every view has n_max."""
+    n = int(counts.max()) if len(counts) else 0
+    return None if (counts == n).all() else point_mask(counts, n).astype(np.float64)
 
 
 def undistort(K: np.ndarray, dist, pixels: np.ndarray) -> np.ndarray:
@@ -124,7 +115,8 @@ def _undistort_rows(lenses: list) -> np.ndarray:
             r += np.ravel(d).tolist()
         rows.append(r + [0.0] * (9 - len(r)))
     par = np.array(rows)
-    ks = [r[4:] for r in rows]
+    inv_f, centre, coeffs = slice(0, 2), slice(2, 4), slice(4, 9)  # the rows' parts
+    ks = [r[coeffs] for r in rows]
     distorted = any(any(k) for k in ks)
     tangential, cubic = any(k[2] or k[3] for k in ks), any(k[4] for k in ks)
     # the denominator stays >= 1 - k1^2 / (4 k2) > 0 for every r^2 >= 0 when k2 > 0 and
@@ -134,14 +126,14 @@ def _undistort_rows(lenses: list) -> np.ndarray:
     if len(lenses) > 1:  # per point, (9, N)
         par = np.repeat(par.T, counts, axis=1)
         X0 = pxT
-        X0 -= par[2:4]
-        X0 *= par[0:2]
-        k1, k2, p1, p2, k3 = par[4:]
+        X0 -= par[centre]
+        X0 *= par[inv_f]
+        k1, k2, p1, p2, k3 = par[coeffs]
     else:
         X0 = pxT
-        X0 -= par[0, 2:4, None]
-        X0 *= par[0, 0:2, None]
-        k1, k2, p1, p2, k3 = par[0, 4:]
+        X0 -= par[0, centre, None]
+        X0 *= par[0, inv_f, None]
+        k1, k2, p1, p2, k3 = par[0, coeffs]
     if not distorted:
         return X0
     N = len(px)
@@ -192,26 +184,29 @@ def normalized_points(K: np.ndarray, dist, image_points: list) -> list:
     return np.split(und, np.cumsum([len(x) for x in image_points])[:-1])
 
 
-def _psum(P: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Sums over the last (points) axis of ``P`` (V, k, n), weighted by ``w``: (n,) ones,
-    or the (V, n) mask (a matrix product: much cheaper than ``sum(axis=-1)`` on short rows)."""
-    return P @ w if w.ndim == 1 else (P @ w[:, :, None])[..., 0]
-
-
-# _homographies' rows R: 0 ax, 1 ay, 2 bx ax, 3 bx ay, 4 by ax, 5 by ay, 6 bx, 7 by (b centred)
-_HG_SCALE = np.array([0, 0, 2, 2, 2, 2, 1, 1])  # their normalisation: 0 beta_A, 1 beta_B, 2 both
-_HG_X = np.array([6 * i + j for i in (0, 1, 4) for j in (0, 1, 4)])  # block x of rows 2: x 2:
-_HG_Y = np.array([6 * i + j for i in (2, 3, 5) for j in (2, 3, 5)])  # block y
-_HG_T = np.array([0, 1, 4, 2, 3, 5])  # rows 2: as blocks x, y
-_HG_TR0, _HG_TR1 = np.array([0, 54]), np.array([9, 63])  # the scatters' diagonals
-_HG_ADJ2, _HG_ADJ2_SIGN = np.array([9, 1, 8, 0]), np.array([1.0, -1.0, -1.0, 1.0])  # adj of A's 2 x 2
+# The rows of _homographies' stack R, per view and point (b: the image points, centred):
+_A = slice(0, 2)  #: ax, ay: the (centred) plane points
+_AB = slice(2, 6)  #: bx ax, bx ay, by ax, by ay: OpenCV's C1, C2, C3, C4 (but for sign and centring)
+_B = slice(6, 8)  #: bx, by
+# The rows of M = R[:, 2:] (the last six) that form OpenCV's two blocks of equations
+# Mx = [C1 - mC1, C2 - mC2, -bx] and My = [C3 - mC3, C4 - mC4, -by] (up to sign):
+_MX, _MY = [0, 1, 4], [2, 3, 5]
 _EYE2, _EYE3 = np.eye(2), np.eye(3)
-_ONES3, _ONES9, _ONES32 = np.ones(3), np.ones(9), np.ones(32)
+
+
+def _trace(X: np.ndarray) -> np.ndarray:
+    """Traces of a stack of square matrices (..., k, k)."""
+    return np.trace(X, axis1=-2, axis2=-1)
+
+
+def _sub(X: np.ndarray, idx: list) -> np.ndarray:
+    """The (V, k, k) submatrices ``X[v][idx][:, idx]`` of a stack ``X`` (V, n, n)."""
+    return X[:, idx][:, :, idx]
 
 
 def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
     """``HomographyHO::homographyHO`` per view (``A``: (V, 2, n) centred plane points, ``B``:
-    (V, 2, n) normalised image points, 0 at padding; ``w``: see :func:`_psum`): H (V, 3, 3),
+    (V, 2, n) normalised image points, 0 at padding; ``w``: see :func:`.views.point_sums`): H (V, 3, 3),
     ``B ~ H [A, 1]``, H[2, 2] = 1; and a per-view flag, False where the plane or the image
     points are collinear.
 
@@ -224,57 +219,50 @@ def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
     centred), and the vector is the eigenvector of ``D^T D`` (the same, up to rounding:
     ``|M^T M| / lambda_2(D^T D)`` is at most ~10 on the shared datasets)."""
     V, N = len(A), A.shape[2]
-    R = np.empty((V, 8, N))
-    R[:, :2] = A
-    cB = _psum(B, w) / n[:, None]
-    Bc = R[:, 6:8]
+    R = np.empty((V, 8, N))  # rows _A, _AB, _B
+    R[:, _A] = A
+    cB = point_sums(B, w) / n[:, None]
+    Bc = R[:, _B]
     np.subtract(B, cB[:, :, None], out=Bc)
     if w.ndim == 2:
         Bc *= w[:, None]
-    np.multiply(Bc[:, :, None], A[:, None], out=R[:, 2:6].reshape(V, 2, 2, N))
+    np.multiply(Bc[:, :, None], A[:, None], out=R[:, _AB].reshape(V, 2, 2, N))  # (bx, by) x (ax, ay)
     Gm = R @ np.ascontiguousarray(np.swapaxes(R, 1, 2))  # (V, 8, 8); a transposed view is slower
-    mp = _psum(R[:, 2:6], w) / n[:, None]  # the products' means (mC1, ... but for the sign)
-    Gm[:, 2:6, 2:6] -= n[:, None, None] * (mp[:, :, None] * mp[:, None, :])
-    Gf = Gm.reshape(V, 64)
-    beta = np.sqrt(2 * n[:, None] / (Gf[:, _HG_TR0] + Gf[:, _HG_TR1]))  # (V, 2): A's, B's
-    sc = np.empty((V, 3))
-    sc[:, :2] = beta
-    sc[:, 2] = beta[:, 0] * beta[:, 1]
-    sc = sc[:, _HG_SCALE]
-    Gm *= sc[:, :, None] * sc[:, None, :]
-    dA = Gm[:, 0, 0] * Gm[:, 1, 1] - Gm[:, 0, 1] * Gm[:, 1, 0]
-    dB = Gm[:, 6, 6] * Gm[:, 7, 7] - Gm[:, 6, 7] * Gm[:, 7, 6]
+    mp = point_sums(R[:, _AB], w) / n[:, None]  # the products' means (mC1, ... but for the sign)
+    Gm[:, _AB, _AB] -= n[:, None, None] * (mp[:, :, None] * mp[:, None, :])
+    # the isotropic normalisations: beta_A of the plane points, beta_B of the image points
+    beta = np.sqrt(2 * n[:, None] / np.stack([_trace(Gm[:, _A, _A]), _trace(Gm[:, _B, _B])], axis=1))
+    bA, bB = beta[:, 0], beta[:, 1]
+    bAB = bA * bB
+    row_scale = np.repeat(np.stack([bA, bAB, bB], axis=1), [2, 4, 2], axis=1)  # of R's rows
+    Gm *= row_scale[:, :, None] * row_scale[:, None, :]
+    AATi, dA = inv2(Gm[:, _A, _A])  # inv(A A^T), in closed form
+    dB = det2(Gm[:, _B, _B])
     # both scatters have trace 2n: det / n^2 ~ 4 * (smaller / larger eigenvalue) when small
     tol = (4 * DEGENERATE) * n * n
     ok = (dA > tol) & (dB > tol)
-    AATi = (Gf[:, _HG_ADJ2] * _HG_ADJ2_SIGN / dA[:, None]).reshape(V, 2, 2)  # inv(A A^T), in closed form
-    AM = Gm[:, :2, 2:]  # (V, 2, 6): A M of both blocks (up to the sign of M)
+    AM = Gm[:, _A, 2:]  # (V, 2, 6): A M of both blocks (up to the sign of M)
     T = np.swapaxes(AM, 1, 2) @ AATi  # (V, 6, 2): (Pp M)^T; Pp = inv(A A^T) A
-    D = (Gm[:, 2:, 2:] - T @ AM).reshape(V, 36)
-    G = (D[:, _HG_X] + D[:, _HG_Y]).reshape(V, 3, 3)
-    ok &= np.isfinite(G.reshape(V, 9) @ _ONES9)  # (NaN pixels: eigh would fail the whole batch)
+    DtD = Gm[:, 2:, 2:] - T @ AM  # (V, 6, 6): D^T D of both blocks and their cross terms
+    G = _sub(DtD, _MX) + _sub(DtD, _MY)
+    ok &= np.isfinite(G).all(axis=(1, 2))  # (NaN pixels: eigh would fail the whole batch)
     if not ok.all():
         G[~ok] = _EYE3
     h = _smallest_eigenvectors(G, ok)  # h7, h8, h9: D's right singular vector of its smallest singular value
     # Hn = [[-Bx h, -(mC1 h7 + mC2 h8)], [-By h, ...], [h]]; then H = TB Hn TAi (TAi: A's
     # normalisation, TB: B's undone); h1, h2, h4, h5, h7, h8 scaled by beta_A at once
     Hn = np.empty((V, 3, 3))
-    hb = h * beta[:, :1]
-    Hn[:, :2, :2] = (hb[:, None, None, :] @ T[:, _HG_T].reshape(V, 2, 3, 2))[:, :, 0]
-    Hn[:, :2, 2] = ((mp.reshape(V, 2, 2) * sc[:, 2:3, None]) @ h[:, :2, None])[..., 0]
+    hb = h * bA[:, None]
+    PpM = T[:, [_MX, _MY]]  # (V, 2, 3, 2): (Pp Mx)^T, (Pp My)^T
+    Hn[:, :2, :2] = (hb[:, None, None, :] @ PpM)[:, :, 0]
+    Hn[:, :2, 2] = ((mp.reshape(V, 2, 2) * bAB[:, None, None]) @ h[:, :2, None])[..., 0]
     Hn[:, 2, :2] = hb[:, :2]
     Hn[:, 2, 2] = h[:, 2]
-    Hn[:, :2] /= beta[:, 1:, None]
+    Hn[:, :2] /= bB[:, None, None]
     Hn[:, :2] += cB[:, :, None] * Hn[:, 2:]
     return Hn / Hn[:, 2:, 2:], ok
 
 
-# adj(X)[i, j] = X[a] X[b] - X[c] X[d] (flattened 3 x 3; cofactors)
-_ADJ3 = np.array([[[3 * ((j + 1) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)],
-                   [3 * ((j + 1) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)]],
-                  [[3 * ((j + 2) % 3) + (i + 2) % 3 for i in range(3) for j in range(3)],
-                   [3 * ((j + 2) % 3) + (i + 1) % 3 for i in range(3) for j in range(3)]]])
-_TRACE3 = np.eye(3).ravel()
 #: largest (estimated) ratio of the two smallest eigenvalues for which
 #: :func:`_smallest_eigenvectors` takes its power iteration's vector (its error then
 #: ~2 ratio^4 < 2e-12); above, ``np.linalg.eigh``
@@ -291,24 +279,21 @@ def _smallest_eigenvectors(G: np.ndarray, ok: np.ndarray) -> np.ndarray:
     l2)^4`` of the first. ``l1 / l2 + l1 / l3 = det(G) tr(G) / tr(adj G)^2`` (at most twice
     ``l1 / l2``) decides: views not below :data:`EIG_RATIO` (a rank-1 ``G`` included) get
     ``eigh`` (those of ``ok``: the others' vector is not used)."""
-    V = len(G)
-    Gf = G.reshape(V, 9)
-    Y = Gf[:, _ADJ3]
-    Z = Y[:, 0] * Y[:, 1]
-    adj = Z[:, 0] - Z[:, 1]
-    A = adj.reshape(V, 3, 3)
-    j = np.argmax(adj[:, ::4], axis=1)
-    v = A @ (A @ (A @ np.take_along_axis(A, j[:, None, None], axis=2)))
+    A = adjugate3(G)
+    j = np.argmax(np.diagonal(A, axis1=1, axis2=2), axis=1)
+    v = A @ (A @ (A @ np.take_along_axis(A, j[:, None, None], axis=2)))  # from column j
     v = v[..., 0]
-    v /= np.sqrt(v * v @ _ONES3)[:, None]
-    c1 = adj @ _TRACE3
-    far = ~((Gf[:, :3] * adj[:, ::3]) @ _ONES3 * (Gf @ _TRACE3) < EIG_RATIO * c1 * c1) & ok
+    v /= np.sqrt((v * v).sum(axis=1))[:, None]
+    c1 = _trace(A)
+    far = ~(det3_by_adjugate(G, A) * _trace(G) < EIG_RATIO * c1 * c1) & ok
     if far.any():
         v[far] = np.linalg.eigh(G[far])[1][:, :, 0]
     return v
 
 
-_SOLUTION_SIGNS = np.array([np.ones((3, 3)), [[1, 1, -1], [1, 1, -1], [-1, -1, 1]]])
+#: IPPE's second rotation is ``F Rt F`` of the first's ``Rt``, ``F = diag(1, 1, -1)``: the
+#: entries of its third row and column but the corner change sign
+_SECOND_SIGNS = np.outer([1.0, 1.0, -1.0], [1.0, 1.0, -1.0])
 
 
 def _rotations(H: np.ndarray):
@@ -335,7 +320,7 @@ def _rotations(H: np.ndarray):
     gamma2 = 0.5 * (ata00 + ata11 + np.sqrt((ata00 - ata11) * (ata00 - ata11) + 4.0 * ata01 * ata01))
     gamma = np.sqrt(np.maximum(gamma2, 0.0))
     ok = (gamma2 >= 0) & (gamma >= _FLT_EPS)
-    # the first solution [[rt, e], [b, det rt]]; the second has the signs of _SOLUTION_SIGNS
+    # the first solution [[rt, e], [b, det rt]]; the second F Rt F (_SECOND_SIGNS)
     Rt = np.empty((V, 3, 3))
     rt = Rt[:, :2, :2]
     np.divide(A, np.where(ok, gamma, 1.0)[:, None, None], out=rt)
@@ -349,7 +334,7 @@ def _rotations(H: np.ndarray):
     Rt[:, 0, 2] = b1 * r10 - b0 * r11
     Rt[:, 1, 2] = b0 * r01 - b1 * r00
     Rt[:, 2, 2] = r00 * r11 - r01 * r10
-    return Rv[:, None] @ (Rt[:, None] * _SOLUTION_SIGNS), ok
+    return Rv[:, None] @ np.stack([Rt, Rt * _SECOND_SIGNS], axis=1), ok
 
 
 def _translations(R: np.ndarray, Qc: np.ndarray, x: np.ndarray, w: np.ndarray, n: np.ndarray):
@@ -364,7 +349,7 @@ def _translations(R: np.ndarray, Qc: np.ndarray, x: np.ndarray, w: np.ndarray, n
     X3[:, :2] = x
     np.multiply(x[:, 0], x[:, 0], out=X3[:, 2])
     X3[:, 2] += x[:, 1] * x[:, 1]
-    s = _psum(X3, w)  # sum u = -ATA02, sum v = -ATA12, sum w = ATA22
+    s = point_sums(X3, w)  # sum u = -ATA02, sum v = -ATA12, sum w = ATA22
     mom = Qc @ np.swapaxes(X3, 1, 2)  # (V, 2, 3): sums of [X, Y] * [u, v, w]
     E = R[:, :, :, :2] @ mom[:, None]  # (V, 2, 3, 3): E[i, k] = R[i, :2] . mom[:, k]
     atb0, atb1 = E[:, :, 2, 0], E[:, :, 2, 1]  # sums of bx = u rz - rx, by = v rz - ry
@@ -411,7 +396,7 @@ def solve_stacked(Q: np.ndarray, x: np.ndarray, m, counts: np.ndarray) -> tuple[
     nf = np.maximum(counts, 1).astype(np.float64)
     w = np.ones(Q.shape[2]) if m is None else m
     with np.errstate(all="ignore"):  # a degenerate view gives inf / nan: flagged in ok
-        c = _psum(Q, w) / nf[:, None]
+        c = point_sums(Q, w) / nf[:, None]
         Qc = Q - c[:, :, None]
         if m is not None:
             Qc *= m[:, None]
@@ -424,7 +409,7 @@ def solve_stacked(Q: np.ndarray, x: np.ndarray, m, counts: np.ndarray) -> tuple[
         err = _reprojection_errors(M, Q, x, m, nf)
     swap = err[:, 1] < err[:, 0]  # else (tie, NaN): OpenCV keeps the first solution first
     M = np.where(swap[:, None, None, None], M[:, ::-1], M)
-    ok = (counts >= 4) & ok_h & ok_r & np.isfinite(M.reshape(V, 32) @ _ONES32)  # NaN / inf propagate
+    ok = (counts >= 4) & ok_h & ok_r & np.isfinite(M).all(axis=(1, 2, 3))
     return M, ok
 
 
@@ -480,21 +465,8 @@ def pose_candidates_cameras(groups: list) -> list[list[np.ndarray]]:
         return []
     norm = _undistort_rows([(K, dist, np.asarray(np.concatenate(imgs), np.float64).reshape(-1, 2))
                             for K, dist, fr, imgs in groups if len(fr)])  # (2, N)
-    counts = [len(f[1]) for f in frames]
+    counts = np.array([len(f[1]) for f in frames], dtype=np.intp)
     plane = np.asarray(np.concatenate([f[1] for f in frames]), np.float64)
-    V, n = len(frames), max(counts)
-    if min(counts) == n:  # every view has n points
-        x, m = np.ascontiguousarray(norm.reshape(2, V, n).transpose(1, 0, 2)), None
-        Q = np.ascontiguousarray(plane.reshape(V, n, -1)[:, :, :2].transpose(0, 2, 1))
-        counts = np.full(V, n, dtype=np.intp)
-    else:  # padded: both stacks through one index of the real points
-        counts = np.array(counts, dtype=np.intp)
-        m = np.arange(n)[None, :] < counts[:, None]
-        idx = np.flatnonzero(m)
-        x, Q = np.zeros((2, V * n)), np.zeros((2, V * n))
-        x[:, idx], Q[:, idx] = norm, plane[:, :2].T
-        x = np.ascontiguousarray(x.reshape(2, V, n).transpose(1, 0, 2))
-        Q = np.ascontiguousarray(Q.reshape(2, V, n).transpose(1, 0, 2))
-        m = m.astype(np.float64)
+    x, Q, m = pad_points(norm.T, counts), pad_points(plane[:, :2], counts), _mask_or_none(counts)
     M, ok = solve_stacked(Q, x, m, counts)
     return candidates(M, ok, [f[0] for f in frames])
