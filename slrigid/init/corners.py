@@ -42,7 +42,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import inv_T, make_T
-from .views import block_matrix, inv3, padded_views, point_sums, row_sums
+from .views import block_matrix, inv3, padded_views, point_sums, row_sums, trace
 
 PLANAR_TOL = 1e-4
 _EYE4 = np.eye(4)
@@ -171,11 +171,6 @@ _TRACE_M = _trace_weights()
 _EYE3 = np.eye(3)
 
 
-def _trace(X: np.ndarray) -> np.ndarray:
-    """Traces of a stack of square matrices (..., k, k)."""
-    return np.trace(X, axis1=-2, axis2=-1)
-
-
 #: :func:`_dlt` takes a view's plane points for collinear when the determinant of their
 #: normalised scatter ``G0`` is below this times its trace cubed (the block inverse's error
 #: then ~1e-16 / COLLINEAR / 27, still rounding-level)
@@ -260,7 +255,7 @@ def _dlt(Q: np.ndarray, X: np.ndarray, m: np.ndarray):
         eI = (1e-15 * d + 1e-300)[:, None, None] * _EYE3
         As = G0 + eI
         Ai, det = inv3(As)
-        tr = _trace(As)
+        tr = trace(As)
         # plane points (nearly) collinear: G0 (nearly) singular (its determinant / trace^3:
         # ~1/27 for a board, ~1/27 of the smallest / largest eigenvalue ratio when small)
         lined = ~((det > COLLINEAR * tr * tr * tr) | bad)

@@ -49,7 +49,7 @@ import math
 import numpy as np
 
 from ..geometry import inv_T_stack
-from .views import adjugate3, det2, det3_by_adjugate, inv2, pad_points, point_mask, point_sums
+from .views import adjugate3, det2, det3_by_adjugate, inv2, pad_points, point_mask, point_sums, trace
 
 DEGENERATE = 1e-12  #: smallest/largest eigenvalue ratio of a view's 2x2 point scatter
 _FLT_EPS = float(np.finfo(np.float32).eps)
@@ -188,15 +188,11 @@ def normalized_points(K: np.ndarray, dist, image_points: list) -> list:
 _A = slice(0, 2)  #: ax, ay: the (centred) plane points
 _AB = slice(2, 6)  #: bx ax, bx ay, by ax, by ay: OpenCV's C1, C2, C3, C4 (but for sign and centring)
 _B = slice(6, 8)  #: bx, by
-# The rows of M = R[:, 2:] (the last six) that form OpenCV's two blocks of equations
+_M = slice(2, 8)  #: _AB and _B: the rows of M below
+# The rows of M = R[:, _M] that form OpenCV's two blocks of equations
 # Mx = [C1 - mC1, C2 - mC2, -bx] and My = [C3 - mC3, C4 - mC4, -by] (up to sign):
 _MX, _MY = [0, 1, 4], [2, 3, 5]
 _EYE2, _EYE3 = np.eye(2), np.eye(3)
-
-
-def _trace(X: np.ndarray) -> np.ndarray:
-    """Traces of a stack of square matrices (..., k, k)."""
-    return np.trace(X, axis1=-2, axis2=-1)
 
 
 def _sub(X: np.ndarray, idx: list) -> np.ndarray:
@@ -231,7 +227,7 @@ def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
     mp = point_sums(R[:, _AB], w) / n[:, None]  # the products' means (mC1, ... but for the sign)
     Gm[:, _AB, _AB] -= n[:, None, None] * (mp[:, :, None] * mp[:, None, :])
     # the isotropic normalisations: beta_A of the plane points, beta_B of the image points
-    beta = np.sqrt(2 * n[:, None] / np.stack([_trace(Gm[:, _A, _A]), _trace(Gm[:, _B, _B])], axis=1))
+    beta = np.sqrt(2 * n[:, None] / np.stack([trace(Gm[:, _A, _A]), trace(Gm[:, _B, _B])], axis=1))
     bA, bB = beta[:, 0], beta[:, 1]
     bAB = bA * bB
     row_scale = np.repeat(np.stack([bA, bAB, bB], axis=1), [2, 4, 2], axis=1)  # of R's rows
@@ -241,9 +237,9 @@ def _homographies(A: np.ndarray, B: np.ndarray, w: np.ndarray, n: np.ndarray):
     # both scatters have trace 2n: det / n^2 ~ 4 * (smaller / larger eigenvalue) when small
     tol = (4 * DEGENERATE) * n * n
     ok = (dA > tol) & (dB > tol)
-    AM = Gm[:, _A, 2:]  # (V, 2, 6): A M of both blocks (up to the sign of M)
+    AM = Gm[:, _A, _M]  # (V, 2, 6): A M of both blocks (up to the sign of M)
     T = np.swapaxes(AM, 1, 2) @ AATi  # (V, 6, 2): (Pp M)^T; Pp = inv(A A^T) A
-    DtD = Gm[:, 2:, 2:] - T @ AM  # (V, 6, 6): D^T D of both blocks and their cross terms
+    DtD = Gm[:, _M, _M] - T @ AM  # (V, 6, 6): D^T D of both blocks and their cross terms
     G = _sub(DtD, _MX) + _sub(DtD, _MY)
     ok &= np.isfinite(G).all(axis=(1, 2))  # (NaN pixels: eigh would fail the whole batch)
     if not ok.all():
@@ -284,8 +280,8 @@ def _smallest_eigenvectors(G: np.ndarray, ok: np.ndarray) -> np.ndarray:
     v = A @ (A @ (A @ np.take_along_axis(A, j[:, None, None], axis=2)))  # from column j
     v = v[..., 0]
     v /= np.sqrt((v * v).sum(axis=1))[:, None]
-    c1 = _trace(A)
-    far = ~(det3_by_adjugate(G, A) * _trace(G) < EIG_RATIO * c1 * c1) & ok
+    c1 = trace(A)
+    far = ~(det3_by_adjugate(G, A) * trace(G) < EIG_RATIO * c1 * c1) & ok
     if far.any():
         v[far] = np.linalg.eigh(G[far])[1][:, :, 0]
     return v
@@ -363,10 +359,11 @@ def _translations(R: np.ndarray, Qc: np.ndarray, x: np.ndarray, w: np.ndarray, n
 
 
 def _reprojection_errors(M: np.ndarray, Q: np.ndarray, x: np.ndarray, m, n: np.ndarray) -> np.ndarray:
-    """``evalReprojError`` of both poses of every view (V, 2): the RMS over the 2n coordinates
-    of the normalised reprojection error (no distortion). Only their order matters: where
-    the two are within 1e-3 (relative) of each other, they are recomputed as OpenCV does,
-    in float32 summed in order, so that near-ties break the same way."""
+    """What orders both poses of every view (V, 2) as ``evalReprojError`` does (the RMS over
+    the 2n coordinates of the normalised reprojection error, no distortion): the sums of
+    the squared errors. Only their order matters: where a view's two are within 1e-3
+    (relative) of each other, both are recomputed as OpenCV does, the RMS in float32 summed
+    in order, so that near-ties break the same way."""
     V, N = len(Q), Q.shape[2]
     P = (M[:, :, :3, :2].reshape(V, 6, 2) @ Q).reshape(V, 2, 3, N)  # camera coordinates
     P += M[:, :, :3, 3:]

@@ -63,6 +63,11 @@ def row_sums(X: np.ndarray) -> np.ndarray:
     return X @ np.ones(X.shape[-1])
 
 
+def trace(X: np.ndarray) -> np.ndarray:
+    """Traces of a stack of square matrices (..., k, k)."""
+    return np.trace(X, axis1=-2, axis2=-1)
+
+
 def adjugate3(X: np.ndarray) -> np.ndarray:
     """``adj(X)`` of a stack of 3 x 3 matrices (..., 3, 3): ``adj(X) X = det(X) I``.
 
