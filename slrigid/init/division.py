@@ -179,7 +179,7 @@ def lambdas(M0: np.ndarray, M1: np.ndarray, M2: np.ndarray, group: np.ndarray, n
     comes from one inverse-iteration step on the first step and after a step above 1e-3
     (where that first order is not enough)."""
     V = len(group)
-    member = np.eye(n_groups)[group]  # (V, G)
+    member = np.eye(n_groups)[group]  # (V, G): 1 where view v is of lens g
     shift = 1e-14 * np.trace(M0, axis1=1, axis2=2)  # keeps the solves regular
     M0s = M0.copy()
     M0s[:, _DIAG9, _DIAG9] += shift[:, None]

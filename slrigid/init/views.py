@@ -6,8 +6,9 @@ zeros to the largest point count, with a mask of the real points. This module bu
 stacks (one copy, :func:`pad_points`, :func:`padded_views`) and holds the 3 x 3 / 2 x 2
 adjugates and the block matrices that more than one of them needs.
 
-Every function here is data movement or the plain arithmetic it names (no reordered sums),
-so a caller's results are bit for bit those of the explicit formulae;
+Every function here is data movement or the plain arithmetic it names, in the order it
+names, so its results are bit for bit those of the explicit formulae; but
+:func:`point_sums` and :func:`row_sums`, matrix products that add in BLAS's order.
 ``tests/test_init_kernels.py`` checks each against a per-view loop.
 """
 
