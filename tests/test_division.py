@@ -1,4 +1,4 @@
-"""The division-model start for wide lenses (slrigid.division)."""
+"""The division-model start for wide lenses (slrigid.init.division)."""
 
 from __future__ import annotations
 

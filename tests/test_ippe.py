@@ -1,6 +1,6 @@
-"""``slrigid.ippe`` (SOLVEPNP_IPPE vectorised over views) gives OpenCV's answer.
+"""``slrigid.init.ippe`` (SOLVEPNP_IPPE vectorised over views) gives OpenCV's answer.
 
-The reference is ``corners_init.pose_candidates`` (``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE)``
+The reference is ``corners.pose_candidates`` (``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE)``
 per view): the same candidates, in the same order (the better reprojection error first),
 within 1e-6 rad and 1e-6 relative translation.
 """

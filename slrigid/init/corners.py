@@ -658,7 +658,7 @@ NARROW = 0.3
 
 def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
     """For lenses with a free ``k1`` in a radial-polynomial model (``ks``: its free ``k1``
-    (``k2``)): the division-model lambda of its planar views (:mod:`slrigid.division`),
+    (``k2``)): the division-model lambda of its planar views (:mod:`.division`),
     Zhang's f from the undistorted corners, and the free ``k1`` (``k2``) matching the
     division model. Per lens of ``groups`` (indices in ``gid``, the lens of each padded view
     of ``Q, X, m``; ``c`` the views' image centres, ``S`` the lenses' half diagonals):
@@ -714,7 +714,7 @@ def pose_candidates(K: np.ndarray, dist, target_points, image_points,
     ``plane``: :func:`plane_frame` of the target points, if already known.
 
     One view at a time, by OpenCV. ``initialize.observation_poses`` poses the planar views
-    of all cameras in one batch by :func:`slrigid.ippe.pose_candidates_cameras` (the same
+    of all cameras in one batch by :func:`.ippe.pose_candidates_cameras` (the same
     candidates, vectorised; ``tests/test_ippe.py`` holds the two to 1e-6) and calls this for
     the non-planar ones (``SOLVEPNP_SQPNP``).
     """

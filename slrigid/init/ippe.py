@@ -429,7 +429,7 @@ def solve(plane_points: list, normalized: list) -> tuple[np.ndarray, np.ndarray]
 def candidates(M: np.ndarray, ok: np.ndarray, target_T_planes: list) -> list[list[np.ndarray]]:
     """Per view, the ``camera_T_target = camera_T_plane @ inv(target_T_plane)`` of
     :func:`solve`'s poses in their order, those with the target origin in front of the
-    camera (z > 0); [] for a failed view (as ``corners_init.pose_candidates``)."""
+    camera (z > 0); [] for a failed view (as ``corners.pose_candidates``)."""
     V = len(M)
     if V == 0:
         return []
@@ -443,9 +443,9 @@ def candidates(M: np.ndarray, ok: np.ndarray, target_T_planes: list) -> list[lis
 
 
 def planar_pose_candidates(K: np.ndarray, dist, frames: list, image_points: list) -> list[list[np.ndarray]]:
-    """``corners_init.pose_candidates`` of many planar views of one camera at once.
+    """``corners.pose_candidates`` of many planar views of one camera at once.
 
-    ``frames``: per view ``(target_T_plane, plane_points)`` from ``corners_init.plane_frame``
+    ``frames``: per view ``(target_T_plane, plane_points)`` from ``corners.plane_frame``
     (planar: ``target_T_plane`` not None); ``image_points``: per view (n_i, 2) pixels;
     ``K``, ``dist``: the camera's matrix and OpenCV distortion (or None). Returns per view the
     candidate ``camera_T_target`` (4x4), the better reprojection error first; [] if none.
