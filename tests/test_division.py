@@ -188,19 +188,19 @@ def test_lambdas_finds_the_lower_of_two_minima(a, b):
 
 def _rig_moments(monkeypatch, name):
     """The moments ``lambdas`` gets, per lens, from the corners start of a synthetic rig."""
-    import slrigid.init.division as division
+    import slrigid.init.corners as corners
     from slrigid.init.initialize import initial_intrinsics
     from slrigid.io.readers import observations_from_dict, setup_from_dict
     from slrigid.model.problem import Problem
     from slrigid.sim.synth import make_rig
 
     calls = []
-    lambdas = division.lambdas
-    monkeypatch.setattr(division, "lambdas", lambda *a: calls.append(a) or lambdas(*a))
+    lambdas = corners.lambdas  # division.lambdas, as the corners start calls it
+    monkeypatch.setattr(corners, "lambdas", lambda *a: calls.append(a) or lambdas(*a))
     rig = make_rig(name, seed=0, noise_px=0.1)
     s = setup_from_dict(rig["setup"])
     initial_intrinsics(Problem.build(s, observations_from_dict(rig["observations"], s)), "corners")
-    monkeypatch.setattr(division, "lambdas", lambdas)
+    monkeypatch.setattr(corners, "lambdas", lambdas)
     return [[M[group == g] for M in (M0, M1, M2)]
             for M0, M1, M2, group, n in calls for g in range(n)]
 

@@ -49,10 +49,15 @@ import numpy as np
 
 from ..driver import calibrate
 from ..errors import InputError, SolveError, UndeterminedError
+from ..factors.reprojection import reprojection_residual
+from ..factors.values import CAL3DS2, POSE, SCALAR, read_value
+from ..graph.build import ordering
+from ..model.problem import Problem
 from ..model.setup import Observations, Setup
 from ..solve.options import SolveOptions
 from ..solve.result import CalibrationResult
 from ..stats import residual_stats
+from .parallel import blas_threads, connect, dask_map_folds
 
 FORMAT = "slrigid-loocv/1"
 METHODS = ("exact", "fast")
@@ -249,9 +254,6 @@ def _structural_gap(spec, names: dict, reduced) -> str | None:
 
 def run_fold(ctx: FoldContext, i: int) -> dict:
     """Fit without observation ``i`` and predict it. Returns a plain dict (for any executor)."""
-    from ..factors.reprojection import reprojection_residual
-    from ..model.problem import Problem
-
     ci, oi = ctx.refs[i]
     t0 = time.perf_counter()
     out: dict = {"i": i, "status": "predicted", "reason": None, "residuals": None,
@@ -297,8 +299,6 @@ def run_fold(ctx: FoldContext, i: int) -> dict:
 
 def run_fold_1thread(ctx: FoldContext, i: int) -> dict:
     """:func:`run_fold` with single-threaded BLAS (for Dask workers)."""
-    from .parallel import blas_threads
-
     with blas_threads(1):
         return run_fold(ctx, i)
 
@@ -309,8 +309,6 @@ _CTX: FoldContext | None = None
 
 def _pool_init(ctx: FoldContext) -> None:
     global _CTX
-    from .parallel import blas_threads
-
     _CTX = ctx
     blas_threads(1).__enter__()  # for the life of the worker process
 
@@ -334,9 +332,7 @@ def _run_exact(ctx: FoldContext, jobs: int, scheduler, progress, desc: str):
     bar = _progress(n, progress, desc)
     try:
         if scheduler is not None:  # a connected distributed.Client
-            from . import parallel
-
-            for r in parallel.dask_map_folds(scheduler, run_fold_1thread, ctx, n):
+            for r in dask_map_folds(scheduler, run_fold_1thread, ctx, n):
                 results[r["i"]] = r
                 bar.update(1)
             executor = f"dask {scheduler.scheduler.address}"
@@ -368,10 +364,6 @@ def _fast_folds(full: CalibrationResult, specs, names, progress, desc) -> list[d
     """One Gauss-Newton step per fold with the fold's information downdated from ``H``."""
     import gtsam
     import scipy.linalg as sla
-
-    from ..factors.reprojection import reprojection_residual
-    from ..factors.values import read_value
-    from ..graph.build import ordering
 
     p = full.problem
     offs, off = {}, 0
@@ -451,8 +443,6 @@ def _fast_folds(full: CalibrationResult, specs, names, progress, desc) -> list[d
 
 
 def _insert(dst, src, key: int, kind: str) -> None:
-    from ..factors.values import CAL3DS2, POSE, SCALAR
-
     if kind == POSE:
         dst.insert(key, src.atPose3(key))
     elif kind == SCALAR:
@@ -533,8 +523,6 @@ def loocv(
     t0 = time.perf_counter()
     client = None
     if scheduler is not None and method == "exact":
-        from .parallel import connect
-
         client = connect(str(scheduler))  # fail fast, before the full solve
     try:
         return _loocv(setup, observations, variant, method, jobs, client, scheduler, from_scratch,
@@ -549,8 +537,6 @@ def _loocv(setup, observations, variant, method, jobs, client, scheduler, from_s
     reused = full is not None
     if full is None:
         if callable(initial):
-            from ..model.problem import Problem
-
             initial = initial(Problem.build(setup.with_variant(variant), observations))
         full = calibrate(setup, observations, variant, initial=initial, options=opts)
     t_full = time.perf_counter() - t0
@@ -565,8 +551,6 @@ def _loocv(setup, observations, variant, method, jobs, client, scheduler, from_s
                           len(ob.image_points)))
     desc = f"loocv {setup.name}{'+' + variant if variant and variant != 'base' else ''}"
     t1 = time.perf_counter()
-    from .parallel import blas_threads
-
     with blas_threads(1):
         if method == "fast":
             recs = _fast_folds(full, specs, names, progress, desc)

@@ -28,7 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..driver import calibrate
 from ..errors import InputError
+from ..io.atomic import write_json_atomic, write_text_atomic
+from ..io.readers import load_observations, load_setup
+from ..solve.options import SolveOptions
+from .plots import histogram_plot, residual_plot, uncertainty_plot
 from .uncertainty import uncertainty_of
 
 REPORT_FILES = ("report.md", "report.json")
@@ -65,8 +70,6 @@ def input_record(args) -> dict:
 
 
 def _option_names() -> list[str]:
-    from ..solve.options import SolveOptions
-
     return list(SolveOptions.__dataclass_fields__)
 
 
@@ -88,10 +91,6 @@ def _read_calibration(outdir: Path) -> dict:
 
 def report_from_outdir(outdir, setup_path=None, observations_path=None):
     """Re-solve the calibration of ``outdir``; returns ``(result, calibration_dict)``."""
-    from ..driver import calibrate
-    from ..io.readers import load_observations, load_setup
-    from ..solve.options import SolveOptions
-
     outdir = Path(outdir)
     cal = _read_calibration(outdir)
     inp = cal.get("inputs")
@@ -171,9 +170,6 @@ def per_camera_residuals(result, unc) -> dict:
 
 def write_report(result, outdir, sigma: float | None = None, grid: int = 32) -> list[Path]:
     """Write report.md, report.json and the plots of ``result`` into ``outdir``."""
-    from ..io.atomic import write_json_atomic, write_text_atomic
-    from .plots import histogram_plot, residual_plot, uncertainty_plot
-
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     unc = uncertainty_of(result, sigma)

@@ -42,6 +42,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import inv_T, make_T
+from .division import lambdas, moments_padded, radial_from_division, subsample
 from .views import block_matrix, inv3, padded_views, point_sums, row_sums, trace
 
 PLANAR_TOL = 1e-4
@@ -362,9 +363,9 @@ def _refine(H: np.ndarray, bad: np.ndarray, Q: np.ndarray, X: np.ndarray, m: np.
             except np.linalg.LinAlgError:
                 break
             dh[~active] = 0.0
-            Hn = H.reshape(V, 9).copy()  # row-major: dh moves all but H[2, 2]
-            Hn[:, :8] += dh
-            Hn = Hn.reshape(V, 3, 3)
+            moved = H.reshape(V, 9).copy()  # row-major: dh moves all but H[2, 2]
+            moved[:, :8] += dh
+            Hn = moved.reshape(V, 3, 3)
             wn, uvn, rn, cn = project(Hn)
             better = (cn < cost) & active
             gain = (cost - cn) / np.maximum(cost, 1e-300)
@@ -566,7 +567,7 @@ class PlaneFrames(dict):
 
     def _estimate(self, problem, groups: dict, distortion: bool) -> dict:
         of_cam = {c.name: g for g, cams in groups.items() for c in cams}
-        planar = {g: [] for g in groups}
+        planar: dict[str, list] = {g: [] for g in groups}
         out = {g: GroupStart(0, []) for g in groups}
         items = [(ci, oi, ob) for ci, cfg in enumerate(problem.obs.configurations)
                  for oi, ob in enumerate(cfg.observations)
@@ -596,7 +597,7 @@ class PlaneFrames(dict):
               for i, g in enumerate(zg)}
         f0 = _group_focals(H, c, gid, range(len(zg)), ~bad)  # (H: the identity where bad)
         fz = {i: f0[i] if np.isfinite(f0[i]) and f0[i] > 0 else None for i in size}
-        wide = [i for i in size if ks[i] and fz[i] is not None and S[i] / fz[i] >= NARROW]
+        wide = [i for i in size if ks[i] and (f := fz[i]) is not None and S[i] / f >= NARROW]
         starts = _division_start(Q, X, m, gid, wide, c, S, ks) if wide else {}
         for i, g in enumerate(zg):
             out[g].f, out[g].wide = fz[i], starts.get(i)
@@ -668,13 +669,11 @@ def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
     synthetic 694 px phone camera: 823), and the bias hides the lens's width, so only lenses
     that look narrower than :data:`NARROW` even so are left out (the shared stereo pair,
     0.11 and 0.23; the gantry, 0.20)."""
-    from .division import lambdas, moments_padded, radial_from_division, subsample
-
     if len(groups) <= gid.max():  # not every lens of the batch
         sel = np.flatnonzero(np.isin(gid, groups))
         Q, X, m, gid, c = Q[sel], X[sel], m[sel], gid[sel], c[sel]
     gl = gid.tolist()
-    views = {i: [] for i in groups}  # each lens's views
+    views: dict[int, list[int]] = {i: [] for i in groups}  # each lens's views
     for v, i in enumerate(gl):
         views[i].append(v)
     Sv = np.array([S[i] for i in gl])[:, None, None]
@@ -690,14 +689,14 @@ def _division_start(Q, X, m, gid, groups: list, c, S: dict, ks: dict) -> dict:
     radii = np.sqrt(r2[:, 0])
     full = bool(m.all())
     lams = lam.tolist()
-    out = {}
+    out: dict[int, tuple | None] = {}
     for j, i in enumerate(groups):
         if not (math.isfinite(fd[i]) and fd[i] > 0):
             out[i] = None
             continue
-        vi = views[i]
-        if vi == list(range(vi[0], vi[-1] + 1)):  # (the usual: a lens's views together)
-            vi = slice(vi[0], vi[-1] + 1)
+        vi: list[int] | slice = views[i]
+        if views[i] == list(range(views[i][0], views[i][-1] + 1)):  # (the usual: together)
+            vi = slice(views[i][0], views[i][-1] + 1)
         rad = radii[vi].ravel() if full else radii[vi][m[vi] > 0]
         k = radial_from_division(lams[j], rad, fd[i], S[i], n_terms=len(ks[i])).tolist()
         out[i] = (float(fd[i]), dict(zip(ks[i], k, strict=True)), lams[j]) if (

@@ -43,7 +43,8 @@ def _moments(views: list[tuple[np.ndarray, np.ndarray]], c: np.ndarray, S: float
     return moments_padded(Q, (X - np.asarray(c, float)[:, None]) / S, m)
 
 
-def moments_padded(Q: np.ndarray, x: np.ndarray, m: np.ndarray):
+def moments_padded(Q: np.ndarray, x: np.ndarray, m: np.ndarray,
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`_moments` of padded views: ``Q`` (V, 3, n) homogeneous board points, ``x``
     (V, 2, n) image points relative to the distortion centre in units of ``S``, ``m`` (V, n)
     1 on the real points."""

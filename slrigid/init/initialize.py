@@ -47,6 +47,7 @@ from .corners import (
     pose_candidates,
 )
 from .ippe import pose_candidates_cameras
+from .pose_fit import PoseFit
 from .propagate import Propagator, joint_motion
 
 MODES = ("auto", "hints", "corners")
@@ -246,8 +247,6 @@ def refine_poses(problem: Problem, init: dict, L: float, poses: list) -> dict:
     """Least-squares fit of all pose/joint variables to the per-image ``camera_T_target``
     (the residual of ``factors.pose_residual``; Levenberg-Marquardt, at most 20 iterations,
     relative tolerance 1e-3: a start for the real solve, not an estimate)."""
-    from .pose_fit import PoseFit
-
     fit = PoseFit(chain_stack(problem), poses, L)
     out = dict(init)
     out.update(fit.fit(init, max_iterations=20, relative_tol=1e-3))

@@ -38,6 +38,8 @@ import numpy as np
 
 from ..errors import ConfigError, InputError
 from ..model.setup import Setup
+from . import readers
+from .readers import observations_from_dict, write_observations
 
 __all__ = [
     "DEFAULT_PATTERN",
@@ -541,8 +543,6 @@ def load_setup_with_boards(path: str | os.PathLike) -> tuple[Setup, dict[str, Bo
 
     The ``board`` keys are taken out before the strict setup reader sees the file.
     """
-    from . import readers
-
     file, text = readers._read_text(path, readers.MAX_SETUP_BYTES)
     data = readers._parse_yaml(text, file)
     boards: dict[str, BoardSpec] = {}
@@ -709,8 +709,6 @@ def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[s
 
 def load_measured(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
     """``--measured FILE``: YAML/JSON mapping configuration id -> {frame: value}."""
-    from . import readers
-
     file, text = readers._read_text(path, readers.MAX_SETUP_BYTES)
     data = readers._parse_yaml(text, file)  # JSON is YAML
     if not isinstance(data, dict):
@@ -751,8 +749,6 @@ def add_parser(sub) -> None:
 
 def cmd_detect(args) -> int:
     """Run ``slrigid detect``: exit 0, or InputError (exit 2)."""
-    from .readers import observations_from_dict, write_observations
-
     out = Path(args.output)
     if out.exists() and not args.force:
         raise InputError(f"-o {out}: exists; use --force to overwrite")

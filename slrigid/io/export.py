@@ -44,6 +44,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from .atomic import write_json_atomic
+from .readers import load_setup
 
 __all__ = [
     "FORMATS",
@@ -382,8 +384,6 @@ def _recorded_setup(cal: dict):
     None (the reason is kept in ``cal["_setup_note"]`` for the error message)."""
     import hashlib
 
-    from .readers import load_setup
-
     inp = cal.get("inputs")
     path = inp.get("setup") if isinstance(inp, dict) else None
     if not isinstance(inp, dict) or not isinstance(path, str):
@@ -411,8 +411,6 @@ def write_export(outdir: str | os.PathLike, fmt: str, *, output: str | None = No
                  setup_path: str | None = None, force: bool = False,
                  unit_scale: float | None = None) -> tuple[list[Path], Export]:
     """Export ``outdir/calibration.json``; returns the files written and the Export."""
-    from .atomic import write_json_atomic
-
     if fmt not in FORMATS:
         raise InputError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
     outdir = Path(outdir)
@@ -421,8 +419,6 @@ def write_export(outdir: str | os.PathLike, fmt: str, *, output: str | None = No
     cal = load_calibration(outdir / "calibration.json")
     setup = None
     if setup_path is not None:
-        from .readers import load_setup
-
         setup = load_setup(setup_path)
         if setup.name != cal.get("setup"):
             raise InputError(f"--setup {setup_path}: setup {setup.name!r}, but calibration.json "

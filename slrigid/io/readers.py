@@ -29,7 +29,6 @@ import json
 import math
 import os
 import re
-import tempfile
 from collections.abc import Iterable, Mapping
 from typing import Any, NoReturn
 
@@ -55,6 +54,7 @@ from ..model.setup import (
     Setup,
     Target,
 )
+from .atomic import write_text_atomic
 
 __all__ = [
     "MAX_OBSERVATIONS_BYTES",
@@ -438,20 +438,12 @@ def _read_text(path: str | os.PathLike, cap: int) -> tuple[str, str]:
 
 
 def _write_text(text: str, path: str | os.PathLike) -> None:
-    """Write ``text`` atomically (temporary file in the same folder, then rename)."""
+    """Write ``text`` atomically (``io.atomic``); an ``OSError`` becomes a ``ConfigError``
+    naming the file."""
     file = os.fsdecode(path)
-    folder = os.path.dirname(os.path.abspath(file))
-    tmp = None
     try:
-        with tempfile.NamedTemporaryFile(
-            "w", encoding="utf-8", dir=folder, prefix=".slrigid-", suffix=".tmp", delete=False
-        ) as fh:
-            tmp = fh.name
-            fh.write(text)
-        os.replace(tmp, file)
+        write_text_atomic(file, text)
     except OSError as e:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
         raise ConfigError(file, "", f"cannot write the file: {e.strerror or e}") from None
 
 

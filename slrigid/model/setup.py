@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 import networkx as nx
 import numpy as np
 
+from ..errors import InputError
+
 WORLD = "world"
 
 JOINT_TYPES = ("fixed", "rigid", "casual", "measured", "revolute", "prismatic")
@@ -175,8 +177,6 @@ class Setup:
         if variant is None or variant == "base":
             return self
         if variant not in self.variants:
-            from ..errors import InputError
-
             known = ", ".join(sorted(self.variants)) or "none"
             raise InputError(f"{self.source}: variants: no variant {variant!r} (known: {known})")
         over = self.variants[variant]

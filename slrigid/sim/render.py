@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..factors.lens import get_model
 from ..io.detect import BoardSpec
 
 __all__ = ["render_board", "true_corners", "undistort_normalized"]
@@ -67,8 +68,6 @@ def undistort_normalized(K: np.ndarray, xd: np.ndarray, yd: np.ndarray, iters: i
 
 def true_corners(K: np.ndarray, camera_T_board: np.ndarray, spec: BoardSpec) -> np.ndarray:
     """Exact pixel positions of every corner of ``spec`` (shape (n_corners, 2))."""
-    from ..factors.lens import get_model
-
     pts = spec.target_points()
     pc = pts @ camera_T_board[:3, :3].T + camera_T_board[:3, 3]
     uv, _, _ = get_model("Cal3DS2").project(np.asarray(K, float), pc, want_jac=False)

@@ -22,12 +22,9 @@ the same geometry and hints whatever ``noise_px`` is.
 
 from __future__ import annotations
 
-import contextlib
 import inspect
 import json
 import math
-import os
-import secrets
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +36,7 @@ import yaml
 
 from ..errors import InputError
 from ..geometry import inv_T, make_T, rot_axis_angle
+from ..io.atomic import write_text_atomic
 
 RIGS: tuple[str, ...] = (
     "stereo_pair",
@@ -733,20 +731,6 @@ def _json_text(x, indent: int = 0) -> str:
     return "[\n" + ",\n".join(f"{inner}{_json_text(v, indent + 1)}" for v in x) + f"\n{pad}]"
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    """Write via a temporary file in the same folder and ``os.replace`` (mode 0666 & ~umask)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
 def write_rig(name: str, outdir, *, seed: int = 0, noise_px: float = 0.0, overwrite: bool = False,
               **options: Any) -> Path:
     """Write ``setup.yaml``, ``observations.json`` and ``truth.json`` of :func:`make_rig`.
@@ -767,8 +751,8 @@ def write_rig(name: str, outdir, *, seed: int = 0, noise_px: float = 0.0, overwr
     if options:
         header += "# options: " + ", ".join(f"{k}={v!r}" for k, v in options.items()) + "\n"
     header += "# ground truth: truth.json in this folder\n"
-    _write_atomic(out / "setup.yaml",
+    write_text_atomic(out / "setup.yaml",
                   header + yaml.safe_dump(rig["setup"], sort_keys=False, default_flow_style=None))
-    _write_atomic(out / "observations.json", _json_text(rig["observations"]) + "\n")
-    _write_atomic(out / "truth.json", _json_text(rig["truth"]) + "\n")
+    write_text_atomic(out / "observations.json", _json_text(rig["observations"]) + "\n")
+    write_text_atomic(out / "truth.json", _json_text(rig["truth"]) + "\n")
     return out
