@@ -29,7 +29,7 @@ import json
 import math
 import os
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from typing import Any, NoReturn
 
 import networkx as nx
@@ -213,24 +213,31 @@ def _bad_text(s: str) -> bool:
     return False
 
 
-def _check_unicode(data: Any, file: str) -> None:
-    """Refuse strings (keys or values) holding lone surrogates, naming the first one's path."""
+def _walk(data: Any) -> Iterator[tuple[str, Any]]:
+    """``(key path, value)`` of every value of a parsed document, the document itself first,
+    in document order (depth first: an object's or list's members right after it)."""
     stack: list[tuple[str, Any]] = [("", data)]
     while stack:
         path, v = stack.pop()
+        yield path, v
+        if isinstance(v, dict):
+            stack.extend(reversed([(_key(path, k), x) for k, x in v.items()]))
+        elif isinstance(v, list):
+            stack.extend(reversed([(_key(path, i), x) for i, x in enumerate(v)]))
+
+
+def _check_unicode(data: Any, file: str) -> None:
+    """Refuse strings (keys or values) holding lone surrogates, naming the first one's path."""
+    for path, v in _walk(data):
         if isinstance(v, str):
             if _bad_text(v):
                 raise ConfigError(file, path, f"expected valid Unicode text, got {v!r} (a lone "
                                               "UTF-16 surrogate escape)")
         elif isinstance(v, dict):
-            items = list(v.items())
-            for k, _ in items:
+            for k in v:
                 if isinstance(k, str) and _bad_text(k):
                     raise ConfigError(file, path, f"expected valid Unicode text, got the key "
                                                   f"{k!r} (a lone UTF-16 surrogate escape)")
-            stack.extend(reversed([(_key(path, k), x) for k, x in items]))
-        elif isinstance(v, list):
-            stack.extend(reversed([(_key(path, i), x) for i, x in enumerate(v)]))
 
 
 class _DupDict(dict):
@@ -619,18 +626,12 @@ def _parse_json(text: str, file: str) -> Any:
 
 def _report_json_flag(data: Any, file: str) -> NoReturn:
     """Raise for the first duplicate key or NaN/Infinity literal, in document order."""
-    stack: list[tuple[str, Any]] = [("", data)]
-    while stack:
-        path, v = stack.pop()
+    for path, v in _walk(data):
         if isinstance(v, _NonFinite):
             raise ConfigError(file, path, f"expected a finite number, got {v.text} ({v.why})")
         if isinstance(v, _DupDict):
             raise ConfigError(file, _key(path, v.dup), f"duplicate key {v.dup!r}; each key may "
                                                        "appear only once in an object")
-        if isinstance(v, dict):
-            stack.extend(reversed([(_key(path, k), x) for k, x in v.items()]))
-        elif isinstance(v, list):
-            stack.extend(reversed([(_key(path, i), x) for i, x in enumerate(v)]))
     raise AssertionError("flagged JSON without a duplicate key or non-finite literal")
 
 
