@@ -472,10 +472,8 @@ def loocv(
 
     Parameters
     ----------
-    setup, observations
-        As read by ``slrigid.load_setup`` / ``slrigid.load_observations``.
-    variant : str, optional
-        A rigidity variant of the setup.
+    setup, observations, variant
+        The rig, its data and the variant, as for ``slrigid.driver.calibrate``.
     method : ``"exact"`` | ``"fast"``
         Re-solve per fold, or one Gauss-Newton step from the full optimum (module docstring).
     jobs : int

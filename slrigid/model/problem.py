@@ -120,10 +120,9 @@ class Problem:
         return {v.key: v.kind for v in self.variables}
 
     def var_by_key(self, key: int) -> Variable:
-        for v in self.variables:
-            if v.key == key:
-                return v
-        raise KeyError(key)
+        """The variable of a GTSAM key (a ``KeyError`` if none has it)."""
+        by_key = {v.key: v for v in self.variables}
+        return by_key[key]
 
     # ------------------------------------------------------------------ build
     @classmethod
