@@ -1,4 +1,4 @@
-"""GTSAM factors of slrigid: pure residual functions plus thin ``gtsam.CustomFactor`` wrappers.
+"""Factors layer: slrigid's GTSAM factors, pure residual functions plus thin CustomFactor wrappers.
 
 Shipped as ``slrigid.factors`` (see pyproject.toml). Tangent order everywhere is GTSAM's:
 Pose3 ``[omega, v]`` with right perturbation; Cal3DS2 ``[fx, fy, s, cx, cy, k1, k2, p1, p2]``.

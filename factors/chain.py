@@ -1,4 +1,4 @@
-"""Kinematic chains: ``camera_T_target`` as a product of tree edges, with Jacobians.
+"""Factors layer: kinematic chains, ``camera_T_target`` as a product of tree edges, with Jacobians.
 
 A chain is the list of edges from a camera up to the common ancestor (inverted) and down
 to a target, ``camera_T_target = M_1 M_2 ... M_n``. Each term is one of
@@ -54,15 +54,8 @@ class Term:
 
     @classmethod
     def constant(cls, M: np.ndarray) -> Term:
-        """``Term("const", const=M)``, made without the dataclass ``__init__`` (half its
-        cost; the other fields are the class defaults)."""
-        t = _new(cls)
-        t.kind = "const"
-        t.const = M
-        return t
-
-
-_new = object.__new__
+        """The constant term of matrix ``M``."""
+        return cls("const", const=M)
 
 
 def joint_matrix(kind: str, axis: np.ndarray, theta: float) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Camera lens models: vectorised projection with analytic Jacobians (pure numpy).
+"""Factors layer: camera lens models, vectorised projection with analytic Jacobians (pure numpy).
 
 Every model maps points in the camera frame (camera looks down +z) to pixels with
 (0, 0) at the centre of the top-left pixel (OpenCV convention).

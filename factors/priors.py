@@ -1,4 +1,4 @@
-"""Small priors: hold fixed intrinsics entries, pin gauge coordinates, encoder noise.
+"""Factors layer: small priors (hold fixed intrinsics entries, pin gauge coordinates, encoder noise).
 
 All are pure residual functions of one variable plus a ``gtsam.CustomFactor`` wrapper.
 """

@@ -15,7 +15,7 @@ from functools import partial
 
 import numpy as np
 
-from ..geometry import skew
+from ..geometry import skew, skew_stack
 from .chain import Term, chain_keys, evaluate_chain_left
 from .lens import LensModel
 from .values import read_value
@@ -74,16 +74,7 @@ def reprojection_residual(spec: ReprojectionSpec, vals: dict, want_jac: bool = T
     return e, jac
 
 
-def _skew_rows(v: np.ndarray) -> np.ndarray:
-    """Stack of skew matrices for rows of ``v`` (N, 3) -> (N, 3, 3)."""
-    out = np.zeros((len(v), 3, 3))
-    out[:, 0, 1] = -v[:, 2]
-    out[:, 0, 2] = v[:, 1]
-    out[:, 1, 0] = v[:, 2]
-    out[:, 1, 2] = -v[:, 0]
-    out[:, 2, 0] = -v[:, 1]
-    out[:, 2, 1] = v[:, 0]
-    return out
+_skew_rows = skew_stack  # skew matrices of the rows of v (N, 3) -> (N, 3, 3)
 
 
 def read_vals(spec: ReprojectionSpec, values) -> dict:

@@ -1,4 +1,4 @@
-"""Reading slrigid variables out of ``gtsam.Values`` by kind (one place for the type switch)."""
+"""Factors layer: reading slrigid variables out of ``gtsam.Values`` by kind (the one type switch)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
-"""The batched pose residuals of the initialisation's pose-level fit (``PoseFit``) against the
-per-chain ``pose_residual`` (GTSAM's Logmap), and the numpy SE(3) maps against GTSAM's."""
+"""The batched chains (``ChainStack``) against ``evaluate_chain`` per chain, and the batched
+pose residuals of the initialisation's pose-level fit (``PoseFit``) against the per-chain
+``pose_residual`` (GTSAM's Logmap); the SE(3) kernels are tests/test_geometry.py's."""
 
 from __future__ import annotations
 
@@ -7,18 +8,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from slrigid.factors.chain import Term, chain_keys, evaluate_chain, simplify
+from slrigid.factors.chain import Term, chain_keys, evaluate_chain, evaluate_chain_left, simplify
 from slrigid.factors.values import read_value
+from slrigid.geometry import se3_log_derivative_stack
 from slrigid.init.chain_stack import ChainStack, chain_stack
 from slrigid.init.initialize import insert_value
-from slrigid.init.pose_fit import (
-    PoseFit,
-    make_pose_factor,
-    pose_residual,
-    se3_exp,
-    se3_log,
-    se3_log_derivative,
-)
+from slrigid.init.pose_fit import PoseFit, make_pose_factor, pose_residual
 from tests.test_factors import make_chain, rand_pose
 
 
@@ -34,21 +29,6 @@ def _rig_problem(rig: str, rng, seed: int):
     r = make_rig(rig, seed=seed, noise_px=0.5)
     s = setup_from_dict(r["setup"])
     return Problem.build(s, observations_from_dict(r["observations"], s))
-
-
-@pytest.mark.parametrize("scale", [1e-7, 1e-4, 0.3, 2.0, 3.1])
-def test_se3_maps_match_gtsam(scale):
-    rng = np.random.default_rng(11)
-    xis = rng.normal(size=(20, 6))
-    xis[:, :3] *= scale / np.linalg.norm(xis[:, :3], axis=1, keepdims=True)
-    T = se3_exp(xis)
-    logs, H = se3_log(T), se3_log_derivative(se3_log(T))
-    for x, Ti, li, Hi in zip(xis, T, logs, H, strict=True):
-        assert np.allclose(Ti, gtsam.Pose3.Expmap(x).matrix(), atol=1e-12)
-        Hg = np.zeros((6, 6), order="F")
-        lg = gtsam.Pose3.Logmap(gtsam.Pose3(Ti), Hg)
-        assert np.allclose(li, lg, atol=1e-9)
-        assert np.allclose(Hi, Hg, atol=1e-7)
 
 
 def _stack_chains(rng):
@@ -77,6 +57,8 @@ def _stack_chains(rng):
 
 
 def test_chain_stack_matches_evaluate_chain():
+    """Every chain's T and Jacobians (right and left tangent) as evaluate_chain's (and
+    evaluate_chain_left's) for it alone: ChainStack's loop-free twin."""
     rng = np.random.default_rng(21)
     chains, vals, kinds = _stack_chains(rng)
     st = ChainStack(chains)
@@ -88,13 +70,16 @@ def test_chain_stack_matches_evaluate_chain():
     col = {k: 6 * i for i, k in enumerate(st.pose_keys)}
     col.update({k: 6 * len(st.pose_keys) + i for i, k in enumerate(st.scalar_keys)})
     assert [n > 0 for n in st.n_vars] == [bool(chain_keys(c)) for c in chains]
+    Jl = st.dense(st.jacobian(state, left=True))
     for i, terms in enumerate(chains):
         T1, jac = evaluate_chain(terms, vals, True)
         assert np.allclose(T[i], T1, atol=1e-12)
-        Ji = np.zeros((6, st.dim))
-        for k, D in jac.items():
-            Ji[:, col[k]:col[k] + D.shape[1]] += D
-        assert np.allclose(J[i], Ji, atol=1e-10), i
+        _, jac_left = evaluate_chain_left(terms, vals, True)
+        for J_stack, per_key in ((J, jac), (Jl, jac_left)):
+            Ji = np.zeros((6, st.dim))
+            for k, D in per_key.items():
+                Ji[:, col[k]:col[k] + D.shape[1]] += D
+            assert np.allclose(J_stack[i], Ji, atol=1e-10), i
     assert st.unpack(st.pack(vals)).keys() == keys
 
 
@@ -242,7 +227,7 @@ def test_dense_normal_equations_scatter():
     for cs in (chains, chains + [[Term("pose", key=1), Term("pose", inverse=True, key=1)]]):
         fit = PoseFit(cs, [rand_pose(rng).matrix() for _ in cs], 0.7, kinds)
         assert fit._dense
-        seen.add(fit._unique)
+        seen.add(fit._maps.unique)
         e, J = fit.residuals(fit.pack(vals), True)
         H, g = fit.normal_equations(e, J)
         D = fit.dense(J).reshape(-1, fit.dim)
@@ -252,7 +237,7 @@ def test_dense_normal_equations_scatter():
 
 def test_chain_stack_left_jacobian_and_left_factor():
     """ChainStack.evaluate(left=L) gives L T with the same right-tangent Jacobian; jacobian(left=
-    True) is the left tangent, Ad(T) times the right one; se3_log_derivative(left=True) is
+    True) is the left tangent, Ad(T) times the right one; se3_log_derivative_stack(left=True) is
     H(-xi)."""
     from slrigid.geometry import adjoint_stack
 
@@ -268,7 +253,8 @@ def test_chain_stack_left_jacobian_and_left_factor():
     assert np.allclose(st.jacobian(state2), Jr, atol=1e-10)
     assert np.allclose(st.jacobian(state, left=True), adjoint_stack(T) @ Jr, atol=1e-10)
     xi = rng.normal(size=(9, 6)) * [0.5, 0.5, 0.5, 2, 2, 2]
-    assert np.allclose(se3_log_derivative(xi, 0.4, left=True), se3_log_derivative(-xi, 0.4), atol=1e-12)
+    assert np.allclose(se3_log_derivative_stack(xi, 0.4, left=True), se3_log_derivative_stack(-xi, 0.4),
+                       atol=1e-12)
 
 
 @pytest.mark.parametrize("rig", ["joints", "two_arm_gantry", "facing_devices", "adhoc_cluster"])

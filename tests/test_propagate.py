@@ -149,8 +149,8 @@ def _pair_linear_18(B, M):
 
 def test_pair_closed_form_is_the_null_vector_of_the_kronecker_rows():
     """``_pair_linear`` (a 9 x 9 SVD) gives the rotations of the 18 x 18 formulation, and
-    the true U, W on exact data; ``_exp`` is Rodrigues' formula."""
-    from slrigid.init.pose_solvers import _exp, _pair_linear
+    the true U, W on exact data."""
+    from slrigid.init.pose_solvers import _pair_linear
 
     rng = np.random.default_rng(11)
     for n in (3, 6, 12):
@@ -163,9 +163,6 @@ def test_pair_closed_form_is_the_null_vector_of_the_kronecker_rows():
         got, ref = _pair_linear((Bn, M)), _pair_linear_18(Bn, M)
         assert np.allclose(got[0], ref[0], atol=1e-9) and np.allclose(got[1], ref[1], atol=1e-9)
         assert not np.allclose(got[0], U[:3, :3], atol=1e-6)
-    for xi in rng.normal(size=(20, 6)) * np.array([[2.0] * 3 + [1.0] * 3]):
-        th = np.linalg.norm(xi[:3])
-        assert np.allclose(_exp(xi), make_T(rot_axis_angle(xi[:3] / th, th), xi[3:]), atol=1e-14)
 
 
 def _truth_problem(name, seed):
@@ -217,7 +214,7 @@ def test_propagation_takes_the_consistent_pnp_alternative(name, wrong_first):
 
 
 def test_pair_jacobian_matches_central_differences():
-    from slrigid.init.pose_solvers import _exp, _pair_jacobian, _pair_residual
+    from slrigid.init.pose_solvers import _pair_jacobian, _pair_residual, _step
 
     rng = np.random.default_rng(11)
     U, W = _rand_pose(rng, dist=50.0), _rand_pose(rng, dist=50.0)
@@ -233,11 +230,11 @@ def test_pair_jacobian_matches_central_differences():
         d = np.zeros(6)
         d[i % 6] = h
         if i < 6:
-            rp = _pair_residual(U @ _exp(d), W, eqs, L)
-            rm = _pair_residual(U @ _exp(-d), W, eqs, L)
+            rp = _pair_residual(_step(U, d), W, eqs, L)
+            rm = _pair_residual(_step(U, -d), W, eqs, L)
         else:
-            rp = _pair_residual(U, W @ _exp(d), eqs, L)
-            rm = _pair_residual(U, W @ _exp(-d), eqs, L)
+            rp = _pair_residual(U, _step(W, d), eqs, L)
+            rm = _pair_residual(U, _step(W, -d), eqs, L)
         num[:, i] = (rp - rm) / (2 * h)
     assert np.abs(J - num).max() < 1e-6 * max(1.0, np.abs(num).max()), np.abs(J - num).max()
 
@@ -257,3 +254,26 @@ def test_one_screw_axis():
     shifted[2, :3, 3] += 0.01 * np.cross(a, [0, 0, 1.0])  # one rotation about a parallel line
     assert not one_screw_axis(shifted, 10.0)
     assert not one_screw_axis(np.array([make_T(np.eye(3), rng.normal(size=3)) for _ in range(4)]), 1.0)
+
+
+def test_patterns_group_rows_by_unknown_positions():
+    """Propagator._patterns against its reference: rows grouped by their pattern of unknown
+    positions, the patterns in the order of their codes sum_k U[k] 2^k, each one's rows in
+    order."""
+
+    def reference(U, sel):
+        rows = [int(r) for r in np.flatnonzero(sel)]
+        if len({tuple(U[r]) for r in rows}) == 1:
+            return [(np.flatnonzero(U[rows[0]]), rows)]
+        code = {r: sum(1 << k for k in np.flatnonzero(U[r])) for r in rows}
+        return [(np.flatnonzero(U[next(r for r in rows if code[r] == c)]), [r for r in rows if code[r] == c])
+                for c in sorted(set(code.values()))]
+
+    rng = np.random.default_rng(12)
+    for _ in range(300):
+        U = rng.random((int(rng.integers(1, 12)), int(rng.integers(1, 7)))) < 0.5
+        sel = rng.random(len(U)) < 0.7
+        got, want = Propagator._patterns(None, U, sel), reference(U, sel) if sel.any() else []
+        assert len(got) == len(want)
+        for (pos, rows), (pos_ref, rows_ref) in zip(got, want, strict=True):
+            assert np.array_equal(pos, pos_ref) and rows.tolist() == rows_ref

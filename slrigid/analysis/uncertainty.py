@@ -54,6 +54,7 @@ from ..errors import InputError
 from ..factors.chain import Term, chain_keys, evaluate_chain, simplify
 from ..factors.lens import get_model
 from ..factors.reprojection import reprojection_residual
+from ..geometry import skew_stack
 from ..model.setup import WORLD
 
 #: Column-vector order of a reported pose: rotation in the parent frame, then translation.
@@ -94,13 +95,7 @@ def _deg(x):
     return np.degrees(x)
 
 
-def _skew_rows(v: np.ndarray) -> np.ndarray:
-    """Skew matrices of the rows of ``v`` (N, 3) -> (N, 3, 3)."""
-    out = np.zeros((len(v), 3, 3))
-    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
-    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
-    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
-    return out
+_skew_rows = skew_stack  # skew matrices of the rows of v (N, 3) -> (N, 3, 3)
 
 
 def unproject(model, params: np.ndarray, uv: np.ndarray, iterations: int = 50) -> np.ndarray:

@@ -3,14 +3,88 @@
 
 from __future__ import annotations
 
-from itertools import chain as _itertools_chain
+from typing import NamedTuple
 
 import numpy as np
 
-from ..geometry import SKEW9, inv_T_stack, skew_stack
+from ..geometry import adjoint_stack, inv_T_stack, rot_axis_angle_stack
 
 _EYE4 = np.eye(4)
-_POOL_I, _POOL_C, _POOL_P, _POOL_PI, _POOL_G, _POOL_GI = range(6)
+
+#: the parts of an evaluation's pool of term matrices, in their order in the pool: the
+#: identity (padding), the constants, the poses, their inverses, the joint matrices, theirs
+POOL_PARTS = ("identity", "const", "pose", "pose_inv", "joint", "joint_inv")
+
+
+class PoolRef(NamedTuple):
+    """Where a term's matrix is in the pool: its part (one of :data:`POOL_PARTS`) and its
+    index inside the part (the constant, the pose variable or the joint term)."""
+
+    part: str
+    index: int
+
+
+_PADDING = PoolRef("identity", 0)
+_POSE_PARTS, _JOINT_PARTS = ("pose", "pose_inv"), ("joint", "joint_inv")
+
+
+class _Slot(NamedTuple):
+    """A variable term of one chain: its position in the chain, its pose or joint index, and
+    whether it is used inverted."""
+
+    position: int
+    index: int
+    inverse: bool
+
+
+class _Terms:
+    """The distinct terms of many chains (shared terms counted once), each given its
+    :class:`PoolRef`, and the variables they use, all in order of first appearance."""
+
+    def __init__(self, chains: list):
+        self.pose_keys: list = []
+        self.scalar_keys: list = []
+        self.consts: list = []  # distinct constant matrices (terms may share one)
+        self.joints: list = []  # the joint terms
+        self.ref: dict = {}  # id(term) -> PoolRef
+        pose_index: dict = {}
+        self.scalar_index: dict = {}
+        const_index: dict = {}  # id(matrix) -> its index
+        distinct = {id(t): t for chain in chains for t in chain}  # in order of first appearance
+        for t in distinct.values():
+            if t.kind == "const":
+                k = const_index.setdefault(id(t.const), len(self.consts))
+                if k == len(self.consts):
+                    self.consts.append(t.const)
+                self.ref[id(t)] = PoolRef("const", k)
+            elif t.kind == "pose":
+                k = pose_index.setdefault(t.key, len(self.pose_keys))
+                if k == len(self.pose_keys):
+                    self.pose_keys.append(t.key)
+                self.ref[id(t)] = PoolRef("pose_inv" if t.inverse else "pose", k)
+            else:
+                for key in (t.key, t.scale_key):
+                    if key is not None and key not in self.scalar_index:
+                        self.scalar_index[key] = len(self.scalar_keys)
+                        self.scalar_keys.append(key)
+                self.ref[id(t)] = PoolRef("joint_inv" if t.inverse else "joint", len(self.joints))
+                self.joints.append(t)
+
+    def part_starts(self) -> dict:
+        """The index in the pool of each part's first matrix."""
+        sizes = {"identity": 1, "const": len(self.consts), "pose": len(self.pose_keys),
+                 "pose_inv": len(self.pose_keys), "joint": len(self.joints),
+                 "joint_inv": len(self.joints)}
+        starts, at = {}, 0
+        for part in POOL_PARTS:
+            starts[part] = at
+            at += sizes[part]
+        return starts
+
+
+def _pad(rows: list, width: int, fill) -> list:
+    """Each row (a list) padded with ``fill`` to ``width``."""
+    return [r + [fill] * (width - len(r)) for r in rows]
 
 
 class ChainStack:
@@ -19,9 +93,10 @@ class ChainStack:
 
     Every chain is padded with identities to the longest one's length ``m``. At position
     ``j`` each chain's term matrix is taken (one gather) from a pool ``[I, constants, poses,
-    pose inverses, joint matrices, their inverses]`` rebuilt per evaluation, and the
-    products are formed left to right as in :func:`evaluate_chain`: an evaluation is ``m``
-    gathers and ``m - 1`` batched 4x4 products whatever the chains' structures.
+    pose inverses, joint matrices, their inverses]`` (:data:`POOL_PARTS`) rebuilt per
+    evaluation, and the products are formed left to right as in :func:`evaluate_chain`: an
+    evaluation is ``m`` gathers and ``m - 1`` batched 4x4 products whatever the chains'
+    structures.
 
     Variables are packed as ``x = (P, S)``: ``P`` (V, 4, 4) the poses of :attr:`pose_keys`,
     ``S`` (nS,) the scalars of :attr:`scalar_keys` (both in order of first appearance over
@@ -31,7 +106,9 @@ class ChainStack:
     The Jacobian of chain ``i`` is given over its *slots* (its variable terms, padded to
     the same number per chain): ``J`` (n, 6, K), the right tangent of ``T_i`` per unit of
     the variable-vector entries ``cols`` (n, K); padding columns are the index ``dim`` and
-    hold zeros; a repeated column adds up.
+    hold zeros; a repeated column adds up. The slots are the pose terms of the chain (``sp``
+    at most, 6 columns each), then its joint terms of unknown value or scale (``sj`` at
+    most, 2 columns each: per unit of the value, per unit of the scale).
     """
 
     def __init__(self, chains: list):
@@ -39,127 +116,73 @@ class ChainStack:
         self.memo: dict = {}  # users' derived data of the stack (e.g. PoseFit's index maps)
         n = self.n = len(chains)
         m = self.m = max(map(len, chains), default=0)
-        pkeys, pidx = [], {}
-        skeys, sidx = [], {}
-        joints = []  # joint Term objects
-        # each position: 8 * (index inside its pool part) + the part (_POOL_*); the terms
-        # (chains share them) coded once each, in order of first appearance
-        flat = list(_itertools_chain.from_iterable(chains))
-        ids = list(map(id, flat))
-        tcode: dict = {}  # id(term) -> its code
-        cterms, carrays = [], []  # the constant terms, their matrices
-        for i, t in dict(zip(ids, flat, strict=True)).items():
-            kind = t.kind
-            if kind == "const":
-                cterms.append(i)
-                carrays.append(t.const)
-            elif kind == "pose":
-                k = pidx.get(t.key)
-                if k is None:
-                    k = pidx[t.key] = len(pkeys)
-                    pkeys.append(t.key)
-                tcode[i] = 8 * k + (_POOL_PI if t.inverse else _POOL_P)
-            else:
-                for key in (t.key, t.scale_key):
-                    if key is not None and key not in sidx:
-                        sidx[key] = len(skeys)
-                        skeys.append(key)
-                tcode[i] = 8 * len(joints) + (_POOL_GI if t.inverse else _POOL_G)
-                joints.append(t)
-        # the constants: one pool entry per matrix (terms may share one), in order of first
-        # appearance
-        aids = list(map(id, carrays))
-        cid = dict.fromkeys(aids)
-        if len(cid) == len(aids):  # all distinct
-            consts = carrays
-            tcode.update(zip(cterms, range(_POOL_C, 8 * len(aids), 8), strict=True))
-        else:
-            for j, a in enumerate(aids):
-                if cid[a] is None:
-                    cid[a] = j  # the first term of the matrix
-            consts = [carrays[j] for j in cid.values()]
-            for k, a in enumerate(cid):
-                cid[a] = k  # its pool entry
-            tcode.update(zip(cterms, [8 * cid[a] + _POOL_C for a in aids], strict=True))
-        self.pose_keys, self.scalar_keys = pkeys, skeys
-        V, nS, nj = len(pkeys), len(skeys), len(joints)
-        dim = self.dim = 6 * V + nS
-        self._head = np.concatenate([_EYE4] + consts).reshape(-1, 4, 4)  # [I, constants]
-        flat_code = np.array(list(map(tcode.__getitem__, ids)), np.int64)
-        if len(flat_code) == n * m:  # no padding
-            code = flat_code.reshape(n, m)
-        else:  # padded with the identity (_POOL_I = 0)
-            code = np.zeros((n, m), np.int64)
-            code[np.arange(m) < np.array(list(map(len, chains)))[:, None]] = flat_code
-        part, local = code & 7, code >> 3
-        nc = len(consts)
-        offset = np.array([0, 1, 1 + nc, 1 + nc + V, 1 + nc + 2 * V, 1 + nc + 2 * V + nj])  # cumsum
-        self._pos = np.ascontiguousarray((offset[part] + local).T)  # (m, n)
-        # joints: theta = s * q + offset, q = S[jq] or the known value, s = S[js] or 1
-        self._nj = nj
-        jq = np.array([sidx.get(t.key, -1) for t in joints], np.int64)
-        js = np.array([sidx.get(t.scale_key, -1) for t in joints], np.int64)
-        if nj:
-            self._jq, self._js = jq, js
-            self._jval = np.array([t.value for t in joints], float)
-            self._joff = np.array([t.offset for t in joints], float)
-            axis = np.array([t.axis for t in joints], float).reshape(nj, 3)
-            rev = np.array([t.kind == "revolute" for t in joints])
-            K = skew_stack(axis)
-            self._jrev = rev
-            self._jK, self._jKK = K[rev], (K @ K)[rev]
-            self._jaxis = axis[~rev]
-            g = np.zeros((nj, 6))
-            g[rev, :3] = axis[rev]
-            g[~rev, 3:] = axis[~rev]
-            self._jg = g
-        # slots, the variable terms of each chain in order: sp pose slots, then sj joint
-        # slots (padding: the identity, sign 0, columns dim)
-        is_p = (part == _POOL_P) | (part == _POOL_PI)
-        n_p = is_p.sum(axis=1)
-        if nj:
-            jvar = np.zeros(nj + 1, bool)
-            jvar[:nj] = (jq >= 0) | (js >= 0)
-            is_j = ((part == _POOL_G) | (part == _POOL_GI)) & jvar[np.where(part >= _POOL_G, local, nj)]
-            n_j = is_j.sum(axis=1)
-            self.n_vars = n_p + n_j
-            sj = int(n_j.max(initial=0))
-        else:  # no joint: no joint slot
-            is_j, sj = None, 0
-            self.n_vars = n_p
-        sp = int(n_p.max(initial=0))
-        self._sp, self._sj = sp, sj
-        rows = np.arange(n)[:, None]
-        slot_parts = []
-        for mask, k in ((is_p, sp), (is_j, sj)):
-            if not k:  # no slot of the kind: the same empty arrays, without the work
-                none = np.zeros((n, 0), np.int64)
-                slot_parts.append((none, np.zeros((n, 0)), np.zeros((n, 0), bool), none))
-                continue
-            j = np.argsort(~mask, axis=1, kind="stable")[:, :k]  # the slots' positions
-            ok = mask[rows, j]
-            pj = part[rows, j]
-            inv = (pj == _POOL_PI) | (pj == _POOL_GI)
-            sel = np.where(ok, np.where(inv, j, j + 1) * n + rows, 0)
-            sign = np.where(ok, np.where(inv, -1.0, 1.0), 0.0)
-            slot_parts.append((sel, sign, ok, local[rows, j]))
-        (psel, psign, pok, pl), (jsel, jsign, jok, jl) = slot_parts
-        pc = np.where(pok[:, :, None], 6 * pl[:, :, None] + np.arange(6), dim).reshape(n, 6 * sp)
-        if not sj:  # pose slots only
-            self._sel, self._sign = psel.ravel(), psign.ravel()
-            self._jsl = jl
-            self._has_q, self._has_s = np.zeros((n, 0), bool), np.zeros((n, 0), bool)
-            self.cols = pc
-        else:
-            self._sel = np.concatenate([psel, jsel], axis=1).ravel()
-            self._sign = np.concatenate([psign, jsign], axis=1).ravel()
-            jl = np.where(jok, jl, 0)
-            self._jsl = jl
-            qc = np.where(jok & (jq[jl] >= 0), 6 * V + jq[jl], dim) if nj else jl
-            sc = np.where(jok & (js[jl] >= 0), 6 * V + js[jl], dim) if nj else jl
-            self._has_q, self._has_s = qc < dim, sc < dim
-            self.cols = np.concatenate([pc, np.stack([qc, sc], axis=2).reshape(n, 2 * sj)], axis=1)
-        self._slot_chain = np.repeat(np.arange(n), sp + sj)
+        terms = _Terms(chains)
+        self.pose_keys, self.scalar_keys = terms.pose_keys, terms.scalar_keys
+        V = len(terms.pose_keys)
+        dim = self.dim = 6 * V + len(terms.scalar_keys)
+        self._head = np.concatenate([_EYE4] + terms.consts).reshape(-1, 4, 4)  # [I, constants]
+        refs = _pad([[terms.ref[id(t)] for t in c] for c in chains], m, _PADDING)  # (n, m)
+        start = terms.part_starts()
+        self._pos = np.array([[start[r.part] + r.index for r in row] for row in refs],
+                             np.int64).reshape(n, m).T.copy()  # (m, n): pool index per position
+        self._set_joints(terms)
+        self._set_slots(refs, terms, V, dim)
+
+    def _set_joints(self, terms: _Terms) -> None:
+        """The joint terms as arrays: ``theta = s * q + offset``, ``q = S[jq]`` (``jq`` -1:
+        the known value), ``s = S[js]`` (``js`` -1: scale 1); revolute or prismatic, axis."""
+        joints = terms.joints
+        nj = self._nj = len(joints)
+        self._jq = np.array([terms.scalar_index.get(t.key, -1) for t in joints], np.int64)
+        self._js = np.array([terms.scalar_index.get(t.scale_key, -1) for t in joints], np.int64)
+        if not nj:
+            return
+        self._jval = np.array([t.value for t in joints], float)
+        self._joff = np.array([t.offset for t in joints], float)
+        axis = np.array([t.axis for t in joints], float).reshape(nj, 3)
+        rev = self._jrev = np.array([t.kind == "revolute" for t in joints])
+        self._jaxis = axis
+        g = np.zeros((nj, 6))  # the joint's twist per unit theta (chain.joint_twist)
+        g[rev, :3] = axis[rev]
+        g[~rev, 3:] = axis[~rev]
+        self._jg = g
+
+    def _set_slots(self, refs: list, terms: _Terms, V: int, dim: int) -> None:
+        """Each chain's slots: the prefix products their Jacobians start from, signs, the
+        joint of each joint slot, and the variable-vector columns (see the class text)."""
+        joints = terms.joints
+        variable = [t.key is not None or t.scale_key is not None for t in joints]
+        pose_slots = [[_Slot(j, r.index, r.part == "pose_inv") for j, r in enumerate(row)
+                       if r.part in _POSE_PARTS] for row in refs]
+        joint_slots = [[_Slot(j, r.index, r.part == "joint_inv") for j, r in enumerate(row)
+                        if r.part in _JOINT_PARTS and variable[r.index]] for row in refs]
+        self.n_vars = np.array([len(p) + len(q) for p, q in zip(pose_slots, joint_slots, strict=True)],
+                               np.int64).reshape(-1)
+        sp = self._sp = max(map(len, pose_slots), default=0)
+        sj = self._sj = max(map(len, joint_slots), default=0)
+        slots = [p + q for p, q in zip(_pad(pose_slots, sp, None), _pad(joint_slots, sj, None), strict=True)]
+        n = self.n
+        # the term of slot j moves T = A M_j B: by Ad(A M_j) (left tangent) when used as is,
+        # by -Ad(A) when inverted; A M_j (or A) is the prefix product pre[position (+ 1)]
+        self._prefix = np.array([[0 if s is None else s.position + (not s.inverse) for s in row]
+                                 for row in slots], np.int64).reshape(n, sp + sj)
+        self._sign = np.array([[0.0 if s is None else (-1.0 if s.inverse else 1.0) for s in row]
+                               for row in slots]).reshape(n, sp + sj)
+        self._jsl = np.array([[0 if s is None else s.index for s in row[sp:]] for row in slots],
+                             np.int64).reshape(n, sj)  # the joint of each joint slot
+
+        def column(key) -> int:
+            return dim if key is None else 6 * V + terms.scalar_index[key]
+
+        pose_cols = [[dim] * 6 if s is None else list(range(6 * s.index, 6 * s.index + 6))
+                     for row in slots for s in row[:sp]]
+        joint_cols = [[dim, dim] if s is None else [column(joints[s.index].key),
+                                                    column(joints[s.index].scale_key)]
+                      for row in slots for s in row[sp:]]
+        self.cols = np.concatenate([np.array(pose_cols, np.int64).reshape(n, 6 * sp),
+                                    np.array(joint_cols, np.int64).reshape(n, 2 * sj)], axis=1)
+        jc = self.cols[:, 6 * sp:].reshape(n, sj, 2)
+        self._has_q, self._has_s = jc[:, :, 0] < dim, jc[:, :, 1] < dim
 
     # ------------------------------------------------------------------ values
     def pack(self, vals: dict):
@@ -182,21 +205,27 @@ class ChainStack:
         s[m] = S[self._js[m]]
         return q, s
 
+    def _joint_matrices(self, th: np.ndarray) -> np.ndarray:
+        """The joint matrices (nj, 4, 4) at motions ``th``: rotations about, or translations
+        along, the joints' axes."""
+        rev = self._jrev
+        G = np.zeros((self._nj, 4, 4))
+        G[:, 3, 3] = 1.0
+        G[rev, :3, :3] = rot_axis_angle_stack(self._jaxis[rev], th[rev])
+        G[~rev, :3, :3] = np.eye(3)
+        G[~rev, :3, 3] = th[~rev][:, None] * self._jaxis[~rev]
+        return G
+
     def _pool(self, P, S) -> tuple:
+        """The pool of term matrices (in :data:`POOL_PARTS` order) at ``x = (P, S)``, and
+        the joints' ``(q, s)``."""
         parts = [self._head]
         if len(P):
             parts += [P, inv_T_stack(P)]
         q = s = None
         if self._nj:
             q, s = self._joint_values(S)
-            th = s * q + self._joff
-            G = np.zeros((self._nj, 4, 4))
-            G[:, 3, 3] = 1.0
-            rev = self._jrev
-            c = th[rev][:, None, None]
-            G[rev, :3, :3] = np.eye(3) + np.sin(c) * self._jK + (1.0 - np.cos(c)) * self._jKK
-            G[~rev, :3, :3] = np.eye(3)
-            G[~rev, :3, 3] = th[~rev][:, None] * self._jaxis
+            G = self._joint_matrices(s * q + self._joff)
             parts += [G, inv_T_stack(G)]
         return (np.concatenate(parts) if len(parts) > 1 else parts[0]), q, s
 
@@ -228,31 +257,21 @@ class ChainStack:
             return np.zeros((n, 6, 0))
         # term j of a chain moves T = A M_j B by Exp(Ad(A M_j) tau) T = T Exp(Ad(B^-1) tau),
         # B^-1 = T^-1 A M_j; an inverted term by -Ad(A) tau, B^-1 = T^-1 A
-        P = pre.reshape(-1, 4, 4)[self._sel]
+        P = pre[self._prefix, np.arange(n)[:, None]]  # (n, slots, 4, 4)
         if not left:
-            P = inv_T_stack(pre[-1])[self._slot_chain] @ P
-        P = P.reshape(n, sp + sj, 4, 4)
-        # Ad(P) sign = [[R', 0], [[t]x R', R']], R' = sign R; pose slots written directly in
-        # J's layout (n, 6, slot, 6)
-        R = P[:, :, :3, :3] * self._sign.reshape(n, sp + sj, 1, 1)
-        SR = (P[:, :, :3, 3] @ SKEW9).reshape(n, sp + sj, 3, 3) @ R
-        J = np.zeros((n, 6, 6 * sp + 2 * sj))
-        if sp:
-            Jp = J[:, :, :6 * sp].reshape(n, 6, sp, 6)
-            Rp = R[:, :sp].transpose(0, 2, 1, 3)
-            Jp[:, :3, :, :3] = Rp
-            Jp[:, 3:, :, 3:] = Rp
-            Jp[:, 3:, :, :3] = SR[:, :sp].transpose(0, 2, 1, 3)
-        if sj:
-            jl = self._jsl
-            A = np.zeros((n, sj, 6, 6))
-            A[:, :, :3, :3] = A[:, :, 3:, 3:] = R[:, sp:]
-            A[:, :, 3:, :3] = SR[:, sp:]
-            dg = A @ self._jg[jl][..., None]  # (n, sj, 6, 1): per unit theta
-            Jj = J[:, :, 6 * sp:].reshape(n, 6, sj, 2)
-            Jj[..., 0] = (dg[..., 0] * np.where(self._has_q, s[jl], 0.0)[:, :, None]).transpose(0, 2, 1)
-            Jj[..., 1] = (dg[..., 0] * np.where(self._has_s, q[jl], 0.0)[:, :, None]).transpose(0, 2, 1)
-        return J
+            P = inv_T_stack(pre[-1])[:, None] @ P
+        D = adjoint_stack(P.reshape(-1, 4, 4)).reshape(n, sp + sj, 6, 6) * self._sign[:, :, None, None]
+        # the pose slots: their 6 columns each in order, (n, 6, sp, 6) -> (n, 6, 6 sp)
+        Jp = D[:, :sp].transpose(0, 2, 1, 3).reshape(n, 6, 6 * sp)
+        if not sj:
+            return Jp
+        # the joint slots: per unit theta D g, per unit of the value times s, of the scale q
+        jl = self._jsl
+        dg = (D[:, sp:] @ self._jg[jl][..., None])[..., 0]  # (n, sj, 6)
+        per_q = dg * np.where(self._has_q, s[jl], 0.0)[:, :, None]
+        per_s = dg * np.where(self._has_s, q[jl], 0.0)[:, :, None]
+        Jj = np.stack([per_q, per_s], axis=3).transpose(0, 2, 1, 3).reshape(n, 6, 2 * sj)
+        return np.concatenate([Jp, Jj], axis=2)
 
     def dense(self, J: np.ndarray) -> np.ndarray:
         """``J`` of :meth:`jacobian` as one (n, 6, dim) array."""

@@ -1,4 +1,4 @@
-"""Pose-level residual of a chain against a measured ``camera_T_target`` (initialization).
+"""Initialiser layer: pose residuals of chains against measured ``camera_T_target``, and their fit.
 
 ``e = W Log(Q^-1 T)``, with ``W = diag(1, 1, 1, 1/L, 1/L, 1/L)`` so rotations [rad] and
 translations [length / L] weigh alike.
@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import math
 from functools import partial
+from typing import NamedTuple
 
 import numpy as np
 
 from ..factors.chain import chain_keys, evaluate_chain
 from ..factors.values import read_value
-from ..geometry import SKEW9 as _SKEW9
-from ..geometry import inv_T_stack
+from ..geometry import inv_T_stack, se3_exp_stack, se3_log_derivative_stack, se3_log_stack
 from .chain_stack import ChainStack
 
 
@@ -54,241 +54,6 @@ def make_pose_factor(terms, Q, L, kinds, gtsam=None):
 # The same residuals, all chains at once, and the pose-level fit (initialisation) in numpy
 
 
-_A = np.array([1, 2, 0])
-_B = np.array([2, 0, 1])
-# flat 3x3s: skew(u).ravel() = u @ _SKEW9 (chain.SKEW9); the identity
-_EYE9 = np.eye(3).ravel()
-_EYE3 = np.eye(3)
-
-
-def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors of a stack of rotations (n, 3, 3)."""
-    c = np.minimum(np.maximum((R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0) * 0.5, -1.0), 1.0)
-    th = np.arccos(c)
-    w = R[:, _B, _A] - R[:, _A, _B]
-    s = np.sin(th)
-    s[s == 0] = 1.0
-    f = th / (2.0 * s)
-    f[th < 1e-8] = 0.5
-    out = f[:, None] * w
-    half = th > np.pi - 1e-4
-    for i in np.flatnonzero(half) if half.any() else ():  # near a half turn: axis from R + R^T
-        A = (R[i] + np.eye(3)) / 2.0
-        k = int(np.argmax(np.diag(A)))
-        a = A[:, k] / np.sqrt(max(A[k, k], 1e-300))
-        out[i] = th[i] * a * (1.0 if a @ w[i] >= 0 else -1.0)
-    return out
-
-
-# T.reshape(n, 16) columns: the rotation's antisymmetric pairs (R21, R02, R10 | R12, R20, R01),
-# its diagonal, the translation
-_LOG_IDX = np.array([9, 2, 4, 6, 8, 1, 0, 5, 10, 3, 7, 11])
-
-
-# T.reshape(n, 16) columns as se3_log's rows: the antisymmetric pairs (R21, R02, R10 | R12,
-# R20, R01), the translation twice over (tx, ty, tz, tx, ty: the cross product's rotations as
-# slices), the diagonal
-_LOG_ROWS = np.array([9, 2, 4, 6, 8, 1, 3, 7, 11, 3, 7, 0, 5, 10])
-
-
-def se3_log(T: np.ndarray) -> np.ndarray:
-    """``gtsam.Pose3.Logmap`` of a stack (n, 4, 4) -> (n, 6) ``[omega, v]``.
-
-    The rotation part is :func:`so3_log`'s (its formulas, inlined);
-    ``v = t - [w]x t / 2 + k [w]x^2 t`` with ``[w]x^2 t = w (w.t) - th^2 t`` and
-    ``k = (1 - (th / 2) cot(th / 2)) / th^2`` (its series below th = 1e-3). Computed on the
-    entries as rows ``(3, n)`` per vector (numpy's per-call cost is less on whole rows than
-    on (n, 3) blocks; each entry by the same operations as one row per component); near a
-    half turn by :func:`_se3_log_any`."""
-    n = len(T)
-    if not n:
-        return np.empty((0, 6))
-    G = np.ascontiguousarray(T, dtype=float).reshape(n, 16).T[_LOG_ROWS]  # (14, n)
-    th = np.arccos(np.minimum(np.maximum((G[11] + G[12] + G[13] - 1.0) * 0.5, -1.0), 1.0))
-    lo = th.min()
-    if th.max() > np.pi - 1e-4:  # near a half turn somewhere: so3_log's axis from R + R^T
-        return _se3_log_any(T)
-    out = np.empty((6, n))
-    s = np.sin(th)
-    if lo < 1e-8:
-        tiny = th < 1e-8
-        f = np.where(tiny, 0.5, th / (2.0 * np.where(tiny, 1.0, s)))
-    else:
-        f = th / (2.0 * s)
-    W5 = np.empty((5, n))  # wx, wy, wz, wx, wy
-    w = np.multiply(G[0:3] - G[3:6], f, out=W5[:3])
-    W5[3:] = W5[:2]
-    t5 = G[6:11]
-    t = t5[:3]
-    ww = w * w
-    th2 = ww[0] + ww[1] + ww[2]
-    th = np.sqrt(th2)
-    h = 0.5
-    if lo < 1e-3 or th.min() < 1e-3:
-        small = th < 1e-3
-        ths = np.where(small, 1.0, th)
-        k = np.where(small, 1.0 / 12.0 + th2 / 720.0, (1.0 - 0.5 * ths / np.tan(0.5 * ths)) / (ths * ths))
-        tiny = th < 1e-10  # as GTSAM 4.2 (and main before): v = t there
-        if tiny.any():
-            h = np.where(tiny, 0.0, 0.5)
-            k[tiny] = 0.0
-    else:
-        k = (1.0 - 0.5 * th / np.tan(0.5 * th)) / th2
-    wt = w * t
-    wt = wt[0] + wt[1] + wt[2]
-    kwt, kth = k * wt, k * th2
-    # v = t - [w]x t / 2 + k (w (w.t) - th^2 t); [w]x t = (wy tz - wz ty, wz tx - wx tz, wx ty - wy tx)
-    np.add(t - h * (W5[1:4] * t5[2:5] - W5[2:5] * t5[1:4]), kwt * w - kth * t, out=out[3:])
-    out[:3] = w
-    return out.T.copy()
-
-
-def _se3_log_any(T: np.ndarray) -> np.ndarray:
-    """:func:`se3_log` at any angles, half turns included (on (n, 3) blocks)."""
-    n = len(T)
-    out = np.empty((n, 6))
-    if not n:
-        return out
-    G = np.ascontiguousarray(T, dtype=float).reshape(n, 16)[:, _LOG_IDX]
-    th = np.arccos(np.minimum(np.maximum((G[:, 6] + G[:, 7] + G[:, 8] - 1.0) * 0.5, -1.0), 1.0))
-    if th.max() > np.pi - 1e-4:  # near a half turn somewhere: so3_log's axis from R + R^T
-        w = out[:, :3] = so3_log(T[:, :3, :3])
-    else:
-        s = np.sin(th)
-        if th.min() < 1e-8:
-            tiny = th < 1e-8
-            s[tiny] = 1.0
-            f = th / (2.0 * s)
-            f[tiny] = 0.5
-        else:
-            f = th / (2.0 * s)
-        w = out[:, :3] = f[:, None] * (G[:, :3] - G[:, 3:6])
-    t = G[:, 9:]
-    th2 = np.einsum("ni,ni->n", w, w)
-    th = np.sqrt(th2)
-    h = 0.5
-    if th.min() < 1e-3:
-        small = th < 1e-3
-        ths = np.where(small, 1.0, th)
-        k = (1.0 - 0.5 * ths / np.tan(0.5 * ths)) / (ths * ths)
-        k[small] = (1.0 / 12.0 + th2 / 720.0)[small]
-        tiny = th < 1e-10  # as GTSAM 4.2 (and main before): v = t there
-        if tiny.any():
-            h = np.where(tiny, 0.0, 0.5)[:, None]
-            k[tiny] = 0.0
-    else:
-        k = (1.0 - 0.5 * th / np.tan(0.5 * th)) / th2
-    Wt = ((w @ _SKEW9).reshape(n, 3, 3) @ t[:, :, None])[:, :, 0]
-    out[:, 3:] = (t - h * Wt + k[:, None] * (w * np.einsum("ni,ni->n", w, t)[:, None]
-                                              - th2[:, None] * t))
-    return out
-
-
-_EYE_ROWS: dict = {}
-
-
-def _eye_rows(n: int) -> np.ndarray:
-    """The flat identity as a read-only (n, 1, 9) array, memoised per n (np.broadcast_to
-    costs more than the products around it)."""
-    a = _EYE_ROWS.get(n)
-    if a is None:
-        a = _EYE_ROWS[n] = np.broadcast_to(_EYE9, (n, 1, 9))
-    return a
-
-
-def se3_log_derivative(xi: np.ndarray, scale: float = 1.0, left: bool = False) -> np.ndarray:
-    """``H`` of ``gtsam.Pose3.Logmap(T, H)`` at ``xi = Logmap(T)``, stacked (n, 6) -> (n, 6, 6);
-    its translation rows times ``scale``. ``left``: the left-tangent one instead,
-    ``Jl^-1(xi) = H(-xi)`` (the signs of the skew terms below flip).
-
-    ``H = [[Jw, 0], [-Jw Q Jw, Jw]]`` with GTSAM's ``Jw`` (SO(3) Logmap derivative) and ``Q``
-    (``ComputeQforExpmapDerivative``), whose products of skew matrices are written with
-    ``d = w.v``: ``Q = [p]x + c1 (v w^T + w v^T) + 2 c3 d w w^T - 2 d (c1 + c3 th^2) I``,
-    ``p = -v / 2 + c1 d w + c2 (2 d w - th^2 v)``; ``Jw = (1 - a th^2) I + [w / 2]x + a w w^T``.
-    Both are one product of per-row coefficients with the basis ``w w^T, v w^T + w v^T,
-    [w]x, [v]x, I``."""
-    n = len(xi)
-    xi2 = xi.reshape(n, 2, 3)
-    w = xi[:, :3]
-    dots = (xi2 @ w[:, :, None]).reshape(n, 2)  # w.w, v.w
-    th2, d = dots[:, 0], dots[:, 1]
-    th = np.sqrt(th2)
-    if n and th.min() < 1e-3:
-        small = th < 1e-3
-        ths = np.where(small, 1.0, th)
-        s, c = np.sin(ths), np.cos(ths)
-        a = 1.0 / (ths * ths) - (1.0 + c) / (2.0 * ths * s)
-        a[small] = (1.0 / 12.0 + th2 / 720.0)[small]
-        near = th <= 1e-5
-        phi = np.where(near, 1.0, th)
-        s, c = np.sin(phi), np.cos(phi)
-    else:
-        s, c = np.sin(th), np.cos(th)
-        a = 1.0 / (th * th) - (1.0 + c) / (2.0 * th * s)
-        near, phi = None, th
-    p2 = phi * phi
-    p3 = p2 * phi
-    c1 = (phi - s) / p3
-    c2 = (1.0 - p2 / 2.0 - c) / (p2 * p2)
-    c3 = 0.5 * (c2 - 3.0 * (phi - s - p3 / 6.0) / (p3 * p2))
-    if near is not None and near.any():
-        c1[near], c2[near], c3[near] = 1.0 / 6.0, 1.0 / 24.0, 0.5 * (1.0 / 24.0 + 3.0 / 120.0)
-    O = xi[:, :, None] @ w[:, None, :]  # (n, 6, 3): w w^T, v w^T
-    vw = O[:, 3:]
-    basis = np.concatenate([O[:, :3].reshape(n, 1, 9), (vw + vw.transpose(0, 2, 1)).reshape(n, 1, 9),
-                            xi2 @ _SKEW9, _eye_rows(n)], axis=1)  # [w]x, [v]x, I
-    sg = -1.0 if left else 1.0
-    coef = np.zeros((n, 2, 5))
-    coef[:, 0, 0] = a
-    coef[:, 0, 2] = 0.5 * sg
-    coef[:, 0, 4] = 1.0 - a * th2
-    # Q times -scale (X = Jw (-scale Q) Jw)
-    ms = -scale
-    coef[:, 1, 0] = (2.0 * ms) * c3 * d
-    coef[:, 1, 1] = ms * c1
-    coef[:, 1, 2] = (ms * sg) * (c1 + 2.0 * c2) * d
-    coef[:, 1, 3] = (-ms * sg) * (0.5 + c2 * th2)
-    coef[:, 1, 4] = (-2.0 * ms) * d * (c1 + c3 * th2)
-    M = (coef @ basis).reshape(n, 2, 3, 3)
-    Jw = M[:, 0]
-    J = np.zeros((n, 6, 6))
-    J[:, :3, :3] = Jw
-    J[:, 3:, 3:] = Jw * scale
-    J[:, 3:, :3] = (Jw @ M[:, 1]) @ Jw
-    return J
-
-
-def se3_exp(xi: np.ndarray) -> np.ndarray:
-    """``gtsam.Pose3.Expmap`` of a stack (n, 6) -> (n, 4, 4)."""
-    n = len(xi)
-    w, v = xi[:, :3], xi[:, 3:]
-    th2 = np.einsum("ni,ni->n", w, w)
-    th = np.sqrt(th2)
-    if n and th.min() < 1e-4:
-        small = th < 1e-4
-        ths = np.where(small, 1.0, th)
-        s = np.sin(ths)
-        A = s / ths
-        B = (1.0 - np.cos(ths)) / (ths * ths)
-        C = (ths - s) / (ths * ths * ths)
-        A[small] = (1.0 - th2 / 6.0)[small]
-        B[small] = (0.5 - th2 / 24.0)[small]
-        C[small] = (1.0 / 6.0 - th2 / 120.0)[small]
-    else:
-        s = np.sin(th)
-        A = s / th
-        B = (1.0 - np.cos(th)) / th2
-        C = (th - s) / (th2 * th)
-    # R = I + A W + B W^2, t = v + (B W + C W^2) v; W = [w]x
-    W = (w @ _SKEW9).reshape(n, 3, 3)
-    W2 = W @ W
-    T = np.zeros((n, 4, 4))
-    T[:, :3, :3] = A[:, None, None] * W + B[:, None, None] * W2 + _EYE3
-    T[:, :3, 3:] = (B[:, None, None] * W + C[:, None, None] * W2) @ v[:, :, None] + v[:, :, None]
-    T[:, 3, 3] = 1.0
-    return T
-
-
 _ZERO1 = np.zeros(1)
 _LAPACK: list = []  # (dpotrf, dpotrs), imported on first use
 
@@ -314,6 +79,49 @@ def _sq(a: np.ndarray) -> float:
     """``sum(a * a)`` of an array."""
     a = a.ravel()
     return float(a @ a)
+
+
+class _NormalMaps(NamedTuple):
+    """How :class:`PoseFit` adds up ``J^T J`` and ``J^T e`` from the per-residual Jacobians
+    over ``stack.cols`` (n, K) (:func:`_normal_maps`).
+
+    ``dense``: through the dense Jacobian, (6 n, dim + 1) with the padding column ``dim``
+    (dropped), which entry ``(i, k, r)`` of ``J^T`` (n, K, 6) goes to at flat index
+    ``jidx[i, k, r]`` (raveled); ``unique``: no chain has a variable column twice (the
+    dense Jacobian is a scatter, not a sum). Else by column: entry ``(i, a, b)`` of the
+    per-residual products ``J^T J`` (n, K, K) adds to flat index ``hidx[i, a, b]`` of
+    ``J^T J`` (dim, dim), ``dim * dim`` (dropped) where a or b is padding; entry ``(i, a)``
+    of ``J^T e`` (n, K) to ``gidx[i, a]`` (``dim``: dropped)."""
+
+    dense: bool
+    unique: bool
+    jidx: np.ndarray | None
+    hidx: np.ndarray | None
+    gidx: np.ndarray | None
+
+
+def _repeats_a_column(cols: np.ndarray, dim: int) -> bool:
+    """True when some row of ``cols`` names a variable column (below ``dim``) twice."""
+    for row in cols.tolist():
+        real = [c for c in row if c < dim]
+        if len(set(real)) < len(real):
+            return True
+    return False
+
+
+def _normal_maps(stack: ChainStack) -> _NormalMaps:
+    """The :class:`_NormalMaps` of a stack: dense when the variables are few against a
+    residual's columns (one dense product is cheaper than adding up n (K, K) products)."""
+    dim, cols = stack.dim, stack.cols
+    n, K = cols.shape
+    d1 = dim + 1
+    if d1 * d1 < 5 * K * K:
+        row = 6 * np.arange(n)[:, None, None] + np.arange(6)  # (n, 1, 6): the dense row
+        jidx = np.ravel_multi_index(np.broadcast_arrays(row, cols[:, :, None]), (6 * n, d1))
+        return _NormalMaps(True, not _repeats_a_column(cols, dim), jidx.ravel(), None, None)
+    a, b = cols[:, :, None], cols[:, None, :]
+    hidx = np.where((a < dim) & (b < dim), a * dim + b, dim * dim)
+    return _NormalMaps(False, False, None, hidx.ravel(), cols.ravel())
 
 
 class PoseFit:
@@ -350,26 +158,9 @@ class PoseFit:
         self._d1 = self.dim + 1  # the Jacobian's padding column is dim: dropped here
         maps = stack.memo.get("pose_fit")  # the index maps depend on the stack only
         if maps is None:
-            maps = stack.memo["pose_fit"] = self._index_maps(stack)
-        self._dense, self._jidx, self._hidx, self._gidx, self._unique = maps
-
-    @staticmethod
-    def _index_maps(stack):
-        d1 = stack.dim + 1
-        cols = stack.cols
-        n, K = cols.shape
-        # J^T J as a dense product when the variables are few against a residual's columns
-        # (cheaper than adding up the n (K, K) products), else by column
-        if d1 * d1 < 5 * K * K:
-            rows = np.arange(6 * n).reshape(n, 1, 6)
-            # no variable column twice in a chain: the dense Jacobian is a scatter, not a sum
-            srt = np.sort(np.where(cols < stack.dim, cols, -1 - np.arange(K)), axis=1)
-            unique = not (srt[:, 1:] == srt[:, :-1]).any()
-            return True, (rows * d1 + cols[:, :, None]).ravel(), None, None, unique  # over Jt (n, K, 6)
-        dim = stack.dim
-        hidx = np.where((cols[:, :, None] < dim) & (cols[:, None, :] < dim),
-                        cols[:, :, None] * dim + cols[:, None, :], dim * dim)
-        return False, None, hidx.ravel(), cols.ravel(), False
+            maps = stack.memo["pose_fit"] = _normal_maps(stack)
+        self._maps = maps
+        self._dense = maps.dense
 
     def pack(self, vals: dict):
         return self.stack.pack(vals)
@@ -381,7 +172,7 @@ class PoseFit:
         """``(e (n, 6), state)`` at packed values ``x``: the chains evaluated behind
         ``Q^-1``, whose product is the residual's pose ``D = Q^-1 T``."""
         D, st = self.stack.evaluate(x, self.Qinv)
-        xi = se3_log(D)
+        xi = se3_log_stack(D)
         return self.w * xi, (st, xi)
 
     def _jacobians(self, state, both: bool = True):
@@ -391,12 +182,12 @@ class PoseFit:
         cost less than one and a transposed copy."""
         st, xi = state
         Jl = self.stack.jacobian(st, left=True)
-        H = se3_log_derivative(xi, self.w[3], True)
+        H = se3_log_derivative_stack(xi, self.w[3], True)
         return Jl.transpose(0, 2, 1) @ H.transpose(0, 2, 1), (H @ Jl if both else None)
 
     def _jacobian(self, state):
         st, xi = state
-        return se3_log_derivative(xi, self.w[3], True) @ self.stack.jacobian(st, left=True)
+        return se3_log_derivative_stack(xi, self.w[3], True) @ self.stack.jacobian(st, left=True)
 
     def residuals(self, x, want_jac: bool = False):
         """``(e (n, 6), J)`` at packed values ``x``; ``J`` (None unless ``want_jac``), (n, 6,
@@ -417,22 +208,21 @@ class PoseFit:
     def _normal_t(self, e, Jt, J=None):
         """:meth:`normal_equations` from ``J^T`` (n, K, 6) (and ``J``), C-ordered; and the
         dense Jacobian (6 n, dim) when made (few variables), else None."""
-        d1 = self._d1
-        if self._dense:
-            if self._unique:  # (padding entries, all zero, may land on one another)
-                Jd = np.zeros(6 * self.n * d1)
-                Jd[self._jidx] = Jt.ravel()
-            else:
-                Jd = np.bincount(self._jidx, Jt.ravel(), minlength=6 * self.n * d1)
-            Jd = Jd.reshape(-1, d1)[:, :-1]
+        maps, d1, dim = self._maps, self._d1, self.dim
+        if maps.dense:
+            size = 6 * self.n * d1
+            if maps.unique:  # a scatter (padding entries, all zero, may land on one another)
+                Jd = np.zeros(size)
+                Jd[maps.jidx] = Jt.ravel()
+            else:  # a repeated column adds up
+                Jd = np.bincount(maps.jidx, Jt.ravel(), minlength=size)
+            Jd = Jd.reshape(-1, d1)[:, :dim]
             return Jd.T @ Jd, Jd.T @ e.ravel(), Jd
         if J is None:
             J = np.ascontiguousarray(Jt.transpose(0, 2, 1))  # contiguous: a faster product
-        # pairs with a padding column go to a last, dropped entry: H is contiguous
-        dim = self.dim
-        H = np.bincount(self._hidx, (Jt @ J).ravel(), minlength=dim * dim + 1)[:-1].reshape(dim, dim)
-        g = np.bincount(self._gidx, (Jt @ e[:, :, None]).ravel(), minlength=d1)
-        return H, g[:-1], None
+        H = np.bincount(maps.hidx, (Jt @ J).ravel(), minlength=dim * dim + 1)[:dim * dim].reshape(dim, dim)
+        g = np.bincount(maps.gidx, (Jt @ e[:, :, None]).ravel(), minlength=d1)
+        return H, g[:dim], None
 
     def linear_residuals(self, e, J, delta) -> np.ndarray:
         """``e + J delta``."""
@@ -448,7 +238,7 @@ class PoseFit:
     def retract(self, x, delta: np.ndarray):
         P, S = x
         k = 6 * len(P)
-        return (P @ se3_exp(delta[:k].reshape(-1, 6)) if len(P) else P, S + delta[k:])
+        return (P @ se3_exp_stack(delta[:k].reshape(-1, 6)) if len(P) else P, S + delta[k:])
 
     def error(self, x) -> float:
         e, _ = self._evaluate(x)
@@ -464,18 +254,17 @@ class PoseFit:
         err = 0.5 * _sq(e)
         lam = 1e-5
         self.iterations = 0
-        diag = slice(None, None, self.dim + 1)
+        diagonal = np.diag_indices(self.dim)
         for _ in range(max_iterations):
             if err <= 0:
                 break
             Jt, J = self._jacobians(state, not self._dense)
             H, g, Jd = self._normal_t(e, Jt, J)
-            d = np.minimum(np.maximum(H.diagonal(), 1e-6), 1e32)  # np.clip, faster
+            d = np.clip(H.diagonal(), 1e-6, 1e32)
             new = None
             while lam < 1e5:
                 A = H.copy()
-                Ad = A.reshape(-1)[diag]  # a view of A's diagonal
-                Ad += lam * d
+                A[diagonal] += lam * d
                 delta = _cho_solve(A, g, overwrite=True)
                 if delta is None:
                     lam *= 10.0

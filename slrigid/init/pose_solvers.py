@@ -1,5 +1,6 @@
-"""Pose solvers of the kinematic estimation (``slrigid.initialize``): averaging, the robust
-choice between PnP alternatives, AX = XB for one unknown edge and AX = ZB for two.
+"""Initialiser layer: the pose solvers of the kinematic estimation (``slrigid.initialize``):
+averaging, the robust choice between PnP alternatives, AX = XB for one unknown edge and
+AX = ZB for two.
 
 All take and return 4x4 numpy transforms; ``L`` is the scene size that weighs translation
 against rotation (rotation [rad] + translation / L).
@@ -12,8 +13,17 @@ import math
 
 import numpy as np
 
-from ..geometry import adjoint_stack, inv_T, inv_T_stack, make_T, project_rotation, rot_axis_angle, skew_stack
-from .pose_fit import so3_log as rotvecs  # rotation vectors of a stack (n, 3, 3)
+from ..geometry import (
+    adjoint_stack,
+    inv_T,
+    inv_T_stack,
+    make_T,
+    project_rotation,
+    rot_axis_angle,
+    skew_stack,
+    so3_exp,
+    so3_log_stack,
+)
 
 
 def cube_rotations() -> list[np.ndarray]:
@@ -30,20 +40,10 @@ def cube_rotations() -> list[np.ndarray]:
     return out
 
 
-def _exp(xi: np.ndarray) -> np.ndarray:
-    """``[exp(w), v]`` of a 6-vector ``(w, v)``: Rodrigues' formula on Python floats (a step
-    of the hand-eye refinement; :func:`rot_axis_angle` computes the same, in ~5x the time)."""
-    x, y, z, t0, t1, t2 = map(float, xi[:6])
-    th = math.sqrt(x * x + y * y + z * z)
-    if th < 1e-12:
-        return np.array([[1.0, 0, 0, t0], [0, 1.0, 0, t1], [0, 0, 1.0, t2], [0, 0, 0, 1.0]])
-    x, y, z = x / th, y / th, z / th
-    s, c = math.sin(th), 1.0 - math.cos(th)
-    return np.array([
-        [1.0 + c * (x * x - 1.0), c * x * y - s * z, c * x * z + s * y, t0],
-        [c * x * y + s * z, 1.0 + c * (y * y - 1.0), c * y * z - s * x, t1],
-        [c * x * z - s * y, c * y * z + s * x, 1.0 + c * (z * z - 1.0), t2],
-        [0.0, 0.0, 0.0, 1.0]])
+def _step(T: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """``T [Exp(w), v]``: a pose moved by a 6-vector ``(w, v)``, rotation and translation
+    apart (the hand-eye refinement's perturbation)."""
+    return T @ make_T(so3_exp(xi[:3]), xi[3:6])
 
 
 def _pair_eval(U, W, eqs, L):
@@ -51,7 +51,7 @@ def _pair_eval(U, W, eqs, L):
     Binv, M = eqs
     C = M @ W
     E = Binv @ (U @ C)
-    rv = rotvecs(E[:, :3, :3])
+    rv = so3_log_stack(E[:, :3, :3])
     return np.concatenate([rv, E[:, :3, 3] / L], axis=1).ravel(), E, C, rv
 
 
@@ -112,7 +112,7 @@ def _pair_refine(U, W, eqs, L, iterations: int = 20, ev=None, J=None):
         done = False
         while True:
             step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
-            Un, Wn = U @ _exp(step[:6]), W @ _exp(step[6:])
+            Un, Wn = _step(U, step[:6]), _step(W, step[6:])
             evn = _pair_eval(Un, Wn, eqs, L)
             cn = float(evn[0] @ evn[0])
             if cn < cost:
@@ -220,13 +220,13 @@ def robust_picks_padded(C: np.ndarray, valid: np.ndarray, L: float, tol: float =
     D = np.arccos(np.clip(cos, -1.0, 1.0)) + np.sqrt(np.maximum(d2, 0.0)) / L
     D[~(valid[:, None, :] & valid[:, :, None])] = np.inf
     D4 = D.reshape(n, G * A, G, A)
-    per_group = D4[..., 0]  # (problem, candidate, image): the image's closest alternative
-    for a in range(1, A):  # (np.minimum per alternative: a reduction over so short an axis is slow)
-        per_group = np.minimum(per_group, D4[..., a])
+    per_group = D4.min(axis=3)  # (problem, candidate, image): the image's closest alternative
     support = (per_group < tol).sum(axis=2) - 1  # minus the candidate's own group
-    # most support, then the earlier alternative, then the earlier image
-    rank = (-support * A + np.tile(np.arange(A), G)[None]) * (G * A) + np.arange(G * A)[None]
-    best = np.argmin(np.where(valid, rank, np.iinfo(np.int64).max), axis=1)
+    # most support, then the earlier alternative, then the earlier image: the first maximum
+    # with the candidates in (alternative, image) order (candidate c = image * A + alternative)
+    by_alternative = np.where(valid, support, -1).reshape(n, G, A).transpose(0, 2, 1).reshape(n, A * G)
+    alt, image = np.divmod(np.argmax(by_alternative, axis=1), G)
+    best = image * A + alt
     return np.argmin(D[np.arange(n), best].reshape(n, G, A), axis=2)
 
 
@@ -291,7 +291,7 @@ def ax_xb_axes(A: np.ndarray, B: np.ndarray, tol_rot: float = 1e-2, rv=None, dof
     if already known (:func:`ax_xb_dofs`)."""
     if rv is None:
         n = len(A)
-        ab = rotvecs(np.concatenate([A[:, :3, :3], B[:, :3, :3]]))
+        ab = so3_log_stack(np.concatenate([A[:, :3, :3], B[:, :3, :3]]))
         rv = ab[:n], ab[n:]
     al, be = rv
     na, nb = np.sqrt(np.einsum("ni,ni->n", al, al)), np.sqrt(np.einsum("ni,ni->n", be, be))
@@ -336,27 +336,22 @@ def ax_xb_finish(axes) -> np.ndarray:
         sgn = np.sign(bu @ bu[0])
         b, a = sgn @ be, sgn @ al
         b, a = b / math.sqrt(b @ b), a / math.sqrt(a @ a)
-        v, c = _cross(b, a), float(b @ a)
+        v, c = np.cross(b, a), float(b @ a)
         nv = math.sqrt(v @ v)
         if nv < 1e-12:
             R = np.eye(3) if c > 0 else rot_axis_angle(_any_perpendicular(b), np.pi)
         else:
-            R = _exp(np.concatenate([v * (math.atan2(nv, c) / nv), np.zeros(3)]))[:3, :3]
+            R = so3_exp(v * (math.atan2(nv, c) / nv))
     M = A[:, :3, :3] - np.eye(3)
     rhs = B[:, :3, 3] @ R.T - A[:, :3, 3]
     t, *_ = np.linalg.lstsq(M.reshape(-1, 3), rhs.reshape(-1), rcond=1e-6)
     return make_T(R, t)
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``np.cross`` of two 3-vectors (numpy's is ~20x slower on one pair)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
 def _any_perpendicular(v: np.ndarray) -> np.ndarray:
-    w = _cross(v, np.array([1.0, 0.0, 0.0]))
+    w = np.cross(v, [1.0, 0.0, 0.0])
     if np.linalg.norm(w) < 1e-6:
-        w = _cross(v, np.array([0.0, 1.0, 0.0]))
+        w = np.cross(v, [0.0, 1.0, 0.0])
     return w / np.linalg.norm(w)
 
 
@@ -384,12 +379,14 @@ def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
     if one_screw_axis(arrays[1], L):
         return None  # U and W are free to turn about that axis in opposite senses
     stack = (inv_T_stack(arrays[0]), arrays[1])
-    RMt = arrays[1][:, :3, :3].transpose(2, 0, 1).reshape(3, -1)  # [R_M1^T ... R_Mn^T]
+    # sum_o R_Mo^T R_U^T R_Bo as one product: the block row [R_M1^T ... R_Mn^T] (3, 3 n) times
+    # the block column [R_U^T R_B1; ...; R_U^T R_Bn] (3 n, 3)
+    RB, RMt = arrays[0][:, :3, :3], arrays[1][:, :3, :3].transpose(2, 0, 1).reshape(3, -1)
 
     def start(RU):
         """U with rotation RU, W's rotation by chordal averaging, both translations by
         least squares."""
-        RW = project_rotation(RMt @ (RU.T @ arrays[0][:, :3, :3]).reshape(-1, 3))
+        RW = project_rotation(RMt @ (RU.T @ RB).reshape(-1, 3))  # chordal mean of the R_M^T R_U^T R_B
         return _pair_translations(RU, RW, arrays)
 
     def cost(UW):
@@ -422,7 +419,7 @@ def one_screw_axis(M: np.ndarray, L: float, tol: float = 1e-9) -> bool:
     ``B = U M W`` is also solved by ``U S(phi)`` and ``S(-phi) W`` for every screw S about
     that line, so the pair is not determined (``solve_pair`` would find its Jacobian
     rank-deficient at the end)."""
-    rv = rotvecs(M[:, :3, :3])
+    rv = so3_log_stack(M[:, :3, :3])
     r = int(np.argmax(np.einsum("ni,ni->n", rv, rv)))
     if np.linalg.norm(rv[r]) < 1e-6:
         return False  # translations only: not this case (two unknowns may still be free)

@@ -1,4 +1,4 @@
-"""The tree propagation of the kinematic estimation (``slrigid.initialize``), over stacks.
+"""Initialiser layer: the tree propagation of the kinematic estimation (``slrigid.initialize``), over stacks.
 
 Each observation's ``camera_T_target = Q`` (a hint, or one of PnP's alternatives) is one
 equation on the tree edges of its chain (``camera_T_target`` = the camera path inverted, then
@@ -22,7 +22,7 @@ from collections import defaultdict
 import numpy as np
 
 from ..factors.chain import joint_matrix
-from ..geometry import inv_T, inv_T_stack, make_T
+from ..geometry import inv_T, inv_T_stack, make_T, so3_log_stack
 from ..model.kinematics import scalar_joint_stack
 from .pose_solvers import (
     average_pose_array,
@@ -33,7 +33,6 @@ from .pose_solvers import (
     pairings,
     pose_distances,
     robust_picks_padded,
-    rotvecs,
     solve_pair,
 )
 
@@ -260,9 +259,13 @@ class Propagator:
         Us = U[rows]
         if (Us == Us[0]).all():  # the usual case: one pattern
             return [(np.flatnonzero(Us[0]), rows)]
-        codes = Us @ (1 << np.arange(U.shape[1], dtype=np.int64))
-        pats, first, inv = np.unique(codes, return_index=True, return_inverse=True)
-        return [(np.flatnonzero(Us[first[i]]), rows[inv.ravel() == i]) for i in range(len(pats))]
+        by_pattern: dict = {}
+        for r, pattern in zip(rows.tolist(), map(tuple, Us.tolist()), strict=True):
+            by_pattern.setdefault(pattern, []).append(r)
+        # the patterns compared from their last position (as binary numbers whose lowest digit
+        # is position 0); each one's rows in order
+        return [(np.flatnonzero(pattern), np.array(by_pattern[pattern]))
+                for pattern in sorted(by_pattern, key=lambda p: p[::-1])]
 
     # ------------------------------------------------------------------ public state
     def poses(self) -> list:
@@ -534,7 +537,7 @@ class Propagator:
         ia, ib = np.concatenate(idx, axis=1) + np.repeat(offsets, [x.shape[1] for x in idx])
         RG, RK = Gm[:, :3, :3], K[:, :3, :3]
         cos = (np.einsum("nij,nij->n", RG[ia], RG[ib]) - 1.0) / 2.0
-        be = rotvecs(RK[ia] @ RK[ib].transpose(0, 2, 1))
+        be = so3_log_stack(RK[ia] @ RK[ib].transpose(0, 2, 1))
         bounds = np.cumsum([0] + [pairs.shape[1] for pairs in idx])
         dofs = ax_xb_dofs(None, be, bounds[:-1], angles=np.arccos(np.clip(cos, -1.0, 1.0)))
         best = None
@@ -544,8 +547,8 @@ class Propagator:
             a, b = ia[bounds[g]:bounds[g + 1]], ib[bounds[g]:bounds[g + 1]]
             A, B = Gm[a] @ inv_T_stack(Gm[b]), K[a] @ inv_T_stack(K[b])
             inst, inv = todo[g]
-            X = ax_xb_finish(ax_xb_axes(A, B, rv=(rotvecs(A[:, :3, :3]), be[bounds[g]:bounds[g + 1]]),
-                                        dof=dof))
+            rv = (so3_log_stack(A[:, :3, :3]), be[bounds[g]:bounds[g + 1]])
+            X = ax_xb_finish(ax_xb_axes(A, B, rv=rv, dof=dof))
             best = (inst, dof, inv_T(X) if inv else X)
             if dof == 0:
                 break  # a fully determined edge found; take it

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from ..geometry import skew
 
 __all__ = [
     "FORMATS",
@@ -202,8 +203,7 @@ def kalibr_camera(name: str, model: str, p: dict[str, float]) -> dict:
     raise InputError(f"camera {name!r}: model {model!r} has no Kalibr export; use --format json")
 
 
-def _skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+_skew = skew  # [t]x of a 3-vector
 
 
 def stereo_pair(K1: np.ndarray, K2: np.ndarray, c2_T_c1: np.ndarray) -> dict[str, np.ndarray]:

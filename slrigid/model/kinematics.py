@@ -1,4 +1,4 @@
-"""Forward kinematics of a setup, in plain numpy (4x4 homogeneous matrices).
+"""Model layer: forward kinematics of a setup, in plain numpy (4x4 homogeneous matrices).
 
 ``parent_T_child`` of each joint type (FORMATS.md):
 
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import inv_T, make_T, project_rotation, rot_axis_angle  # noqa: F401 (re-used names)
+from ..geometry import make_T, rot_axis_angle, rot_axis_angle_stack
 from .setup import WORLD, Joint, Setup
 
 
@@ -35,9 +35,7 @@ def scalar_joint_stack(joint: Joint, q: np.ndarray) -> np.ndarray:
     T = np.zeros((len(q), 4, 4))
     T[:] = np.eye(4)
     if joint.type == "revolute":
-        k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-        T[:, :3, :3] = (np.eye(3) + np.sin(q)[:, None, None] * k
-                        + (1 - np.cos(q))[:, None, None] * (k @ k))
+        T[:, :3, :3] = rot_axis_angle_stack(a, q)
     else:
         T[:, :3, 3] = q[:, None] * a
     return T
