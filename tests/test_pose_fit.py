@@ -125,6 +125,8 @@ def test_batched_residuals_match_pose_residual():
     L = 1.7
     fit = PoseFit(chains, poses, L, kinds)
     e, J = fit.residuals(fit.pack(vals), True)
+    Jt, J2 = fit._jacobians(fit._evaluate(fit.pack(vals))[1])  # the fit's pair of products
+    assert np.allclose(Jt, J.transpose(0, 2, 1), atol=1e-14) and np.allclose(J2, J, atol=1e-14)
     J = fit.dense(J)
     col = {k: 6 * i for i, k in enumerate(fit.pose_keys)}
     col.update({k: 6 * len(fit.pose_keys) + i for i, k in enumerate(fit.scalar_keys)})

@@ -478,7 +478,7 @@ class Propagator:
         same from the other end of the chain. Solved by AX = XB (``slrigid.pose_solvers``).
         ``extra``: the :meth:`composites` groups, if already made."""
         ids: dict = {}  # (instance, inverted, rest) -> key number, in order of appearance
-        chunks = []  # (P, Q, K, scan order, key numbers) of rows
+        chunks = []  # (P, Q, K, scan position, key numbers) of rows
         for G in self.groups + (self.composites() if extra is None else extra):
             U = self._unknown(G)
             has = U.any(axis=1) & (G.nalt > 0)
@@ -506,6 +506,8 @@ class Propagator:
                         rest = range(m, -1, -1)
                     kid = self._rest_ids(G, rows, rest, rev, set(unk.tolist()),
                                          (p.inst, p.inv != rev), ids)
+                    # scan position: the image's place in the image-by-image scan, its chain
+                    # read forward before in reverse
                     chunks.append((P, Q, K, 2 * G.order[rows] + rev, kid))
         if not chunks:
             return False
