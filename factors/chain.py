@@ -77,8 +77,11 @@ def simplify(terms: list[Term], is_identity=None) -> list[Term]:
     out: list[Term] = []
     for t in terms:
         if t.kind == "const":
+            assert t.const is not None  # a constant term carries its matrix
             if out and out[-1].kind == "const":
-                out[-1] = Term("const", const=out[-1].const @ t.const)
+                prev = out[-1].const
+                assert prev is not None
+                out[-1] = Term("const", const=prev @ t.const)
                 continue
             if is_identity(t) if is_identity is not None else (t.const == _EYE4).all():
                 continue
@@ -102,12 +105,14 @@ _MINUS_I6.flags.writeable = False
 
 def _term_matrix(t: Term, vals: dict) -> np.ndarray:
     if t.kind == "const":
+        assert t.const is not None  # a constant term carries its matrix
         return t.const
     if t.kind == "pose":
         X = vals[t.key]
         return inv_T(X) if t.inverse else X
     q = vals[t.key] if t.key is not None else t.value
     s = vals[t.scale_key] if t.scale_key is not None else 1.0
+    assert t.axis is not None  # a joint term carries its axis
     G = joint_matrix(t.kind, t.axis, s * q + t.offset)
     return inv_T(G) if t.inverse else G
 

@@ -18,10 +18,10 @@ POOL_PARTS = ("identity", "const", "pose", "pose_inv", "joint", "joint_inv")
 
 class PoolRef(NamedTuple):
     """Where a term's matrix is in the pool: its part (one of :data:`POOL_PARTS`) and its
-    index inside the part (the constant, the pose variable or the joint term)."""
+    index inside the part, ``item`` (the constant, the pose variable or the joint term)."""
 
     part: str
-    index: int
+    item: int
 
 
 _PADDING = PoolRef("identity", 0)
@@ -29,11 +29,11 @@ _POSE_PARTS, _JOINT_PARTS = ("pose", "pose_inv"), ("joint", "joint_inv")
 
 
 class _Slot(NamedTuple):
-    """A variable term of one chain: its position in the chain, its pose or joint index, and
-    whether it is used inverted."""
+    """A variable term of one chain: its position in the chain, its pose or joint index
+    (``item``), and whether it is used inverted."""
 
     position: int
-    index: int
+    item: int
     inverse: bool
 
 
@@ -123,7 +123,7 @@ class ChainStack:
         self._head = np.concatenate([_EYE4] + terms.consts).reshape(-1, 4, 4)  # [I, constants]
         refs = _pad([[terms.ref[id(t)] for t in c] for c in chains], m, _PADDING)  # (n, m)
         start = terms.part_starts()
-        self._pos = np.array([[start[r.part] + r.index for r in row] for row in refs],
+        self._pos = np.array([[start[r.part] + r.item for r in row] for row in refs],
                              np.int64).reshape(n, m).T.copy()  # (m, n): pool index per position
         self._set_joints(terms)
         self._set_slots(refs, terms, V, dim)
@@ -152,10 +152,10 @@ class ChainStack:
         joint of each joint slot, and the variable-vector columns (see the class text)."""
         joints = terms.joints
         variable = [t.key is not None or t.scale_key is not None for t in joints]
-        pose_slots = [[_Slot(j, r.index, r.part == "pose_inv") for j, r in enumerate(row)
+        pose_slots = [[_Slot(j, r.item, r.part == "pose_inv") for j, r in enumerate(row)
                        if r.part in _POSE_PARTS] for row in refs]
-        joint_slots = [[_Slot(j, r.index, r.part == "joint_inv") for j, r in enumerate(row)
-                        if r.part in _JOINT_PARTS and variable[r.index]] for row in refs]
+        joint_slots = [[_Slot(j, r.item, r.part == "joint_inv") for j, r in enumerate(row)
+                        if r.part in _JOINT_PARTS and variable[r.item]] for row in refs]
         self.n_vars = np.array([len(p) + len(q) for p, q in zip(pose_slots, joint_slots, strict=True)],
                                np.int64).reshape(-1)
         sp = self._sp = max(map(len, pose_slots), default=0)
@@ -168,16 +168,16 @@ class ChainStack:
                                  for row in slots], np.int64).reshape(n, sp + sj)
         self._sign = np.array([[0.0 if s is None else (-1.0 if s.inverse else 1.0) for s in row]
                                for row in slots]).reshape(n, sp + sj)
-        self._jsl = np.array([[0 if s is None else s.index for s in row[sp:]] for row in slots],
+        self._jsl = np.array([[0 if s is None else s.item for s in row[sp:]] for row in slots],
                              np.int64).reshape(n, sj)  # the joint of each joint slot
 
         def column(key) -> int:
             return dim if key is None else 6 * V + terms.scalar_index[key]
 
-        pose_cols = [[dim] * 6 if s is None else list(range(6 * s.index, 6 * s.index + 6))
+        pose_cols = [[dim] * 6 if s is None else list(range(6 * s.item, 6 * s.item + 6))
                      for row in slots for s in row[:sp]]
-        joint_cols = [[dim, dim] if s is None else [column(joints[s.index].key),
-                                                    column(joints[s.index].scale_key)]
+        joint_cols = [[dim, dim] if s is None else [column(joints[s.item].key),
+                                                    column(joints[s.item].scale_key)]
                       for row in slots for s in row[sp:]]
         self.cols = np.concatenate([np.array(pose_cols, np.int64).reshape(n, 6 * sp),
                                     np.array(joint_cols, np.int64).reshape(n, 2 * sj)], axis=1)
@@ -277,7 +277,8 @@ class ChainStack:
         """``J`` of :meth:`jacobian` as one (n, 6, dim) array."""
         out = np.zeros((self.n, 6, self.dim + 1))
         for c in range(self.cols.shape[1]):
-            np.add.at(out, (np.arange(self.n), slice(None), self.cols[:, c]), J[:, :, c])
+            at = (np.arange(self.n), slice(None), self.cols[:, c])
+            np.add.at(out, at, J[:, :, c])  # type: ignore[arg-type]  # numpy stub lacks tuple-with-slice indices
         return out[:, :, :self.dim]
 
 

@@ -263,7 +263,7 @@ def pairings(n: int, all_up_to: int = 12) -> list[tuple[int, int]]:
     row with its next and with the one a third of the way round (O(n), not O(n^2))."""
     if n <= all_up_to:
         return list(itertools.combinations(range(n), 2))
-    return sorted({tuple(sorted((i, (i + k) % n))) for i in range(n) for k in (1, max(2, n // 3))})
+    return sorted({(min(i, (i + k) % n), max(i, (i + k) % n)) for i in range(n) for k in (1, max(2, n // 3))})
 
 
 def solve_ax_xb(eqs, L: float, tol_rot: float = 1e-2):
@@ -314,7 +314,11 @@ def ax_xb_dofs(al: np.ndarray | None, be: np.ndarray, starts: np.ndarray, tol_ro
     ``starts[g]`` to the next start (``angles``: the norms of ``al``, which is then not
     needed). The singular values of the unit axes are taken as the square roots of the
     eigenvalues of their Gram matrix (the same up to rounding)."""
-    na = np.sqrt(np.einsum("ni,ni->n", al, al)) if angles is None else angles
+    if angles is None:
+        assert al is not None  # needed when the angles are not given
+        na = np.sqrt(np.einsum("ni,ni->n", al, al))
+    else:
+        na = angles
     nb = np.sqrt(np.einsum("ni,ni->n", be, be))
     ok = (na > tol_rot) & (nb > tol_rot) & (np.abs(na - nb) < 0.2 * np.maximum(nb, tol_rot))
     bu = be / np.where(ok, nb, 1.0)[:, None] * ok[:, None]
@@ -407,6 +411,7 @@ def solve_pair(eqs, L: float = 1.0, thorough: bool = True):
             cand = _pair_refine(U, W, stack, L)
             if best is None or cand[2] < best[2]:
                 best = cand
+    assert best is not None  # cube_rotations() is never empty
     U, W, _, J = best
     if _rank_deficient(J, 1e-6):
         return None

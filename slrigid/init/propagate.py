@@ -154,6 +154,7 @@ class Propagator:
         key = (frame, ci)
         if key not in self._inst:
             j = self.p.setup.frame(frame).joint
+            r: tuple[str, int | None] | None
             if j.type == "rigid":
                 r = (frame, None)
             elif j.type == "casual" or (j.is_scalar_joint and j.value == "unknown"):
@@ -373,7 +374,7 @@ class Propagator:
         by_cfg = defaultdict(list)
         for n in np.flatnonzero(self.nalt > 0):
             by_cfg[self.p.refs[n].config].append(int(n))
-        keyed = {}  # structure -> [(order, row a, row b)]
+        keyed: dict[tuple, tuple] = {}  # structure -> (Ga, Gb, k, kb, [(order, row a, row b)])
         count = 0
         for idx in by_cfg.values():
             for a, b in itertools.combinations(idx, 2):
@@ -394,10 +395,10 @@ class Propagator:
         out = []
         for Ga, Gb, k, kb, rows in keyed.values():
             order = np.array([base + c for c, _, _ in rows])
-            ra = np.array([r for _, r, _ in rows])
-            rb = np.array([r for _, _, r in rows])
+            rows_a = np.array([r for _, r, _ in rows])
+            rows_b = np.array([r for _, _, r in rows])
             f = Ga.pos[k].frame
-            Qa, Qb = self._current(Ga)[ra], self._current(Gb)[rb]
+            Qa, Qb = self._current(Ga)[rows_a], self._current(Gb)[rows_b]
             na, nb = len(Ga.pos), len(Gb.pos)
             # (source position, flipped) of each chain, reversed where Z is used inverted
             if Ga.pos[k].inv:
@@ -410,8 +411,8 @@ class Propagator:
                 chj = [(s, False) for s in range(nb)]
             ki = next(m for m, (s, _) in enumerate(chi) if Ga.pos[s].frame == f)
             kj = next(m for m, (s, _) in enumerate(chj) if Gb.pos[s].frame == f)
-            pa = [Ga.pos[s].take(ra, fl) for s, fl in chi]
-            pb = [Gb.pos[s].take(rb, fl) for s, fl in chj]
+            pa = [Ga.pos[s].take(rows_a, fl) for s, fl in chi]
+            pb = [Gb.pos[s].take(rows_b, fl) for s, fl in chj]
             flip = [q.take(np.arange(len(rows)), True) for q in reversed(pa[:ki])]
             tail = [q.take(np.arange(len(rows)), True) for q in reversed(pa[ki + 1:])]
             const = _Pos("known", "#", False, Qa, inv_T_stack(Qa))
@@ -423,7 +424,8 @@ class Propagator:
         """Hand-eye ``B_o = U M_o W`` for two unknown rigid edges U, W (see
         :func:`slrigid.pose_solvers.solve_pair`); the group with the most images first.
         ``extra``: the :meth:`composites` groups, if already made."""
-        keyed = {}  # (u, w, inv_u, inv_w) -> [(scan order, item (-1: none), Bos, nalt, k0, Mid)]
+        # (u, w, inv_u, inv_w) -> [(scan order, item (-1: none), Bos, nalt, k0, Mid)]
+        keyed: dict[tuple, list] = {}
         for G in self.groups + (self.composites() if extra is None else extra):
             U = self._unknown(G)
             two = (U.sum(axis=1) == 2) & (G.nalt > 0)
@@ -515,10 +517,10 @@ class Propagator:
         order = np.concatenate([c[3] for c in chunks])
         kid = np.concatenate([c[4] for c in chunks])
         count = np.bincount(kid)
-        first = np.full(len(count), np.iinfo(np.int64).max)
-        np.minimum.at(first, kid, order)
+        earliest = np.full(len(count), np.iinfo(np.int64).max)
+        np.minimum.at(earliest, kid, order)
         # groups with the most images first (ties: the first in scan order); rows in scan order
-        by_rank = np.lexsort((first, -count))
+        by_rank = np.lexsort((earliest, -count))
         by_rank = by_rank[count[by_rank] >= 2]
         if not len(by_rank):
             return False
@@ -565,7 +567,9 @@ class Propagator:
         as ``(instance, inverted)``, the known or estimated ones as their matrices rounded to
         1e-9 (the rest must be the same for two images to share an equation), as
         ``(head, (per-position descriptor, the matrices' bytes))``."""
-        desc, per_row, mats = [], [], []
+        desc: list[tuple | int | None] = []  # None: known; (instance, inverted); per_row's number
+        per_row: list[list[tuple]] = []
+        mats: list[np.ndarray] = []
         for k in rest:
             q = G.pos[k]
             inv = q.inv != rev
@@ -624,6 +628,7 @@ class Propagator:
                 score = self.score()
                 if best is None or score < best[0]:
                     best = (score, dict(self.est), self.choice.copy())
+            assert best is not None  # rots is never empty
             _, self.est, self.choice = best
             return True
 
