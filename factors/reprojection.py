@@ -15,7 +15,7 @@ from functools import partial
 
 import numpy as np
 
-from ..geometry import skew, skew_stack
+from ..geometry import skew
 from .chain import Term, chain_keys, evaluate_chain_left
 from .lens import LensModel
 from .values import read_value
@@ -74,7 +74,6 @@ def reprojection_residual(spec: ReprojectionSpec, vals: dict, want_jac: bool = T
     return e, jac
 
 
-_skew_rows = skew_stack  # skew matrices of the rows of v (N, 3) -> (N, 3, 3)
 
 
 def read_vals(spec: ReprojectionSpec, values) -> dict:

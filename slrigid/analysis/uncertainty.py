@@ -97,7 +97,6 @@ def _deg(x):
     return np.degrees(x)
 
 
-_skew_rows = skew_stack  # skew matrices of the rows of v (N, 3) -> (N, 3, 3)
 
 
 def unproject(model, params: np.ndarray, uv: np.ndarray, iterations: int = 50) -> np.ndarray:
@@ -693,7 +692,7 @@ class Uncertainty:
             pc_acc += pa @ R.T + (0.0 if inf else T[:3, 3])
             # d (R Exp(w) (pa) + t + R v) = -R skew(pa) w + R v
             Dt = np.zeros((M, 3, 6))
-            Dt[:, :, :3] = -np.einsum("ij,njk->nik", R, _skew_rows(pa))
+            Dt[:, :, :3] = -np.einsum("ij,njk->nik", R, skew_stack(pa))
             if not inf:
                 Dt[:, :, 3:] = R
             for k, D in jac.items():

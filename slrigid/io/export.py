@@ -205,13 +205,12 @@ def kalibr_camera(name: str, model: str, p: dict[str, float]) -> dict:
     raise InputError(f"camera {name!r}: model {model!r} has no Kalibr export; use --format json")
 
 
-_skew = skew  # [t]x of a 3-vector
 
 
 def stereo_pair(K1: np.ndarray, K2: np.ndarray, c2_T_c1: np.ndarray) -> dict[str, np.ndarray]:
     """``R, T, E, F`` as ``cv2.stereoCalibrate`` returns them for camera 1 -> camera 2."""
     R, T = c2_T_c1[:3, :3], c2_T_c1[:3, 3]
-    E = _skew(T) @ R
+    E = skew(T) @ R
     F = np.linalg.inv(K2).T @ E @ np.linalg.inv(K1)
     if abs(F[2, 2]) > 0:
         F = F / F[2, 2]
