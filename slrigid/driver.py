@@ -198,10 +198,11 @@ def _staged_start(problem: Problem, opts: SolveOptions):
                   "converted and refined", *first.notes]
 
 
-def _failure(result: CalibrationResult, reason: str, tail: str = "") -> SolveError:
-    """The error of a failed solve: the reason, the last state, what else was tried."""
-    if not tail and result.warnings:
-        tail = f"; degenerate geometry: {'; '.join(result.warnings)}"
+def _failure(result: CalibrationResult, reason: str, tail: str | None = None) -> SolveError:
+    """The error of a failed solve: the reason, the last state, and ``tail``: what else was
+    tried (default: the degenerate geometry found, if any)."""
+    if tail is None:
+        tail = f"; degenerate geometry: {'; '.join(result.warnings)}" if result.warnings else ""
     return SolveError(f"{reason}; {state(result)}{tail}",
                       {"solver": result.solver, "residuals": result.residuals}, reason=reason)
 
@@ -467,5 +468,4 @@ def _restarts(first: CalibrationResult, verdict: Verdict, singular_start, setup,
     if singular_start is not None and hard and not candidates:
         # singular at the start and no start settles: the data leave it undetermined
         raise UndeterminedError(f"{singular_start} (and no solve settled: {reason})")
-    raise SolveError(f"{reason}; {state(first)}{tail}",
-                     {"solver": first.solver, "residuals": first.residuals}, reason=reason)
+    raise _failure(first, reason, tail)
