@@ -320,5 +320,4 @@ def add_pins(graph, report: GaugeReport, init: dict, scale: float = 1.0):
     ``scale``."""
     for p in report.pins:
         graph.add(make_pin_factor(p["key"], p["kind"], init[p["key"]], p["rows"],
-                                  np.asarray(p["sigma"], dtype=float) * scale
-                                  if scale != 1.0 else p["sigma"]))
+                                  np.asarray(p["sigma"], dtype=float) * scale))

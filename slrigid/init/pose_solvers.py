@@ -160,10 +160,6 @@ def _pair_linear(eqs):
     return project_rotation(X).T, project_rotation(Z)
 
 
-def invert_chain(chain: list, Q: np.ndarray):
-    return [(f, not inv) for f, inv in reversed(chain)], inv_T(Q)
-
-
 def pose_distance(A: np.ndarray, B: np.ndarray, L: float) -> float:
     """Rotation angle [rad] + translation distance / L between two poses."""
     D = inv_T(A) @ B

@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError
 from ..factors.chain import Term, simplify
 from ..factors.lens import get_model
 from ..factors.reprojection import ReprojectionSpec
@@ -346,11 +345,6 @@ def where(problem: Problem, ref) -> str:
     """Where an observation is, in words: its index in the file and what it sees."""
     cid = problem.obs.configurations[ref.config].id
     return f"configurations[{ref.config}].observations[{ref.index}] ({ref.camera} sees {ref.target} in {cid})"
-
-
-def require(cond: bool, message: str) -> None:
-    if not cond:
-        raise InputError(message)
 
 
 __all__ = ["Problem", "Variable", "ObsRef", "WORLD"]
