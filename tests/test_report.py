@@ -84,14 +84,11 @@ def test_report_not_a_folder(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("text,words", [
-    ("{not json", "not readable JSON"),
+    ("{not json", "cannot read calibration JSON"),
     ('{"format": "other"}', "slrigid-calibration/1"),
     ('[1, 2]', "slrigid-calibration/1"),
-    ('{"format": "slrigid-calibration/1"}', "no 'inputs'"),
-    ('{"format": "slrigid-calibration/1", "inputs": {"setup": "/nonexistent.yaml", '
-     '"observations": "/nonexistent.json"}}', "is not a file"),
-    ('{"format": "slrigid-calibration/1", "inputs": {"setup": 3, "observations": null}}',
-     "is not a file"),
+    ('{"format": "slrigid-calibration/1"}', "cameras: missing"),
+    # the inputs record of a valid file: tests/test_calibration_file.py
 ])
 def test_report_malformed_calibration(tmp_path, capsys, text, words):
     (tmp_path / "calibration.json").write_text(text)

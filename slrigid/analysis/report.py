@@ -21,7 +21,6 @@ Python API: :func:`write_report` (from a CalibrationResult) and :func:`report_fr
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 from pathlib import Path
@@ -31,8 +30,9 @@ import numpy as np
 from ..driver import calibrate
 from ..errors import InputError
 from ..io.atomic import write_json_atomic, write_text_atomic
+from ..io.calibration_file import read_calibration
 from ..io.readers import load_observations, load_setup
-from ..solve.options import SolveOptions
+from ..solve.options import SolveOptions, options_from_record
 from .plots import histogram_plot, residual_plot, uncertainty_plot
 from .uncertainty import uncertainty_of
 
@@ -80,13 +80,7 @@ def _read_calibration(outdir: Path) -> dict:
     if not path.is_file():
         raise InputError(f"{outdir}: no calibration.json here; run `slrigid calibrate SETUP OBS "
                          f"-o {outdir}` first")
-    try:
-        cal = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: not readable JSON ({exc})") from None
-    if not isinstance(cal, dict) or cal.get("format") != "slrigid-calibration/1":
-        raise InputError(f"{path}: format is not slrigid-calibration/1")
-    return cal
+    return read_calibration(path)
 
 
 def report_from_outdir(outdir, setup_path=None, observations_path=None):
@@ -110,15 +104,11 @@ def report_from_outdir(outdir, setup_path=None, observations_path=None):
                              f"calibration.json inputs.{what}_sha256); re-run calibrate")
     setup = load_setup(sp)
     obs = load_observations(op, setup)
-    opts = inp.get("options") if isinstance(inp.get("options"), dict) else {}
-    unknown = sorted(set(opts) - set(_option_names()))
-    if unknown:
-        raise InputError(f"{outdir / 'calibration.json'}: inputs.options {', '.join(unknown)} "
-                         "unknown to this slrigid version; re-run calibrate")
-    kw = {k: v for k, v in opts.items() if v is not None}
+    options = options_from_record(inp.get("options", {}),
+                                  f"{outdir / 'calibration.json'}: inputs.options")
     variant = inp.get("variant", cal.get("variant"))
     variant = None if variant in (None, "base") else variant
-    result = calibrate(setup, obs, variant=variant, options=SolveOptions(**kw))
+    result = calibrate(setup, obs, variant=variant, options=options)
     want = cal.get("residuals", {}).get("all", {}).get("rms_px_per_coordinate")
     got = result.residuals["all"]["rms_px_per_coordinate"]
     if isinstance(want, (int, float)) and abs(got - want) > 1e-6 * max(want, 1e-12):

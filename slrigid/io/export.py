@@ -33,7 +33,6 @@ and Kalibr has no skew, so a pinhole camera with ``s != 0`` is refused for both.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -46,6 +45,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import skew
 from .atomic import write_json_atomic
+from .calibration_file import read_calibration
 from .readers import load_setup
 
 __all__ = [
@@ -67,24 +67,8 @@ _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_\-]*\Z")
 
 # --------------------------------------------------------------------------- reading
 def load_calibration(path: str | os.PathLike) -> dict:
-    """Read a ``slrigid-calibration/1`` file; InputError naming the file otherwise."""
-    file = os.fsdecode(path)
-    try:
-        with open(path, encoding="utf-8") as fh:
-            data = json.load(fh)
-    except FileNotFoundError:
-        raise InputError(f"{file}: no such file (run `slrigid calibrate ... -o OUTDIR` "
-                         "first)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(f"{file}: cannot read calibration JSON: {e}") from None
-    if not isinstance(data, dict) or data.get("format") != "slrigid-calibration/1":
-        got = data.get("format") if isinstance(data, dict) else type(data).__name__
-        raise InputError(f"{file}: expected format 'slrigid-calibration/1', got {got!r}")
-    for k in ("cameras", "frames"):
-        if not isinstance(data.get(k), dict):
-            raise InputError(f"{file}: missing or malformed {k!r}")
-    data["_file"] = file
-    return data
+    """Read a ``slrigid-calibration/1`` file strictly (``io.calibration_file``)."""
+    return read_calibration(path)
 
 
 def _pose(d: Any, where: str) -> np.ndarray:
