@@ -33,10 +33,11 @@ from ..io.atomic import write_json_atomic, write_text_atomic
 from ..io.calibration_file import read_calibration
 from ..io.readers import load_observations, load_setup
 from ..solve.options import SolveOptions, options_from_record
+from .html_report import Figure, render_html, value_pm
 from .plots import histogram_plot, residual_plot, uncertainty_plot
 from .uncertainty import uncertainty_of
 
-REPORT_FILES = ("report.md", "report.json")
+REPORT_FILES = ("report.md", "report.json", "report.html")
 
 
 # ---------------------------------------------------------------------- inputs
@@ -139,13 +140,6 @@ def run_report(args) -> int:
 
 
 # ---------------------------------------------------------------------- report
-def _fmt(x: float, sd: float) -> str:
-    if sd == 0:
-        return f"{x:.6g} (fixed)"
-    digits = max(0, 2 - int(math.floor(math.log10(abs(sd))))) if sd > 0 else 4
-    return f"{x:.{digits}f} ± {sd:.2g}"
-
-
 def per_camera_residuals(result, unc) -> dict:
     """camera -> (image points (M, 2), residuals (M, 2)) of every corner."""
     p = result.problem
@@ -202,7 +196,13 @@ def write_report(result, outdir, sigma: float | None = None, grid: int = 32) -> 
     write_json_atomic(outdir / "report.json", data)
     md = _markdown(result, unc, block, proj, plots)
     write_text_atomic(outdir / "report.md", md)
-    return [outdir / "report.md", outdir / "report.json", *written]
+    captions = {"residuals": "corner residuals over the image", "histogram": "residual histogram",
+                "uncertainty": "projection uncertainty over the image"}
+    figures = [Figure(outdir / f, f"{cam}: {captions[kind]}")
+               for cam, pl in plots.items() for kind, f in pl.items()]
+    page = render_html(data, result.to_dict(), figures)
+    write_text_atomic(outdir / "report.html", page)
+    return [outdir / "report.md", outdir / "report.json", outdir / "report.html", *written]
 
 
 def _markdown(result, unc, block, proj, plots) -> str:
@@ -230,7 +230,7 @@ def _markdown(result, unc, block, proj, plots) -> str:
         sig = block["cameras"][cam.name]["sigma"]
         names = ", ".join(c.name for c in cams)
         L.append(f"- **{names}** ({cam.model}): " + ", ".join(
-            f"{k} {_fmt(val[k], sig[k])}" for k in cam.param_names))
+            f"{k} {value_pm(val[k], sig[k])}" for k in cam.param_names))
     L.append("")
     rel = block.get("relative", {})
     if rel:
@@ -243,7 +243,7 @@ def _markdown(result, unc, block, proj, plots) -> str:
             for b, e in d.items():
                 sr = ", ".join(f"{x:.3g}" for x in e["sigma_rotation_deg"])
                 st = ", ".join(f"{x:.3g}" for x in e["sigma_translation"])
-                L.append(f"| {a} | {b} | {_fmt(e['distance'], e['sigma_distance'])} | {sr} | {st} | "
+                L.append(f"| {a} | {b} | {value_pm(e['distance'], e['sigma_distance'])} | {sr} | {st} | "
                          f"{'yes' if e['gauge_invariant'] else 'no (see gauge)'} |")
         L.append("")
     fr = block.get("frames", {})
