@@ -60,6 +60,7 @@ from ..geometry import skew_stack
 from ..graph.build import build_graph
 from ..model.setup import WORLD
 from ..solve.result import CalibrationResult, camera_T_target
+from .schur import SchurCovariance
 
 #: Column-vector order of a reported pose: rotation in the parent frame, then translation.
 POSE_COMPONENTS = ("rot_x", "rot_y", "rot_z", "t_x", "t_y", "t_z")
@@ -232,6 +233,7 @@ class Uncertainty:
         self.marginals = None
         self._scale = 1.0
         self._fact = None
+        self._schur: SchurCovariance | None = None
         if not np.isfinite(self.sigma):
             self.error = (f"no degrees of freedom left to estimate the noise (2N = "
                           f"{2 * self.n_points}, free parameters {self.n_eff}); give sigma")
@@ -413,20 +415,40 @@ class Uncertainty:
                             f"{str(exc).strip().splitlines()[0]}); same Hessian, factorized "
                             "after scaling its diagonal to 1")
 
+    def _hessian(self):
+        """The Gauss-Newton information of the free columns, as the solve's graph with the
+        pixel sigma has it: ``((Jrᵀ Jr + pins) / sigma² + Jeᵀ Je)`` (sparse), the pins
+        scaled alike (as in Marginals), ``Je`` the encoder-prior rows."""
+        import scipy.sparse as sp
+
+        nr = self.n_res
+        Jr, Je = self.J[:nr], self.J[nr:]
+        prec = np.zeros(self.n_cols)
+        for pn in self.result.gauge.pins:
+            c = self._cols(pn["key"])
+            for r, sg in zip(pn["rows"], pn["sigma"], strict=True):
+                prec[c[r]] += 1.0 / sg**2
+        return ((Jr.T @ Jr + sp.diags(prec)) / self.sigma**2 + (Je.T @ Je)).tocsc()
+
+    def schur(self) -> SchurCovariance:
+        """The covariance by a Schur complement over the per-configuration blocks
+        (``analysis.schur``): linear in the number of configurations."""
+        if self._schur is None:
+            groups: dict[int, list[np.ndarray]] = {}
+            for v in self.problem.variables:
+                if v.config is not None:
+                    c = self._cols(v.key)
+                    groups.setdefault(v.config, []).append(c[c >= 0])
+            local = [np.concatenate(g) for _, g in sorted(groups.items())]
+            self._schur = SchurCovariance(self._hessian(), local)
+        return self._schur
+
     def _factor(self):
         import scipy.sparse as sp
         import scipy.sparse.linalg as spl
 
         if self._fact is None:
-            nr = self.n_res
-            Jr, Je = self.J[:nr], self.J[nr:]
-            # as the solve's graph with the pixel sigma: pins scaled alike (as in Marginals)
-            prec = np.zeros(self.n_cols)
-            for pn in self.result.gauge.pins:
-                c = self._cols(pn["key"])
-                for r, sg in zip(pn["rows"], pn["sigma"], strict=True):
-                    prec[c[r]] += 1.0 / sg**2
-            H = ((Jr.T @ Jr + sp.diags(prec)) / self.sigma**2 + (Je.T @ Je)).tocsc()
+            H = self._hessian()
             d = np.sqrt(np.maximum(H.diagonal(), 1e-300))
             Dm = sp.diags(1.0 / d)
             Hs = (Dm @ H @ Dm).tocsc()
@@ -710,9 +732,8 @@ class Uncertainty:
         for i, k in enumerate(keys):
             if k in dpc:
                 Jq[:, :, off[i]:off[i + 1]] += np.einsum("nij,njk->nik", Jx, dpc[k] / nA)
-        C = self.cov(keys)
-        A = (Jq.reshape(2 * M, -1) @ C).reshape(M, 2, -1)
-        cov = np.einsum("nip,nlp->nil", A, Jq)
+        blocks = {k: (self._cols(k), Jq[:, :, off[i]:off[i + 1]]) for i, k in enumerate(keys)}
+        cov = self.schur().quadratic(blocks, M, 2)
         shape = U.shape
         return ProjectionUncertainty(camera, float(distance), U, V,
                                      cov.reshape(*shape, 2, 2), nA)
