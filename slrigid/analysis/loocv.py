@@ -430,9 +430,9 @@ def _fast_folds(full: CalibrationResult, specs, names, progress, desc) -> list[d
                     vv.insert(k, delta[o:o + dim])
                 sub = gtsam.Values()
                 for k in sp.keys:
-                    _insert(sub, full.gtsam_values, k, p.kinds[k])
+                    _insert(sub, full.gtsam_values, k, p.kind(k))
                 moved = sub.retract(vv)
-                new = {k: read_value(moved, k, p.kinds[k]) for k in sp.keys}
+                new = {k: read_value(moved, k, p.kind(k)) for k in sp.keys}
                 ep, _ = reprojection_residual(sp, new, want_jac=False)
                 rec["residuals"] = np.asarray(ep, dtype=float)
         rec["seconds"] = time.perf_counter() - t0

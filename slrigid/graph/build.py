@@ -51,7 +51,7 @@ def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_at:
         key = problem.key("intrinsics", group)
         rows = [i for i, n in enumerate(cam.param_names) if n in cam.fix]
         if rows:
-            graph.add(make_pin_factor(key, problem.kinds[key], init[key], rows, pixel_sigma))
+            graph.add(make_pin_factor(key, problem.kind(key), init[key], rows, pixel_sigma))
     # encoder noise: measured joint values with sigma become variables with a prior
     for v in problem.variables:
         if v.role != "value":

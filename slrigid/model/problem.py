@@ -85,6 +85,7 @@ class Problem:
     refs: list[ObsRef] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)  # modelling choices said in the output
     _by: dict[tuple[str, str, int | None], Variable] = field(default_factory=dict)
+    _by_key: dict[int, Variable] = field(default_factory=dict, repr=False)
     _next: dict = field(default_factory=dict)
     _chains: dict = field(default_factory=dict, repr=False)  # chain() memo (see there)
     _edges: dict = field(default_factory=dict, repr=False)  # edge_term() memo
@@ -105,6 +106,7 @@ class Problem:
         self._edges.clear()
         self.variables.append(v)
         self._by[(role, name, config)] = v
+        self._by_key[v.key] = v
         return v
 
     def var(self, role: str, name: str, config: int | None = None) -> Variable | None:
@@ -116,12 +118,17 @@ class Problem:
 
     @property
     def kinds(self) -> dict[int, str]:
+        """key -> the variable's kind (a new dict: built once per call, so read it once
+        outside a loop, or use :meth:`kind`)."""
         return {v.key: v.kind for v in self.variables}
+
+    def kind(self, key: int) -> str:
+        """The kind of the variable of a GTSAM key (a ``KeyError`` if none has it)."""
+        return self._by_key[key].kind
 
     def var_by_key(self, key: int) -> Variable:
         """The variable of a GTSAM key (a ``KeyError`` if none has it)."""
-        by_key = {v.key: v for v in self.variables}
-        return by_key[key]
+        return self._by_key[key]
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -322,7 +329,7 @@ class Problem:
             target_points=ob.target_points,
             free_mask=free,
         )
-        spec.key_kinds = {k: self.kinds[k] for k in spec.keys}
+        spec.key_kinds = {k: self.kind(k) for k in spec.keys}
         return spec
 
     def specs(self) -> list[ReprojectionSpec]:
