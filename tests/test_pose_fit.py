@@ -215,6 +215,47 @@ def test_problem_chains_as_edge_terms(rig):
             assert np.allclose(T, evaluate_chain(p.chain(ref), vals, False)[0], atol=1e-12)
 
 
+def _casual_chains(rng, n):
+    """n chains camera <- rigid x4 <- casual pose of its own (a stereo board's shape)."""
+    vals, kinds = {4: rand_pose(rng).matrix()}, {4: "pose"}
+    chains = []
+    for i in range(n):
+        vals[300 + i], kinds[300 + i] = rand_pose(rng).matrix(), "pose"
+        chains.append([Term("pose", inverse=True, key=4), Term("const", const=rand_pose(rng).matrix()),
+                       Term("pose", key=300 + i)])
+    return chains, vals, kinds
+
+
+def test_sparse_normal_equations_and_fit_equal_the_dense(monkeypatch):
+    """Many casual poses (dim >= SPARSE_FROM): J^T J is sparse, equals the dense Jacobian's,
+    and the fit reaches the same values as the dense Cholesky path."""
+    import scipy.sparse as sp
+
+    import slrigid.init.pose_fit as pf
+
+    rng = np.random.default_rng(27)
+    n = pf.SPARSE_FROM // 6 + 5
+    chains, vals, kinds = _casual_chains(rng, n)
+    truth = dict(vals)
+    poses = [evaluate_chain(t, truth, False)[0] @ gtsam.Pose3.Expmap(rng.normal(0, 0.01, 6)).matrix()
+             for t in chains]
+    fit = PoseFit(chains, poses, 0.7, kinds)
+    assert fit._maps.sparse and fit.dim >= pf.SPARSE_FROM
+    e, J = fit.residuals(fit.pack(vals), True)
+    H, g = fit.normal_equations(e, J)
+    assert sp.issparse(H)
+    D = fit.dense(J).reshape(-1, fit.dim)
+    assert np.allclose(H.toarray(), D.T @ D, atol=1e-10) and np.allclose(g, D.T @ e.ravel(), atol=1e-10)
+    start = {k: v @ gtsam.Pose3.Expmap(rng.normal(0, 0.05, 6)).matrix() for k, v in truth.items()}
+    got = fit.fit(start, relative_tol=1e-12, absolute_tol=0)
+    monkeypatch.setattr(pf, "SPARSE_FROM", 10**9)
+    dense = PoseFit(_casual_chains(np.random.default_rng(27), n)[0], poses, 0.7, kinds)
+    assert not dense._maps.sparse
+    want = dense.fit(start, relative_tol=1e-12, absolute_tol=0)
+    for k in want:
+        np.testing.assert_allclose(got[k], want[k], atol=1e-9)
+
+
 def test_dense_normal_equations_scatter():
     """Few variables, none twice in a chain: the dense J^T J is made by a scatter (no sum); it
     equals the dense Jacobian's, as the summed one does when a key repeats."""

@@ -98,6 +98,10 @@ class _NormalMaps(NamedTuple):
     jidx: np.ndarray | None
     hidx: np.ndarray | None
     gidx: np.ndarray | None
+    sparse: bool = False  # by column into a sparse J^T J (many variables: casual poses)
+    keep: np.ndarray | None = None  # sparse: entries of the (n, K, K) products that are real
+    rows: np.ndarray | None = None  # sparse: their row and column in J^T J
+    cols: np.ndarray | None = None
 
 
 def _repeats_a_column(cols: np.ndarray, dim: int) -> bool:
@@ -109,9 +113,18 @@ def _repeats_a_column(cols: np.ndarray, dim: int) -> bool:
     return False
 
 
+#: From this many variable columns on, ``J^T J`` is sparse (scipy CSC) and each damped
+#: system is solved by a sparse LU with a fill-reducing order: the per-configuration
+#: (casual) poses couple only to the shared ones, so time and memory grow linearly with
+#: the number of images, where a dense matrix grows with its square (a 6N x 6N matrix is
+#: 2.3 GB at 1600 stereo frames). Below it, dense Cholesky is faster.
+SPARSE_FROM = 600
+
+
 def _normal_maps(stack: ChainStack) -> _NormalMaps:
     """The :class:`_NormalMaps` of a stack: dense when the variables are few against a
-    residual's columns (one dense product is cheaper than adding up n (K, K) products)."""
+    residual's columns (one dense product is cheaper than adding up n (K, K) products);
+    sparse from :data:`SPARSE_FROM` columns on."""
     dim, cols = stack.dim, stack.cols
     n, K = cols.shape
     d1 = dim + 1
@@ -120,8 +133,33 @@ def _normal_maps(stack: ChainStack) -> _NormalMaps:
         jidx = np.ravel_multi_index(np.broadcast_arrays(row, cols[:, :, None]), (6 * n, d1))
         return _NormalMaps(True, not _repeats_a_column(cols, dim), jidx.ravel(), None, None)
     a, b = cols[:, :, None], cols[:, None, :]
-    hidx = np.where((a < dim) & (b < dim), a * dim + b, dim * dim)
+    real = (a < dim) & (b < dim)
+    if dim >= SPARSE_FROM:
+        a, b = np.broadcast_arrays(a, b)
+        keep = real.ravel()
+        return _NormalMaps(False, False, None, None, cols.ravel(), True, keep,
+                           a.ravel()[keep], b.ravel()[keep])
+    hidx = np.where(real, a * dim + b, dim * dim)
     return _NormalMaps(False, False, None, hidx.ravel(), cols.ravel())
+
+
+def _damped_solve(H, d: np.ndarray, lam: float, g: np.ndarray) -> np.ndarray | None:
+    """``(H + lam diag(d))^-1 g``: dense Cholesky, or for a sparse ``H`` a sparse LU (COLAMD
+    order; ``H = J^T J`` plus a positive diagonal is positive definite, so LU is safe); None
+    when the factorisation fails."""
+    if isinstance(H, np.ndarray):
+        A = H.copy()
+        A[np.diag_indices(len(d))] += lam * d
+        return _cho_solve(A, g, overwrite=True)
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spl
+
+    try:
+        lu = spl.splu((H + sp.diags(lam * d)).tocsc(), permc_spec="COLAMD")
+    except RuntimeError:  # exactly singular
+        return None
+    x = lu.solve(g)
+    return x if np.all(np.isfinite(x)) else None
 
 
 class PoseFit:
@@ -202,7 +240,8 @@ class PoseFit:
 
     def normal_equations(self, e, J):
         """``(J^T J, J^T e)``: per residual products added up by column, or (few variables)
-        one dense product."""
+        one dense product; ``J^T J`` is a scipy sparse matrix from :data:`SPARSE_FROM`
+        variable columns on."""
         return self._normal_t(e, np.ascontiguousarray(J.transpose(0, 2, 1)), J)[:2]
 
     def _normal_t(self, e, Jt, J=None):
@@ -220,8 +259,14 @@ class PoseFit:
             return Jd.T @ Jd, Jd.T @ e.ravel(), Jd
         if J is None:
             J = np.ascontiguousarray(Jt.transpose(0, 2, 1))  # contiguous: a faster product
-        H = np.bincount(maps.hidx, (Jt @ J).ravel(), minlength=dim * dim + 1)[:dim * dim].reshape(dim, dim)
         g = np.bincount(maps.gidx, (Jt @ e[:, :, None]).ravel(), minlength=d1)
+        if maps.sparse:
+            import scipy.sparse as sp
+
+            vals = (Jt @ J).ravel()[maps.keep]
+            H = sp.coo_matrix((vals, (maps.rows, maps.cols)), shape=(dim, dim)).tocsc()
+            return H, g[:dim], None  # duplicates summed by the conversion
+        H = np.bincount(maps.hidx, (Jt @ J).ravel(), minlength=dim * dim + 1)[:dim * dim].reshape(dim, dim)
         return H, g[:dim], None
 
     def linear_residuals(self, e, J, delta) -> np.ndarray:
@@ -254,7 +299,6 @@ class PoseFit:
         err = 0.5 * _sq(e)
         lam = 1e-5
         self.iterations = 0
-        diagonal = np.diag_indices(self.dim)
         for _ in range(max_iterations):
             if err <= 0:
                 break
@@ -263,9 +307,7 @@ class PoseFit:
             d = np.clip(H.diagonal(), 1e-6, 1e32)
             new = None
             while lam < 1e5:
-                A = H.copy()
-                A[diagonal] += lam * d
-                delta = _cho_solve(A, g, overwrite=True)
+                delta = _damped_solve(H, d, lam, g)
                 if delta is None:
                     lam *= 10.0
                     continue
