@@ -12,20 +12,24 @@ import sys
 from pathlib import Path
 
 from .errors import InputError, SlrigidError, SolveError
-from .io.atomic import write_json_atomic
+from .io.atomic import check_outputs, json_output, text_output, write_outputs
+from .io.atomic import write_json_atomic as write_json_atomic  # re-exported (tests, scripts)
 
 
-def prepare_outdir(outdir: str, files: list[str], force: bool) -> Path:
-    """Create ``outdir``; refuse to overwrite any of ``files`` there unless ``force``."""
+def prepare_outdir(outdir: str, files: list[str], force: bool, inputs=()) -> Path:
+    """Check ``-o outdir`` before the work: refuse a non-folder, any of ``files`` there
+    unless ``force``, and any that is one of ``inputs``. Creates nothing: the folder is made
+    when the outputs are written (``io.atomic.write_outputs``), so a run that fails leaves
+    no empty folder, and the final write repeats the no-overwrite check atomically."""
     out = Path(outdir)
     if out.exists() and not out.is_dir():
         raise InputError(f"-o {outdir}: exists and is not a folder")
-    existing = [f for f in files if (out / f).exists()]
+    existing = [f for f in files if (out / f).exists() or (out / f).is_symlink()]
     if existing and not force:
         raise InputError(
             f"-o {outdir}: already holds {', '.join(existing)}; use --force to overwrite"
         )
-    out.mkdir(parents=True, exist_ok=True)
+    check_outputs([out / f for f in files], True, inputs)
     return out
 
 
@@ -36,7 +40,8 @@ def cmd_calibrate(args) -> int:
     from .io.readers import load_observations, load_setup
 
     check_sigma(args.sigma)
-    out = prepare_outdir(args.output, ["calibration.json"], args.force)
+    inputs = (args.setup, args.observations)
+    out = prepare_outdir(args.output, ["calibration.json"], args.force, inputs)
     setup = load_setup(args.setup)
     obs = load_observations(args.observations, setup)
     from .solve.options import SolveOptions
@@ -46,7 +51,7 @@ def cmd_calibrate(args) -> int:
     result = calibrate(setup, obs, variant=args.variant, options=opts)
     cal = calibration_dict(result, sigma=args.sigma)
     cal["inputs"] = input_record(args)  # what `slrigid report` re-solves
-    write_json_atomic(out / "calibration.json", cal)
+    write_outputs([json_output(out / "calibration.json", cal)], replace=args.force, inputs=inputs)
     print(result.summary())
     print(f"  wrote {out / 'calibration.json'}")
     return 0
@@ -56,12 +61,15 @@ def cmd_check(args) -> int:
     from .analysis.check import check
     from .io.readers import load_observations, load_setup
 
+    inputs = (args.setup, args.observations)
+    if args.json:  # before the work: --force rule, never over an input file
+        check_outputs([args.json], args.force, inputs)
     setup = load_setup(args.setup)
     obs = load_observations(args.observations, setup)
     rep = check(setup, obs, variant=args.variant, init=args.init)
     print("\n".join(rep.lines()))
     if args.json:
-        write_json_atomic(Path(args.json), rep.to_dict())
+        write_outputs([json_output(args.json, rep.to_dict())], replace=args.force, inputs=inputs)
         print(f"  wrote {args.json}")
     if not rep.ok:
         what = "cannot be initialised" if rep.init_error else "is undetermined by the data"
@@ -92,11 +100,13 @@ def cmd_loocv(args) -> int:
     from .analysis.loocv import loocv
     from .io.readers import load_observations, load_setup
 
-    out = prepare_outdir(args.output, ["loocv.json"], args.force)
+    inputs = (args.setup, args.observations)
+    out = prepare_outdir(args.output, ["loocv.json"], args.force, inputs)
     setup = load_setup(args.setup)
     obs = load_observations(args.observations, setup)
     result = loocv(setup, obs, args.variant, **_loocv_kwargs(args))
-    write_json_atomic(out / "loocv.json", result.to_dict())
+    write_outputs([json_output(out / "loocv.json", result.to_dict())], replace=args.force,
+                  inputs=inputs)
     print(result.summary())
     print(f"  wrote {out / 'loocv.json'}")
     return 0
@@ -107,14 +117,16 @@ def cmd_compare(args) -> int:
     from .io.readers import load_observations, load_setup
 
     files = ["compare.json", "compare.md", "compare.png"]
-    out = prepare_outdir(args.output, files, args.force)
+    inputs = (args.setup, args.observations)
+    out = prepare_outdir(args.output, files, args.force, inputs)
     setup = load_setup(args.setup)
     obs = load_observations(args.observations, setup)
     variants = None if args.variants is None else args.variants.split(",")
     result = compare(setup, obs, variants, z_threshold=args.z, **_loocv_kwargs(args))
-    write_json_atomic(out / "compare.json", result.to_dict())
-    (out / "compare.md").write_text(result.summary() + "\n", encoding="utf-8")
-    result.plot(out / "compare.png")
+    # all three or none: a failure (full disk) leaves nothing that would block a rerun
+    write_outputs([json_output(out / "compare.json", result.to_dict()),
+                   text_output(out / "compare.md", result.summary() + "\n"),
+                   result.plot_output(out / "compare.png")], replace=args.force, inputs=inputs)
     print(result.summary())
     print(f"  wrote {', '.join(str(out / f) for f in files)}")
     return 0
@@ -163,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--init", choices=("auto", "hints", "corners"), default="auto",
                    help="how the initial point of the rank check is found (as for calibrate)")
     k.add_argument("--json", default=None, help="also write the report as JSON to this file")
+    k.add_argument("--force", action="store_true", help="overwrite an existing --json file")
     k.set_defaults(func=cmd_check)
 
     s = sub.add_parser("synth", help="write a synthetic version of one of the paper's rigs")

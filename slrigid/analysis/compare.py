@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError, SolveError, UndeterminedError
+from ..io.atomic import Output, png_output, write_outputs
 from ..model.setup import Observations, Setup
 from ..solve.options import SolveOptions
 from .loocv import LoocvResult, loocv
@@ -156,6 +157,14 @@ class Comparison:
             "\n" + self.conclusion
 
     def plot(self, path) -> None:
+        """Write :meth:`plot_output` to ``path`` (atomically, replacing an existing file)."""
+        write_outputs([self.plot_output(path)])
+
+    def plot_output(self, path) -> Output:
+        """``compare.png`` as one file of a set for ``io.atomic.write_outputs``."""
+        return png_output(path, self._draw)
+
+    def _draw(self, path) -> None:
         """Bar chart of residual and LOOCV RMS per variant, and paired differences vs the best."""
         import matplotlib
 
@@ -191,8 +200,10 @@ class Comparison:
             ax2.set_yscale("symlog", linthresh=max(min([abs(v) for v in dd if v != 0]), 1e-6))
         ax2.set_title("paired fold-by-fold difference (red: significantly worse)")
         fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        try:
+            fig.savefig(path, dpi=110, format="png")
+        finally:
+            plt.close(fig)
 
 
 def compare(

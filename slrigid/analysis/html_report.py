@@ -43,6 +43,7 @@ class Figure:
 
     path: Path
     caption: str
+    data: bytes | None = None  # the PNG's bytes when it is not (yet) on disk at ``path``
 
 
 def _e(x: object) -> str:
@@ -209,7 +210,8 @@ def _section_observations(cal: dict) -> str:
 def _section_figures(figures: list[Figure]) -> str:
     out = []
     for f in figures:
-        data = base64.b64encode(Path(f.path).read_bytes()).decode("ascii")
+        png = f.data if f.data is not None else Path(f.path).read_bytes()
+        data = base64.b64encode(png).decode("ascii")
         out.append(f'<figure><img alt="{_e(f.caption)}" src="data:image/png;base64,{data}">'
                    f"<figcaption>{_e(f.caption)} (<code>{_e(Path(f.path).name)}</code>)"
                    "</figcaption></figure>")

@@ -1,4 +1,8 @@
-"""analysis layer: PNG plots of the report (matplotlib, Agg backend: no display needed)."""
+"""analysis layer: PNG plots of the report (matplotlib, Agg backend: no display needed).
+
+Each plot function writes one PNG at ``path`` (always PNG, whatever the name: the report
+hands it the temporary file of ``io.atomic.write_outputs``) and frees its figure even when
+the write fails."""
 
 from __future__ import annotations
 
@@ -14,6 +18,13 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _save(plt, fig, path) -> None:
+    try:
+        fig.savefig(path, format="png")
+    finally:
+        plt.close(fig)
 
 
 def _image_axes(ax, cam):
@@ -40,8 +51,7 @@ def residual_plot(cam, pts: np.ndarray, e: np.ndarray, path: Path) -> Path:
     ax.set_title(f"{cam.name}: residual vectors x{k:.3g} ({len(d)} corners, "
                  f"RMS {rms:.3g} px per point)")
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _save(plt, fig, path)
     return Path(path)
 
 
@@ -62,8 +72,7 @@ def histogram_plot(cam, e: np.ndarray, sigma: float, path: Path) -> Path:
     ax.set_title(f"{cam.name}: {len(x)} residual coordinates, RMS {np.sqrt(np.mean(x**2)):.3g} px")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _save(plt, fig, path)
     return Path(path)
 
 
@@ -93,6 +102,5 @@ def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path) -> Path:
         ax.set_title(f"{cam.name} {where}: centre {c:.3g} px, max {float(np.max(s)):.3g} px",
                      fontsize=9)
     fig.colorbar(im, ax=axes.tolist(), shrink=0.85, label="projection 1-sigma [px]")
-    fig.savefig(path)
-    plt.close(fig)
+    _save(plt, fig, path)
     return Path(path)

@@ -13,7 +13,12 @@ re-solve reaches the recorded optimum (RMS to 1e-6 relative), and then writes
 - per camera ``<camera>_residuals.png`` (residual vectors over the image),
   ``<camera>_histogram.png`` (per-coordinate residuals with N(0, sigma)), and
   ``<camera>_uncertainty.png`` (projection 1-sigma heat maps at the typical board
-  distance and at infinity, observed corners overlaid).
+  distance and at infinity, observed corners overlaid). ``<camera>`` is
+  ``io.names.safe_stem`` of the camera name: the name itself when it is a plain file name
+  (``cam0``), else a readable part and a hash, so no name writes outside OUTDIR;
+  ``report.json["plots"]`` maps each camera name to its files.
+
+All files of a report are written together or not at all (``io.atomic.write_outputs``).
 
 Python API: :func:`write_report` (from a CalibrationResult) and :func:`report_from_outdir`.
 """
@@ -21,16 +26,20 @@ Python API: :func:`write_report` (from a CalibrationResult) and :func:`report_fr
 from __future__ import annotations
 
 import hashlib
+import io
 import math
 import os
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from ..driver import calibrate
 from ..errors import InputError
-from ..io.atomic import write_json_atomic, write_text_atomic
+from ..io.atomic import check_outputs, json_output, png_output, text_output, write_outputs
 from ..io.calibration_file import read_calibration
+from ..io.names import inside, safe_stem
 from ..io.readers import load_observations, load_setup
 from ..solve.options import SolveOptions, options_from_record
 from .html_report import Figure, render_html, value_pm
@@ -38,6 +47,19 @@ from .plots import histogram_plot, residual_plot, uncertainty_plot
 from .uncertainty import uncertainty_of
 
 REPORT_FILES = ("report.md", "report.json", "report.html")
+PLOT_KINDS = ("residuals", "histogram", "uncertainty")
+CAPTIONS = {"residuals": "corner residuals over the image", "histogram": "residual histogram",
+            "uncertainty": "projection uncertainty over the image"}
+
+
+def _put(data: bytes, path: Path) -> None:
+    Path(path).write_bytes(data)
+
+
+def plot_files(camera: str) -> dict[str, str]:
+    """plot kind -> the file name of ``camera``'s plot (``<safe_stem>_<kind>.png``)."""
+    stem = safe_stem(camera)
+    return {kind: f"{stem}_{kind}.png" for kind in PLOT_KINDS}
 
 
 # ---------------------------------------------------------------------- inputs
@@ -123,19 +145,31 @@ def run_report(args) -> int:
     check_sigma(args.sigma)
     outdir = Path(args.outdir)
     cal = _read_calibration(outdir)
-    existing = [f for f in REPORT_FILES if (outdir / f).exists()]
+    cams = cal.get("cameras")
+    cams = cams if isinstance(cams, dict) else {}
+    files = list(REPORT_FILES) + [f for c in cams for f in plot_files(str(c)).values()]
+    existing = [f for f in files if (outdir / f).exists() or (outdir / f).is_symlink()]
     if existing and not args.force:
         raise InputError(f"{outdir}: already holds {', '.join(existing)}; use --force to overwrite")
+    inp = cal.get("inputs")
+    inp = inp if isinstance(inp, dict) else {}
+    named = (outdir / "calibration.json", args.setup or inp.get("setup"),
+             args.observations or inp.get("observations"))
+    inputs = [i for i in named if isinstance(i, (str, Path))]
+    check_outputs([outdir / f for f in files], True, inputs)
     result, cal = report_from_outdir(outdir, args.setup, args.observations)
     sigma = args.sigma
     if sigma is None:
         unc = cal.get("uncertainty", {})
         if isinstance(unc, dict) and unc.get("noise_sigma_source") == "given":
             sigma = unc.get("noise_sigma_px")
-    paths = write_report(result, outdir, sigma=sigma)
+    paths = write_report(result, outdir, sigma=sigma, replace=args.force, inputs=inputs)
+    owner = {f: cam.name for cam in result.setup.cameras for f in plot_files(cam.name).values()}
     print(f"slrigid report: {result.setup.name} ({result.variant or 'base'})")
     for p in paths:
-        print(f"  wrote {p}")
+        cam = owner.get(p.name)
+        note = f" (camera {cam!r})" if cam is not None and safe_stem(cam) != cam else ""
+        print(f"  wrote {p}{note}")
     return 0
 
 
@@ -152,13 +186,15 @@ def per_camera_residuals(result, unc) -> dict:
     return {c: (np.vstack(a), np.vstack(b)) for c, (a, b) in out.items()}
 
 
-def write_report(result, outdir, sigma: float | None = None, grid: int = 32) -> list[Path]:
-    """Write report.md, report.json and the plots of ``result`` into ``outdir``."""
+def write_report(result, outdir, sigma: float | None = None, grid: int = 32, *,
+                 replace: bool = True, inputs=()) -> list[Path]:
+    """Write report.md, report.json and the plots of ``result`` into ``outdir``, all of
+    them or none; an existing file is replaced only with ``replace`` (``--force``)."""
     outdir = Path(outdir)
-    outdir.mkdir(parents=True, exist_ok=True)
     unc = uncertainty_of(result, sigma)
     block = unc.to_dict()
-    written: list[Path] = []
+    outputs = []
+    figures: list[Figure] = []
     res = per_camera_residuals(result, unc)
     proj: dict = {}
     plots: dict = {}
@@ -174,14 +210,20 @@ def write_report(result, outdir, sigma: float | None = None, grid: int = 32) -> 
                 for i, m in enumerate(maps)
             }
             pts, e = res[cam.name]
-            names = {
-                "residuals": residual_plot(cam, pts, e, outdir / f"{cam.name}_residuals.png"),
-                "histogram": histogram_plot(cam, e, unc.sigma, outdir / f"{cam.name}_histogram.png"),
-                "uncertainty": uncertainty_plot(cam, maps, pts, result.setup.unit,
-                                                outdir / f"{cam.name}_uncertainty.png"),
+            draw: dict[str, Callable[[Path], object]] = {
+                "residuals": partial(residual_plot, cam, pts, e),
+                "histogram": partial(histogram_plot, cam, e, unc.sigma),
+                "uncertainty": partial(uncertainty_plot, cam, maps, pts, result.setup.unit),
             }
-            plots[cam.name] = {k: v.name for k, v in names.items()}
-            written += list(names.values())
+            names = plot_files(cam.name)
+            plots[cam.name] = names
+            for kind in PLOT_KINDS:
+                # drawn once into memory: the same bytes go into the PNG and into report.html
+                buf = io.BytesIO()
+                draw[kind](buf)
+                png = buf.getvalue()
+                outputs.append(png_output(inside(outdir, names[kind]), partial(_put, png)))
+                figures.append(Figure(outdir / names[kind], f"{cam.name}: {CAPTIONS[kind]}", png))
     data = {
         "format": "slrigid-report/1",
         "setup": result.setup.name,
@@ -193,16 +235,11 @@ def write_report(result, outdir, sigma: float | None = None, grid: int = 32) -> 
         "plots": plots,
         "definitions": "docs/uncertainty.md",
     }
-    write_json_atomic(outdir / "report.json", data)
     md = _markdown(result, unc, block, proj, plots)
-    write_text_atomic(outdir / "report.md", md)
-    captions = {"residuals": "corner residuals over the image", "histogram": "residual histogram",
-                "uncertainty": "projection uncertainty over the image"}
-    figures = [Figure(outdir / f, f"{cam}: {captions[kind]}")
-               for cam, pl in plots.items() for kind, f in pl.items()]
     page = render_html(data, result.to_dict(), figures)
-    write_text_atomic(outdir / "report.html", page)
-    return [outdir / "report.md", outdir / "report.json", outdir / "report.html", *written]
+    outputs = [text_output(outdir / "report.md", md), json_output(outdir / "report.json", data),
+               text_output(outdir / "report.html", page), *outputs]
+    return write_outputs(outputs, replace=replace, inputs=inputs)
 
 
 def _markdown(result, unc, block, proj, plots) -> str:

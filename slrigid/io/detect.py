@@ -39,6 +39,7 @@ import numpy as np
 from ..errors import ConfigError, InputError
 from ..model.setup import Setup
 from . import readers
+from .atomic import check_outputs
 from .readers import observations_from_dict, write_observations
 
 __all__ = [
@@ -754,6 +755,7 @@ def cmd_detect(args) -> int:
         raise InputError(f"-o {out}: exists; use --force to overwrite")
     if out.is_dir():
         raise InputError(f"-o {out}: is a folder (expected the observations.json to write)")
+    check_outputs([out], True, (args.setup, args.measured))  # never over an input file
     if args.jobs < 1:
         raise InputError(f"--jobs {args.jobs}: expected a positive number of processes")
     setup, from_setup = load_setup_with_boards(args.setup)
@@ -762,8 +764,7 @@ def cmd_detect(args) -> int:
     report = detect_images(setup, args.images, boards, args.pattern, measured,
                            progress=False if args.quiet else None, jobs_n=args.jobs)
     obs = observations_from_dict(report.observations, setup, file=str(out))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_observations(obs, out, setup)
+    write_observations(obs, out, setup, replace=args.force)  # makes the folder, exclusively
     print(f"slrigid detect: {report.n_images} images, {report.n_detected} board views found "
           f"({obs.n_points} corners in {len(obs.configurations)} configurations)")
     for method, n in sorted(report.methods.items()):

@@ -44,8 +44,9 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import skew
-from .atomic import write_json_atomic
+from .atomic import Output, check_outputs, json_output, text_output, write_outputs
 from .calibration_file import read_calibration
+from .names import inside, safe_stem
 from .readers import load_setup
 
 __all__ = [
@@ -251,53 +252,80 @@ def _fs_key(name: str, i: int) -> str:
     return name if _IDENT.match(name) and name not in ("cameras", "pairs") else f"camera_{i}"
 
 
-def write_opencv(ex: Export, path: Path) -> None:
-    import cv2
-
+def opencv_output(ex: Export, path: Path) -> Output:
+    """``opencv.yaml`` as one file for ``io.atomic.write_outputs``: the models are mapped (or
+    refused) here, before any file is touched; ``cv2.FileStorage``, which fails silently on a
+    full disk, is checked by reading the file back with ``cv2.FileStorage``."""
     cal = ex.cal
     models = {n: _cam_params(cal, n) for n in ex.cameras}
     dists = {n: opencv_distortion(n, m, p) for n, (m, p, _) in models.items()}
     keys = {n: _fs_key(n, i) for i, n in enumerate(ex.cameras)}
-    tmp = path.with_name(f".{path.name}.tmp.yaml")
-    fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
-    try:
-        fs.write("format", "slrigid-export-opencv/1")
-        fs.write("setup", str(cal.get("setup", "")))
-        fs.write("variant", str(cal.get("variant", "base")))
-        fs.write("unit", str(cal.get("unit", "")))
-        fs.startWriteStruct("cameras", cv2.FileNode_SEQ)
-        for n in ex.cameras:
-            fs.write("", keys[n])
-        fs.endWriteStruct()
-        for n in ex.cameras:
-            model, p, (w, h) = models[n]
-            fs.startWriteStruct(keys[n], cv2.FileNode_MAP)
-            fs.write("name", n)
-            fs.write("model", model)
-            fs.write("image_width", w)
-            fs.write("image_height", h)
-            fs.write("camera_matrix", camera_matrix(p))
-            fs.write("distortion_model", dists[n][0])
-            fs.write("distortion_coefficients", dists[n][1].reshape(1, -1))
-            if dists[n][0] == "fisheye":
-                fs.write("fisheye_alpha", p.get("s", 0.0) / p["fx"])
+
+    def produce(tmp: Path) -> None:
+        import cv2
+
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
+        try:
+            fs.write("format", "slrigid-export-opencv/1")
+            fs.write("setup", str(cal.get("setup", "")))
+            fs.write("variant", str(cal.get("variant", "base")))
+            fs.write("unit", str(cal.get("unit", "")))
+            fs.startWriteStruct("cameras", cv2.FileNode_SEQ)
+            for n in ex.cameras:
+                fs.write("", keys[n])
             fs.endWriteStruct()
-        fs.startWriteStruct("pairs", cv2.FileNode_SEQ)
-        for a, b in ex.pairs():
-            fs.write("", f"stereo_{keys[a]}_{keys[b]}")
-        fs.endWriteStruct()
-        for a, b in ex.pairs():
-            st = stereo_pair(camera_matrix(models[a][1]), camera_matrix(models[b][1]),
-                             ex.c2_T_c1(a, b))
-            fs.startWriteStruct(f"stereo_{keys[a]}_{keys[b]}", cv2.FileNode_MAP)
-            fs.write("camera1", keys[a])
-            fs.write("camera2", keys[b])
-            for k in ("R", "T", "E", "F"):
-                fs.write(k, st[k])
+            for n in ex.cameras:
+                model, p, (w, h) = models[n]
+                fs.startWriteStruct(keys[n], cv2.FileNode_MAP)
+                fs.write("name", n)
+                fs.write("model", model)
+                fs.write("image_width", w)
+                fs.write("image_height", h)
+                fs.write("camera_matrix", camera_matrix(p))
+                fs.write("distortion_model", dists[n][0])
+                fs.write("distortion_coefficients", dists[n][1].reshape(1, -1))
+                if dists[n][0] == "fisheye":
+                    fs.write("fisheye_alpha", p.get("s", 0.0) / p["fx"])
+                fs.endWriteStruct()
+            fs.startWriteStruct("pairs", cv2.FileNode_SEQ)
+            for a, b in ex.pairs():
+                fs.write("", f"stereo_{keys[a]}_{keys[b]}")
             fs.endWriteStruct()
-    finally:
-        fs.release()
-    os.replace(tmp, path)
+            for a, b in ex.pairs():
+                st = stereo_pair(camera_matrix(models[a][1]), camera_matrix(models[b][1]),
+                                 ex.c2_T_c1(a, b))
+                fs.startWriteStruct(f"stereo_{keys[a]}_{keys[b]}", cv2.FileNode_MAP)
+                fs.write("camera1", keys[a])
+                fs.write("camera2", keys[b])
+                for k in ("R", "T", "E", "F"):
+                    fs.write(k, st[k])
+                fs.endWriteStruct()
+        finally:
+            fs.release()
+
+    def verify(tmp: Path) -> None:
+        import cv2
+
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
+        try:
+            if not fs.isOpened() or fs.getNode("format").string() != "slrigid-export-opencv/1":
+                raise ValueError("cv2.FileStorage does not read it back")
+            for n in ex.cameras:
+                K = fs.getNode(keys[n]).getNode("camera_matrix").mat()
+                if K is None or not np.array_equal(K, camera_matrix(models[n][1])):
+                    raise ValueError(f"camera {n!r}: camera_matrix does not read back")
+            for a, b in ex.pairs():
+                if fs.getNode(f"stereo_{keys[a]}_{keys[b]}").getNode("F").mat() is None:
+                    raise ValueError(f"pair {a!r}, {b!r}: F does not read back")
+        finally:
+            fs.release()
+
+    return Output(path, produce, verify)
+
+
+def write_opencv(ex: Export, path: Path) -> None:
+    """Write ``opencv.yaml`` atomically (replacing an existing file)."""
+    write_outputs([opencv_output(ex, path)])
 
 
 def _metres_per_unit(cal: dict, unit_scale: float | None) -> float:
@@ -410,32 +438,23 @@ def write_export(outdir: str | os.PathLike, fmt: str, *, output: str | None = No
         setup = _recorded_setup(cal)
     ex = build_export(cal, setup)
     target = Path(output) if output else outdir / FORMATS[fmt]
-    files: list[tuple[Path, dict | None]]  # (file, its Kalibr camchain)
-    if fmt == "kalibr":
-        chains = kalibr_chains(ex, unit_scale)
-        if len(chains) == 1:
-            files = [(target, chains[0][1])]
-        else:
-            files = [(target.with_name(f"{target.stem}-{g[0]}{target.suffix}"), c)
-                     for g, c in chains]
-    else:
-        files = [(target, None)]
-    existing = [str(p) for p, _ in files if p.exists()]
-    if existing and not force:
-        raise InputError(f"{', '.join(existing)}: exists; use --force to overwrite")
-    for p, _ in files:
-        p.parent.mkdir(parents=True, exist_ok=True)
+    inputs = (outdir / "calibration.json", setup_path)
     if fmt == "opencv":
-        write_opencv(ex, target)
+        outputs = [opencv_output(ex, target)]
     elif fmt == "json":
-        write_json_atomic(target, export_json(ex))
+        outputs = [json_output(target, export_json(ex))]
     else:
         import yaml
 
-        for p, chain in files:
-            p.write_text(yaml.safe_dump(chain, sort_keys=False, default_flow_style=None),
-                         encoding="utf-8")
-    return [p for p, _ in files], ex
+        chains = kalibr_chains(ex, unit_scale)
+        # one file per rigidly linked set, named after its first camera (a safe file name)
+        paths = [target] if len(chains) == 1 else [
+            inside(target.parent, f"{target.stem}-{safe_stem(g[0])}{target.suffix}")
+            for g, _ in chains]
+        outputs = [text_output(p, yaml.safe_dump(c, sort_keys=False, default_flow_style=None))
+                   for p, (_, c) in zip(paths, chains, strict=True)]
+    check_outputs([o.path for o in outputs], force, inputs)
+    return write_outputs(outputs, replace=force, inputs=inputs), ex
 
 
 # ------------------------------------------------------------------------------- CLI

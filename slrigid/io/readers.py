@@ -204,6 +204,10 @@ _MAX_INT_DIGITS = 4000
 _SURROGATE_ESCAPE = re.compile(r"\\u[dD][89a-fA-F]|\\U0000[dD][89a-fA-F]")
 
 
+# control characters (Unicode category Cc) are refused in names: NUL, newline, tab, ...
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+
+
 def _bad_text(s: str) -> bool:
     """True for a string that is not valid Unicode text (a lone surrogate)."""
     try:
@@ -294,6 +298,9 @@ class _Checker:
                 hint = " (in YAML, quote names such as yes, no, on, off or 1)"
             self.fail(path, f"expected {what} (a non-empty string), got {_describe(v)}{hint}",
                       tree=tree)
+        if _CONTROL.search(v):
+            self.fail(path, f"expected {what} without control characters (NUL, newline, tab, "
+                            f"...), got {v!r}", tree=tree)
         return v
 
     def text(self, v: object, path: str) -> str:
@@ -444,12 +451,12 @@ def _read_text(path: str | os.PathLike, cap: int) -> tuple[str, str]:
     return file, text.removeprefix("\ufeff")
 
 
-def _write_text(text: str, path: str | os.PathLike) -> None:
-    """Write ``text`` atomically (``io.atomic``); an ``OSError`` becomes a ``ConfigError``
-    naming the file."""
+def _write_text(text: str, path: str | os.PathLike, replace: bool = True) -> None:
+    """Write ``text`` atomically (``io.atomic``; without ``replace`` an existing file is
+    refused in the same step); an ``OSError`` becomes a ``ConfigError`` naming the file."""
     file = os.fsdecode(path)
     try:
-        write_text_atomic(file, text)
+        write_text_atomic(file, text, replace=replace)
     except OSError as e:
         raise ConfigError(file, "", f"cannot write the file: {e.strerror or e}") from None
 
@@ -1272,10 +1279,11 @@ def _json_text(v: Any, level: int = 0) -> str:
 
 
 def write_observations(obs_or_dict: Observations | Mapping, path: str | os.PathLike,
-                       setup: Setup | None = None) -> None:
+                       setup: Setup | None = None, *, replace: bool = True) -> None:
     """Write observations (or a dict in the file layout, written as given) as JSON.
 
     ``setup`` is needed for numeric ``measured`` values (see :func:`observations_to_dict`).
+    Without ``replace`` an existing ``path`` is refused (``io.atomic.OutputExistsError``).
     """
     d = (observations_to_dict(obs_or_dict, setup) if isinstance(obs_or_dict, Observations)
          else obs_or_dict)
@@ -1283,4 +1291,4 @@ def write_observations(obs_or_dict: Observations | Mapping, path: str | os.PathL
         text = _json_text(_plain(d))
     except ValueError as e:  # NaN or Infinity
         raise ConfigError(os.fsdecode(path), "", f"cannot write JSON: {e}") from None
-    _write_text(text + "\n", path)
+    _write_text(text + "\n", path, replace)
