@@ -332,7 +332,11 @@ def _truncating_savefig(monkeypatch, fail_from: int = 1):
             return real(self, fname, *a, **k)
         buf = io.BytesIO()
         real(self, buf, *a, **{**k, "format": "png"})
-        Path(fname).write_bytes(buf.getvalue()[: len(buf.getvalue()) // 2])
+        half = buf.getvalue()[: len(buf.getvalue()) // 2]
+        if hasattr(fname, "write"):  # the report draws into memory first
+            fname.write(half)
+        else:
+            Path(fname).write_bytes(half)
 
     monkeypatch.setattr(Figure, "savefig", savefig)
 

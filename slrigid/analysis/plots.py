@@ -1,12 +1,13 @@
 """analysis layer: PNG plots of the report (matplotlib, Agg backend: no display needed).
 
-Each plot function writes one PNG at ``path`` (always PNG, whatever the name: the report
+Each plot function writes one PNG to ``path`` (a file name or a binary stream) (always PNG, whatever the name: the report
 hands it the temporary file of ``io.atomic.write_outputs``) and frees its figure even when
 the write fails."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -36,7 +37,7 @@ def _image_axes(ax, cam):
     ax.set_ylabel("v [px]")
 
 
-def residual_plot(cam, pts: np.ndarray, e: np.ndarray, path: Path) -> Path:
+def residual_plot(cam, pts: np.ndarray, e: np.ndarray, path: Path | BinaryIO) -> None:
     """Residual vectors (predicted - observed) at the observed corners, scaled up."""
     plt = _plt()
     W, _ = cam.image_size
@@ -52,10 +53,9 @@ def residual_plot(cam, pts: np.ndarray, e: np.ndarray, path: Path) -> Path:
                  f"RMS {rms:.3g} px per point)")
     fig.tight_layout()
     _save(plt, fig, path)
-    return Path(path)
 
 
-def histogram_plot(cam, e: np.ndarray, sigma: float, path: Path) -> Path:
+def histogram_plot(cam, e: np.ndarray, sigma: float, path: Path | BinaryIO) -> None:
     """Per-coordinate residuals with the N(0, sigma) density of the noise estimate."""
     plt = _plt()
     x = e.ravel()
@@ -73,10 +73,9 @@ def histogram_plot(cam, e: np.ndarray, sigma: float, path: Path) -> Path:
     ax.legend()
     fig.tight_layout()
     _save(plt, fig, path)
-    return Path(path)
 
 
-def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path) -> Path:
+def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path | BinaryIO) -> None:
     """Projection 1-sigma heat maps (log colour scale, shared) with the observed corners."""
     plt = _plt()
     from matplotlib.colors import LogNorm
@@ -103,4 +102,3 @@ def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path) -> Path:
                      fontsize=9)
     fig.colorbar(im, ax=axes.tolist(), shrink=0.85, label="projection 1-sigma [px]")
     _save(plt, fig, path)
-    return Path(path)
