@@ -622,3 +622,219 @@ def test_write_outputs_refuses_two_outputs_on_one_file(tmp_path):
     with pytest.raises(InputError, match="share this file"):
         write_outputs([text_output(tmp_path / "a", "1"), text_output(tmp_path / "x/../a", "2")])
     assert os.listdir(tmp_path) == []
+
+
+# ============================================================ every writer, one by one
+MONO_SETUP = """format: slrigid-setup/1
+name: mono
+unit: m
+frames:
+  - {name: camera, parent: world, joint: fixed}
+  - {name: board, parent: world, joint: casual}
+cameras:
+  - {name: camera, frame: camera, image_size: [640, 480], fix: [s]}
+targets:
+  - {name: board, frame: board, board: 'chessboard:9x6:0.025'}
+"""
+
+
+@pytest.fixture(scope="module")
+def _rendered():
+    """Two rendered chessboard views (bytes) for `slrigid detect`."""
+    import cv2
+    import numpy as np
+
+    try:
+        from slrigid.io.detect import parse_board
+        from slrigid.sim.render import render_board
+    except ImportError:  # the flat layout before the layers (to run this file on old code)
+        from slrigid.detect import parse_board  # type: ignore[no-redef]
+        from slrigid.render import render_board  # type: ignore[no-redef]
+
+    spec = parse_board("chessboard:9x6:0.025")
+    K = np.array([620.0, 615.0, 0.0, 322.4, 238.1, -0.27, 0.09, 0.0011, -0.0014])
+    centre = spec.target_points().mean(axis=0)
+    rng = np.random.default_rng(4)
+    out = {}
+    for i, (ax, ay) in enumerate([(0.3, -0.2), (-0.25, 0.3)]):
+        c, s = np.cos(ax), np.sin(ax)
+        Rx = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+        c, s = np.cos(ay), np.sin(ay)
+        Ry = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+        T = np.eye(4)
+        T[:3, :3] = Rx @ Ry
+        T[:3, 3] = np.array([0.0, 0.0, 0.42]) - T[:3, :3] @ centre
+        img = render_board(K, (640, 480), T, spec, supersample=2, rng=rng)
+        ok, png = cv2.imencode(".png", img)
+        assert ok
+        out[f"c{i:02d}.png"] = png.tobytes()
+    return out
+
+
+def _detect_inputs(root: Path, rendered: dict[str, bytes]) -> tuple[Path, Path]:
+    (root / "setup.yaml").write_text(MONO_SETUP)
+    cam = root / "images" / "camera"
+    cam.mkdir(parents=True)
+    for name, data in rendered.items():
+        (cam / name).write_bytes(data)
+    return root / "setup.yaml", root / "images"
+
+
+# each writer: (argv builder, the one output location it may touch: folder or file)
+def _writers(tmp: Path, sp: Path, ob: Path, cal: Path, det: tuple[Path, Path]) -> dict:
+    out = tmp / "work" / "out"
+    return {
+        "calibrate": (["calibrate", sp, ob, "-o", out], out),
+        "check-json": (["check", sp, ob, "--json", out / "check.json"], out),
+        "loocv": (["loocv", sp, ob, "-o", out, "--method", "fast", "--quiet"], out),
+        "compare": (["compare", sp, ob, "-o", out, "--method", "fast", "--quiet"], out),
+        "synth": (["synth", "stereo_pair", "-o", out], out),
+        "report": (["report", cal], cal),
+        "export-opencv": (["export", cal, "--format", "opencv"], cal),
+        "export-kalibr": (["export", cal, "--format", "kalibr"], cal),
+        "export-json": (["export", cal, "--format", "json", "-o", out / "c.json"], out),
+        "detect": (["detect", det[0], det[1], "-o", out / "obs.json", "--quiet"], out),
+    }
+
+
+WRITERS = ["calibrate", "check-json", "loocv", "compare", "synth", "report", "export-opencv",
+           "export-kalibr", "export-json", "detect"]
+
+
+@pytest.fixture
+def writer_env(tmp_path, capsys, _rendered, monkeypatch):
+    """A rig whose cameras are named ``../escaped`` and ``<tmp>/abs/NAME`` (an existing
+    folder), calibrated into ``tmp/work/cal``; the working directory is ``tmp/work``."""
+    (tmp_path / "abs").mkdir()
+    sp, ob = renamed_rig(tmp_path, {"camera1": "../escaped",
+                                    "camera2": str(tmp_path / "abs" / "NAME")})
+    cal = tmp_path / "work" / "cal"
+    code, _, err = run(["calibrate", sp, ob, "-o", cal], capsys)
+    assert code == 0, err
+    det = tmp_path / "det"
+    det.mkdir()
+    monkeypatch.chdir(tmp_path / "work")
+    return _writers(tmp_path, sp, ob, cal, _detect_inputs(det, _rendered))
+
+
+@pytest.mark.parametrize("writer", WRITERS)
+def test_every_writer_stays_in_its_output_folder(tmp_path, capsys, writer_env, writer):
+    """The filesystem around the run is listed before and after: every writer (with camera
+    names that are paths) changes files only in its output folder, removes nothing, leaves
+    no temporary file and no sub-folder."""
+    argv, where = writer_env[writer]
+    before = tree(tmp_path)
+    code, stdout, err = run(argv, capsys)
+    assert code == 0, err
+    after = tree(tmp_path)
+    prefix = str(where.relative_to(tmp_path)) + "/"
+    changed = sorted(k for k in after if before.get(k) != after[k])
+    assert changed, stdout
+    assert all(k.startswith(prefix) and "/" not in k[len(prefix):] for k in changed), changed
+    assert all(k in after for k in before)
+    assert leftovers(where) == []
+    assert "wrote" in stdout
+
+
+@pytest.mark.parametrize("writer", ["report", "export-opencv", "export-kalibr", "calibrate"])
+def test_a_symlink_in_outdir_is_replaced_never_written_through(tmp_path, capsys, writer_env,
+                                                               writer):
+    """OUTDIR's output file is a symbolic link to a file outside: with --force the link is
+    replaced by the new file (or the run refused); the file outside is never written."""
+    argv, where = writer_env[writer]
+    name = {"report": "report.md", "export-opencv": "opencv.yaml",
+            "export-kalibr": "camchain.yaml", "calibrate": "calibration.json"}[writer]
+    victim = tmp_path / "victim.txt"
+    victim.write_text("outside OUTDIR\n")
+    where.mkdir(parents=True, exist_ok=True)
+    os.symlink(victim, where / name)
+    code, _, err = run([*argv, "--force"], capsys)
+    assert victim.read_text() == "outside OUTDIR\n"
+    assert code == 0, err
+    assert not (where / name).is_symlink() and (where / name).stat().st_size > 0
+    assert leftovers(where) == []
+
+
+@pytest.mark.parametrize("writer,name", [
+    ("calibrate", "calibration.json"), ("check-json", "check.json"), ("loocv", "loocv.json"),
+    ("synth", "observations.json"), ("export-json", "c.json"), ("detect", "obs.json"),
+])
+def test_every_text_writer_full_disk_keeps_the_old_files(tmp_path, capsys, writer_env,
+                                                         monkeypatch, writer, name):
+    """ENOSPC while the file is written, with --force over a complete earlier run: every
+    file of the earlier run is as it was, no temporary file is left, nothing says wrote."""
+    argv, where = writer_env[writer]
+    code, _, err = run(argv, capsys)
+    assert code == 0, err
+    good = tree(where)
+    assert name in good
+    with monkeypatch.context() as m:
+        _dying_fdopen(m, name)
+        code, stdout, err = run([*argv, "--force"], capsys)
+    assert code == 2 and name in err and "wrote" not in stdout, (stdout, err)
+    assert tree(where) == good
+    assert leftovers(where) == []
+
+
+@pytest.mark.parametrize("writer", ["check-json", "export-json", "detect"])
+def test_named_outputs_refuse_to_overwrite_without_force(tmp_path, capsys, writer_env, writer):
+    argv, where = writer_env[writer]
+    target = Path(argv[argv.index("--json" if writer == "check-json" else "-o") + 1])
+    where.mkdir(parents=True, exist_ok=True)
+    target.write_text("keep me")
+    code, stdout, err = run(argv, capsys)
+    assert code == 2 and "--force" in err and "wrote" not in stdout
+    assert target.read_text() == "keep me"
+    assert sorted(os.listdir(where)) == [target.name]
+
+
+@pytest.mark.parametrize("which", ["setup", "observations"])
+def test_check_json_over_an_input_without_force(tmp_path, capsys, which):
+    """Without --force too (the old code wrote the report over the input file)."""
+    sp, ob = tmp_path / "setup.yaml", tmp_path / "observations.json"
+    sp.write_bytes(SP.read_bytes())
+    ob.write_bytes(OB.read_bytes())
+    before = tree(tmp_path)
+    code, stdout, err = run(["check", sp, ob, "--json", sp if which == "setup" else ob], capsys)
+    assert code == 2 and "wrote" not in stdout, (stdout, err)
+    assert tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("mask,mode", [(0o022, 0o644), (0o002, 0o664)])
+def test_report_loocv_detect_follow_the_umask(tmp_path, capsys, writer_env, mask, mode):
+    old = os.umask(mask)
+    try:
+        for w in ("report", "loocv", "detect"):
+            code, _, err = run(writer_env[w][0], capsys)
+            assert code == 0, err
+    finally:
+        os.umask(old)
+    cal, out = writer_env["report"][1], writer_env["loocv"][1]
+    files = [p for p in cal.iterdir() if p.name != "calibration.json"] + [*out.iterdir()]
+    assert len(files) == 3 + 6 + 2  # report.md/json/html + 6 plots; loocv.json, obs.json
+    got = {p.name: oct(stat.S_IMODE(p.stat().st_mode)) for p in files}
+    assert set(got.values()) == {oct(mode)}, got
+    assert oct(stat.S_IMODE(out.stat().st_mode)) == oct(0o777 & ~mask)
+
+
+@pytest.mark.parametrize("case", ["check-missing-input", "synth-unknown-rig", "export-bad-setup",
+                                  "detect-bad-board", "loocv-missing-input"])
+def test_no_new_folder_left_on_refusal(tmp_path, capsys, case):
+    """A refused command leaves no new (empty) output folder, whatever the output."""
+    new = tmp_path / "a" / "new"
+    cal = tmp_path / "cal"
+    argv = {
+        "check-missing-input": ["check", SP, DATA / "missing.json", "--json", new / "c.json"],
+        "synth-unknown-rig": ["synth", "nosuch", "-o", new],
+        "export-bad-setup": ["export", cal, "--format", "opencv", "-o", new / "cv.yaml",
+                             "--setup", tmp_path / "missing.yaml"],
+        "detect-bad-board": ["detect", SP, tmp_path, "-o", new / "obs.json", "--board",
+                             "chessboard:1x1:0.1"],
+        "loocv-missing-input": ["loocv", SP, DATA / "missing.json", "-o", new],
+    }[case]
+    if case == "export-bad-setup":
+        cal.mkdir()
+        (cal / "calibration.json").write_text("{}")
+    code, _, err = run(argv, capsys)
+    assert code == 2, err
+    assert not (tmp_path / "a").exists()

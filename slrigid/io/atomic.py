@@ -268,7 +268,11 @@ def write_outputs(outputs: Sequence[Output], *, replace: bool = True,
             _make_dirs(out.path.parent, created_dirs)
         for out in outputs:
             current = out.path
-            tmp = _reserve(out.path)
+            try:
+                tmp = _reserve(out.path)
+            except FileNotFoundError:  # a concurrent run took back a folder it had made
+                _make_dirs(out.path.parent, created_dirs)
+                tmp = _reserve(out.path)
             staged.append((out, tmp))
             out.produce(tmp)
             if os.stat(tmp).st_size == 0:
