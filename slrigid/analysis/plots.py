@@ -1,8 +1,8 @@
 """analysis layer: PNG plots of the report (matplotlib, Agg backend: no display needed).
 
-Each plot function writes one PNG to ``path`` (a file name or a binary stream) (always PNG, whatever the name: the report
-hands it the temporary file of ``io.atomic.write_outputs``) and frees its figure even when
-the write fails."""
+Each plot function writes one PNG to ``path``, a file name or a binary stream (always PNG,
+whatever the name: the report draws into memory, then ``io.atomic.write_outputs`` writes
+the bytes), and frees its figure even when the write fails."""
 
 from __future__ import annotations
 

@@ -210,7 +210,7 @@ def write_report(result, outdir, sigma: float | None = None, grid: int = 32, *,
                 for i, m in enumerate(maps)
             }
             pts, e = res[cam.name]
-            draw: dict[str, Callable[[Path], object]] = {
+            draw: dict[str, Callable[[io.BytesIO], object]] = {
                 "residuals": partial(residual_plot, cam, pts, e),
                 "histogram": partial(histogram_plot, cam, e, unc.sigma),
                 "uncertainty": partial(uncertainty_plot, cam, maps, pts, result.setup.unit),

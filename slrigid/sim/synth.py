@@ -742,7 +742,7 @@ def write_rig(name: str, outdir, *, seed: int = 0, noise_px: float = 0.0, overwr
     out = Path(outdir)
     if out.exists() and not out.is_dir():
         raise InputError(f"synth: {out} exists and is not a folder")
-    existing = [f for f in _FILES if (out / f).exists()]
+    existing = [f for f in _FILES if (out / f).exists() or (out / f).is_symlink()]
     if existing and not overwrite:
         raise InputError(f"synth: {out}: {', '.join(existing)} already exist(s); "
                          "pass overwrite=True (--force) to replace")
