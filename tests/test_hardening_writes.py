@@ -838,3 +838,53 @@ def test_no_new_folder_left_on_refusal(tmp_path, capsys, case):
     code, _, err = run(argv, capsys)
     assert code == 2, err
     assert not (tmp_path / "a").exists()
+
+
+def test_export_opencv_library_error_is_a_clean_exit_2(calibrated, tmp_path, capsys, monkeypatch):
+    """cv2.FileStorage raising its own error (cv2.error, not an OSError) while writing: exit 2
+    naming the file, no traceback, the old file byte-identical, no temporary file."""
+    import cv2
+
+    out = copy_cal(calibrated, tmp_path / "out")
+    assert run(["export", out, "--format", "opencv"], capsys)[0] == 0
+    good = (out / "opencv.yaml").read_bytes()
+    real = cv2.FileStorage
+
+    class Failing:
+        def __init__(self, path, flags, *a):
+            self.fs = real(path, flags, *a)
+
+        def write(self, *a):
+            raise cv2.error("OpenCV(4) persistence.cpp: Failed to write (no space left?)")
+
+        def __getattr__(self, name):
+            return getattr(self.fs, name)
+
+    monkeypatch.setattr(cv2, "FileStorage", lambda p, f, *a: Failing(p, f, *a)
+                        if f & cv2.FILE_STORAGE_WRITE else real(p, f, *a))
+    code, stdout, err = run(["export", out, "--format", "opencv", "--force"], capsys)
+    assert code == 2 and "opencv.yaml" in err and "cannot write" in err, err
+    assert "wrote" not in stdout
+    assert (out / "opencv.yaml").read_bytes() == good
+    assert leftovers(out) == []
+
+
+def test_write_outputs_produce_errors(tmp_path):
+    """A library error from produce is a WriteError; an InputError passes through as it is;
+    both leave nothing behind."""
+    from slrigid.errors import InputError
+    from slrigid.io.atomic import WriteError, write_atomic
+
+    def lib_error(tmp):
+        Path(tmp).write_bytes(b"half")
+        raise RuntimeError("backend failed")
+
+    def input_error(tmp):
+        raise InputError("camera 'x': no such model")
+
+    with pytest.raises(WriteError, match=r"f\.bin: cannot write: RuntimeError: backend failed"):
+        write_atomic(tmp_path / "sub" / "f.bin", lib_error)
+    with pytest.raises(InputError, match="no such model") as info:
+        write_atomic(tmp_path / "sub" / "f.bin", input_error)
+    assert not isinstance(info.value, WriteError)
+    assert os.listdir(tmp_path) == []

@@ -5,7 +5,9 @@ Every file slrigid writes goes through :func:`write_outputs` (one file: :func:`w
 
 1. a temporary file ``.NAME.PID.HEX.tmp`` is created exclusively in the file's folder, with
    mode ``0666 & ~umask`` (as every Unix tool does);
-2. the writer's ``produce(tmp)`` fills it (text, ``cv2.FileStorage``, ``savefig``, ...);
+2. the writer's ``produce(tmp)`` fills it (text, ``cv2.FileStorage``, ``savefig``, ...); an
+   error it raises (an ``OSError`` or a library's own, such as ``cv2.error``) becomes a
+   :class:`WriteError` naming the file; an :class:`InputError` passes through as it is;
 3. it is checked: not empty and ``verify(tmp)`` (the bytes read back for text, ``json.loads``
    for JSON, the PNG signature and end chunk for plots, ``cv2.FileStorage`` for OpenCV YAML),
    because some writers fail silently on a full disk;
@@ -274,7 +276,12 @@ def write_outputs(outputs: Sequence[Output], *, replace: bool = True,
                 _make_dirs(out.path.parent, created_dirs)
                 tmp = _reserve(out.path)
             staged.append((out, tmp))
-            out.produce(tmp)
+            try:
+                out.produce(tmp)
+            except (OSError, InputError):
+                raise
+            except Exception as e:  # noqa: BLE001 (a library's own error: cv2.error, ...)
+                raise _Unwritten(f"{type(e).__name__}: {e}".strip()) from None
             if os.stat(tmp).st_size == 0:
                 raise _Unverified("the written file is empty")
             if out.verify is not None:
@@ -319,6 +326,8 @@ def write_outputs(outputs: Sequence[Output], *, replace: bool = True,
         for d in reversed(created_dirs):
             with contextlib.suppress(OSError):
                 d.rmdir()  # only if empty: another run may have written there meanwhile
+        if isinstance(exc, _Unwritten):
+            raise WriteError(f"{current}: cannot write: {exc}; nothing was changed") from None
         if isinstance(exc, _Unverified):
             raise WriteError(f"{current}: the written file did not read back ({exc}; a full "
                              "disk?); nothing was changed") from None
@@ -335,6 +344,10 @@ def write_outputs(outputs: Sequence[Output], *, replace: bool = True,
 
 class _Unverified(Exception):
     """A produced file that is empty or did not pass its check."""
+
+
+class _Unwritten(Exception):
+    """``produce`` failed with an error of its library (not an OSError)."""
 
 
 def write_atomic(path: str | os.PathLike, produce: Produce, verify: Verify | None = None, *,
