@@ -888,3 +888,69 @@ def test_write_outputs_produce_errors(tmp_path):
         write_atomic(tmp_path / "sub" / "f.bin", input_error)
     assert not isinstance(info.value, WriteError)
     assert os.listdir(tmp_path) == []
+
+
+def _run_capped(argv, cwd: Path, cap: int = 256):
+    """The real CLI in a child process whose files cannot grow past ``cap`` bytes
+    (RLIMIT_FSIZE, SIGXFSZ ignored: a write past it fails with EFBIG, as on a full disk;
+    cv2.FileStorage and savefig then fail the way they do there, not as a test double)."""
+    import resource
+    import signal
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (cap, cap))
+
+    env = dict(os.environ, PYTHONPATH=str(SRC) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               OPENBLAS_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
+    cmd = [sys.executable, "-c", "import sys; from slrigid.cli import main; sys.exit(main())",
+           *map(str, argv)]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=cwd,
+                       preexec_fn=limit, timeout=600)
+    return p.returncode, p.stdout, p.stderr
+
+
+@pytest.mark.parametrize("fmt,name", [("opencv", "opencv.yaml"), ("kalibr", "camchain.yaml"),
+                                      ("json", "cameras.json")])
+def test_export_force_on_a_real_full_disk_keeps_the_good_file(calibrated, tmp_path, capsys,
+                                                              fmt, name):
+    """The issue's case, with a real write failure (file size limit) instead of a mock:
+    `export --force` must not replace a good file with a short one and say "wrote"."""
+    out = copy_cal(calibrated, tmp_path / "out")
+    assert run(["export", out, "--format", fmt], capsys)[0] == 0
+    good = (out / name).read_bytes()
+    assert len(good) > 256
+    code, stdout, err = _run_capped(["export", out, "--format", fmt, "--force"], tmp_path)
+    assert code == 2 and name in err and "Traceback" not in err, (code, stdout, err)
+    assert "wrote" not in stdout
+    assert (out / name).read_bytes() == good
+    assert leftovers(out) == []
+
+
+def test_compare_and_report_on_a_real_full_disk(calibrated, tmp_path, capsys):
+    """compare into a new OUTDIR and report --force over an old report, files capped at
+    256 bytes: compare leaves no folder (a rerun works), report keeps the old set whole."""
+    code, stdout, err = _run_capped(_compare(tmp_path / "cmp"), tmp_path)
+    assert code == 2 and "compare." in err and "Traceback" not in err, (code, stdout, err)
+    assert not (tmp_path / "cmp").exists()
+    out = copy_cal(calibrated, tmp_path / "out")
+    assert run(["report", out], capsys)[0] == 0
+    old = tree(out)
+    code, stdout, err = _run_capped(["report", out, "--force"], tmp_path)
+    assert code == 2 and "report" in err and "Traceback" not in err, (code, stdout, err)
+    assert tree(out) == old
+    assert leftovers(out) == []
+
+
+@pytest.mark.parametrize("writer", ["calibrate", "check-json", "loocv", "synth", "detect"])
+def test_other_writers_force_on_a_real_full_disk_keep_the_old_files(tmp_path, capsys,
+                                                                     writer_env, writer):
+    argv, where = writer_env[writer]
+    code, _, err = run(argv, capsys)
+    assert code == 0, err
+    old = tree(where)
+    code, stdout, err = _run_capped([*argv, "--force"], tmp_path / "work")
+    assert code == 2 and "Traceback" not in err and "wrote" not in stdout, (code, stdout, err)
+    assert str(where) in err
+    assert tree(where) == old
+    assert leftovers(where) == []

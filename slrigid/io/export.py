@@ -306,7 +306,10 @@ def opencv_output(ex: Export, path: Path) -> Output:
     def verify(tmp: Path) -> None:
         import cv2
 
-        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
+        try:
+            fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
+        except Exception:  # noqa: BLE001 (cv2.error, or SystemError from the binding)
+            raise ValueError("cv2.FileStorage cannot parse it") from None
         try:
             if not fs.isOpened() or fs.getNode("format").string() != "slrigid-export-opencv/1":
                 raise ValueError("cv2.FileStorage does not read it back")
