@@ -477,6 +477,7 @@ def test_two_real_calibrate_runs_into_one_new_outdir(tmp_path):
     assert sum("wrote" in r[1] for r in results) == 1
     loser = next(r for r in results if r[0] == 2)
     assert "Traceback" not in loser[2] and "calibration.json" in loser[2]
+    assert "--force" in loser[2]  # "appeared while this command was running" or "already holds"
     assert json.loads((out / "calibration.json").read_text())["format"] == "slrigid-calibration/1"
     assert leftovers(out) == []
 
