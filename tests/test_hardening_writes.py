@@ -955,3 +955,12 @@ def test_other_writers_force_on_a_real_full_disk_keep_the_old_files(tmp_path, ca
     assert str(where) in err
     assert tree(where) == old
     assert leftovers(where) == []
+
+
+def test_a_long_output_name_still_fits_its_temporary_name(tmp_path, capsys):
+    """A 250-byte file name (NAME_MAX is 255): the temporary name beside it must fit too."""
+    target = tmp_path / ("c" * 245 + ".json")
+    code, _, err = run(["check", SP, OB, "--json", target], capsys)
+    assert code == 0, err
+    assert json.loads(target.read_text())["ok"] is True
+    assert os.listdir(tmp_path) == [target.name]

@@ -167,8 +167,14 @@ def check_outputs(paths: Iterable[str | os.PathLike], replace: bool,
 
 
 # ----------------------------------------------------------------------------- writing
+_TMP_NAME_MAX = 200  # bytes of the final name kept in a temporary name (NAME_MAX is 255)
+
+
 def _tmp_name(path: Path, kind: str) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.{kind}")
+    name = path.name
+    while len(os.fsencode(name)) > _TMP_NAME_MAX:  # the .PID.HEX.tmp must still fit
+        name = name[:-8]
+    return path.with_name(f".{name}.{os.getpid()}.{secrets.token_hex(4)}.{kind}")
 
 
 def _reserve(path: Path) -> Path:
