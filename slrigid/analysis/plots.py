@@ -1,8 +1,13 @@
-"""analysis layer: PNG plots of the report (matplotlib, Agg backend: no display needed)."""
+"""analysis layer: PNG plots of the report (matplotlib, Agg backend: no display needed).
+
+Each plot function writes one PNG to ``path``, a file name or a binary stream (always PNG,
+whatever the name: the report draws into memory, then ``io.atomic.write_outputs`` writes
+the bytes), and frees its figure even when the write fails."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -16,6 +21,13 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path) -> None:
+    try:
+        fig.savefig(path, format="png")
+    finally:
+        plt.close(fig)
+
+
 def _image_axes(ax, cam):
     W, H = cam.image_size
     ax.set_xlim(-0.5, W - 0.5)
@@ -25,7 +37,7 @@ def _image_axes(ax, cam):
     ax.set_ylabel("v [px]")
 
 
-def residual_plot(cam, pts: np.ndarray, e: np.ndarray, path: Path) -> Path:
+def residual_plot(cam, pts: np.ndarray, e: np.ndarray, path: Path | BinaryIO) -> None:
     """Residual vectors (predicted - observed) at the observed corners, scaled up."""
     plt = _plt()
     W, _ = cam.image_size
@@ -40,12 +52,10 @@ def residual_plot(cam, pts: np.ndarray, e: np.ndarray, path: Path) -> Path:
     ax.set_title(f"{cam.name}: residual vectors x{k:.3g} ({len(d)} corners, "
                  f"RMS {rms:.3g} px per point)")
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    _save(plt, fig, path)
 
 
-def histogram_plot(cam, e: np.ndarray, sigma: float, path: Path) -> Path:
+def histogram_plot(cam, e: np.ndarray, sigma: float, path: Path | BinaryIO) -> None:
     """Per-coordinate residuals with the N(0, sigma) density of the noise estimate."""
     plt = _plt()
     x = e.ravel()
@@ -62,12 +72,10 @@ def histogram_plot(cam, e: np.ndarray, sigma: float, path: Path) -> Path:
     ax.set_title(f"{cam.name}: {len(x)} residual coordinates, RMS {np.sqrt(np.mean(x**2)):.3g} px")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    _save(plt, fig, path)
 
 
-def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path) -> Path:
+def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path | BinaryIO) -> None:
     """Projection 1-sigma heat maps (log colour scale, shared) with the observed corners."""
     plt = _plt()
     from matplotlib.colors import LogNorm
@@ -93,6 +101,4 @@ def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path) -> Path:
         ax.set_title(f"{cam.name} {where}: centre {c:.3g} px, max {float(np.max(s)):.3g} px",
                      fontsize=9)
     fig.colorbar(im, ax=axes.tolist(), shrink=0.85, label="projection 1-sigma [px]")
-    fig.savefig(path)
-    plt.close(fig)
-    return Path(path)
+    _save(plt, fig, path)
