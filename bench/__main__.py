@@ -1,11 +1,15 @@
 """One entry point for the benchmarks: ``python -m bench [NAME ...] [options]``.
 
 NAME is ``caliber`` (the shared Caliber datasets), ``opencv`` (stereo rigs side by side with
-OpenCV), ``scaling`` (synthetic rigs, 2 -> 128 cameras, 12 -> 2000 configurations, a gantry
-chain; one subprocess per point), ``loocv-timing`` (``slrigid.loocv`` against one solve), or
-``all`` (the default). Each writes its own ``<!-- section:NAME -->`` of BENCHMARKS.md (the
-other sections are left as they are) and its plot under ``bench/img/``; ``--no-write``
-prints the Markdown instead. ``--quick`` runs a small subset (used by the tests).
+OpenCV), ``scaling`` (synthetic rigs from perturbed truth, LM only: 2 -> 128 cameras, 12 ->
+2000 configurations, a gantry chain; one subprocess per point), ``loocv-timing``
+(``slrigid.loocv`` against one solve), ``scale`` (scaling as a user sees it: no hints, the
+slrigid CLI and API against mrcal's CLI and OpenCV, 25 -> 6400 stereo frames; hours, so not
+part of ``all``; ``--sizes``, ``--six``, ``--timeout``, ``--skip``; bench/scale.py), or
+``all`` (the default: every NAME but ``scale``). Each writes its own
+``<!-- section:NAME -->`` of BENCHMARKS.md (the other sections are left as they are) and its
+plot under ``bench/img/``; ``--no-write`` prints the Markdown instead. ``--quick`` runs a
+small subset (used by the tests).
 """
 
 from __future__ import annotations
@@ -17,7 +21,8 @@ from pathlib import Path
 
 from . import common
 
-NAMES = ("caliber", "opencv", "scaling", "loocv-timing")
+NAMES = ("caliber", "opencv", "scaling", "loocv-timing", "scale")
+ALL = ("caliber", "opencv", "scaling", "loocv-timing")  # scale takes hours: run it by name
 
 
 def _header(m: dict) -> str:
@@ -44,8 +49,20 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="also save the raw figures here")
     ap.add_argument("--from-json", type=Path, default=None,
                     help="re-render sections and plots from figures saved with --json")
+    g = ap.add_argument_group("scale")
+    g.add_argument("--sizes", type=int, nargs="+", default=None,
+                   help="stereo frame counts (default 25 100 400 1600 3200 6400; --quick: 25 100)")
+    g.add_argument("--six", action="store_true", help="also 6 cameras x 1000 frames")
+    g.add_argument("--timeout", type=float, default=900.0,
+                   help="seconds per process before it is killed (default 900)")
+    g.add_argument("--opencv-cap", type=float, default=150.0,
+                   help="no OpenCV above the first size where it took longer (default 150 s)")
+    g.add_argument("--skip", nargs="+", default=[], choices=("api", "cli", "mrcal", "opencv"),
+                   help="tools not to run")
+    g.add_argument("--threads", type=int, default=1,
+                   help="BLAS/OpenMP/OpenCV threads of every tool (default 1)")
     a = ap.parse_args(argv)
-    names = list(NAMES) if "all" in a.names else a.names
+    names = list(ALL) if "all" in a.names else a.names
     bad = [n for n in names if n not in NAMES]
     if bad:
         print(f"python -m bench: unknown benchmark {', '.join(bad)} (known: {', '.join(NAMES)}, "
@@ -53,6 +70,10 @@ def main(argv=None) -> int:
         return 2
     if a.repeats is not None and a.repeats < 1:
         print("python -m bench: --repeats must be at least 1", file=sys.stderr)
+        return 2
+    if (a.sizes and min(a.sizes) < 3) or a.timeout <= 0 or a.threads < 1:
+        print("python -m bench: --sizes must be at least 3 frames, --timeout and --threads "
+              "positive", file=sys.stderr)
         return 2
     saved = None
     if a.from_json:
@@ -86,6 +107,18 @@ def main(argv=None) -> int:
             data = saved[name] if saved else b.run(a.repeats or 3, quick=a.quick)
             raw[name] = data
             sections[name] = b.markdown(data, b.plot(data) if plots else None)
+        elif name == "scale":
+            from . import scale as b
+
+            if saved:
+                data = saved[name]
+            else:
+                sizes = a.sizes or (b.QUICK if a.quick else b.SIZES)
+                data = b.run(sizes, six=a.six, timeout=a.timeout, opencv_cap=a.opencv_cap,
+                             repeats=a.repeats or 1, threads=a.threads, skip=a.skip,
+                             json_path=a.json or b.OUT, machine=m)
+            raw[name] = data
+            sections[name] = b.markdown(data, b.plot(data) if plots else None, m)
         elif name == "loocv-timing":
             from . import loocv_bench as b
 

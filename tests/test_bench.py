@@ -98,3 +98,56 @@ def test_bench_rigs_are_consistent_with_their_truth(which):
     assert r.residuals["all"]["rms_px_per_coordinate"] < 1e-8
     for k, x in truth.items():
         np.testing.assert_allclose(r.values[k], x, atol=1e-7)
+
+
+def test_scale_quick_records_every_tool(tmp_path):
+    """``python -m bench scale`` at 25 frames: every tool's figures are in the JSON, the
+    hints are gone from what the tools read, and the tools that ran reach the same RMS."""
+    import json
+
+    from bench import scale
+
+    out, md = tmp_path / "scale.json", tmp_path / "B.md"
+    p = subprocess.run([sys.executable, "-m", "bench", "scale", "--sizes", "25", "--no-plots",
+                        "--json", str(out), "--out", str(md), "--timeout", "120"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 0, p.stderr
+    data = json.loads(out.read_text())["scale"]
+    (row,) = data["rows"]
+    assert (row["cams"], row["frames"], row["corners"]) == (2, 25, 2 * 25 * 48)
+    t = row["tools"]
+    for tool in ("api", "cli"):  # slrigid always runs
+        for key in ("wall_s", "cpu_s", "maxrss_mb", "rms_px_per_point", "init_s", "lm_s"):
+            assert isinstance(t[tool][key], float) and t[tool][key] > 0, (tool, key)
+    assert t["api"]["uncertainty_s"] > 0 and t["api"]["calibrate_s"] < t["api"]["wall_s"]
+    assert t["cli"]["uncertainty_ok"]
+    if scale.mrcal_command() is None:
+        assert "absent" in t["mrcal"]
+    else:
+        assert t["mrcal"]["final_solve_s"] > 0 and not t["mrcal"]["final_solve_regularized"]
+        assert t["mrcal"]["maxrss_mb"] > 0
+    assert t["opencv"]["rms_px_per_point"] > 0
+    rms = [r["rms_px_per_point"] for r in t.values() if "rms_px_per_point" in r]
+    assert len(rms) >= 3 and row["rms_max_rel_diff"] <= 1e-6
+    assert max(rms) - min(rms) <= 1e-6 * min(rms)
+    text = md.read_text()
+    assert "Scaling as a user sees it" in text and "| 25 | 2400 |" in text
+
+
+def test_scale_strips_hints_and_writes_mrcal_corners(tmp_path):
+    import json
+
+    from bench import scale
+
+    case = scale.make_case(2, 3, tmp_path)
+    obs = json.loads((tmp_path / "observations.json").read_text())
+    assert all("initial" not in c for c in obs["cameras"].values())
+    assert all("initial_pose" not in o for cfg in obs["configurations"]
+               for o in cfg["observations"])
+    rows = (tmp_path / "corners.vnl").read_text().splitlines()
+    assert rows[0] == "# filename x y level" and len(rows) == 1 + case["corners"]
+    first = obs["configurations"][1]["observations"][1]
+    name, u, v, level = rows[1 + 3 * 48 + 1].split()
+    assert name == "frame00001-cam1.png" and level == "0"
+    assert (float(u), float(v)) == tuple(first["image_points"][1])
+    assert first["camera"] == "cam001"
