@@ -391,6 +391,7 @@ def run(sizes=SIZES, six: bool = False, timeout: float = 900.0, opencv_cap: floa
                         and r["wall_s"] > opencv_cap):
                     stopped[tool] = f"over {opencv_cap:g} s at {n_frames} frames"
             row["rms_max_rel_diff"] = rms_spread(row)
+            row["rms_rel_diff_to_api"] = rms_differences(row)
             data["rows"].append(row)
             _save(saved, json_path)
     return data
@@ -415,6 +416,15 @@ def _median_run(rs: list[dict]) -> dict:
     return out
 
 
+def rms_differences(row: dict) -> dict:
+    """Each tool's RMS per point relative to the slrigid API's: ``(tool - api) / api``."""
+    ref = row["tools"]["api"].get("rms_px_per_point")
+    if not isinstance(ref, float):
+        return {}
+    return {t: (r["rms_px_per_point"] - ref) / ref for t, r in row["tools"].items()
+            if t != "api" and isinstance(r.get("rms_px_per_point"), float)}
+
+
 def rms_spread(row: dict) -> float | None:
     """Largest relative difference of RMS per point between the tools that finished."""
     v = [r["rms_px_per_point"] for r in row["tools"].values()
@@ -436,6 +446,12 @@ def seconds(row: dict, tool: str) -> float | None:
     return r.get("wall_s")
 
 
+def cpu_seconds(row: dict, tool: str) -> float | None:
+    """The CPU seconds that go with :func:`seconds`."""
+    r = row["tools"].get(tool, {})
+    return r.get("calibrate_cpu_s") if tool == "api" else r.get("cpu_s")
+
+
 def _stereo(data):
     return [r for r in data["rows"] if r["cams"] == 2]
 
@@ -452,6 +468,8 @@ def ratios(data: dict) -> list[dict]:
             for tool in ("cli", "api"):
                 s = seconds(row, tool)
                 rec[f"{tool}_over_mrcal"] = s / m if s is not None else None
+                c, mc = cpu_seconds(row, tool), cpu_seconds(row, "mrcal")
+                rec[f"{tool}_over_mrcal_cpu"] = c / mc if (c is not None and mc) else None
             mr = t["mrcal"].get("maxrss_mb")
             rec["rss_cli_over_mrcal"] = t["cli"].get("maxrss_mb", math.nan) / mr if mr else None
             rec["rss_api_over_mrcal"] = (t["api"].get("maxrss_calibrate_mb", math.nan) / mr
@@ -486,7 +504,11 @@ def plot(data: dict) -> str | None:
         pts = [(f, seconds(r, tool)) for f, r in zip(n, rows, strict=True)]
         pts = [p for p in pts if p[1]]
         if pts:
-            axs[0].loglog(*zip(*pts, strict=True), style, label=LABEL[tool])
+            line, = axs[0].loglog(*zip(*pts, strict=True), style, label=LABEL[tool])
+            cpu = [(f, cpu_seconds(r, tool)) for f, r in zip(n, rows, strict=True)]
+            cpu = [p for p in cpu if p[1]]
+            if cpu:
+                axs[0].loglog(*zip(*cpu, strict=True), ":", color=line.get_color(), lw=1)
         key = "maxrss_calibrate_mb" if tool == "api" else "maxrss_mb"
         pts = [(f, r["tools"][tool].get(key)) for f, r in zip(n, rows, strict=True)]
         pts = [p for p in pts if p[1] and "killed" not in rows[n.index(p[0])]["tools"][tool]]
@@ -504,16 +526,21 @@ def plot(data: dict) -> str | None:
     pts = [p for p in pts if p[1]]
     if pts:
         axs[1].loglog(*zip(*pts, strict=True), "^--", label="mrcal final plain solve")
-    axs[0].set_ylabel("wall seconds")
+    axs[0].set_ylabel("wall seconds (dotted: CPU)")
     axs[0].set_title("whole job (API: calibrate() only)", fontsize=9)
     axs[1].set_ylabel("wall seconds")
     axs[1].set_title("stages", fontsize=9)
     axs[2].set_ylabel("peak RSS MB")
     axs[2].set_title("peak memory (API: after calibrate())", fontsize=9)
+    from matplotlib.ticker import NullFormatter
+
     for ax in axs:
         ax.set_xlabel("stereo frames")
+        ax.set_xticks(n, [str(f) for f in n])
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.grid(True, which="both", lw=0.3)
         ax.legend(fontsize=7)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
     fig.suptitle("Scaling as a user sees it: synthetic stereo, no hints (python -m bench scale)")
     return savefig(fig, "scale.png")
 
@@ -553,16 +580,43 @@ def markdown(data: dict, img: str | None, machine: dict | None = None) -> str:
            f"Command: `{cmd}` (timeout {data['timeout_s']:g} s per process; "
            f"{data['threads']} BLAS/OpenMP/OpenCV thread(s); "
            f"{'median of ' + str(data['repeats']) + ' runs' if data['repeats'] > 1 else 'one run'}"
-           " per figure). "
-           + __doc__.split("\n\n")[2].replace("\n", " ") + " " +
-           __doc__.split("\n\n")[3].replace("\n", " ")]
+           " per figure; the raw figures in `bench/out/scale.json`, re-rendered with "
+           "`python -m bench scale --from-json bench/out/scale.json`).", "",
+           "Data: a synthetic stereo rig per size N (`bench.rigs.rigid_rig(2, N)`, seed "
+           f"{data['seed']}: 1280 x 960 imagers, f about 1000 px, mild distortion, an 8 x 6 "
+           f"board of 25 mm squares seen whole in every frame, {data['noise_px']:g} px noise) "
+           "written as setup.yaml + observations.json with every hint removed (no `initial` "
+           "intrinsics, no `initial_pose`: each tool starts from the corners alone), and the "
+           "same corners as mrcal's `corners.vnl`. For each N the tools run one after the "
+           "other (alternating, so they share the machine's load), each in its own process "
+           "timed by `os.wait4` (wall, user + sys CPU, `ru_maxrss`):", "",
+           "- **slrigid CLI**: `python -m slrigid.cli calibrate setup.yaml observations.json "
+           "-o OUT`, the main job (calibration.json with its uncertainty block);",
+           "- **slrigid API**: a process running `slrigid.calibrate(setup, obs)` (no "
+           "uncertainty), then `uncertainty_of(res).to_dict()`, each timed in the process;",
+           f"- **mrcal CLI**: `mrcal-calibrate-cameras --corners-cache corners.vnl --lensmodel "
+           f"{data['lensmodel']} --focal 1000 --object-spacing 0.025 --object-width-n 8 "
+           "--object-height-n 6 --imagersize 1280 960 --skip-regularization "
+           "--skip-outlier-rejection --skip-calobject-warp-solve 'frame*-cam0.png' "
+           "'frame*-cam1.png'`: plain least squares on the same model (fx, fy, cx, cy, k1, k2, "
+           "p1, p2; slrigid's Cal3DS2 with skew fixed) and a flat board; it seeds, runs several "
+           "solves and its own uncertainty step (valid-intrinsics region). It is started by "
+           "its own interpreter (Debian's python3) through a shim of a few lines that times "
+           "each `mrcal.optimize` call inside the CLI and changes nothing else; the last call "
+           "is its final plain solve;",
+           "- **OpenCV**: `calibrateCamera` x 2 + `stereoCalibrate` (`bench.opencv_stereo`), "
+           f"not run above the first N where it took more than {data['opencv_cap_s']:g} s, nor "
+           "on the 6-camera rig (no joint multi-camera solve in OpenCV).", "",
+           "A process over the timeout is killed (`> cap (killed)`) and that tool is not run at "
+           "larger N."]
     if partial:
-        note = (f"**Partial run: N = {', '.join(map(str, sizes))} only"
-                + ("" if data.get("six") else ", no 6-camera rig") + "; full run pending.**")
-        if load:
-            note += (f" Measured on a shared machine (load average {load[0]:.1f} at the start on "
-                     f"{machine.get('cores', '?')} cores): wall times are noisy, CPU seconds "
-                     "steadier.")
+        busy = bool(load) and load[0] >= 1.0
+        note = ("**(" + ("measured on a shared machine, " if busy else "")
+                + f"N <= {max(sizes) if sizes else 0}"
+                + ("" if data.get("six") else ", no 6-camera rig") + "; full run pending)**")
+        if busy:
+            note += (f" Load average {load[0]:.1f} at the start on {machine.get('cores', '?')} "
+                     "cores: wall times stretch, CPU seconds are the steadier figures.")
         out += ["", note]
     out += ["", "How to read it: *slrigid API s* is the in-process `slrigid.calibrate()` call "
             "(initialisation + LM + checks, no uncertainty); the other columns are the whole "
@@ -572,12 +626,12 @@ def markdown(data: dict, img: str | None, machine: dict | None = None) -> str:
             "`['seconds_lm']`, and `uncertainty_of(res).to_dict()`); *mrcal final* is mrcal's "
             "last `mrcal.optimize` call inside its CLI (the plain, unregularised solve from "
             "its regularised optimum). Peak MB is `ru_maxrss` of the process (the API's after "
-            "`calibrate()`, before the uncertainty). *RMS* is the RMS per point of the "
-            "slrigid API, and the largest relative difference between the tools that "
-            "finished.", "",
+            "`calibrate()`, before the uncertainty). *RMS* is the slrigid API's RMS per point "
+            "and, in brackets, each other tool's relative difference to it (a sanity check: "
+            "same corners, same model, so the same optimum).", "",
             "| frames | corners | slrigid API s | slrigid CLI s | mrcal CLI s | OpenCV s |"
             " peak MB API / CLI / mrcal / OpenCV | init / LM / unc. s | mrcal final s |"
-            " RMS/point px (spread) |",
+            " RMS/point px (rel. diff CLI / mrcal / OpenCV) |",
             "|---|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         t = row["tools"]
@@ -586,8 +640,8 @@ def markdown(data: dict, img: str | None, machine: dict | None = None) -> str:
         stages = ("–" if "calibrate_s" not in a else
                   f"{a['init_s']:.2f} / {a['lm_s']:.2f} / {a['uncertainty_s']:.2f}")
         rms = _f(a.get("rms_px_per_point"), "{:.6f}")
-        if row.get("rms_max_rel_diff") is not None:
-            rms += f" ({row['rms_max_rel_diff']:.1e})"
+        d = row.get("rms_rel_diff_to_api", {})
+        rms += " (" + " / ".join(_f(d.get(t), "{:.0e}") for t in ("cli", "mrcal", "opencv")) + ")"
         out.append(
             f"| {frames} | {row['corners']} | {_cell(a, a.get('calibrate_s'), a.get('calibrate_cpu_s'))}"
             f" | {_cell(c, c.get('wall_s'), c.get('cpu_s'))}"
@@ -598,12 +652,13 @@ def markdown(data: dict, img: str | None, machine: dict | None = None) -> str:
     out += ["", "Ratios (wall; acceptance of issue 16: CLI / mrcal <= 1 and API / mrcal <= 0.5 at "
             "every N, peak RSS <= mrcal's at N >= 1600, LM <= 3x mrcal's final plain solve at "
             "3200 frames; 6 cameras: CLI / mrcal <= 0.5):", "",
-            "| frames | CLI / mrcal | API / mrcal | peak RSS CLI / mrcal | peak RSS API / mrcal |"
-            " LM / mrcal final solve |", "|---|---|---|---|---|---|"]
+            "| frames | CLI / mrcal (CPU) | API / mrcal (CPU) | peak RSS CLI / mrcal |"
+            " peak RSS API / mrcal | LM / mrcal final solve |", "|---|---|---|---|---|---|"]
     for rec in ratios(data):
         frames = str(rec["frames"]) + ("" if rec["cams"] == 2 else f" ({rec['cams']} cams)")
-        out.append(f"| {frames} | {_f(rec.get('cli_over_mrcal'))} | "
-                   f"{_f(rec.get('api_over_mrcal'))} | {_f(rec.get('rss_cli_over_mrcal'))} | "
+        out.append(f"| {frames} | {_f(rec.get('cli_over_mrcal'))} "
+                   f"({_f(rec.get('cli_over_mrcal_cpu'))}) | {_f(rec.get('api_over_mrcal'))} "
+                   f"({_f(rec.get('api_over_mrcal_cpu'))}) | {_f(rec.get('rss_cli_over_mrcal'))} | "
                    f"{_f(rec.get('rss_api_over_mrcal'))} | {_f(rec.get('lm_over_mrcal_final'))} |")
     st = _stereo(data)
     parts = []

@@ -174,7 +174,11 @@ def plot(data) -> str:
 
 
 def markdown(data, img) -> str:
-    out = ["## Scaling on synthetic rigs", "",
+    out = ["## LM only, from perturbed truth: scaling on synthetic rigs (python -m bench scaling)",
+           "", "What this is: the solve alone, started from the truth perturbed, without "
+           "initialisation or uncertainty. The whole job as a user runs it (no hints, CLI "
+           "with uncertainty, against mrcal and OpenCV) is the section \"Scaling as a user "
+           "sees it\" (`python -m bench scale`).", "",
            f"Command: `python -m bench scaling --repeats {data['repeats']}` (one subprocess per "
            "point, so that `ru_maxrss` is that solve's peak resident memory: tracemalloc does "
            "not see GTSAM's C++ allocations; the 128 x 100 point and the 2000-configuration "

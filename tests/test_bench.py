@@ -151,3 +151,17 @@ def test_scale_strips_hints_and_writes_mrcal_corners(tmp_path):
     assert name == "frame00001-cam1.png" and level == "0"
     assert (float(u), float(v)) == tuple(first["image_points"][1])
     assert first["camera"] == "cam001"
+
+
+def test_scale_measure_kills_past_the_cap_and_reports_failures(tmp_path):
+    import os
+
+    from bench.scale import measure
+
+    env = dict(os.environ)
+    r = measure([sys.executable, "-c", "import time; time.sleep(60)"], tmp_path, env, 0.5,
+                tmp_path / "a.log")
+    assert r["killed"] == "> 0.5 s (killed)" and r["wall_s"] < 30
+    r = measure([sys.executable, "-c", "import sys; print('bad input'); sys.exit(2)"], tmp_path,
+                env, 60, tmp_path / "b.log")
+    assert "killed" not in r and r["error"] == "exit 2: bad input" and r["maxrss_mb"] > 0
