@@ -145,6 +145,10 @@ def measure(cmd: list[str], cwd: Path, env: dict, timeout: float, log: Path) -> 
         timer.start()
         try:
             _, status, ru = os.wait4(p.pid, 0)
+        except BaseException:  # e.g. Ctrl-C: the child is in its own session, end it too
+            kill()
+            os.wait4(p.pid, 0)
+            raise
         finally:
             timer.cancel()
         wall = time.perf_counter() - t0
