@@ -201,7 +201,9 @@ def test_so3_log_matches_its_twin_and_gtsam(rng):
     R = poses(rng)[:, :3, :3]
     w = so3_log_stack(R)
     for Ri, wi in zip(R, w, strict=True):
-        assert np.allclose(wi, ref_so3_log(Ri), rtol=0, atol=1e-15)
+        # numpy's vectorised arccos / sin and libm's (math) may differ by a few ulps
+        # (measured: 2.2e-15 at |w| = 3.13 with numpy 2.4.6)
+        assert np.allclose(wi, ref_so3_log(Ri), rtol=0, atol=1e-14)
         th = np.linalg.norm(wi)
         # the half-turn branch reads the axis off R + I, which holds sin(th) [a]x too: its
         # error is of the order of pi - th (GTSAM's is not)

@@ -98,7 +98,9 @@ def test_schur_equals_gtsam_marginals_on_a_calibration(rig):
     C_marg = u.cov(keys)[np.ix_(keep, keep)]
     C_schur = u.schur().cov(cols[keep])
     d = np.sqrt(np.maximum(np.diag(C_marg), 1e-300))
-    np.testing.assert_allclose(C_schur / np.outer(d, d), C_marg / np.outer(d, d), atol=1e-7)
+    # correlations: two factorisations of one Hessian, each rounding by its condition
+    # (measured: 2.8e-7 on the stereo pair with numpy 2.4.6 / scipy 1.17.1 / gtsam 4.3.0)
+    np.testing.assert_allclose(C_schur / np.outer(d, d), C_marg / np.outer(d, d), atol=1e-6)
     # one block per configuration with variables of its own (the gantry has none: every
     # joint is read; the stereo pair's board is casual: one pose per configuration)
     per_config = {v.config for v in res.problem.variables if v.config is not None}
