@@ -1,19 +1,47 @@
 """cli layer: the ``slrigid`` command line.
 
 Exit codes: 0 success; 1 the solve failed (did not converge, diverged, non-finite);
-2 bad input (malformed file, inconsistent setup, undetermined problem, bad option).
+2 bad input (malformed file, inconsistent setup, undetermined problem, bad option, not
+enough memory); 130 interrupted (Ctrl-C, at any moment: one line, no traceback); 141 the
+reader of the output went away (``slrigid ... | head -1``: no message).
 """
 
 from __future__ import annotations
 
-import argparse
 import os
+import signal
 import sys
-from pathlib import Path
 
-from .errors import InputError, SlrigidError, SolveError
-from .io.atomic import check_outputs, json_output, text_output, write_outputs
-from .io.atomic import write_json_atomic as write_json_atomic  # re-exported (tests, scripts)
+
+def _interrupted(signum, frame) -> None:  # pragma: no cover - runs in a subprocess
+    """SIGINT while the program starts or ends (modules loading, interpreter exit): there
+    is nothing to clean up yet, so one line and exit 130, without a traceback."""
+    try:
+        os.write(2, b"slrigid: interrupted\n")
+    finally:
+        os._exit(130)
+
+
+def _quiet_interrupts() -> None:
+    try:
+        signal.signal(signal.SIGINT, _interrupted)
+    except ValueError:  # pragma: no cover - not the main thread
+        pass
+
+
+# `python -m slrigid.cli` or the `slrigid` script: quiet from here on (imports included);
+# main() raises KeyboardInterrupt while a command runs, so that its writers clean up
+if __name__ == "__main__" or os.path.basename(sys.argv[0] if sys.argv else "") in (
+        "slrigid", "slrigid.exe"):
+    _quiet_interrupts()
+
+import argparse  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from .errors import InputError, SlrigidError, SolveError  # noqa: E402
+from .io.atomic import check_outputs, json_output, text_output, write_outputs  # noqa: E402
+from .io.atomic import write_json_atomic as write_json_atomic  # noqa: E402  (re-exported)
+from .model.limits import describe_limit  # noqa: E402
 
 
 def prepare_outdir(outdir: str, files: list[str], force: bool, inputs=()) -> Path:
@@ -242,11 +270,53 @@ def _positive_int(text: str) -> int:
     return n
 
 
+def _say(text: str) -> None:
+    """One line on stderr; a closed stderr is not an error of its own."""
+    try:
+        print(text, file=sys.stderr)
+    except (OSError, ValueError):
+        pass
+
+
+def _stdout_to_devnull() -> None:
+    """After a broken pipe: point stdout at /dev/null, so that the flush of what is still
+    buffered (at exit) does not fail again."""
+    try:
+        fd = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(fd, sys.stdout.fileno())
+        finally:
+            os.close(fd)
+    except (OSError, ValueError, AttributeError):  # no real stdout (captured in tests)
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line ``argv`` (default ``sys.argv[1:]``, the program); the exit code."""
+    program = argv is None
+    try:
+        if program:  # a KeyboardInterrupt, caught below, while the command runs
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+        code = _main(argv)
+        sys.stdout.flush()  # a broken pipe shows here when stdout is a pipe (buffered)
+        return code
+    except BrokenPipeError:  # output piped into `head` and the like: end quietly
+        _stdout_to_devnull()
+        return 141  # 128 + SIGPIPE, as a Unix tool killed by the broken pipe
+    except KeyboardInterrupt:
+        if program:
+            _quiet_interrupts()  # a second Ctrl-C while this is printed
+        _say("slrigid: interrupted")
+        return 130
+    finally:
+        if program:
+            _quiet_interrupts()  # a Ctrl-C during the interpreter's exit
+
+
+def _main(argv: list[str] | None) -> int:
     for a in sys.argv[1:] if argv is None else argv:
         if "\0" in str(a):  # the OS cannot take such a path; refuse before argparse
-            print(f"slrigid: error: argument {str(a)!r}: a NUL character is not allowed",
-                  file=sys.stderr)
+            _say(f"slrigid: error: argument {str(a)!r}: a NUL character is not allowed")
             return 2
     parser = build_parser()
     try:
@@ -256,24 +326,21 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except SolveError as e:
-        print(f"slrigid: solve failed: {e}", file=sys.stderr)
+        _say(f"slrigid: solve failed: {e}")
         return 1
     except (InputError, SlrigidError) as e:
-        print(f"slrigid: error: {e}", file=sys.stderr)
+        _say(f"slrigid: error: {e}")
         return 2
+    except BrokenPipeError:
+        raise  # not a write error of ours: main() ends quietly
     except OSError as e:  # an output folder that cannot be made or written (bad -o, disk full)
         where = f"{e.filename}: " if e.filename else ""
-        print(f"slrigid: error: {where}cannot write: {e.strerror or e}", file=sys.stderr)
+        _say(f"slrigid: error: {where}cannot write: {e.strerror or e}")
         return 2
-    except KeyboardInterrupt:
-        print("slrigid: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # output piped into `head` and the like
-        try:
-            sys.stdout = open(os.devnull, "w")  # silence the flush at exit
-        except OSError:
-            pass
-        return 0
+    except MemoryError:
+        _say(f"slrigid: error: out of memory ({describe_limit()}); the problem is too large for "
+             "the memory this process may use (a smaller problem, or a higher limit)")
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -16,6 +16,9 @@ Safety rules of the readers:
 - YAML is read by a ``yaml.SafeLoader`` subclass that rejects duplicate mapping keys, merge
   keys (``<<``) and *every* anchor or alias (``&a``, ``*a``). The setup format never needs
   them, and refusing them outright rules out alias-expansion ("billion laughs") bombs.
+  Numbers such as ``1e-3``, ``1E5`` and ``.5e2`` (text in YAML 1.1) are read as numbers.
+- A file is read with a buffer of its own size (``fstat``; chunks for a pipe), never one of
+  the size limit.
 - JSON is read by :func:`json.loads` with duplicate keys and ``NaN``/``Infinity`` rejected.
 - Numbers must be real numbers: booleans, strings and non-finite values are refused.
 
@@ -428,13 +431,13 @@ def _read_text(path: str | os.PathLike, cap: int) -> tuple[str, str]:
     if "\0" in file:
         raise ConfigError(file, "", "cannot read the file: the path contains a NUL character")
     try:
-        with open(path, "rb") as fh:
+        with open(path, "rb", buffering=0) as fh:
             size = os.fstat(fh.fileno()).st_size
             if size > cap:
                 raise ConfigError(file, "", f"file is {size} bytes, larger than the limit of "
                                             f"{cap} bytes; refusing to read it")
             check_file_memory(file, size)
-            raw = fh.read(cap + 1)
+            raw = _read_upto(fh, size, cap)
     except FileNotFoundError:
         raise ConfigError(file, "", "cannot read the file: no such file") from None
     except IsADirectoryError:
@@ -449,6 +452,31 @@ def _read_text(path: str | os.PathLike, cap: int) -> tuple[str, str]:
         raise ConfigError(file, "", f"expected UTF-8 text, got an invalid byte at offset "
                                     f"{e.start} ({e.reason})") from None
     return file, text.removeprefix("\ufeff")
+
+
+#: Reads of a file of unknown size (a pipe, /dev/stdin) go in chunks of this many bytes.
+_READ_CHUNK = 2**20
+
+
+def _read_upto(fh, size: int, cap: int) -> bytes:
+    """The bytes of an open unbuffered file, at most ``cap + 1`` (one more tells "too large").
+
+    The buffer is never larger than what is there: ``size`` (from ``fstat``; 0 for a pipe)
+    plus one byte in the first read, then chunks of :data:`_READ_CHUNK` (a file that grew
+    or has no size), so a 100 kB file costs 100 kB, not a buffer of ``cap`` (1 GiB)."""
+    chunks: list[bytes] = []
+    total = 0
+    want = min(size + 1, cap + 1) if size > 0 else min(_READ_CHUNK, cap + 1)
+    while total <= cap:
+        b = fh.read(want)
+        if not b:
+            break
+        chunks.append(b)
+        total += len(b)
+        want = min(_READ_CHUNK, cap + 1 - total)
+        if want <= 0:
+            break
+    return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
 
 def _write_text(text: str, path: str | os.PathLike, replace: bool = True) -> None:
@@ -536,6 +564,14 @@ class _StrictLoader(yaml.SafeLoader):
                                       "each key may appear only once in a mapping")
                 seen[key] = line
         return super().construct_mapping(node, deep=deep)
+
+
+# YAML 1.1 (PyYAML) reads a float only with a dot and a signed exponent: ``1e-3``, ``1E5``,
+# ``1.5e3``, ``.5e2`` and ``-.5`` stay text there. Read them as the numbers YAML 1.2 (and
+# JSON, and every user) means. Plain integers stay integers: a dot or an exponent is needed.
+_FLOAT_1_2 = re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*\.[0-9_]*|\.[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)?
+                            |[-+]?[0-9][0-9_]*[eE][-+]?[0-9]+)$""", re.X)
+_StrictLoader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT_1_2, list("-+0123456789."))
 
 
 class _Dumper(yaml.SafeDumper):

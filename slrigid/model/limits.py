@@ -15,11 +15,21 @@ observations, variables), without building anything:
 - the observations themselves: ``8 x 5 N`` bytes, and a fixed ~300 MB for Python, numpy,
   GTSAM.
 
-:func:`check_memory` compares the estimate with the memory available (``MemAvailable`` of
-``/proc/meminfo``, else the physical memory), or with the limit set by the environment
-variable :data:`ENV` (bytes, or with a suffix ``K``, ``M``, ``G``, ``T``; ``0`` or ``off``
-turns the check off), and raises :class:`MemoryLimitError` (an InputError: exit 2) with the
-estimate when it does not fit. :func:`check_file_memory` does the same for reading an input
+:func:`check_memory` compares the estimate with the smallest of the limits on this process
+(:func:`memory_limit`):
+
+- the memory available (``MemAvailable`` of ``/proc/meminfo``, else the physical memory);
+- the address space left under ``RLIMIT_AS`` (``ulimit -v``): the soft limit minus the
+  address space already mapped (``/proc/self/statm``);
+- the cgroup memory limit (containers, systemd units): cgroup v2 ``memory.max`` minus
+  ``memory.current``, v1 ``memory.limit_in_bytes`` minus ``memory.usage_in_bytes``, the
+  reclaimable page cache (``inactive_file``) counted as free, the tightest over the
+  process's cgroup and its parents;
+
+or with the limit set by the environment variable :data:`ENV` (bytes, or with a suffix
+``K``, ``M``, ``G``, ``T``; ``0`` or ``off`` turns the check off), and raises
+:class:`MemoryLimitError` (an InputError: exit 2) with the estimate and the limit that
+decided when it does not fit. :func:`check_file_memory` does the same for reading an input
 file (:data:`READ_FACTOR` x its size), before it is read.
 """
 
@@ -128,17 +138,163 @@ def _free_bytes() -> int:
         return 0
 
 
+#: Where the cgroup file systems are mounted, and this process's cgroup membership.
+CGROUP_ROOT = "/sys/fs/cgroup"
+PROC_CGROUP = "/proc/self/cgroup"
+_UNLIMITED = 2**60  # cgroup v1 writes "no limit" as 2^63 rounded down to a page
+
+
+def _read_small(path: str) -> bytes | None:
+    """The first 64 KiB of a small kernel file (one unbuffered read), or None."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        return os.read(fd, 65536)
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
+
+
+def address_space() -> tuple[int, int] | None:
+    """``(RLIMIT_AS soft limit, address space mapped now)`` [bytes], None without a limit."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not a Unix
+        return None
+    try:
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    except (OSError, ValueError):  # pragma: no cover
+        return None
+    if soft == resource.RLIM_INFINITY or soft < 0:
+        return None
+    used = 0
+    data = _read_small("/proc/self/statm")  # first field: total program size [pages]
+    if data:
+        try:
+            used = int(data.split()[0]) * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, IndexError, OSError):
+            used = 0
+    return int(soft), int(used)
+
+
+def _cgroup_dirs(root: str, proc: str) -> list[tuple[str, str]]:
+    """``(version, folder)`` of the process's memory cgroup and its parents, innermost
+    first (v2 then v1). A path that is not mounted (a container sees its own cgroup as
+    the root) is simply absent; the walk up then reaches the mounted root."""
+    v2 = v1 = None
+    data = _read_small(proc) or b""
+    for line in data.decode("utf-8", "replace").splitlines():
+        parts = line.split(":", 2)
+        if len(parts) != 3:
+            continue
+        if parts[0] == "0" and parts[1] == "":
+            v2 = parts[2]
+        elif "memory" in parts[1].split(","):
+            v1 = parts[2]
+    out = []
+    for version, base, rel in (("v2", root, v2), ("v1", os.path.join(root, "memory"), v1)):
+        names = [p for p in (rel or "/").split("/") if p and p not in (".", "..")]
+        for k in range(len(names), -1, -1):
+            out.append((version, os.path.join(base, *names[:k])))
+    return out
+
+
+def _int_file(path: str) -> int | None:
+    data = _read_small(path)
+    if data is None:
+        return None
+    text = data.strip()
+    if text == b"max":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        return None
+
+
+def _stat_field(path: str, key: str) -> int:
+    data = _read_small(path) or b""
+    for line in data.splitlines():
+        k, _, v = line.partition(b" ")
+        if k.decode("ascii", "replace") == key:
+            try:
+                return int(v)
+            except ValueError:
+                return 0
+    return 0
+
+
+def cgroup_memory(root: str | None = None, proc: str | None = None) -> tuple[int, int, str] | None:
+    """``(limit, available, file)`` of the tightest cgroup memory limit on this process
+    [bytes]: cgroup v2 ``memory.max`` minus ``memory.current`` or v1 ``memory.limit_in_bytes``
+    minus ``memory.usage_in_bytes``, plus the reclaimable page cache (``inactive_file``);
+    None without a limit."""
+    root = CGROUP_ROOT if root is None else root
+    proc = PROC_CGROUP if proc is None else proc
+    best: tuple[int, int, str] | None = None
+    seen: set[str] = set()
+    for version, d in _cgroup_dirs(root, proc):
+        if d in seen:
+            continue
+        seen.add(d)
+        if version == "v2":
+            lim_file, use_file, cache_key = "memory.max", "memory.current", "inactive_file"
+        else:
+            lim_file, use_file, cache_key = ("memory.limit_in_bytes", "memory.usage_in_bytes",
+                                             "total_inactive_file")
+        limit = _int_file(os.path.join(d, lim_file))
+        if limit is None or limit <= 0 or limit >= _UNLIMITED:
+            continue
+        used = _int_file(os.path.join(d, use_file)) or 0
+        cache = _stat_field(os.path.join(d, "memory.stat"), cache_key)
+        avail = max(0, min(limit, limit - used + cache))
+        if best is None or avail < best[1]:
+            best = (limit, avail, os.path.join(d, lim_file))
+    return best
+
+
 def memory_limit(need: int | None = None) -> tuple[int | None, str]:
     """``(limit [bytes] or None for no limit, where it comes from)``: the environment
-    variable :data:`ENV` if set, else the memory available. ``need``: the bytes to be
-    checked; when they fit in half the free memory (sysconf, no file read) the limit is
-    not looked up (None: MemAvailable is not below half of MemFree, reserves are ~1 %)."""
+    variable :data:`ENV` if set, else the smallest of the address space left under
+    ``RLIMIT_AS``, the cgroup memory limit and the memory available. ``need``: the bytes
+    to be checked; when they fit in half the free memory (sysconf, no file read) the memory
+    available is not looked up (MemAvailable is not below half of MemFree, reserves are
+    ~1 %); the two hard limits always are."""
     env = os.environ.get(ENV)
     if env is not None:
         return parse_bytes(env), f"{ENV}={env}"
-    if need is not None and need <= _free_bytes() // 2:
+    found: list[tuple[int, str]] = []
+    a = address_space()
+    if a is not None:
+        soft, used = a
+        found.append((max(0, soft - used), f"the address-space limit: RLIMIT_AS (ulimit -v) is "
+                                           f"{_gb(soft)}, {_gb(used)} of it mapped already"))
+    g = cgroup_memory()
+    if g is not None:
+        limit, avail, file = g
+        found.append((avail, f"the cgroup memory limit: {file} is {_gb(limit)}, "
+                             f"{_gb(limit - avail)} of it in use"))
+    if need is None or need > _free_bytes() // 2:
+        m = available_bytes()
+        if m is not None:
+            found.append((m, "the memory available"))
+    if not found:
         return None, "the free memory"
-    return available_bytes(), "the memory available"
+    return min(found, key=lambda x: x[0])
+
+
+def describe_limit() -> str:
+    """The tightest memory limit on this process, in words (for an out-of-memory message)."""
+    try:
+        limit, source = memory_limit()
+    except InputError as e:  # a malformed SLRIGID_MEMORY_LIMIT
+        return str(e)
+    if limit is None:
+        return f"no memory limit found ({source})"
+    return f"{_gb(limit)} left under {source}"
 
 
 #: Reading a file takes about this many times its size at the peak (Python objects of the
@@ -159,6 +315,17 @@ def check_file_memory(file: str, size: int) -> None:
 
 def _gb(n: int) -> str:
     return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.0f} MiB"
+
+
+def check_bytes(what: str, need: int, doing: str) -> None:
+    """Refuse (MemoryLimitError) to allocate ``need`` bytes for ``what`` when they do not fit
+    under :func:`memory_limit`; ``doing`` says what is refused (``"decoding it"``)."""
+    limit, source = memory_limit(need)
+    if limit is not None and need > limit:
+        raise MemoryLimitError(
+            f"{what} would need about {_gb(need)} of memory, more than {_gb(limit)} ({source}); "
+            f"refusing before {doing} (set {ENV}=<bytes> to change the limit, 0 to turn the "
+            "check off)")
 
 
 def check_memory(problem=None, *, counts: dict | None = None, limit: int | None = None) -> int:
