@@ -36,6 +36,7 @@ if __name__ == "__main__" or os.path.basename(sys.argv[0] if sys.argv else "") i
     _quiet_interrupts()
 
 import argparse  # noqa: E402
+import math  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from .errors import InputError, SlrigidError, SolveError  # noqa: E402
@@ -120,6 +121,7 @@ def _loocv_kwargs(args) -> dict:
     from .solve.options import SolveOptions
 
     return {"method": args.method, "jobs": args.jobs, "scheduler": args.scheduler,
+            "scheduler_timeout": args.scheduler_timeout,
             "from_scratch": args.from_scratch, "progress": False if args.quiet else None,
             "options": SolveOptions(max_iterations=args.max_iterations)}
 
@@ -249,7 +251,11 @@ def build_parser() -> argparse.ArgumentParser:
         x.add_argument("--method", choices=("exact", "fast"), default="exact",
                        help="re-solve per fold (exact, default) or one downdated Gauss-Newton step")
         x.add_argument("--jobs", type=int, default=1, help="local worker processes (default 1)")
-        x.add_argument("--scheduler", default=None, help="Dask scheduler address, tcp://host:port")
+        x.add_argument("--scheduler", default=None, help="Dask scheduler address, tcp://host:port "
+                       "(exact method only)")
+        x.add_argument("--scheduler-timeout", type=_seconds, default=10.0, metavar="SECONDS",
+                       help="seconds the scheduler has to accept the connection, greet and "
+                       "show a worker (default 10)")
         x.add_argument("--from-scratch", action="store_true",
                        help="exact folds re-run the whole pipeline instead of a warm start")
         x.add_argument("--max-iterations", type=_positive_int, default=100,
@@ -268,6 +274,16 @@ def _positive_int(text: str) -> int:
     if n < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {n}")
     return n
+
+
+def _seconds(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not (math.isfinite(x) and x > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return x
 
 
 def _say(text: str) -> None:

@@ -214,6 +214,7 @@ def compare(
     method: str = "exact",
     jobs: int = 1,
     scheduler: str | None = None,
+    scheduler_timeout: float = 10.0,
     from_scratch: bool = False,
     options: SolveOptions | None = None,
     z_threshold: float = 2.0,
@@ -243,7 +244,8 @@ def compare(
     for v in variants:
         try:
             lo = loocv(setup, observations, None if v == "base" else v, method=method, jobs=jobs,
-                       scheduler=scheduler, from_scratch=from_scratch, options=options,
+                       scheduler=scheduler, scheduler_timeout=scheduler_timeout,
+                       from_scratch=from_scratch, options=options,
                        initial=initial, progress=progress)
             rows.append(VariantRow(v, lo))
         except SolveError as e:

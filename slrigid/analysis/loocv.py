@@ -57,7 +57,7 @@ from ..model.setup import Observations, Setup
 from ..solve.options import SolveOptions
 from ..solve.result import CalibrationResult
 from ..stats import residual_stats
-from .parallel import blas_threads, connect, dask_map_folds
+from .parallel import DEFAULT_TIMEOUT, blas_threads, connect, dask_map_folds
 
 FORMAT = "slrigid-loocv/1"
 METHODS = ("exact", "fast")
@@ -462,6 +462,7 @@ def loocv(
     method: str = "exact",
     jobs: int = 1,
     scheduler: str | None = None,
+    scheduler_timeout: float = DEFAULT_TIMEOUT,
     from_scratch: bool = False,
     options: SolveOptions | None = None,
     initial=None,
@@ -480,6 +481,9 @@ def loocv(
         Local worker processes for exact folds (1: in this process).
     scheduler : str, optional
         Address of a Dask distributed scheduler (``tcp://host:port``); exact folds run there.
+        Refused with ``method="fast"`` (those folds run in this process).
+    scheduler_timeout : float
+        Seconds the scheduler has to accept, greet and show a worker (``analysis.parallel``).
     from_scratch : bool
         Exact folds re-run the whole pipeline (initialisation from hints) instead of being
         warm-started from the full solution.
@@ -510,6 +514,9 @@ def loocv(
         raise InputError("--from-scratch applies to the exact method only")
     if scheduler is not None and not str(scheduler).strip():
         raise InputError("--scheduler: empty address")
+    if scheduler is not None and method == "fast":
+        raise InputError(f"--scheduler {scheduler}: applies to the exact method only (the fast "
+                         "method runs in this process); drop --scheduler or use --method exact")
     opts = options or SolveOptions()
     # folds start at the full optimum, but LM with tight tolerances can crawl along a flat
     # valley (the spherical gantry needs up to ~250 iterations): allow more iterations
@@ -521,7 +528,7 @@ def loocv(
     t0 = time.perf_counter()
     client = None
     if scheduler is not None and method == "exact":
-        client = connect(str(scheduler))  # fail fast, before the full solve
+        client = connect(str(scheduler), scheduler_timeout)  # fail fast, before the full solve
     try:
         return _loocv(setup, observations, variant, method, jobs, client, scheduler, from_scratch,
                       opts, fold_opts, initial, full, progress, t0)

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, InputError
+from ..model.limits import check_bytes
 from ..model.setup import Setup
 from . import readers
 from .atomic import check_outputs
@@ -45,6 +46,7 @@ from .readers import observations_from_dict, write_observations
 __all__ = [
     "DEFAULT_PATTERN",
     "IMAGE_EXTENSIONS",
+    "MAX_BOARD_CORNERS",
     "MIN_CHARUCO_CORNERS",
     "BoardSpec",
     "Detection",
@@ -52,6 +54,7 @@ __all__ = [
     "ImagePattern",
     "detect_board",
     "detect_images",
+    "image_header_size",
     "load_setup_with_boards",
     "parse_board",
 ]
@@ -62,6 +65,12 @@ DEFAULT_PATTERN = "{camera}/{configuration}.*"
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
 #: Fewest ChArUco corners kept from a partial view (a homography needs 4).
 MIN_CHARUCO_CORNERS = 6
+#: Most inner corners of a chessboard spec (far beyond a printable board; a larger spec is
+#: refused before anything is allocated for it).
+MAX_BOARD_CORNERS = 100_000
+#: Bytes per pixel budgeted for decoding an image (16-bit, 4 channels) when the memory
+#: guard (``model.limits``) is asked before decoding.
+DECODE_BYTES_PER_PIXEL = 8
 
 _BOARD_HELP = ("expected chessboard:COLSxROWS:SQUARE (inner corners, e.g. chessboard:9x6:0.025) "
                "or charuco:COLSxROWS:SQUARE:MARKER:DICT (squares, e.g. "
@@ -180,10 +189,13 @@ def parse_board(text: object, where: str = "--board") -> BoardSpec:
         raise InputError(f"{where}: {text!r}: size {parts[1]!r} is not COLSxROWS (e.g. 9x6)")
     cols, rows = int(m.group(1)), int(m.group(2))
     least = 2 if kind == "chessboard" else 3
+    what = "inner corners" if kind == "chessboard" else "squares"
     if cols < least or rows < least:
-        what = "inner corners" if kind == "chessboard" else "squares"
         raise InputError(f"{where}: {text!r}: expected at least {least}x{least} {what}, "
                          f"got {cols}x{rows}")
+    if cols * rows > MAX_BOARD_CORNERS:
+        raise InputError(f"{where}: {text!r}: {cols}x{rows} {what} is more than the "
+                         f"{MAX_BOARD_CORNERS} a board may have; refusing before allocating it")
 
     def length(s: str, name: str) -> float:
         try:
@@ -483,12 +495,34 @@ def _natural_key(s: str):
 
 
 def list_images(images_dir: Path) -> list[str]:
-    """Relative ``/``-paths of the image files below ``images_dir`` (hidden ones skipped)."""
+    """Relative ``/``-paths of the image files below ``images_dir`` (hidden ones skipped).
+
+    Symbolic links are followed, to folders (a camera folder linked from elsewhere) as to
+    files. A link to a folder that holds it (it would be walked forever) and a broken link
+    are errors naming the link (InputError), never skipped in silence."""
     out = []
-    for root, dirs, files in os.walk(images_dir):
-        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+    for root, dirs, files in os.walk(images_dir, followlinks=True):
+        real_root = os.path.realpath(root)
+        keep = []
+        for d in sorted(dirs):
+            if d.startswith("."):
+                continue
+            link = os.path.join(root, d)
+            if os.path.islink(link):
+                target = os.path.realpath(link)
+                if real_root == target or real_root.startswith(target.rstrip(os.sep) + os.sep):
+                    raise InputError(f"{link}: a symbolic link to {target}, a folder that holds "
+                                     "the link; it would be walked forever")
+            keep.append(d)
+        dirs[:] = keep
         for f in files:
-            if f.startswith(".") or not f.lower().endswith(IMAGE_EXTENSIONS):
+            if f.startswith("."):
+                continue
+            p = os.path.join(root, f)
+            if os.path.islink(p) and not os.path.exists(p):
+                raise InputError(f"{p}: a broken symbolic link (to {os.readlink(p)!r}, which "
+                                 "does not exist)")
+            if not f.lower().endswith(IMAGE_EXTENSIONS):
                 continue
             out.append(Path(root, f).relative_to(images_dir).as_posix())
     return sorted(out, key=_natural_key)
@@ -595,6 +629,150 @@ class DetectReport:
     methods: dict[str, int] = field(default_factory=dict)
 
 
+def _be(b: bytes) -> int:
+    return int.from_bytes(b, "big")
+
+
+def _le(b: bytes) -> int:
+    return int.from_bytes(b, "little")
+
+
+def _png_size(fh, head: bytes) -> tuple[int, int] | None:
+    if head[12:16] != b"IHDR":
+        return None
+    return _be(head[16:20]), _be(head[20:24])
+
+
+def _jpeg_size(fh, head: bytes) -> tuple[int, int] | None:
+    """Walk the marker segments (by their lengths, a seek each) up to the frame header."""
+    pos = 2
+    for _ in range(10_000):
+        fh.seek(pos)
+        b = fh.read(9)
+        if len(b) < 4 or b[0] != 0xFF:
+            return None
+        marker = b[1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # no length
+            pos += 2
+            continue
+        # SOF0..SOF15 except DHT (C4), JPG (C8), DAC (CC)
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if len(b) < 9:
+                return None
+            return _be(b[7:9]), _be(b[5:7])
+        if marker in (0xD9, 0xDA):  # end, or scan data before any frame header
+            return None
+        pos += 2 + _be(b[2:4])
+    return None
+
+
+def _bmp_size(fh, head: bytes) -> tuple[int, int] | None:
+    if _le(head[14:18]) == 12:  # OS/2 BITMAPCOREHEADER
+        return _le(head[18:20]), _le(head[20:22])
+    w = int.from_bytes(head[18:22], "little", signed=True)
+    h = int.from_bytes(head[22:26], "little", signed=True)
+    return abs(w), abs(h)
+
+
+def _pnm_size(fh, head: bytes) -> tuple[int, int] | None:
+    tokens: list[int] = []
+    text = head[2:]
+    i = 0
+    while len(tokens) < 2 and i < len(text):
+        ch = text[i:i + 1]
+        if ch == b"#":
+            j = text.find(b"\n", i)
+            i = len(text) if j < 0 else j + 1
+        elif ch.isspace():
+            i += 1
+        elif ch.isdigit():
+            j = i
+            while j < len(text) and text[j:j + 1].isdigit():
+                j += 1
+            tokens.append(int(text[i:j]))
+            i = j
+        else:
+            return None
+    return (tokens[0], tokens[1]) if len(tokens) == 2 else None
+
+
+def _tiff_size(fh, head: bytes) -> tuple[int, int] | None:
+    order = "little" if head[:2] == b"II" else "big"
+
+    def num(b: bytes) -> int:
+        return int.from_bytes(b, order)
+
+    fh.seek(num(head[4:8]))
+    n = num(fh.read(2) or b"\0\0")
+    entries = fh.read(12 * min(n, 4096))
+    size: dict[int, int] = {}
+    for k in range(len(entries) // 12):
+        e = entries[12 * k:12 * k + 12]
+        tag, typ = num(e[0:2]), num(e[2:4])
+        if tag in (256, 257):
+            size[tag] = num(e[8:10]) if typ == 3 else num(e[8:12])
+    if 256 in size and 257 in size:
+        return size[256], size[257]
+    return None
+
+
+def _webp_size(fh, head: bytes) -> tuple[int, int] | None:
+    chunk = head[12:16]
+    if chunk == b"VP8X":
+        return 1 + _le(head[24:27]), 1 + _le(head[27:30])
+    if chunk == b"VP8L" and head[20] == 0x2F:
+        bits = _le(head[21:25])
+        return 1 + (bits & 0x3FFF), 1 + ((bits >> 14) & 0x3FFF)
+    if chunk == b"VP8 " and head[23:26] == b"\x9d\x01\x2a":
+        return _le(head[26:28]) & 0x3FFF, _le(head[28:30]) & 0x3FFF
+    return None
+
+
+def image_header_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """``(width, height)`` [px] from the header of a PNG, JPEG, BMP, PGM/PPM/PBM, TIFF or
+    WebP file, without decoding it (a few small reads); None for another or a damaged
+    header (the decoder then decides). OSError when the file cannot be opened."""
+    with open(path, "rb") as fh:
+        head = fh.read(64)
+        try:
+            if head.startswith(b"\x89PNG\r\n\x1a\n"):
+                return _png_size(fh, head)
+            if head.startswith(b"\xff\xd8"):
+                return _jpeg_size(fh, head)
+            if head.startswith(b"BM") and len(head) >= 26:
+                return _bmp_size(fh, head)
+            if len(head) >= 3 and head[:1] == b"P" and head[1:2] in b"123456" and head[2:3].isspace():
+                return _pnm_size(fh, head)
+            if head[:4] in (b"II*\0", b"MM\0*"):
+                return _tiff_size(fh, head)
+            if head[:4] == b"RIFF" and head[8:12] == b"WEBP" and len(head) >= 30:
+                return _webp_size(fh, head)
+        except (OSError, ValueError, IndexError):
+            return None
+    return None
+
+
+def check_image_header(path: Path, camera: str, want: tuple, source: str) -> None:
+    """Refuse an image from its header alone, before it is decoded (InputError): a size
+    that is not the camera's ``image_size``, or one whose decoding would not fit in memory
+    (``model.limits``). A header not recognised is left to the decoder."""
+    try:
+        size = image_header_size(path)
+    except OSError as e:
+        raise InputError(f"{path}: cannot read the image ({e.strerror or e})") from None
+    if size is None:
+        return
+    w, h = size
+    if (w, h) != tuple(want):
+        raise InputError(f"{path}: image is {w}x{h} px (its header) but camera {camera!r} has "
+                         f"image_size {list(want)} in {source}; not decoded")
+    check_bytes(f"{path}: decoding this {w}x{h} px image", DECODE_BYTES_PER_PIXEL * w * h,
+                "decoding it")
+
+
 def _read_image(path: Path):
     import cv2
 
@@ -611,9 +789,10 @@ def _run_job(images_dir: Path, boards: dict[str, BoardSpec], sizes: dict[str, tu
              source: str, reader: Callable[[Path], np.ndarray],
              job: ImageJob) -> list[tuple[str, Detection | None]]:
     """Read one image, check its size, detect each of its targets' boards."""
+    want = sizes[job.camera]
+    check_image_header(images_dir / job.path, job.camera, want, source)
     img = reader(images_dir / job.path)
     h, w = img.shape[:2]
-    want = sizes[job.camera]
     if (w, h) != want:
         raise InputError(f"{images_dir / job.path}: image is {w}x{h} px but camera "
                          f"{job.camera!r} has image_size {list(want)} in {source}")
@@ -708,18 +887,23 @@ def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[s
     return report
 
 
-def load_measured(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
-    """``--measured FILE``: YAML/JSON mapping configuration id -> {frame: value}."""
+def load_measured(path: str | os.PathLike, setup: Setup | None = None) -> dict[str, dict[str, Any]]:
+    """``--measured FILE``: YAML/JSON mapping configuration id -> {frame: value}. With the
+    ``setup``, every value is checked as the ``measured`` blocks of observations.json are
+    (``readers.check_measured``), so a bad value is reported against FILE, not against the
+    observations file that is still to be written."""
     file, text = readers._read_text(path, readers.MAX_SETUP_BYTES)
     data = readers._parse_yaml(text, file)  # JSON is YAML
     if not isinstance(data, dict):
         raise ConfigError(file, "", "expected a mapping: configuration id -> {frame: value}")
-    out = {}
+    # an unquoted YAML id such as 12 is the configuration "12"
+    data = {str(k) if type(k) is int else k: v for k, v in data.items()}
     for cid, vals in data.items():
         if not isinstance(vals, dict):
             raise ConfigError(file, str(cid), "expected a mapping frame -> measured value")
-        out[str(cid)] = vals
-    return out
+    if setup is None:
+        return {str(k): v for k, v in data.items()}
+    return readers.check_measured(data, setup, file)
 
 
 # ------------------------------------------------------------------------------- CLI
@@ -760,9 +944,13 @@ def cmd_detect(args) -> int:
         raise InputError(f"--jobs {args.jobs}: expected a positive number of processes")
     setup, from_setup = load_setup_with_boards(args.setup)
     boards = resolve_boards(setup, from_setup, args.board)
-    measured = load_measured(args.measured) if args.measured else None
+    measured = load_measured(args.measured, setup) if args.measured else None
     report = detect_images(setup, args.images, boards, args.pattern, measured,
                            progress=False if args.quiet else None, jobs_n=args.jobs)
+    if report.n_detected == 0:  # the images are at fault, not the file still to be written
+        kinds = ", ".join(sorted({b.text for b in boards.values()}))
+        raise InputError(f"{args.images}: no board ({kinds}) found in any of the "
+                         f"{report.n_images} images; nothing to write to {out}")
     obs = observations_from_dict(report.observations, setup, file=str(out))
     write_observations(obs, out, setup, replace=args.force)  # makes the folder, exclusively
     print(f"slrigid detect: {report.n_images} images, {report.n_detected} board views found "

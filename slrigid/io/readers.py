@@ -982,6 +982,23 @@ def observations_from_dict(data: Any, setup: Setup | None = None,
     return out
 
 
+def check_measured(data: Any, setup: Setup, file: str) -> dict[str, dict[str, Any]]:
+    """Validate a mapping configuration id -> {frame: measured value} (``slrigid detect
+    --measured FILE``) as the ``measured`` blocks of an observations file are, with errors
+    naming ``file`` and ``ID.FRAME``; the values are returned as written (degrees)."""
+    c = _Checker(file)
+    kinds = _measured_kinds(setup)
+    out: dict[str, dict[str, Any]] = {}
+    for cid, vals in c.mapping(data, "", optional=None).items():
+        c.name(cid, _key("", cid), "a configuration id")
+        for fname, x in c.mapping(vals, _key("", cid), optional=None).items():
+            q = _key(_key("", cid), fname)
+            c.name(fname, q, "a frame name")
+            _read_measured(c, x, q, fname, kinds, setup)
+        out[cid] = dict(vals)
+    return out
+
+
 def _read_initial(c: _Checker, v: object, path: str) -> dict[str, float]:
     out: dict[str, float] = {}
     for k, x in c.mapping(v, path, optional=None).items():

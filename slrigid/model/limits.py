@@ -20,7 +20,8 @@ observations, variables), without building anything:
 
 - the memory available (``MemAvailable`` of ``/proc/meminfo``, else the physical memory);
 - the address space left under ``RLIMIT_AS`` (``ulimit -v``): the soft limit minus the
-  address space already mapped (``/proc/self/statm``);
+  address space already mapped (``/proc/self/statm``; for a solve, only what is mapped
+  beyond :data:`BASE_BYTES`, which its estimate holds already);
 - the cgroup memory limit (containers, systemd units): cgroup v2 ``memory.max`` minus
   ``memory.current``, v1 ``memory.limit_in_bytes`` minus ``memory.usage_in_bytes``, the
   reclaimable page cache (``inactive_file``) counted as free, the tightest over the
@@ -256,13 +257,16 @@ def cgroup_memory(root: str | None = None, proc: str | None = None) -> tuple[int
     return best
 
 
-def memory_limit(need: int | None = None) -> tuple[int | None, str]:
+def memory_limit(need: int | None = None, *, whole_process: bool = False) -> tuple[int | None, str]:
     """``(limit [bytes] or None for no limit, where it comes from)``: the environment
     variable :data:`ENV` if set, else the smallest of the address space left under
     ``RLIMIT_AS``, the cgroup memory limit and the memory available. ``need``: the bytes
     to be checked; when they fit in half the free memory (sysconf, no file read) the memory
     available is not looked up (MemAvailable is not below half of MemFree, reserves are
-    ~1 %); the two hard limits always are."""
+    ~1 %); the two hard limits always are. ``whole_process``: ``need`` is the peak of the
+    whole process (:func:`estimate_bytes`, :data:`BASE_BYTES` included), so the address
+    space mapped already counts only beyond :data:`BASE_BYTES`; otherwise ``need`` comes
+    on top of what is mapped."""
     env = os.environ.get(ENV)
     if env is not None:
         return parse_bytes(env), f"{ENV}={env}"
@@ -270,8 +274,10 @@ def memory_limit(need: int | None = None) -> tuple[int | None, str]:
     a = address_space()
     if a is not None:
         soft, used = a
-        found.append((max(0, soft - used), f"the address-space limit: RLIMIT_AS (ulimit -v) is "
-                                           f"{_gb(soft)}, {_gb(used)} of it mapped already"))
+        mapped = max(0, used - BASE_BYTES) if whole_process else used
+        found.append((max(0, soft - mapped),
+                      f"the address-space limit: RLIMIT_AS (ulimit -v) is {_gb(soft)}, "
+                      f"{_gb(used)} of it mapped already"))
     g = cgroup_memory()
     if g is not None:
         limit, avail, file = g
@@ -337,7 +343,7 @@ def check_memory(problem=None, *, counts: dict | None = None, limit: int | None 
     need = estimate_bytes(dense_limit=MAX_DENSE, **c)
     source = "the given limit"
     if limit is None:
-        limit, source = memory_limit(need)
+        limit, source = memory_limit(need, whole_process=True)
     if limit is not None and need > limit:
         where = f"{problem.obs.source}: " if problem is not None else ""
         raise MemoryLimitError(
