@@ -213,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "facing_devices, adhoc_cluster or ladybug")
     s.add_argument("-o", "--output", required=True, help="output folder")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--noise", type=float, default=0.1, help="corner noise sigma [px]")
+    s.add_argument("--noise", type=_noise, default=0.1, help="corner noise sigma [px]")
     s.add_argument("--force", action="store_true", help="overwrite existing files")
     s.set_defaults(func=cmd_synth)
 
@@ -274,6 +274,16 @@ def _positive_int(text: str) -> int:
     if n < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {n}")
     return n
+
+
+def _noise(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not (math.isfinite(x) and x >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number of pixels >= 0, got {text!r}")
+    return x
 
 
 def _seconds(text: str) -> float:

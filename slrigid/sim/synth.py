@@ -34,8 +34,9 @@ import cv2
 import numpy as np
 import yaml
 
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from ..geometry import inv_T, make_T, rot_axis_angle
+from ..io import readers
 from ..io.atomic import check_outputs, text_output, write_outputs
 
 RIGS: tuple[str, ...] = (
@@ -752,10 +753,18 @@ def write_rig(name: str, outdir, *, seed: int = 0, noise_px: float = 0.0, overwr
     if options:
         header += "# options: " + ", ".join(f"{k}={v!r}" for k, v in options.items()) + "\n"
     header += "# ground truth: truth.json in this folder\n"
+    setup_text = header + yaml.safe_dump(rig["setup"], sort_keys=False, default_flow_style=None)
+    obs_text = _json_text(rig["observations"]) + "\n"
+    try:  # written only if slrigid's own readers take the files back (--noise 1e300 does not)
+        sf, of = str(out / "setup.yaml"), str(out / "observations.json")
+        setup = readers.setup_from_dict(readers._parse_yaml(setup_text, sf), sf)
+        readers.observations_from_dict(readers._parse_json(obs_text, of), setup, of)
+    except ConfigError as e:
+        raise InputError(f"synth {name} --noise {noise_px:g}: nothing written: slrigid's own "
+                         f"reader would refuse the generated files ({e})") from None
     write_outputs([
-        text_output(out / "setup.yaml",
-                    header + yaml.safe_dump(rig["setup"], sort_keys=False, default_flow_style=None)),
-        text_output(out / "observations.json", _json_text(rig["observations"]) + "\n"),
+        text_output(out / "setup.yaml", setup_text),
+        text_output(out / "observations.json", obs_text),
         text_output(out / "truth.json", _json_text(rig["truth"]) + "\n"),
     ], replace=overwrite)
     return out
