@@ -700,10 +700,10 @@ def _pnm_size(fh, head: bytes) -> tuple[int, int] | None:
 
 
 def _tiff_size(fh, head: bytes) -> tuple[int, int] | None:
-    order = "little" if head[:2] == b"II" else "big"
+    little = head[:2] == b"II"
 
     def num(b: bytes) -> int:
-        return int.from_bytes(b, order)
+        return int.from_bytes(b, "little") if little else int.from_bytes(b, "big")
 
     fh.seek(num(head[4:8]))
     n = num(fh.read(2) or b"\0\0")
