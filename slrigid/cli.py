@@ -22,6 +22,25 @@ def _interrupted(signum, frame) -> None:  # pragma: no cover - runs in a subproc
         os._exit(130)
 
 
+def _importing(frame) -> bool:
+    """True when ``frame`` (where a signal arrived) runs inside an import."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _on_interrupt(signum, frame) -> None:  # pragma: no cover - runs in a subprocess
+    """SIGINT while a command runs: ``KeyboardInterrupt`` (caught by :func:`main`, after the
+    writers cleaned up), except inside an import (numpy, GTSAM, OpenCV load lazily): an
+    exception raised there can surface as an ImportError or an "Exception ignored"
+    traceback, and there is nothing to clean up, so one line and exit 130."""
+    if _importing(frame):
+        _interrupted(signum, frame)
+    raise KeyboardInterrupt
+
+
 def _quiet_interrupts() -> None:
     try:
         signal.signal(signal.SIGINT, _interrupted)
@@ -322,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
     program = argv is None
     try:
         if program:  # a KeyboardInterrupt, caught below, while the command runs
-            signal.signal(signal.SIGINT, signal.default_int_handler)
+            signal.signal(signal.SIGINT, _on_interrupt)
         code = _main(argv)
         sys.stdout.flush()  # a broken pipe shows here when stdout is a pipe (buffered)
         return code

@@ -400,17 +400,17 @@ def _maps(pid: int) -> str:
 
 
 @pytest.mark.skipif(not LINUX, reason="/proc/PID/maps and signals")
-@pytest.mark.parametrize("when", ["numpy", 0.3, 0.6, 1.0])
+@pytest.mark.parametrize("when", ["_multiarray_umath", "libgtsam", "cv2.abi3", 0.3, 0.6, 1.0])
 def test_ctrl_c_during_start_up_has_no_traceback(tmp_path, when):
-    """SIGINT while the modules load: at the moment numpy's library is mapped (slrigid's
-    imports under way, deterministic), and after fixed delays."""
+    """SIGINT while the modules load: at the moment numpy's, GTSAM's or OpenCV's library
+    is mapped (imports under way, whatever the machine's speed), and after fixed delays."""
     p = subprocess.Popen([sys.executable, "-m", "slrigid.cli", "calibrate", str(SP), str(OB),
                           "-o", str(tmp_path / "out")], cwd=tmp_path, env=_env(),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        if when == "numpy":
+        if isinstance(when, str):
             t = time.monotonic()
-            while "_multiarray_umath" not in _maps(p.pid) and p.poll() is None:
+            while when not in _maps(p.pid) and p.poll() is None:
                 assert time.monotonic() - t < 60
                 time.sleep(0.002)
         else:
