@@ -6,8 +6,10 @@ It reads top to bottom:
    (``options.reject``), a robust loss (a Huber warm start for a redescending Cauchy loss,
    one retry with the other LM damping on a hard failure), or the plain solve with
    restarts.
-2. :func:`_solve` is one solve with its verdict: build the problem, find the initial values
-   (:func:`_initial_values`: the file's hints, the corners, or the staged start of
+2. :func:`_solve` is one solve with its verdict: build the problem, decide what the data
+   determine at its own initial values (``solve.determinacy.determinacy``, the decision
+   ``slrigid check`` prints: anything undetermined is refused there, exit 2, before any
+   solve), find the initial values (the file's hints, the corners, or the staged start of
    non-Cal3DS2 lenses), run one LM attempt (``solve.attempt.solve_once``), judge it
    (``solve.verdicts.judge``: a typed :class:`~slrigid.solve.verdicts.Verdict`), then accept
    it, restart (:func:`_restarts`) or raise.
@@ -48,12 +50,13 @@ from .errors import InputError, SolveError, UndeterminedError
 from .factors.lens import from_cal3ds2
 from .factors.reprojection import reprojection_residual
 from .factors.robust import Loss, parse_loss, redescending
-from .init.initialize import group_hint, initial_values
+from .init.initialize import group_hint
 from .io.readers import check_consistency
-from .model.limits import check_memory
+from .model.limits import MAX_DENSE, check_memory
 from .model.problem import MIN_CORNERS, Problem
 from .model.setup import MODEL_PARAMS, Observations, Setup
 from .solve.attempt import solve_once
+from .solve.determinacy import determinacy
 from .solve.options import SolveOptions
 from .solve.result import CalibrationResult
 from .solve.verdicts import Verdict, judge, state
@@ -143,22 +146,23 @@ def _attempt(setup, observations, variant, initial, gauge_at, opts, loss):
     check_memory(problem)  # refuse up front what would not fit (slrigid.model.limits)
     stages = {"problem": time.perf_counter() - started}
     if initial is None:
-        init, init_notes = _initial_values(problem, opts, stages)
+        # the decision `slrigid check` prints, at the same initial values: refused here,
+        # before any solve, with the same words (solve.determinacy)
+        det = determinacy(problem, mode=opts.init, distortion=opts.distortion_start,
+                          timings=stages, max_dense=MAX_DENSE if opts.check_rank else 0)
+        refusal = det.error()
+        if refusal is not None:
+            raise refusal
+        staged = _staged_start(problem, opts)
+        init, init_notes = staged if staged is not None else (det.values, det.notes)
+        rank_checked = staged is None
     else:
         init, init_notes = dict(initial), ["initial values given by the caller"]
+        rank_checked = False
     attempt = solve_once(problem, init, init_notes, variant=variant, gauge_at=gauge_at, loss=loss,
-                         options=opts, stages=stages, started=started)
+                         options=opts, stages=stages, started=started, rank_checked=rank_checked)
     verdict = judge(attempt, initial_given=initial is not None)
     return attempt.result, verdict, attempt.deferred
-
-
-def _initial_values(problem: Problem, opts: SolveOptions, stages: dict):
-    """``(init, notes)``: the staged start where a lens needs it, else ``initial_values``."""
-    staged = _staged_start(problem, opts)
-    if staged is not None:
-        return staged
-    return initial_values(problem, mode=opts.init, distortion=opts.distortion_start,
-                          timings=stages)
 
 
 def _staged_start(problem: Problem, opts: SolveOptions):

@@ -12,7 +12,10 @@ Three kinds of unknown:
   [0, 0, 1] in `world` coordinates", "intrinsics of `camera1`: fx, fy"). When no initial point
   can be computed at all (an edge no observation reaches), that is reported instead.
 
-``calibrate`` refuses an undetermined problem with the same words (exit 2).
+The decision is ``solve.determinacy.determinacy``'s, the one function ``calibrate`` also
+calls: ``calibrate`` refuses what this report calls undetermined, with the same words
+(exit 2), before any solve. A joint seen at one value only is reported as fixed by
+convention (the gauge pins it; calibrate warns), not as undetermined.
 """
 
 from __future__ import annotations
@@ -21,15 +24,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError, UndeterminedError
-from ..graph.build import build_graph, to_gtsam_values
-from ..graph.gauge import analyse_gauge
-from ..graph.rank import Direction, compress, describe_null_space, null_space, static_joints, who
-from ..init.initialize import initial_values, scene_size
+from ..graph.rank import Direction, compress, who
 from ..io.readers import check_consistency
-from ..model.limits import MAX_DENSE
 from ..model.problem import Problem
 from ..model.setup import Observations, Setup
+from ..solve.determinacy import determinacy
 
 
 @dataclass
@@ -44,6 +43,8 @@ class CheckReport:
     init_notes: list[str] = field(default_factory=list)
     init_error: str | None = None
     skipped: str | None = None
+    degenerate: list[str] = field(default_factory=list)  # the data that explain the undetermined
+    conventions: list[str] = field(default_factory=list)  # joints seen at one value only
 
     @property
     def ok(self) -> bool:
@@ -63,8 +64,14 @@ class CheckReport:
         elif self.undetermined:
             out.append(f"UNDETERMINED by the data ({len(self.directions)} direction(s)):")
             out += [f"  {u}" for u in self.undetermined]
+            if self.degenerate:
+                out.append("degenerate data:")
+                out += [f"  {d}" for d in self.degenerate]
         else:
             out.append("undetermined: nothing (the Jacobian has full rank at the initial point)")
+        if self.conventions:
+            out.append("fixed by convention (calibrate warns; the poses named are arbitrary along it):")
+            out += [f"  {c}" for c in self.conventions]
         out += [f"note: {n}" for n in self.init_notes]
         return out
 
@@ -81,6 +88,8 @@ class CheckReport:
             "directions": [{"words": d.words, "variables": d.variables} for d in self.directions],
             "init_error": self.init_error,
             "skipped": self.skipped,
+            "degenerate": self.degenerate,
+            "conventions": self.conventions,
             "notes": self.init_notes,
         }
 
@@ -88,52 +97,32 @@ class CheckReport:
 # ---------------------------------------------------------------------- report
 def check(setup: Setup, observations: Observations, variant: str | None = None, *,
           init: str = "auto") -> CheckReport:
-    """Identifiability report of a rig and its data (see the module text)."""
+    """Identifiability report of a rig and its data (see the module text): the words of
+    ``solve.determinacy.determinacy``, the decision ``calibrate`` refuses by."""
     s = setup.with_variant(variant)
     check_consistency(s, observations)
     problem = Problem.build(s, observations)
     rep = CheckReport(setup=s.name, variant=variant or "base",
                       n_parameters=problem.n_free_parameters())
-    try:
-        vals0, rep.init_notes = initial_values(problem, mode=init)
-    except UndeterminedError:
-        raise
-    except InputError as e:
-        rep.init_error = str(e)
-        rep.determined = []
+    det = determinacy(problem, mode=init)
+    rep.init_notes = det.notes
+    if det.init_error is not None:
+        rep.init_error = str(det.init_error)
         return rep
-    L = scene_size(problem, vals0)
-    gauge = analyse_gauge(problem, vals0, L)
-    rep.gauge = gauge.lines()
-    graph, _ = build_graph(problem, vals0, gauge)
-    vals = to_gtsam_values(problem, vals0)
-    N = null_space(problem, graph, vals, L)
-    free_vars = set()
-    if N is None:
-        rep.skipped = f"more than {MAX_DENSE} parameters"
-    elif N.shape[1]:
-        rep.undetermined, rep.directions = describe_null_space(problem, N, vals)
-        offs = np.cumsum([0] + [v.dim for v in problem.variables])
-        for v, a in zip(problem.variables, offs[:-1], strict=True):
-            if np.linalg.norm(N[a : a + v.dim]) >= 1e-6:
-                free_vars.add(v.key)
-    for name, q in static_joints(problem):
-        j = problem.setup.frame(name).joint
-        at = f"{np.degrees(q):.6g} deg" if j.type == "revolute" else f"{q:.6g} {s.unit}"
-        rep.undetermined.append(
-            f"joint `{name}` is only ever seen at {at}: where its axis lies is not determined by "
-            f"the data (`{problem.setup.frame(name).parent}` and the frames below `{name}` can "
-            "trade that placement; calibrate fixes it by convention, so their poses are "
-            "arbitrary); model the joint as fixed, or add configurations that move it"
-        )
-    gauge_keys = {p["key"] for p in gauge.pins}
-    det = []
+    assert det.gauge is not None
+    rep.gauge = det.gauge.lines()
+    rep.skipped = det.skipped
+    rep.undetermined, rep.directions = list(det.undetermined), list(det.directions)
+    rep.degenerate = list(det.degenerate)
+    rep.conventions = list(det.conventions)
+    gauge_keys = {p["key"] for p in det.gauge.pins}
+    det_lines = []
     for v in problem.variables:
-        if v.key in free_vars:
+        if v.key in det.free_keys:
             continue
         text = who(problem, v)
         if v.key in gauge_keys:
             text += " (up to the gauge)"
-        det.append(text)
-    rep.determined = compress(det)
+        det_lines.append(text)
+    rep.determined = compress(det_lines)
     return rep

@@ -79,6 +79,19 @@ def plane_frame(points: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
     return T, Q
 
 
+#: a view's corners are collinear when the second singular value of its centred plane
+#: points is below this fraction of the first (as ``solve.verdicts.COLLINEAR_REL``)
+COLLINEAR_REL = 1e-3
+
+
+def _collinear(plane_points: np.ndarray) -> bool:
+    """Whether the plane points (z = 0) of a view lie on one line (or at one point)."""
+    q = np.asarray(plane_points, float)[:, :2]
+    c = q - q.mean(axis=0)
+    w = np.linalg.eigvalsh(c.T @ c)  # squared singular values, ascending
+    return bool(w[1] <= 0 or w[0] <= (COLLINEAR_REL**2) * w[1])
+
+
 def camera_matrix(vec: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
     d = dict(zip(names, vec, strict=True))
     return np.array([[d["fx"], d.get("s", 0.0), d["cx"]], [0.0, d["fy"], d["cy"]], [0, 0, 1.0]])
@@ -491,6 +504,7 @@ class GroupStart:
     focals: list  #: DLT focal lengths of the non-planar views
     f: float | None = None  #: Zhang's pinhole f (None: not computed or not usable)
     wide: tuple | None = None  #: :func:`_division_start`'s ``(f, {k: value}, lambda)``
+    n_collinear: int = 0  #: planar views whose corners lie on one line (no homography)
 
 
 def _division_candidate(cam) -> list | None:
@@ -575,7 +589,10 @@ class PlaneFrames(dict):
         self.fill(items)
         for ci, oi, ob in items:
             g = of_cam[ob.camera]
-            if self.get_frame(ci, oi, ob)[0] is not None:
+            frame = self.get_frame(ci, oi, ob)
+            if frame[0] is not None and _collinear(frame[1]):
+                out[g].n_collinear += 1  # a line of corners fixes no homography
+            elif frame[0] is not None:
                 planar[g].append((ci, oi))
             else:
                 f = _dlt_focal(ob.target_points, ob.image_points)
@@ -639,11 +656,14 @@ def intrinsics_from_corners(problem, group: str, cams, hint: dict | None,
         f = float(np.median(est.focals))
         how = f"DLT over {len(est.focals)} non-planar views"
     if f is None:
+        line = (f" (besides {est.n_collinear} view(s) whose corners are collinear: corners on "
+                "one line fix no homography, so such views cannot start the intrinsics)"
+                if est.n_collinear else "")
         raise InputError(
             f"{problem.obs.source}: cannot estimate the intrinsics of {label} from the corners: "
             f"it needs >= 2 views of a planar target (or >= 1 of a non-planar one with >= 6 "
             f"points); it has {est.n_planar} planar and {len(est.focals)} usable non-planar "
-            f"views. Give cameras.{cams[0].name}.initial or more views"
+            f"views{line}. Give cameras.{cams[0].name}.initial or more views"
         )
     start = {"fx": f, "fy": f, "cx": (w - 1) / 2.0, "cy": (h - 1) / 2.0}
     if wide is not None:

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from ..model.problem import Problem
 from .chain_stack import chain_stack
 from .corners import (
@@ -61,6 +61,26 @@ def group_hint(problem: Problem, cams) -> dict | None:
     return None
 
 
+def check_hint(problem: Problem, camera: str, hint: dict) -> None:
+    """Refuse an initial intrinsics hint no lens can have: a focal length that is not a
+    positive finite number of pixels, a principal point or distortion term that is not
+    finite. Such a start makes the Jacobian singular (``fx: 0`` sends every ray to the
+    principal point), so the solve would start from nowhere."""
+    for name, value in hint.items():
+        try:
+            x = float(value)
+        except (TypeError, ValueError):
+            continue  # (the reader refuses non-numbers)
+        where = f"cameras.{camera}.initial.{name}"
+        if not np.isfinite(x):
+            raise ConfigError(problem.obs.source, where, f"{value!r} is not a finite number")
+        if name in ("fx", "fy") and x <= 0:
+            raise ConfigError(problem.obs.source, where,
+                              f"{value!r} is not a focal length: it must be a positive number of "
+                              "pixels (an impossible hint; remove it to estimate it from the "
+                              "corners)")
+
+
 def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames | None = None,
                        distortion: bool = True) -> tuple[dict[int, np.ndarray], list[str]]:
     """Intrinsics vector per group: from ``cameras.<name>.initial`` (first camera of the group
@@ -77,6 +97,8 @@ def initial_intrinsics(problem: Problem, mode: str = "auto", planes: PlaneFrames
         key = problem.key("intrinsics", group)
         hint = group_hint(problem, cams)
         names = cams[0].param_names
+        if hint is not None:
+            check_hint(problem, cams[0].name, hint)
         if hint is not None and mode != "corners":
             for req in ("fx", "fy", "cx", "cy"):
                 if req not in hint:

@@ -42,9 +42,11 @@ class Attempt:
 
 def solve_once(problem: Problem, init: dict, init_notes: list[str], *, variant: str | None,
                gauge_at: dict | None, loss: Loss | None, options: SolveOptions,
-               stages: dict, started: float) -> Attempt:
+               stages: dict, started: float, rank_checked: bool = False) -> Attempt:
     """LM from ``init`` on ``problem``; ``stages`` holds the timings of the work before
     (problem build, initialisation) and ``started`` its ``time.perf_counter()`` start.
+    ``rank_checked``: ``init`` is the point ``solve.determinacy.determinacy`` already found
+    fully determined (no rank check repeated there).
 
     Raises
     ------
@@ -59,7 +61,8 @@ def solve_once(problem: Problem, init: dict, init_notes: list[str], *, variant: 
     gauge = analyse_gauge(problem, init, L, opts.pin_sigma)
     graph, specs = build_graph(problem, init, gauge, gauge_at or init, loss=loss)
     vals = to_gtsam_values(problem, init)
-    deferred = undetermined_error(problem, graph, vals, L) if opts.check_rank else None
+    deferred = (undetermined_error(problem, graph, vals, L)
+                if opts.check_rank and not rank_checked else None)
     t1 = time.perf_counter()
     initial_error = graph.error(vals)
     result, iters, final_error, lam, termination = run_lm(graph, vals, opts, opts.diagonal_damping)
