@@ -22,8 +22,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from ..graph.rank import Direction, compress, who
 from ..io.readers import check_consistency
 from ..model.problem import Problem
