@@ -97,8 +97,10 @@ def test_unlinked_cameras_reported():
 def test_revolute_at_single_angle_reported():
     s, o = build(*single_arm_angle())
     rep = check(s, o)
-    assert not rep.ok
-    text = "\n".join(rep.undetermined)
+    # not undetermined: the gauge pins the freedom by convention, as calibrate does (which
+    # warns); check and calibrate decide by one function (solve.determinacy)
+    assert rep.ok and not rep.undetermined
+    text = "\n".join(rep.conventions)
     assert "joint `arm_rotation` is only ever seen at 15 deg" in text
     assert "where its axis lies is not determined" in text
     # the split of the placement between `arm` and `camera` changes no prediction: the
