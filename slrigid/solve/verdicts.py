@@ -56,7 +56,9 @@ from ..errors import UndeterminedError
 from ..factors.reprojection import reprojection_residual
 from ..graph.rank import undetermined_error
 from ..init.chain_stack import view_poses
+from ..init.corners import PlaneFrames, camera_matrix, opencv_distortion
 from ..init.initialize import scene_size
+from ..init.ippe import pose_candidates_cameras
 from ..model.problem import MIN_CORNERS, Problem, where
 from ..stats import robust_sigma
 from .attempt import Attempt
@@ -76,6 +78,11 @@ AGREE_REL = 1e-6  #: two final errors this close (relative) are the same optimum
 #: minima of a model that does not fit, not a bad start (a bad start's local minimum is
 #: 2-10x the optimum's error): the lower is kept, with a warning
 NEAR_REL = 1e-2
+#: residual RMS above this x the RMS of the views fitted alone: far above the noise floor,
+#: the board tests run (the seven synthetic rigs: 1.0-1.1; the five Caliber datasets: <= 2.3)
+FLOOR_RATIO = 3.0
+FLIP_DEG = 90.0  #: a view's own rotation this far from the rig's: its board is flipped
+SCALE_REL = 0.10  #: a view's board scale this far from 1: its square size is suspect
 
 
 # --------------------------------------------------------------------------- geometry
@@ -234,6 +241,136 @@ def geometry_warnings(problem: Problem, values: dict, detectors=DETECTORS) -> li
     return out
 
 
+# --------------------------------------------------------------------------- board tests
+@dataclass(frozen=True)
+class BoardView:
+    """One view fitted alone (PnP with the intrinsics of the values) against the rig's
+    prediction of its pose at the same values."""
+
+    index: int  #: into ``problem.refs``
+    rms_alone: float  #: [px per coordinate] of the view fitted alone (its noise floor)
+    angle_deg: float  #: rotation between the view's own pose and the rig's
+    scale: float  #: board scale that brings the view's own pose closest to the rig's
+
+
+def board_views(problem: Problem, values: dict) -> list[BoardView]:
+    """:class:`BoardView` of every view of a planar target with >= 4 corners, for cameras
+    whose lens OpenCV models (Cal3DS2); PnP by ``init.ippe`` (IPPE, both candidates, the one
+    nearer the rig's rotation kept).
+
+    A board of ``s`` times the given size at ``(R, s t)`` gives the same image as the given
+    board at ``(R, t)``: so ``scale = t_alone . t_rig / |t_alone|^2`` (board centres) is the
+    size the rig sees the board at, relative to the file's target points (1: consistent;
+    0.8: the file's squares are 1.25x too large for this view). A board whose point ids run
+    backwards (seen "flipped" by 180 deg about its normal) fits alone as well as the right
+    one, but ~180 deg away from the rig's rotation."""
+    import cv2
+
+    Ts = view_poses(problem, values)
+    planes = PlaneFrames()
+    per_cam: dict[str, list] = {}
+    for i, ref in enumerate(problem.refs):
+        ob = problem.obs.configurations[ref.config].observations[ref.index]
+        fr = planes.get_frame(ref.config, ref.index, ob)
+        if fr[0] is not None and len(fr[1]) >= 4:
+            per_cam.setdefault(ref.camera, []).append((i, fr, ob))
+    groups, order = [], []
+    for name, items in per_cam.items():
+        cam = problem.setup.camera(name)
+        vec = np.asarray(values[problem.var("intrinsics", cam.group).key], float)
+        dist = opencv_distortion(vec, cam.param_names)
+        if dist is None or not np.all(np.isfinite(vec)):
+            continue
+        K = camera_matrix(vec, cam.param_names)
+        groups.append((K, dist, [f for _, f, _ in items], [o.image_points for _, _, o in items]))
+        order += [(i, ob, K, dist) for i, _, ob in items]
+    out = []
+    for (i, ob, K, dist), cands in zip(order, pose_candidates_cameras(groups) if groups else [],
+                                       strict=True):
+        T = Ts[i]
+        if not cands or not np.all(np.isfinite(T)):
+            continue
+        best = min(cands, key=lambda Q: _angle(Q[:3, :3].T @ T[:3, :3]))
+        c = ob.target_points.mean(axis=0)
+        tp, tr = best[:3, :3] @ c + best[:3, 3], T[:3, :3] @ c + T[:3, 3]
+        rvec, _ = cv2.Rodrigues(best[:3, :3])
+        x, _ = cv2.projectPoints(ob.target_points.reshape(-1, 1, 3), rvec, best[:3, 3], K, dist)
+        rms = float(np.sqrt(np.mean((x.reshape(-1, 2) - ob.image_points) ** 2)))
+        out.append(BoardView(i, rms, _angle(best[:3, :3].T @ T[:3, :3]),
+                             float(tp @ tr / (tp @ tp)) if tp @ tp > 0 else float("nan")))
+    return out
+
+
+def _angle(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def board_consistency(result, forced: bool = False) -> list[str]:
+    """Warnings naming the views whose board disagrees with the rig (module text,
+    docs/robustness.md "Wrong answers"): run when the residuals are far above their noise
+    floor (:data:`FLOOR_RATIO` x the RMS of the views fitted alone, or a failed / suspect
+    verdict); the tests run at the initial values (a start that depends on no solve; a
+    wrong view pulls the final optimum towards itself, which hides it there)."""
+    problem = result.problem
+    rms = result.residuals["all"]["rms_px_per_coordinate"]
+    try:
+        final = board_views(problem, result.values)
+    except (ValueError, KeyError, FloatingPointError, np.linalg.LinAlgError):
+        final = []
+    floor = float(np.median([v.rms_alone for v in final])) if final else float("nan")
+    far = bool(np.isfinite(floor) and rms > FLOOR_RATIO * max(floor, SIGMA_FLOOR_PX))
+    return board_findings(problem, result.initial, rms, floor, far, forced)
+
+
+def board_findings(problem: Problem, initial: dict, rms: float, floor: float, far: bool,
+                   forced: bool = False) -> list[str]:
+    """The board tests at ``initial`` (see :func:`board_consistency`): flipped views (the
+    view's own rotation more than :data:`FLIP_DEG` from the rig's) and views at a wrong
+    scale (more than :data:`SCALE_REL` from 1), grouped by camera and configuration."""
+    if not (far or forced):
+        return []
+    try:
+        views = board_views(problem, initial)
+    except (ValueError, KeyError, FloatingPointError, np.linalg.LinAlgError):
+        return []
+    cfgs = problem.obs.configurations
+    flipped = [v for v in views if v.angle_deg > FLIP_DEG]
+    scaled = [v for v in views if v.angle_deg <= FLIP_DEG and np.isfinite(v.scale)
+              and abs(v.scale - 1.0) > SCALE_REL]
+    head = (f"residuals far above their noise floor (RMS {rms:.4g} px per coordinate against "
+            f"{floor:.4g} px of the views fitted one by one)" if far else
+            "the solve failed or looks wrong")
+    out = []
+    if flipped:
+        names = ", ".join(f"{where(problem, problem.refs[v.index])} ({v.angle_deg:.0f} deg)"
+                          for v in flipped[:8]) + (", ..." if len(flipped) > 8 else "")
+        out.append(f"{head}; board test: {len(flipped)} view(s) see their board rotated by "
+                   f"more than {FLIP_DEG:g} deg against the rig, as a board whose point ids run "
+                   f"backwards (flipped by 180 deg) does: {names}; check the corner order of "
+                   "these views")
+    if scaled:
+        refs = [problem.refs[v.index] for v in scaled]
+        n_cam: dict[str, int] = {}
+        for r in problem.refs:
+            n_cam[r.camera] = n_cam.get(r.camera, 0) + 1
+        by_cam: dict[str, int] = {}
+        for r in refs:
+            by_cam[r.camera] = by_cam.get(r.camera, 0) + 1
+        cams = [c for c, k in by_cam.items() if k >= max(2, n_cam[c] // 2)]
+        cfg_ids = sorted({cfgs[r.config].id for r in refs})
+        where_txt = (f"concentrated in camera(s) {', '.join(cams)} ("
+                     + ", ".join(f"{by_cam[c]} of its {n_cam[c]} views" for c in cams) + ")"
+                     if cams else f"in configuration(s) {', '.join(cfg_ids[:12])}"
+                     + (", ..." if len(cfg_ids) > 12 else ""))
+        names = ", ".join(f"{where(problem, problem.refs[v.index])} (x{v.scale:.3g})"
+                          for v in scaled[:8]) + (", ..." if len(scaled) > 8 else "")
+        out.append(f"{head}; board scale test: {len(scaled)} view(s) see their board at a scale "
+                   f"more than {SCALE_REL:.0%} away from the rig's, {where_txt}: {names}; the "
+                   "target's square size may be wrong for these views (a board of s x the "
+                   "given size looks the same from s x the distance)")
+    return out
+
+
 # --------------------------------------------------------------------------- failures
 def residual_test(result) -> str | None:
     """The local-minimum test (module text): None, or what is suspicious."""
@@ -329,6 +466,7 @@ def judge(attempt: Attempt, *, initial_given: bool) -> Verdict:
     result.warnings += geometry
     failed = hard_failure(result, attempt.termination, attempt.scene_size)
     suspect = None if failed else residual_test(result)
+    result.warnings += board_consistency(result, forced=bool(failed or suspect))
     result.suspect = suspect
     return Verdict(failed=failed, suspect=suspect)
 
