@@ -31,13 +31,15 @@ Where the hints come from (``mode``):
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
 import numpy as np
 
 from ..errors import ConfigError, InputError
-from ..model.problem import Problem
+from ..model.problem import MIN_CORNERS, Problem, where
+from ..stats import robust_sigma
 from .chain_stack import chain_stack
 from .corners import (
     PlaneFrames,
@@ -200,6 +202,10 @@ def initial_values(problem: Problem, L: float | None = None, mode: str = "auto",
     seconds of each stage (``intrinsics``, ``pnp``, ``propagation``, ``refine``)."""
     if mode not in MODES:
         raise InputError(f"initialisation mode {mode!r}: expected one of {', '.join(MODES)}")
+    if mode != "hints":
+        far = gross_outliers(problem)
+        if far:
+            return _without(problem, far, L, mode, distortion, timings)
     clock = _Clock(timings)
     planes = PlaneFrames()
     intrinsics, notes = initial_intrinsics(problem, mode, planes, distortion)
@@ -249,6 +255,88 @@ def initial_values(problem: Problem, L: float | None = None, mode: str = "auto",
         notes.append("initial values refined by a pose-level fit to the per-image poses")
     clock("refine")
     return init, notes
+
+
+#: a corner farther than this from its view's robust homography, and more than
+#: GROSS_K robust sigmas, is left out of the initial values (not of the solve)
+GROSS_PX = 20.0
+GROSS_K = 10.0
+GROSS_MIN_POINTS = 8  #: views with fewer corners are not screened (no redundancy)
+
+
+def gross_outliers(problem: Problem) -> dict:
+    """``(configuration, index) -> mask of the corners to keep`` for the planar views holding
+    a corner far off their own homography: one gross outlier (a corner detected on the wrong
+    square, hundreds of px off) captures Zhang's closed form and the view's PnP, and LM then
+    starts far from the optimum. A least-squares homography (plane -> pixels) flags a view
+    whose largest transfer residual exceeds :data:`GROSS_PX`; its corners are then measured
+    against a robust one (``cv2.findHomography`` with LMedS, which one corner in two cannot
+    capture) and those beyond ``max(GROSS_PX, GROSS_K x 1.4826 x median)`` left out. Lens
+    distortion bends a board's image smoothly, far less than GROSS_K robust sigmas at any
+    corner, so clean views keep every corner. Only views left with enough corners (not on one
+    line) are trimmed."""
+    import cv2
+
+    out = {}
+    planes = PlaneFrames()
+    for ci, cfg in enumerate(problem.obs.configurations):
+        for oi, ob in enumerate(cfg.observations):
+            n = len(ob.image_points)
+            if n < GROSS_MIN_POINTS:
+                continue
+            T, Q = planes.get_frame(ci, oi, ob)
+            if T is None:
+                continue
+            q = np.ascontiguousarray(Q[:, :2], np.float64)
+            x = np.ascontiguousarray(ob.image_points, np.float64)
+            if _transfer(cv2.findHomography(q, x, 0)[0], q, x).max() <= GROSS_PX:
+                continue
+            d = _transfer(cv2.findHomography(q, x, cv2.LMEDS)[0], q, x)
+            keep = d <= max(GROSS_PX, GROSS_K * robust_sigma(d))
+            if keep.all() or keep.sum() < max(MIN_CORNERS, n // 2) or _on_a_line(q[keep]):
+                continue
+            out[(ci, oi)] = keep
+    return out
+
+
+def _transfer(H, q: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Distances [px] of ``x`` from the plane points ``q`` mapped by the homography ``H``
+    (inf everywhere when ``H`` is missing or maps a point to infinity)."""
+    if H is None or not np.all(np.isfinite(H)):
+        return np.full(len(q), np.inf)
+    p = np.c_[q, np.ones(len(q))] @ H.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.hypot(p[:, 0] / p[:, 2] - x[:, 0], p[:, 1] / p[:, 2] - x[:, 1])
+    return np.where(np.isfinite(d), d, np.inf)
+
+
+def _on_a_line(q: np.ndarray) -> bool:
+    c = q - q.mean(axis=0)
+    w = np.linalg.eigvalsh(c.T @ c)
+    return bool(w[1] <= 0 or w[0] <= 1e-6 * w[1])
+
+
+def _without(problem: Problem, keep: dict, L, mode, distortion, timings):
+    """:func:`initial_values` of ``problem`` computed without the corners ``keep`` leaves out
+    (:func:`gross_outliers`), mapped back by variable."""
+    cfgs = []
+    for ci, cfg in enumerate(problem.obs.configurations):
+        obs = []
+        for oi, ob in enumerate(cfg.observations):
+            m = keep.get((ci, oi))
+            obs.append(ob if m is None else dataclasses.replace(
+                ob, image_points=ob.image_points[m], target_points=ob.target_points[m]))
+        cfgs.append(dataclasses.replace(cfg, observations=tuple(obs)))
+    sub = Problem.build(problem.setup, dataclasses.replace(problem.obs, configurations=tuple(cfgs)))
+    vals, notes = initial_values(sub, L, mode, distortion, timings)
+    init = {}
+    for v in problem.variables:
+        w = sub.var(v.role, v.name, v.config)
+        init[v.key] = vals[w.key]
+    n = int(sum((~m).sum() for m in keep.values()))
+    views = ", ".join(where(problem, r) for r in problem.refs if (r.config, r.index) in keep)
+    return init, notes + [f"initial values without {n} corner(s) far off their view's robust "
+                          f"homography (kept in the solve): {views}"]
 
 
 class _Clock:

@@ -5,9 +5,10 @@ share.
 (``graph.gauge``) and the numerical rank of the Gauss-Newton Hessian there, gauge pinned
 (``graph.rank``), and returns a :class:`Determinacy`: the directions the data leave free,
 said per variable, the degenerate data that explain them (collinear corners, too few
-corners: the data detectors of ``solve.verdicts``), or the reason no initial point exists
-(an impossible hint such as ``fx: 0``, an edge no observation reaches, a camera whose
-intrinsics cannot be started: these are :class:`~slrigid.errors.InputError`\\ s).
+corners, boards seen square-on: the detectors of ``solve.verdicts`` at the same values),
+or the reason no initial point exists (an impossible hint such as ``fx: 0``, an edge no
+observation reaches, a camera whose intrinsics cannot be started: these are
+:class:`~slrigid.errors.InputError` s).
 
 ``slrigid check`` prints it; ``calibrate`` (``slrigid.driver``) calls the same function at
 its own start and raises :meth:`Determinacy.error` (exit 2) with the same words when
@@ -29,7 +30,7 @@ from ..graph.rank import Direction, describe_null_space, null_space, static_join
 from ..init.initialize import initial_values, scene_size
 from ..model.limits import MAX_DENSE
 from ..model.problem import Problem
-from .verdicts import collinear, few_corners
+from .verdicts import collinear, edge_on, few_corners, fronto_parallel, geometry_warnings
 
 
 @dataclass
@@ -102,7 +103,8 @@ def determinacy(problem: Problem, *, mode: str = "auto", distortion: bool = True
         offs = np.cumsum([0] + [v.dim for v in problem.variables])
         det.free_keys = {v.key for v, a in zip(problem.variables, offs[:-1], strict=True)
                          if np.linalg.norm(N[a: a + v.dim]) >= 1e-6}
-        det.degenerate = collinear(problem) + few_corners(problem)
+        det.degenerate = geometry_warnings(problem, det.values,
+                                           (fronto_parallel, edge_on, few_corners, collinear))
     for name, q in static_joints(problem):
         f = problem.setup.frame(name)
         at = f"{np.degrees(q):.6g} deg" if f.joint.type == "revolute" else f"{q:.6g} {problem.setup.unit}"
