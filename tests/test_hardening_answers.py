@@ -173,7 +173,7 @@ def test_collinear_corners_said_collinear(tmp_path, capsys):
     c_code, c_text, k_code, k_text = agree(tmp_path, capsys, collinear_corners())
     assert c_code == 2 and k_code == 2
     lines = check_lines(c_text)
-    assert any("collinear" in ln and "camera2" in ln for ln in lines)
+    assert any("corners are collinear" in ln and "camera2" in ln for ln in lines)
     for line in lines:
         assert line in k_text
 
