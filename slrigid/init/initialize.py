@@ -332,6 +332,8 @@ def _without(problem: Problem, keep: dict, L, mode, distortion, timings):
     init = {}
     for v in problem.variables:
         w = sub.var(v.role, v.name, v.config)
+        if w is None:  # cannot happen: no view is dropped, so no variable is lost
+            raise InputError(f"initial values: {v.label(problem)} lost with the far corners")
         init[v.key] = vals[w.key]
     n = int(sum((~m).sum() for m in keep.values()))
     views = ", ".join(where(problem, r) for r in problem.refs if (r.config, r.index) in keep)

@@ -277,7 +277,7 @@ def board_views(problem: Problem, values: dict) -> list[BoardView]:
     groups, order = [], []
     for name, items in per_cam.items():
         cam = problem.setup.camera(name)
-        vec = np.asarray(values[problem.var("intrinsics", cam.group).key], float)
+        vec = np.asarray(values[problem.key("intrinsics", cam.group)], dtype=np.float64)
         dist = opencv_distortion(vec, cam.param_names)
         if dist is None or not np.all(np.isfinite(vec)):
             continue
