@@ -97,12 +97,20 @@ def flipped(name, configs, camera=None):
     return name, setup, obs
 
 
-def gross_outlier():
-    """stereo_pair without hints, corner 10 of camera1's view in c04 moved 1170 px."""
-    setup, obs = rig("stereo_pair")
+def gross_outlier(name="stereo_pair"):
+    """``name`` without hints, corner 10 of the first view in configuration 4 moved 1170 px
+    (to the left when the right would leave the image)."""
+    setup, obs = rig(name)
     no_hints(obs)
-    obs["configurations"][4]["observations"][0]["image_points"][10][0] += 1170.0
-    return "stereo_pair", setup, obs
+    ob = obs["configurations"][4]["observations"][0]
+    width = setup_camera(setup, ob["camera"])["image_size"][0]
+    x = ob["image_points"][10][0]
+    ob["image_points"][10][0] = x + 1170.0 if x + 1170.0 < width else x - 1170.0
+    return name, setup, obs
+
+
+def setup_camera(setup, name):
+    return next(c for c in setup["cameras"] if c["name"] == name)
 
 
 def slrigid(tmp_path, capsys, case, *extra, command="calibrate"):
@@ -228,16 +236,22 @@ def test_flipped_boards_named_on_the_stereo_pair(tmp_path, capsys):
     assert "(camera2 sees board in c03)" in text and "(camera2 sees board in c07)" in text
 
 
-def test_one_gross_outlier_with_huber_and_reject(tmp_path, capsys):
+@pytest.mark.parametrize("name", ["stereo_pair", "adhoc_cluster", "stereo_tablet"])
+def test_one_gross_outlier_with_huber_and_reject(tmp_path, capsys, name):
     """The start is computed without the corner 1170 px off (a robust homography finds it),
-    so the first robust solve is not captured and the rejection removes that corner only."""
-    code, text, cal = slrigid(tmp_path, capsys, gross_outlier(), "--loss", "huber:1.5",
-                              "--reject")
+    so the first robust solve is not captured and the rejection removes that corner only.
+    (96ad50a: stereo_pair LM did not converge, RMS 27.9 px; adhoc_cluster rejected 367 good
+    corners and did not converge; stereo_tablet was refused as undetermined.)"""
+    case = gross_outlier(name)
+    ob = case[2]["configurations"][4]["observations"][0]
+    cid = case[2]["configurations"][4]["id"]
+    code, text, cal = slrigid(tmp_path, capsys, case, "--loss", "huber:1.5", "--reject")
     assert code == 0, text
     rej = cal["rejected"]
-    assert [(r["configuration"], r["camera"], r["corner"]) for r in rej] == [("c04", "camera1", 10)]
+    assert [(r["configuration"], r["camera"], r["corner"]) for r in rej] == [(cid, ob["camera"], 10)]
+    assert rej[0]["residual_norm_px"] > 1000
     assert cal["residuals"]["all"]["rms_px_per_coordinate"] < 0.15
-    assert "collinear" not in text
+    assert "robust homography" in text  # the start left it out, and says so
 
 
 def test_clean_rig_keeps_silent(tmp_path, capsys):
