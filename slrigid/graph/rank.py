@@ -201,8 +201,15 @@ def undetermined_error(problem: Problem, graph, vals, L: float) -> UndeterminedE
     if N is None or N.shape[1] == 0:
         return None
     lines, _ = describe_null_space(problem, N, vals)
-    return UndeterminedError(
-        f"{problem.obs.source}: the data leave {N.shape[1]} direction(s) undetermined (beyond the "
-        "gauge freedoms, which are fixed): " + "; ".join(lines)
-        + " (run `slrigid check` for the full report)"
-    )
+    return UndeterminedError(refusal_text(problem, N.shape[1], lines))
+
+
+def refusal_text(problem: Problem, n_directions: int, lines: list[str],
+                 degenerate: list[str] | None = None) -> str:
+    """The words of a refusal of an undetermined problem (``calibrate``'s, exit 2): the
+    per-variable ``lines`` of :func:`describe_null_space` and what explains them."""
+    text = (f"{problem.obs.source}: the data leave {n_directions} direction(s) undetermined "
+            "(beyond the gauge freedoms, which are fixed): " + "; ".join(lines))
+    if degenerate:
+        text += ". Degenerate data: " + "; ".join(degenerate)
+    return text + " (run `slrigid check` for the full report)"

@@ -26,7 +26,7 @@ import numpy as np
 from ..errors import InputError, UndeterminedError
 from ..graph.build import build_graph, to_gtsam_values
 from ..graph.gauge import GaugeReport, analyse_gauge
-from ..graph.rank import Direction, describe_null_space, null_space, static_joints
+from ..graph.rank import Direction, describe_null_space, null_space, refusal_text, static_joints
 from ..init.initialize import initial_values, scene_size
 from ..model.limits import MAX_DENSE
 from ..model.problem import Problem
@@ -60,12 +60,8 @@ class Determinacy:
             return str(self.init_error)
         if not self.undetermined:
             return ""
-        text = (f"{self.problem.obs.source}: the data leave {len(self.directions)} direction(s) "
-                "undetermined (beyond the gauge freedoms, which are fixed): "
-                + "; ".join(self.undetermined))
-        if self.degenerate:
-            text += ". Degenerate data: " + "; ".join(self.degenerate)
-        return text + " (run `slrigid check` for the full report)"
+        return refusal_text(self.problem, len(self.directions), self.undetermined,
+                            self.degenerate)
 
     def error(self) -> InputError | None:
         """What ``calibrate`` raises (exit 2): the initialisation's own error, an
