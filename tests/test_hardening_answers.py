@@ -202,6 +202,23 @@ def rig_case(name):
     return (name, *rig(name))
 
 
+def still_joint():
+    """spherical_gantry with arm_rotation only ever at 15 deg."""
+    setup, obs = rig("spherical_gantry")
+    obs["configurations"] = [c for c in obs["configurations"]
+                             if c["measured"]["arm_rotation"] == 15.0]
+    return "spherical_gantry", setup, obs
+
+
+def test_joint_seen_at_one_value_is_a_convention_for_both(tmp_path, capsys):
+    """Not undetermined (the gauge pins it): check passes and says so, calibrate solves and
+    warns; before, check called it undetermined (exit 2) while calibrate exited 0."""
+    c_code, c_text, k_code, k_text = agree(tmp_path, capsys, still_joint())
+    assert c_code == 0 and k_code == 0
+    assert "fixed by convention" in c_text and "only ever seen at 15 deg" in c_text
+    assert "never moves" in k_text
+
+
 # ---------------------------------------------------------------------- wrong answers
 def test_wrong_square_size_in_one_camera_warns(tmp_path, capsys):
     code, text, cal = slrigid(tmp_path, capsys, scaled(camera="camera2"))
