@@ -78,11 +78,16 @@ AGREE_REL = 1e-6  #: two final errors this close (relative) are the same optimum
 #: minima of a model that does not fit, not a bad start (a bad start's local minimum is
 #: 2-10x the optimum's error): the lower is kept, with a warning
 NEAR_REL = 1e-2
-#: residual RMS above this x the RMS of the views fitted alone: far above the noise floor,
-#: the board tests run (the seven synthetic rigs: 1.0-1.1; the five Caliber datasets: <= 2.3)
+#: residual RMS above this x the noise floor of the views fitted alone: far above it, the
+#: board tests run (at the optimum: the synthetic rigs 0.98-1.01; the Caliber datasets
+#: 1.10-2.37, and two_arm_gantry 5.2-5.5, whose few corners per view let each view's own
+#: pose absorb what the rig cannot: the tests run there and find nothing; a model that
+#: does not fit, two_arm_gantry perpendicular_both, 149). Only named views make a warning.
 FLOOR_RATIO = 3.0
 FLIP_DEG = 90.0  #: a view's own rotation this far from the rig's: its board is flipped
-SCALE_REL = 0.10  #: a view's board scale this far from 1: its square size is suspect
+#: a view's board scale this far from 1 at the start: its square size is suspect (clean
+#: starts: within 8.8 % on the synthetic ladybug, 6.7 % on the real one, <= 5 % elsewhere)
+SCALE_REL = 0.15
 
 
 # --------------------------------------------------------------------------- geometry
@@ -248,7 +253,9 @@ class BoardView:
     prediction of its pose at the same values."""
 
     index: int  #: into ``problem.refs``
-    rms_alone: float  #: [px per coordinate] of the view fitted alone (its noise floor)
+    #: [px per coordinate] of the view fitted alone, scaled by sqrt(2n / (2n - 6)) for the 6
+    #: pose parameters it fits (n corners): an estimate of the corner noise
+    rms_alone: float
     angle_deg: float  #: rotation between the view's own pose and the rig's
     scale: float  #: board scale that brings the view's own pose closest to the rig's
 
@@ -295,7 +302,9 @@ def board_views(problem: Problem, values: dict) -> list[BoardView]:
         tp, tr = best[:3, :3] @ c + best[:3, 3], T[:3, :3] @ c + T[:3, 3]
         rvec, _ = cv2.Rodrigues(best[:3, :3])
         x, _ = cv2.projectPoints(ob.target_points.reshape(-1, 1, 3), rvec, best[:3, 3], K, dist)
+        n = len(ob.image_points)
         rms = float(np.sqrt(np.mean((x.reshape(-1, 2) - ob.image_points) ** 2)))
+        rms *= float(np.sqrt(2 * n / (2 * n - 6)))  # (n >= 4: IPPE's minimum)
         out.append(BoardView(i, rms, _angle(best[:3, :3].T @ T[:3, :3]),
                              float(tp @ tr / (tp @ tp)) if tp @ tp > 0 else float("nan")))
     return out
