@@ -116,17 +116,20 @@ def cmd_compare(args) -> int:
     from .analysis.compare import compare
     from .io.readers import load_observations, load_setup
 
-    files = ["compare.json", "compare.md", "compare.png"]
+    files = ["compare.json", "compare.md", "compare.png", "compare_clouds.png"]
     inputs = (args.setup, args.observations)
     out = prepare_outdir(args.output, files, args.force, inputs)
     setup = load_setup(args.setup)
     obs = load_observations(args.observations, setup)
     variants = None if args.variants is None else args.variants.split(",")
     result = compare(setup, obs, variants, z_threshold=args.z, **_loocv_kwargs(args))
-    # all three or none: a failure (full disk) leaves nothing that would block a rerun
+    # all or none: a failure (full disk) leaves nothing that would block a rerun
     write_outputs([json_output(out / "compare.json", result.to_dict()),
                    text_output(out / "compare.md", result.summary() + "\n"),
-                   result.plot_output(out / "compare.png")], replace=args.force, inputs=inputs)
+                   result.plot_output(out / "compare.png"),
+                   # optimum and LOOCV clouds per variant
+                   result.clouds_output(out / "compare_clouds.png")],
+                  replace=args.force, inputs=inputs)
     print(result.summary())
     print(f"  wrote {', '.join(str(out / f) for f in files)}")
     return 0
@@ -188,13 +191,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_synth)
 
     r = sub.add_parser("report", help="uncertainty report of OUTDIR (written by calibrate): "
-                       "report.md, report.json and plots per camera")
+                       "report.md, report.json, the paper's figures and plots per camera")
     r.add_argument("outdir", help="a folder holding calibration.json")
     r.add_argument("--setup", default=None, help="setup.yaml if it moved since calibrate")
     r.add_argument("--observations", default=None,
                    help="observations.json if it moved since calibrate")
     r.add_argument("--sigma", type=float, default=None,
                    help="corner noise [px] (default: as calibrate used it)")
+    r.add_argument("--loocv", default=None, metavar="DIR",
+                   help="loocv.json (or the folder of `slrigid loocv -o DIR`) for the LOOCV panel "
+                   "of the residual clouds (default: OUTDIR/loocv.json if there)")
+    r.add_argument("--images", default=None, metavar="DIR",
+                   help="folder the observations' image names are relative to (detect's "
+                   "IMAGES_DIR; default: the folder of observations.json)")
     r.add_argument("--force", action="store_true", help="overwrite an existing report")
     r.set_defaults(func=cmd_report)
 
@@ -206,7 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name in ("loocv", "compare"):
         h = ("leave-one-out cross-validation; write OUTDIR/loocv.json" if name == "loocv" else
-             "compare rigidity variants by LOOCV; write OUTDIR/compare.{json,md,png}")
+             "compare rigidity variants by LOOCV; write OUTDIR/compare.{json,md,png} and "
+             "compare_clouds.png")
         x = sub.add_parser(name, help=h)
         x.add_argument("setup", help="setup.yaml (format slrigid-setup/1)")
         x.add_argument("observations", help="observations.json (format slrigid-observations/1)")

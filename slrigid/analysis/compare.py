@@ -28,6 +28,8 @@ from ..errors import InputError, SolveError, UndeterminedError
 from ..io.atomic import Output, png_output, write_outputs
 from ..model.setup import Observations, Setup
 from ..solve.options import SolveOptions
+from .figdata import CloudPanel, loocv_panel_from_result, optimum_panel
+from .figures import draw_clouds
 from .loocv import LoocvResult, loocv
 
 FORMAT = "slrigid-compare/1"
@@ -204,6 +206,27 @@ class Comparison:
             fig.savefig(path, dpi=110, format="png")
         finally:
             plt.close(fig)
+
+    def clouds_output(self, path) -> Output:
+        """``compare_clouds.png`` (:meth:`clouds_plot`) as one file of a set for
+        ``io.atomic.write_outputs``."""
+        return png_output(path, self.clouds_plot)
+
+    def clouds_plot(self, path) -> dict:
+        """Residual clouds at the optimum and LOOCV prediction errors, one row per variant
+        (the paper's model-variations figure; :func:`slrigid.analysis.figures.draw_clouds`).
+        Returns what was drawn."""
+        rows: list[tuple[str | None, list[CloudPanel]]] = []
+        for r in self.rows:
+            if r.loocv is None:
+                why = r.error or "not solved"
+                rows.append((r.variant, [CloudPanel("optimum", "at the optimum", [], why),
+                                         CloudPanel("loocv", "LOOCV prediction errors", [], why)]))
+                continue
+            label = r.variant + (" (recommended)" if r.variant == self.recommended else "")
+            rows.append((label, [optimum_panel(r.loocv.full), loocv_panel_from_result(r.loocv)]))
+        return draw_clouds(rows, path, f"{self.setup_name}: residuals per observation, one row "
+                           f"per variant ({self.method} LOOCV)")
 
 
 def compare(

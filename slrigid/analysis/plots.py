@@ -1,15 +1,23 @@
 """analysis layer: PNG plots of the report (matplotlib, Agg backend: no display needed).
 
-Each plot function writes one PNG to ``path`` (a file name or a binary stream) (always PNG, whatever the name: the report
-hands it the temporary file of ``io.atomic.write_outputs``) and frees its figure even when
-the write fails."""
+Each plot function writes one PNG to ``path`` (a file name or a binary stream; always PNG,
+whatever the name) and frees its figure even when the write fails. The report draws into
+memory (:func:`render_png`) and writes the bytes with the rest of its set
+(:func:`png_bytes_output`, ``io.atomic.write_outputs``)."""
 
 from __future__ import annotations
 
+import io
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, TypeVar
 
 import numpy as np
+
+from ..io.atomic import Output, verify_bytes, verify_png
+
+T = TypeVar("T")
 
 
 def _plt():
@@ -21,11 +29,55 @@ def _plt():
     return plt
 
 
-def _save(plt, fig, path) -> None:
+def save_figure(fig, path: Path | BinaryIO, dpi: float | None = None) -> None:
+    """Write ``fig`` as a PNG to ``path`` and close it: every matplotlib figure of the
+    analysis layer is written here, the raster ones by :func:`save_image` (the two places to
+    swap for an atomic writer)."""
+    plt = _plt()
     try:
-        fig.savefig(path, format="png")
+        fig.savefig(path, format="png", dpi=dpi if dpi is not None else "figure")
     finally:
         plt.close(fig)
+
+
+def save_image(canvas: np.ndarray, path: Path | BinaryIO) -> None:
+    """Write a BGR uint8 array as a PNG (the one place the raster figures are written)."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", canvas, [cv2.IMWRITE_PNG_COMPRESSION, 6])
+    if not ok:  # pragma: no cover - a uint8 array always encodes
+        raise OSError(f"{path}: PNG encoding failed")
+    if isinstance(path, (str, Path)):
+        Path(path).write_bytes(buf.tobytes())
+    else:
+        path.write(buf.tobytes())
+
+
+def render_png(draw: Callable[[BinaryIO], T]) -> tuple[bytes, T]:
+    """Run ``draw(stream)`` (a plot function given a binary stream) into memory: ``(the PNG's
+    bytes, what draw returned)``. The report draws each figure once so the same bytes go into
+    the PNG file and into report.html."""
+    buf = io.BytesIO()
+    out = draw(buf)
+    return buf.getvalue(), out
+
+
+def _fill(data: bytes, tmp: Path) -> None:
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+
+
+def png_bytes_output(path: str | Path, data: bytes) -> Output:
+    """A PNG already drawn into memory, as one file of a set for ``io.atomic.write_outputs``:
+    read back byte for byte and checked to be a whole PNG (a writer that fails silently on a
+    full disk gives a truncated one)."""
+    same = verify_bytes(data)
+
+    def verify(tmp: Path) -> None:
+        verify_png(tmp)
+        same(tmp)
+
+    return Output(Path(path), partial(_fill, data), verify)
 
 
 def _image_axes(ax, cam):
@@ -52,7 +104,7 @@ def residual_plot(cam, pts: np.ndarray, e: np.ndarray, path: Path | BinaryIO) ->
     ax.set_title(f"{cam.name}: residual vectors x{k:.3g} ({len(d)} corners, "
                  f"RMS {rms:.3g} px per point)")
     fig.tight_layout()
-    _save(plt, fig, path)
+    save_figure(fig, path)
 
 
 def histogram_plot(cam, e: np.ndarray, sigma: float, path: Path | BinaryIO) -> None:
@@ -72,7 +124,7 @@ def histogram_plot(cam, e: np.ndarray, sigma: float, path: Path | BinaryIO) -> N
     ax.set_title(f"{cam.name}: {len(x)} residual coordinates, RMS {np.sqrt(np.mean(x**2)):.3g} px")
     ax.legend()
     fig.tight_layout()
-    _save(plt, fig, path)
+    save_figure(fig, path)
 
 
 def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path | BinaryIO) -> None:
@@ -101,4 +153,4 @@ def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path | BinaryI
         ax.set_title(f"{cam.name} {where}: centre {c:.3g} px, max {float(np.max(s)):.3g} px",
                      fontsize=9)
     fig.colorbar(im, ax=axes.tolist(), shrink=0.85, label="projection 1-sigma [px]")
-    _save(plt, fig, path)
+    save_figure(fig, path)

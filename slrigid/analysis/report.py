@@ -10,6 +10,10 @@ re-solve reaches the recorded optimum (RMS to 1e-6 relative), and then writes
   nearest joint frame) with rotation / translation / baseline sigmas, the gauge
   convention, projection uncertainty, and the plots;
 - ``report.json``: the ``uncertainty`` block plus the projection-uncertainty grids;
+- the paper's figures (:mod:`.figures`, docs/figures.md): ``residual_clouds.png`` (start,
+  optimum and LOOCV panels; LOOCV from ``OUTDIR/loocv.json`` or ``--loocv DIR``),
+  ``frames3d.png`` and ``reprojections_NNN_<configuration>.png``, listed with what they show
+  in ``report.json["figures"]``, with the observation table whose numbers they carry;
 - per camera ``<camera>_residuals.png`` (residual vectors over the image),
   ``<camera>_histogram.png`` (per-coordinate residuals with N(0, sigma)), and
   ``<camera>_uncertainty.png`` (projection 1-sigma heat maps at the typical board
@@ -26,34 +30,44 @@ Python API: :func:`write_report` (from a CalibrationResult) and :func:`report_fr
 from __future__ import annotations
 
 import hashlib
-import io
+import json
 import math
 import os
+import sys
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
 from ..driver import calibrate
 from ..errors import InputError
-from ..io.atomic import check_outputs, json_output, png_output, text_output, write_outputs
+from ..io.atomic import check_outputs, json_output, text_output, write_outputs
 from ..io.calibration_file import read_calibration
 from ..io.names import inside, safe_stem
 from ..io.readers import load_observations, load_setup
 from ..solve.options import SolveOptions, options_from_record
+from .figdata import loocv_mismatch, observation_table
+from .figures import figures_markdown, report_figures
 from .html_report import Figure, render_html, value_pm
-from .plots import histogram_plot, residual_plot, uncertainty_plot
+from .plots import histogram_plot, png_bytes_output, render_png, residual_plot, uncertainty_plot
 from .uncertainty import uncertainty_of
 
 REPORT_FILES = ("report.md", "report.json", "report.html")
+#: the paper's figures whose names do not depend on the data (the reprojection figures are
+#: ``reprojections_NNN_<configuration>.png``, checked once the observations are read)
+FIGURE_FILES = ("residual_clouds.png", "frames3d.png")
 PLOT_KINDS = ("residuals", "histogram", "uncertainty")
 CAPTIONS = {"residuals": "corner residuals over the image", "histogram": "residual histogram",
             "uncertainty": "projection uncertainty over the image"}
-
-
-def _put(data: bytes, path: Path) -> None:
-    Path(path).write_bytes(data)
+CAMERA_PLOTS = {
+    "residuals": "residual vectors (predicted - observed, scaled up) at the observed corners "
+                 "of one camera",
+    "histogram": "per-coordinate residuals of one camera with the N(0, sigma) noise density",
+    "uncertainty": "projection 1-sigma heat maps of one camera at the typical board distance "
+                   "and at infinity, observed corners overlaid",
+}
 
 
 def plot_files(camera: str) -> dict[str, str]:
@@ -147,7 +161,8 @@ def run_report(args) -> int:
     cal = _read_calibration(outdir)
     cams = cal.get("cameras")
     cams = cams if isinstance(cams, dict) else {}
-    files = list(REPORT_FILES) + [f for c in cams for f in plot_files(str(c)).values()]
+    files = [*REPORT_FILES, *FIGURE_FILES,
+             *(f for c in cams for f in plot_files(str(c)).values())]
     existing = [f for f in files if (outdir / f).exists() or (outdir / f).is_symlink()]
     if existing and not args.force:
         raise InputError(f"{outdir}: already holds {', '.join(existing)}; use --force to overwrite")
@@ -163,7 +178,12 @@ def run_report(args) -> int:
         unc = cal.get("uncertainty", {})
         if isinstance(unc, dict) and unc.get("noise_sigma_source") == "given":
             sigma = unc.get("noise_sigma_px")
-    paths = write_report(result, outdir, sigma=sigma, replace=args.force, inputs=inputs)
+    obs_path = args.observations or inp.get("observations")
+    image_dirs = [Path(d) for d in (getattr(args, "images", None), isinstance(obs_path, str)
+                                    and os.path.dirname(os.path.abspath(obs_path))) if d]
+    loocv, source = find_loocv(outdir, getattr(args, "loocv", None), result)
+    paths = write_report(result, outdir, sigma=sigma, replace=args.force, inputs=inputs,
+                         loocv=loocv, loocv_source=source, image_dirs=image_dirs)
     owner = {f: cam.name for cam in result.setup.cameras for f in plot_files(cam.name).values()}
     print(f"slrigid report: {result.setup.name} ({result.variant or 'base'})")
     for p in paths:
@@ -171,6 +191,47 @@ def run_report(args) -> int:
         note = f" (camera {cam!r})" if cam is not None and safe_stem(cam) != cam else ""
         print(f"  wrote {p}{note}")
     return 0
+
+
+def find_loocv(outdir: Path, given, result) -> tuple[dict | None, str | None]:
+    """The loocv.json of ``--loocv DIR`` (a folder holding it, or the file), else
+    ``OUTDIR/loocv.json`` if there; ``(data, path)`` or ``(None, None)``. A given one that is
+    missing, unreadable or not of this calibration is an InputError; one found in OUTDIR that
+    does not match is skipped with a warning (the LOOCV panel then says how to get one)."""
+    if given is not None:
+        path = Path(given)
+        path = path / "loocv.json" if path.is_dir() else path
+        if not path.is_file():
+            raise InputError(f"--loocv {given}: no loocv.json there (write one with `slrigid "
+                             "loocv SETUP OBS -o DIR`)")
+    else:
+        path = outdir / "loocv.json"
+        if not path.is_file():
+            return None, None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        if given is None:
+            print(f"slrigid report: warning: {path}: not readable JSON ({exc}); LOOCV panel left "
+                  "empty", file=sys.stderr)
+            return None, None
+        raise InputError(f"{path}: not readable JSON ({exc})") from None
+    why = loocv_mismatch(data, result, observation_table(result.problem))
+    if why is not None:
+        if given is None:
+            print(f"slrigid report: warning: {path} is not the LOOCV of this calibration: {why}; "
+                  "LOOCV panel left empty", file=sys.stderr)
+            return None, None
+        raise InputError(f"--loocv {given}: {path} is not the LOOCV of this calibration: {why}")
+    return data, str(path)
+
+
+def _loocv_how(result, outdir: Path) -> str:
+    p = result.problem
+    var = "" if not result.variant else f" --variant {result.variant}"
+    return (f"no loocv.json in {outdir}.\nGet one with\n  slrigid loocv {p.setup.source} "
+            f"{p.obs.source}{var} -o {outdir}\nthen run slrigid report {outdir} --force\n"
+            "(or pass --loocv DIR)")
 
 
 # ---------------------------------------------------------------------- report
@@ -187,10 +248,17 @@ def per_camera_residuals(result, unc) -> dict:
 
 
 def write_report(result, outdir, sigma: float | None = None, grid: int = 32, *,
-                 replace: bool = True, inputs=()) -> list[Path]:
-    """Write report.md, report.json and the plots of ``result`` into ``outdir``, all of
-    them or none; an existing file is replaced only with ``replace`` (``--force``)."""
+                 replace: bool = True, inputs=(), loocv: dict | None = None,
+                 loocv_source: str | None = None,
+                 image_dirs: list[Path] | None = None) -> list[Path]:
+    """Write report.md, report.json, report.html, the paper's figures and the plots of
+    ``result`` into ``outdir``, all of them or none; an existing file is replaced only with
+    ``replace`` (``--force``). ``loocv``: a loocv.json of this calibration (checked with
+    :func:`.figdata.loocv_mismatch`) for the LOOCV panel; ``image_dirs``: folders where the
+    observations' images are looked up (the reprojection figures)."""
     outdir = Path(outdir)
+    figs = report_figures(result, outdir, loocv=loocv, loocv_source=loocv_source,
+                          loocv_how=_loocv_how(result, outdir), image_dirs=image_dirs)
     unc = uncertainty_of(result, sigma)
     block = unc.to_dict()
     outputs = []
@@ -210,7 +278,7 @@ def write_report(result, outdir, sigma: float | None = None, grid: int = 32, *,
                 for i, m in enumerate(maps)
             }
             pts, e = res[cam.name]
-            draw: dict[str, Callable[[Path], object]] = {
+            draw: dict[str, Callable[[BinaryIO], object]] = {
                 "residuals": partial(residual_plot, cam, pts, e),
                 "histogram": partial(histogram_plot, cam, e, unc.sigma),
                 "uncertainty": partial(uncertainty_plot, cam, maps, pts, result.setup.unit),
@@ -219,11 +287,11 @@ def write_report(result, outdir, sigma: float | None = None, grid: int = 32, *,
             plots[cam.name] = names
             for kind in PLOT_KINDS:
                 # drawn once into memory: the same bytes go into the PNG and into report.html
-                buf = io.BytesIO()
-                draw[kind](buf)
-                png = buf.getvalue()
-                outputs.append(png_output(inside(outdir, names[kind]), partial(_put, png)))
+                png, _ = render_png(draw[kind])
+                outputs.append(png_bytes_output(inside(outdir, names[kind]), png))
                 figures.append(Figure(outdir / names[kind], f"{cam.name}: {CAPTIONS[kind]}", png))
+                figs.entries.append({"file": names[kind], "figure": f"camera_{kind}",
+                                     "camera": cam.name, "shows": CAMERA_PLOTS[kind]})
     data = {
         "format": "slrigid-report/1",
         "setup": result.setup.name,
@@ -233,12 +301,18 @@ def write_report(result, outdir, sigma: float | None = None, grid: int = 32, *,
         "uncertainty": block,
         "projection_uncertainty": proj,
         "plots": plots,
+        "figures": figs.entries,
+        "observations": figs.table,
         "definitions": "docs/uncertainty.md",
     }
-    md = _markdown(result, unc, block, proj, plots)
+    md = (_markdown(result, unc, block, proj, plots) + "\n" + "\n".join(figures_markdown(figs))
+          + "\n")
+    # the paper's figures first, then the per-camera plots; the same bytes as the PNGs
+    figures = [Figure(r.path, r.caption, r.png) for r in figs.rendered] + figures
     page = render_html(data, result.to_dict(), figures)
     outputs = [text_output(outdir / "report.md", md), json_output(outdir / "report.json", data),
-               text_output(outdir / "report.html", page), *outputs]
+               text_output(outdir / "report.html", page), *figs.outputs(), *outputs]
+    check_outputs([o.path for o in outputs], replace, inputs)
     return write_outputs(outputs, replace=replace, inputs=inputs)
 
 
