@@ -341,7 +341,7 @@ def _truncating_savefig(monkeypatch, fail_from: int = 1):
     monkeypatch.setattr(Figure, "savefig", savefig)
 
 
-COMPARE = ["compare.json", "compare.md", "compare.png"]
+COMPARE = ["compare.json", "compare.md", "compare.png", "compare_clouds.png"]
 
 
 def _compare(out, *extra):

@@ -65,7 +65,9 @@ def obs_colour(i: int):
 def _cloud_axes(ax, panel: CloudPanel) -> dict:
     from matplotlib.collections import PolyCollection
 
-    title = f"{panel.title}\n{panel.rms_text()}"
+    # the RMS line of report.json ("printed"), its corner count on a line of its own
+    rms = panel.rms_text().replace(" (", "\n(", 1)
+    title = f"{panel.title}\n{rms}"
     ax.set_title(title, fontsize=8)
     out: dict = {"kind": panel.kind, "title": title, "rms_text": panel.rms_text(),
                  "stats": panel.stats, "message": panel.message, "boxes": [], "n_points": 0}
@@ -131,7 +133,7 @@ def draw_clouds(rows: list[tuple[str | None, list[CloudPanel]]], path, title: st
         drawn.append(row)
     if title:
         fig.suptitle(title, fontsize=9)
-    save_figure(fig, path)
+    save_figure(fig, path, palette=True)
     return {"rows": drawn}
 
 
@@ -229,7 +231,7 @@ def draw_frames3d(scenes: list[FrameScene], path, title: str = "") -> dict:
     if title:
         fig.suptitle(title, fontsize=9)
     fig.subplots_adjust(left=0.02, right=0.98, bottom=0.03, top=0.9, wspace=0.05)
-    save_figure(fig, path)
+    save_figure(fig, path, palette=True)
     return {"views": views}
 
 

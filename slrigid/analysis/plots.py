@@ -29,15 +29,43 @@ def _plt():
     return plt
 
 
-def save_figure(fig, path: Path | BinaryIO, dpi: float | None = None) -> None:
+def save_figure(fig, path: Path | BinaryIO, dpi: float | None = None,
+                palette: bool = False) -> None:
     """Write ``fig`` as a PNG to ``path`` and close it: every matplotlib figure of the
-    analysis layer is written here, the raster ones by :func:`save_image` (the two places to
-    swap for an atomic writer)."""
+    analysis layer is written here, the raster ones by :func:`save_image`.
+
+    ``palette``: store it with 256 colours (a fast octree palette; 3-4x smaller for the
+    many-coloured scatter figures, visually the same). A PNG that does not decode (a
+    savefig that failed silently) is passed on as it is, for the writer's check to refuse."""
     plt = _plt()
     try:
-        fig.savefig(path, format="png", dpi=dpi if dpi is not None else "figure")
+        if not palette:
+            fig.savefig(path, format="png", dpi=dpi if dpi is not None else "figure")
+            return
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=dpi if dpi is not None else "figure")
     finally:
         plt.close(fig)
+    data = buf.getvalue()
+    try:
+        from PIL import Image
+
+        with Image.open(io.BytesIO(data)) as im:
+            q = im.convert("RGB").quantize(colors=256, method=Image.Quantize.FASTOCTREE)
+        out = io.BytesIO()
+        q.save(out, format="PNG", optimize=True)
+        data = out.getvalue()
+    except (OSError, SyntaxError, ValueError):
+        pass  # not a whole PNG: written unchanged, io.atomic's PNG check refuses it
+    _write(data, path)
+
+
+def _write(data: bytes, path: Path | BinaryIO) -> None:
+    if isinstance(path, (str, Path)):
+        with open(path, "wb") as fh:
+            fh.write(data)
+    else:
+        path.write(data)
 
 
 def save_image(canvas: np.ndarray, path: Path | BinaryIO) -> None:
@@ -47,10 +75,7 @@ def save_image(canvas: np.ndarray, path: Path | BinaryIO) -> None:
     ok, buf = cv2.imencode(".png", canvas, [cv2.IMWRITE_PNG_COMPRESSION, 6])
     if not ok:  # pragma: no cover - a uint8 array always encodes
         raise OSError(f"{path}: PNG encoding failed")
-    if isinstance(path, (str, Path)):
-        Path(path).write_bytes(buf.tobytes())
-    else:
-        path.write(buf.tobytes())
+    _write(buf.tobytes(), path)
 
 
 def render_png(draw: Callable[[BinaryIO], T]) -> tuple[bytes, T]:
@@ -60,11 +85,6 @@ def render_png(draw: Callable[[BinaryIO], T]) -> tuple[bytes, T]:
     buf = io.BytesIO()
     out = draw(buf)
     return buf.getvalue(), out
-
-
-def _fill(data: bytes, tmp: Path) -> None:
-    with open(tmp, "wb") as fh:
-        fh.write(data)
 
 
 def png_bytes_output(path: str | Path, data: bytes) -> Output:
@@ -77,7 +97,7 @@ def png_bytes_output(path: str | Path, data: bytes) -> Output:
         verify_png(tmp)
         same(tmp)
 
-    return Output(Path(path), partial(_fill, data), verify)
+    return Output(Path(path), partial(_write, data), verify)
 
 
 def _image_axes(ax, cam):
