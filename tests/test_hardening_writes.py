@@ -497,7 +497,7 @@ def test_outputs_follow_the_umask(tmp_path, capsys, mask, mode):
         os.umask(old)
     files = [*out.iterdir(), tmp_path / "check.json", *(tmp_path / "rig").iterdir(),
              *(tmp_path / "cmp").iterdir()]
-    assert len(files) == 1 + 3 + 1 + 3 + 3
+    assert len(files) == 1 + 3 + 1 + 3 + 4
     got = {p.name: oct(stat.S_IMODE(p.stat().st_mode)) for p in files}
     assert set(got.values()) == {oct(mode)}, got
 

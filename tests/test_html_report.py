@@ -33,7 +33,8 @@ def test_page_is_self_contained(reported):
     rep = json.loads((reported / "report.json").read_text())
     n_plots = sum(len(p) for p in rep["plots"].values())
     srcs = re.findall(r'src="([^"]*)"', page)
-    assert len(srcs) == n_plots > 0
+    # every figure of report.json: the paper's figures and the per-camera plots
+    assert len(srcs) == len(rep["figures"]) > n_plots > 0
     assert all(s.startswith("data:image/png;base64,") for s in srcs)
     assert not re.search(r'(href|src)="(https?:|//|file:)', page)
     assert "<script" not in page

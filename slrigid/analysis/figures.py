@@ -145,7 +145,7 @@ _CAMERA_DISPLAY = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 def _frames_axes(ax, scene: FrameScene) -> dict:
     from matplotlib.lines import Line2D
-    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection  # type: ignore[import-untyped]
 
     M = _CAMERA_DISPLAY if scene.view == "camera" else np.eye(3)
 
