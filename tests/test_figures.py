@@ -126,6 +126,21 @@ def test_report_writes_the_three_figures_and_lists_them(stereo_out):
     assert all(b == "blank" for f in rp for b in f["backgrounds"])  # synthetic: no images
 
 
+def test_report_html_holds_the_same_figures(stereo_out):
+    """Issue 20: the figures go into report.html too, the same bytes as the PNG files."""
+    import base64
+
+    _, out = stereo_out
+    page = (out / "report.html").read_text(encoding="utf-8")
+    rep = json.loads((out / "report.json").read_text())
+    embedded = [base64.b64decode(m) for m in
+                re.findall(r'src="data:image/png;base64,([^"]*)"', page)]
+    files = [(out / f["file"]).read_bytes() for f in rep["figures"]]
+    assert embedded == files  # every figure, in report.json's order
+    for f in rep["figures"]:
+        assert f"<code>{f['file']}</code>" in page
+
+
 def test_cloud_rms_printed_equals_calibration_and_loocv_json(stereo_out):
     """Acceptance 1: the RMS printed on each panel equals calibration.json / loocv.json to
     the printed digits (report.json's record of the text, and the text on the drawn axes)."""
