@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -113,7 +114,7 @@ class Cloud:
     def mean(self) -> np.ndarray:
         return self.residuals.mean(axis=0)
 
-    @property
+    @cached_property
     def hull(self) -> np.ndarray:
         return convex_hull(self.residuals)
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 import textwrap
 from dataclasses import dataclass, field
-from functools import partial
+from functools import lru_cache, partial
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +52,8 @@ PREDICTED = "#ff1f1f"  # reprojections: red crosses
 OTHER_CAMERA = "#00b000"  # other cameras in the image: green diamonds
 
 
-def obs_colour(i: int):
+@lru_cache(maxsize=4096)
+def obs_colour(i: int) -> tuple[float, float, float, float]:
     """The colour of observation ``i`` (the same in every panel and figure): hues of the
     turbo colour map spread by the golden ratio, so neighbours differ."""
     import matplotlib
@@ -83,8 +84,9 @@ def _cloud_axes(ax, panel: CloudPanel) -> dict:
     pts = np.vstack([c.residuals for c in panel.clouds])
     cols = np.vstack([np.tile(obs_colour(c.index), (len(c.residuals), 1)) for c in panel.clouds])
     sc = ax.scatter(pts[:, 0], pts[:, 1], s=2.5, c=cols, linewidths=0, zorder=2)
-    polys = [c.hull for c in panel.clouds if len(c.hull) >= 3]
-    pcols = [obs_colour(c.index) for c in panel.clouds if len(c.hull) >= 3]
+    hulled = [c for c in panel.clouds if len(c.hull) >= 3]
+    polys = [c.hull for c in hulled]
+    pcols = [obs_colour(c.index) for c in hulled]
     ax.add_collection(PolyCollection(polys, facecolors=[(*p[:3], 0.12) for p in pcols],
                                      edgecolors=pcols, linewidths=0.7, zorder=1))
     for c in panel.clouds:
@@ -109,30 +111,34 @@ def _cloud_axes(ax, panel: CloudPanel) -> dict:
     return out
 
 
+#: residual-cloud layout [inch]: square panel, margins for the tick labels and axis labels
+#: (left, below) and the three title lines (above); fixed, so no layout engine is run
+_PANEL, _LEFT, _RIGHT, _ABOVE, _BELOW, _LABEL, _SUPTITLE = 3.5, 0.62, 0.22, 0.62, 0.48, 0.3, 0.32
+
+
 def draw_clouds(rows: list[tuple[str | None, list[CloudPanel]]], path, title: str = "") -> dict:
     """Residual-cloud panels, one row per entry of ``rows`` (``(row label, panels)``); each
     panel has its own scale. Returns ``{"rows": [[panel drawn, ...], ...]}``."""
     plt = _plt()
     n_r = len(rows)
     n_c = max(len(p) for _, p in rows)
-    fig, axes = plt.subplots(n_r, n_c, figsize=(4.1 * n_c, 4.0 * n_r + 0.4), dpi=DPI,
-                             squeeze=False, layout="constrained")
+    lab = _LABEL if any(label for label, _ in rows) else 0.0
+    top = _SUPTITLE if title else 0.05
+    col_w, row_h = _LEFT + _PANEL + _RIGHT, _ABOVE + _PANEL + _BELOW
+    W, H = lab + n_c * col_w, top + n_r * row_h
+    fig = plt.figure(figsize=(W, H), dpi=DPI)
     drawn: list[list[dict]] = []
     for r, (label, panels) in enumerate(rows):
-        row = []
-        for c in range(n_c):
-            ax = axes[r][c]
-            if c >= len(panels):
-                ax.set_visible(False)
-                continue
-            row.append(_cloud_axes(ax, panels[c]))
+        y0 = H - top - r * row_h - _ABOVE - _PANEL  # the panel's bottom edge
+        row = [_cloud_axes(fig.add_axes(((lab + c * col_w + _LEFT) / W, y0 / H, _PANEL / W,
+                                         _PANEL / H)), panel)
+               for c, panel in enumerate(panels)]
         if label:
-            axes[r][0].annotate(label, xy=(0, 0.5), xycoords="axes fraction", xytext=(-44, 0),
-                                textcoords="offset points", rotation=90, ha="center",
-                                va="center", fontsize=9, fontweight="bold")
+            fig.text(0.12 / W, (y0 + _PANEL / 2) / H, label, rotation=90, ha="center",
+                     va="center", fontsize=9, fontweight="bold")
         drawn.append(row)
     if title:
-        fig.suptitle(title, fontsize=9)
+        fig.text(0.5, 1 - 0.06 / H, title, ha="center", va="top", fontsize=9)
     save_figure(fig, path, palette=True)
     return {"rows": drawn}
 
@@ -203,14 +209,16 @@ def _frames_axes(ax, scene: FrameScene) -> dict:
         title = f"centred on camera {scene.reference}"
     title += (f": {len(scene.cameras())} camera, {len(scene.targets())} target frames; "
               f"axes {L:.3g} {unit}")
-    ax.set_title(title, fontsize=8)
+    # notes (a camera without a pose somewhere, the camera frame = the world frame) under the
+    # title, wrapped to the panel's width
+    for note in scene.notes:
+        title += "\n" + textwrap.fill(note, 90)
+    ax.set_title(title, fontsize=8 if not scene.notes else 7)
     handles = [Line2D([], [], color=c, lw=1.5, label=f"{a} axis")
                for c, a in zip(AXIS_COLOURS, "xyz", strict=True)]
     handles += [Line2D([], [], color="0.35", lw=0.8, label="rigid link"),
                 Line2D([], [], color="#ff7f0e", lw=0.8, ls="--", label="measured link")]
     ax.legend(handles=handles, fontsize=6, loc="upper left")
-    if scene.notes:
-        ax.text2D(0.0, 0.0, "\n".join(scene.notes), fontsize=6, transform=ax.transAxes)
     cams = [f for f in scene.frames if f.kind == "camera"]
     centres = np.array([s[0] for s, f in zip(segs[0], scene.frames, strict=True)
                         if f.kind == "camera"]).reshape(-1, 3) @ M  # back to the view's frame

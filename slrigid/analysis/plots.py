@@ -156,9 +156,19 @@ def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path | BinaryI
     lo = max(min(float(np.min(s)) for s in sig), 1e-4)
     hi = max(float(np.max(s)) for s in sig)
     hi = min(max(hi, 1.01 * lo), 1e3 * lo)  # beyond 1000x the best, the colour saturates
-    fig, axes = plt.subplots(1, len(maps), figsize=(6.2 * len(maps), 3.9), dpi=110,
-                             layout="constrained")
-    axes = np.atleast_1d(axes)
+    # fixed layout [inch] (a layout engine would take half the plot's time): panels of the
+    # image's aspect, room for the tick and axis labels, one colour bar at the right
+    W, H = cam.image_size
+    pw = 4.9
+    ph = pw * H / W
+    if ph > 4.9:
+        pw, ph = 4.9 * W / H, 4.9
+    left, gap, top, bottom, cb = 0.75, 0.2, 0.4, 0.55, 0.16
+    fw = len(maps) * (left + pw) + gap + cb + 0.85
+    fh = top + ph + bottom
+    fig = plt.figure(figsize=(fw, fh), dpi=110)
+    axes = [fig.add_axes(((left + k * (left + pw)) / fw, bottom / fh, pw / fw, ph / fh))
+            for k in range(len(maps))]
     for ax, m, s in zip(axes, maps, sig, strict=True):
         im = ax.pcolormesh(m.u, m.v, np.clip(s, lo, hi), norm=LogNorm(lo, hi), cmap="magma_r",
                            shading="nearest")
@@ -172,5 +182,6 @@ def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path | BinaryI
         c = s[s.shape[0] // 2, s.shape[1] // 2]
         ax.set_title(f"{cam.name} {where}: centre {c:.3g} px, max {float(np.max(s)):.3g} px",
                      fontsize=9)
-    fig.colorbar(im, ax=axes.tolist(), shrink=0.85, label="projection 1-sigma [px]")
+    cax = fig.add_axes(((len(maps) * (left + pw) + gap) / fw, bottom / fh, cb / fw, ph / fh))
+    fig.colorbar(im, cax=cax, label="projection 1-sigma [px]")
     save_figure(fig, path)
