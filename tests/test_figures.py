@@ -199,6 +199,47 @@ def test_loocv_panel_without_loocv_says_how_and_takes_loocv_dir(tmp_path, capsys
     assert code == 0 and "warning" in err and "LOOCV panel left empty" in err
 
 
+def test_reprojection_names_from_hostile_configuration_ids_stay_inside(tmp_path, capsys):
+    """Issue 20 point 4: figure files never named from user text alone: configuration ids
+    with ``/`` or ``..`` give safe names in OUTDIR, listed in report.json."""
+    d = write_rig("stereo_pair", tmp_path / "rig", seed=3, noise_px=0.1)
+    obs = json.loads((d / "observations.json").read_text())
+    for k, cfg in enumerate(obs["configurations"]):
+        cfg["id"] = f"../../evil/{k}" if k % 2 else f"/abs/c {k}"
+    (d / "observations.json").write_text(json.dumps(obs))
+    out = tmp_path / "work" / "out"
+    assert run(["calibrate", d / "setup.yaml", d / "observations.json", "-o", out], capsys)[0] == 0
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    assert run(["report", out], capsys)[0] == 0
+    after = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    new = [p for p in after if p not in before]
+    assert new and all(p.parent == Path("work/out") for p in new), new
+    rep = json.loads((out / "report.json").read_text())
+    rp = [f for f in rep["figures"] if f["figure"] == "reprojections"]
+    assert [f["configuration"] for f in rp] == [c["id"] for c in obs["configurations"]]
+    for f in rp:
+        assert "/" not in f["file"] and not f["file"].startswith(".") and (out / f["file"]).is_file()
+        assert re.fullmatch(r"reprojections_\d{3}_[A-Za-z0-9._-]+\.png", f["file"]), f["file"]
+
+
+def test_existing_reprojection_figure_refused_without_force(stereo_out, tmp_path, capsys):
+    """A reprojection figure of an earlier report is not overwritten without --force, and
+    nothing of the new report is written (all or none)."""
+    _, src = stereo_out
+    out = tmp_path / "out"
+    out.mkdir()
+    shutil.copy(src / "calibration.json", out / "calibration.json")
+    rep = json.loads((src / "report.json").read_text())
+    name = next(f["file"] for f in rep["figures"] if f["figure"] == "reprojections")
+    (out / name).write_bytes(b"mine")
+    code, stdout, err = run(["report", out], capsys)
+    assert code == 2 and name in err and "--force" in err and "wrote" not in stdout
+    assert sorted(p.name for p in out.iterdir()) == sorted(["calibration.json", name])
+    assert (out / name).read_bytes() == b"mine"
+    assert run(["report", out, "--force"], capsys)[0] == 0
+    assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 # ---------------------------------------------------------------------- frames in 3-D
 @pytest.fixture(scope="module")
 def gantry_result(tmp_path_factory):
