@@ -109,21 +109,35 @@ def _image_axes(ax, cam):
     ax.set_ylabel("v [px]")
 
 
+def _image_figure(cam, n: int, size: float):
+    """A figure of ``n`` image panels side by side (the image's aspect, the longer side
+    ``size`` inch) and a colour bar at the right, laid out at fixed inch margins (a layout
+    engine would take half the plot's time): ``(fig, [axes], colour bar axes)``."""
+    plt = _plt()
+    W, H = cam.image_size
+    pw, ph = (size, size * H / W) if W >= H else (size * W / H, size)
+    left, gap, top, bottom, cb, right = 0.75, 0.2, 0.4, 0.55, 0.16, 0.85
+    fw, fh = n * (left + pw) + gap + cb + right, top + ph + bottom
+    fig = plt.figure(figsize=(fw, fh), dpi=110)
+    axes = [fig.add_axes(((left + k * (left + pw)) / fw, bottom / fh, pw / fw, ph / fh))
+            for k in range(n)]
+    cax = fig.add_axes(((n * (left + pw) + gap) / fw, bottom / fh, cb / fw, ph / fh))
+    return fig, axes, cax
+
+
 def residual_plot(cam, pts: np.ndarray, e: np.ndarray, path: Path | BinaryIO) -> None:
     """Residual vectors (predicted - observed) at the observed corners, scaled up."""
-    plt = _plt()
     W, _ = cam.image_size
     d = np.hypot(e[:, 0], e[:, 1])
     rms = float(np.sqrt(np.mean(d**2))) if len(d) else 1.0
     k = 0.03 * W / max(rms, 1e-12)  # an RMS-sized residual is drawn 3 % of the width long
-    fig, ax = plt.subplots(figsize=(8, 6.5), dpi=110)
+    fig, (ax,), cax = _image_figure(cam, 1, 6.3)
     q = ax.quiver(pts[:, 0], pts[:, 1], k * e[:, 0], k * e[:, 1], d, angles="xy",
                   scale_units="xy", scale=1.0, cmap="viridis", width=0.0022)
-    fig.colorbar(q, ax=ax, shrink=0.8, label="|residual| [px]")
+    fig.colorbar(q, cax=cax, label="|residual| [px]")
     _image_axes(ax, cam)
     ax.set_title(f"{cam.name}: residual vectors x{k:.3g} ({len(d)} corners, "
-                 f"RMS {rms:.3g} px per point)")
-    fig.tight_layout()
+                 f"RMS {rms:.3g} px per point)", fontsize=10)
     save_figure(fig, path)
 
 
@@ -134,8 +148,11 @@ def histogram_plot(cam, e: np.ndarray, sigma: float, path: Path | BinaryIO) -> N
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
     lim = max(4 * sigma, float(np.max(np.abs(x))) if len(x) else 1.0)
     bins = np.linspace(-lim, lim, 61)
-    ax.hist(e[:, 0], bins=bins, alpha=0.55, density=True, label="x residuals")
-    ax.hist(e[:, 1], bins=bins, alpha=0.55, density=True, label="y residuals")
+    # one polygon per histogram (stepfilled), not 60 bars: the same picture, drawn faster
+    ax.hist(e[:, 0], bins=bins, alpha=0.55, density=True, label="x residuals",
+            histtype="stepfilled")
+    ax.hist(e[:, 1], bins=bins, alpha=0.55, density=True, label="y residuals",
+            histtype="stepfilled")
     g = np.linspace(-lim, lim, 400)
     ax.plot(g, np.exp(-0.5 * (g / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi)), "k-",
             label=f"N(0, {sigma:.3g} px)")
@@ -143,32 +160,19 @@ def histogram_plot(cam, e: np.ndarray, sigma: float, path: Path | BinaryIO) -> N
     ax.set_ylabel("density")
     ax.set_title(f"{cam.name}: {len(x)} residual coordinates, RMS {np.sqrt(np.mean(x**2)):.3g} px")
     ax.legend()
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.1, right=0.97, bottom=0.12, top=0.92)
     save_figure(fig, path)
 
 
 def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path | BinaryIO) -> None:
     """Projection 1-sigma heat maps (log colour scale, shared) with the observed corners."""
-    plt = _plt()
     from matplotlib.colors import LogNorm
 
     sig = [m.sigma for m in maps]
     lo = max(min(float(np.min(s)) for s in sig), 1e-4)
     hi = max(float(np.max(s)) for s in sig)
     hi = min(max(hi, 1.01 * lo), 1e3 * lo)  # beyond 1000x the best, the colour saturates
-    # fixed layout [inch] (a layout engine would take half the plot's time): panels of the
-    # image's aspect, room for the tick and axis labels, one colour bar at the right
-    W, H = cam.image_size
-    pw = 4.9
-    ph = pw * H / W
-    if ph > 4.9:
-        pw, ph = 4.9 * W / H, 4.9
-    left, gap, top, bottom, cb = 0.75, 0.2, 0.4, 0.55, 0.16
-    fw = len(maps) * (left + pw) + gap + cb + 0.85
-    fh = top + ph + bottom
-    fig = plt.figure(figsize=(fw, fh), dpi=110)
-    axes = [fig.add_axes(((left + k * (left + pw)) / fw, bottom / fh, pw / fw, ph / fh))
-            for k in range(len(maps))]
+    fig, axes, cax = _image_figure(cam, len(maps), 4.9)
     for ax, m, s in zip(axes, maps, sig, strict=True):
         im = ax.pcolormesh(m.u, m.v, np.clip(s, lo, hi), norm=LogNorm(lo, hi), cmap="magma_r",
                            shading="nearest")
@@ -182,6 +186,5 @@ def uncertainty_plot(cam, maps, pts: np.ndarray, unit: str, path: Path | BinaryI
         c = s[s.shape[0] // 2, s.shape[1] // 2]
         ax.set_title(f"{cam.name} {where}: centre {c:.3g} px, max {float(np.max(s)):.3g} px",
                      fontsize=9)
-    cax = fig.add_axes(((len(maps) * (left + pw) + gap) / fw, bottom / fh, cb / fw, ph / fh))
     fig.colorbar(im, cax=cax, label="projection 1-sigma [px]")
     save_figure(fig, path)
