@@ -380,8 +380,10 @@ def draw_reprojections(fig_data: ReprojFigure, path, title: str = "") -> dict:
     # legend
     y = Hc - 10
     x = _PAD + 6
-    for kind, label in (("o", "observed"), ("x", "reprojected at the optimum"),
-                        ("d", "other camera of the rig")):
+    legend = [("o", "observed"), ("x", "reprojected at the optimum")]
+    if any(im.others for im in ims):
+        legend.append(("d", "other camera of the rig"))
+    for kind, label in legend:
         _marker(canvas, kind, x, y - 4, 4.5 if kind != "d" else 5.5)
         _text(canvas, label, x + 10, y, 0.4)
         x += 24 + cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)[0][0]
