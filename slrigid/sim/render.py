@@ -18,12 +18,18 @@ the reference against which detected corners are compared.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 
 from ..factors.lens import get_model
+from ..io.boards import APRILGRID_BORDER_BITS, AprilGrid, CircleGrid
 from ..io.detect import BoardSpec
 
-__all__ = ["render_board", "true_corners", "undistort_normalized"]
+__all__ = ["board_texture", "render_board", "tag36h11_bits", "true_corners",
+           "undistort_normalized"]
+
+AnyBoard = BoardSpec | CircleGrid | AprilGrid
 
 
 def _distort(k: np.ndarray, x: np.ndarray, y: np.ndarray):
@@ -66,18 +72,146 @@ def undistort_normalized(K: np.ndarray, xd: np.ndarray, yd: np.ndarray, iters: i
     return x, y
 
 
-def true_corners(K: np.ndarray, camera_T_board: np.ndarray, spec: BoardSpec) -> np.ndarray:
-    """Exact pixel positions of every corner of ``spec`` (shape (n_corners, 2))."""
+def true_corners(K: np.ndarray, camera_T_board: np.ndarray, spec: AnyBoard) -> np.ndarray:
+    """Exact pixel positions of every corner (circle centre, tag corner) of ``spec``, shape
+    (n_corners, 2)."""
     pts = spec.target_points()
     pc = pts @ camera_T_board[:3, :3].T + camera_T_board[:3, 3]
     uv, _, _ = get_model("Cal3DS2").project(np.asarray(K, float), pc, want_jac=False)
     return uv
 
 
+def tag36h11_bits(tag: int) -> np.ndarray:
+    """The 6x6 data bits of tag36h11 tag ``tag`` as Kalibr prints it (1 = black), row 0 at the
+    top of the page: OpenCV's ``generateImageMarker`` bitmap turned by 180 degrees (see
+    ``AprilGrid.corner_ids``)."""
+    import cv2
+
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    img = cv2.aruco.generateImageMarker(d, int(tag), 8, borderBits=1)
+    return np.rot90(img[1:7, 1:7] == 0, 2).astype(np.uint8)
+
+
+def _rect_coverage(cov: np.ndarray, x0: float, y0: float, x1: float, y1: float) -> None:
+    """Add the exact area fraction of the rectangle [x0, x1] x [y0, y1] (texel *edge*
+    coordinates: texel (a, b) covers [a, a+1] x [b, b+1]) to every texel of ``cov``."""
+    h, w = cov.shape
+    a0, a1 = max(0, int(np.floor(x0))), min(w, int(np.ceil(x1)))
+    b0, b1 = max(0, int(np.floor(y0))), min(h, int(np.ceil(y1)))
+    if a1 <= a0 or b1 <= b0:
+        return
+    a = np.arange(a0, a1)
+    b = np.arange(b0, b1)
+    cx = np.clip(np.minimum(a + 1, x1) - np.maximum(a, x0), 0, 1)
+    cy = np.clip(np.minimum(b + 1, y1) - np.maximum(b, y0), 0, 1)
+    cov[b0:b1, a0:a1] += np.outer(cy, cx)
+
+
+def _disk_coverage(cov: np.ndarray, xc: float, yc: float, radius: float, sub: int = 4) -> None:
+    """Add the area fraction of a disk (edge coordinates) to ``cov``: ``sub x sub`` samples
+    per texel, each with a one-sample-wide linear ramp across the rim."""
+    h, w = cov.shape
+    a0, a1 = max(0, int(np.floor(xc - radius - 1))), min(w, int(np.ceil(xc + radius + 1)))
+    b0, b1 = max(0, int(np.floor(yc - radius - 1))), min(h, int(np.ceil(yc + radius + 1)))
+    if a1 <= a0 or b1 <= b0:
+        return
+    off = (np.arange(sub) + 0.5) / sub
+    xs = (np.arange(a0, a1)[:, None] + off[None, :]).ravel()
+    ys = (np.arange(b0, b1)[:, None] + off[None, :]).ravel()
+    d = np.hypot(xs[None, :] - xc, ys[:, None] - yc)
+    c = np.clip((radius - d) * sub + 0.5, 0.0, 1.0)
+    cov[b0:b1, a0:a1] += c.reshape(b1 - b0, sub, a1 - a0, sub).mean(axis=(1, 3))
+
+
+def board_texture(spec: AnyBoard, px_per_square: int = 96, *,
+                  hidden_tags: Iterable[int] = (),
+                  circle_diameter: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A high-resolution picture of the board and where the board frame lies on it.
+
+    Returns
+    -------
+    image : ndarray (H, W) uint8
+        Black (0) on white (255).
+    A : ndarray (2, 3)
+        Board (x, y, 1) [length unit] -> texel coordinates in ``cv2.remap``'s convention
+        (texel centres at integers).
+
+    ``px_per_square``: texels per square (chessboard, ChArUco), per SPACING (circle grids),
+    per half tag (AprilGrid: ``2 px_per_square`` texels per TAG_SIZE). ``hidden_tags``:
+    AprilGrid tags left blank (white; their corner squares stay), e.g. to test partial
+    views. ``circle_diameter``: circle grids' circle diameter [length unit] (default
+    SPACING / 2).
+    """
+    if isinstance(spec, BoardSpec):
+        img, (ox, oy), ppu = spec.texture(px_per_square)
+        return img, np.array([[ppu, 0.0, ox], [0.0, ppu, oy]])
+    if isinstance(spec, CircleGrid):
+        ppu = px_per_square / spec.spacing
+        xy = spec.grid_xy() * spec.spacing
+        m = float(px_per_square)  # one SPACING of white around the outer centres
+        w = int(np.ceil(2 * m + xy[:, 0].max() * ppu))
+        h = int(np.ceil(2 * m + xy[:, 1].max() * ppu))
+        radius = 0.5 * (spec.spacing / 2 if circle_diameter is None else circle_diameter) * ppu
+        if not 0 < radius < 0.5 * px_per_square * (np.sqrt(2) if spec.asymmetric else 1.0):
+            raise ValueError(f"circle diameter {circle_diameter} does not fit {spec.text}")
+        cov = np.zeros((h, w))
+        for x, y in xy:
+            _disk_coverage(cov, m + x * ppu, m + y * ppu, radius)
+        img = np.rint(255 * (1 - np.clip(cov, 0, 1))).astype(np.uint8)
+        return img, np.array([[ppu, 0.0, m - 0.5], [0.0, ppu, m - 0.5]])
+    # AprilGrid, as kalibr_create_target_pdf draws it (y up the page, texel rows down)
+    size, gap = spec.tag_size, spec.spacing * spec.tag_size
+    ppu = 2 * px_per_square / size
+    bit = size / (6 + 2 * APRILGRID_BORDER_BITS)
+    m = 0.5 * size * ppu  # white margin outside the corner squares [texels]
+    x_min = y_min = -gap
+    x_max = (spec.cols - 1) * spec.pitch + size + gap
+    y_max = (spec.rows - 1) * spec.pitch + size + gap
+    w = int(np.ceil(2 * m + (x_max - x_min) * ppu))
+    h = int(np.ceil(2 * m + (y_max - y_min) * ppu))
+    A_edge = np.array([[ppu, 0.0, m - x_min * ppu], [0.0, -ppu, m + y_max * ppu]])
+    cov = np.zeros((h, w))
+
+    def rect(x0: float, y0: float, x1: float, y1: float) -> None:  # board coordinates
+        (ex0, ey1), (ex1, ey0) = (A_edge @ np.array([[x0, x1], [y0, y1], [1.0, 1.0]])).T
+        _rect_coverage(cov, ex0, ey0, ex1, ey1)
+
+    for j in range(spec.rows + 1):  # the corner squares, each drawn once
+        for i in range(spec.cols + 1):
+            x0, y0 = i * spec.pitch - gap, j * spec.pitch - gap
+            rect(x0, y0, x0 + gap, y0 + gap)
+    hidden = {int(t) for t in hidden_tags}
+    nb = 6 + 2 * APRILGRID_BORDER_BITS
+    for t in range(spec.n_tags):
+        if t in hidden:
+            continue
+        cells = np.ones((nb, nb), np.uint8)  # 1 = black; row 0 at the top of the page
+        b = APRILGRID_BORDER_BITS
+        cells[b : b + 6, b : b + 6] = tag36h11_bits(t)
+        x0, y0 = spec.tag_origin(t)
+        for i in range(nb):  # merge each row's black runs: fewer, exact rectangles
+            j = 0
+            while j < nb:
+                if not cells[i, j]:
+                    j += 1
+                    continue
+                k = j
+                while k < nb and cells[i, k]:
+                    k += 1
+                top = y0 + size - i * bit
+                rect(x0 + j * bit, top - bit, x0 + k * bit, top)
+                j = k
+    img = np.rint(255 * (1 - np.clip(cov, 0, 1))).astype(np.uint8)
+    A = A_edge.copy()
+    A[:, 2] -= 0.5  # edge -> centre convention
+    return img, A
+
+
 def render_board(K: np.ndarray, image_size: tuple[int, int], camera_T_board: np.ndarray,
-                 spec: BoardSpec, *, blur_px: float = 0.8, noise_gray: float = 2.0,
+                 spec: AnyBoard, *, blur_px: float = 0.8, noise_gray: float = 2.0,
                  supersample: int = 4, px_per_square: int = 96, background: int = 128,
-                 rng: np.random.Generator | None = None) -> np.ndarray:
+                 rng: np.random.Generator | None = None, hidden_tags: Iterable[int] = (),
+                 circle_diameter: float | None = None) -> np.ndarray:
     """Render a gray uint8 image (H, W) of ``spec`` seen by a Cal3DS2 camera.
 
     Parameters
@@ -94,9 +228,11 @@ def render_board(K: np.ndarray, image_size: tuple[int, int], camera_T_board: np.
     supersample : int
         Samples per pixel side (box filter over the pixel).
     px_per_square : int
-        Texture resolution.
+        Texture resolution (see :func:`board_texture`).
     background : int
         Grey level where the ray misses the board texture (or points away from it).
+    hidden_tags, circle_diameter
+        See :func:`board_texture`.
     """
     import cv2
 
@@ -109,7 +245,8 @@ def render_board(K: np.ndarray, image_size: tuple[int, int], camera_T_board: np.
     vs = (np.arange(H)[:, None] + off[None, :]).ravel()  # (H*S,) sample rows
     R, t = camera_T_board[:3, :3], camera_T_board[:3, 3]
     o = -R.T @ t  # camera centre in the board frame
-    tex, (ox, oy), ppu = spec.texture(px_per_square)
+    tex, A = board_texture(spec, px_per_square, hidden_tags=hidden_tags,
+                           circle_diameter=circle_diameter)
     mapx = np.empty((len(vs), len(us)), np.float32)
     mapy = np.empty_like(mapx)
     rows_per_chunk = max(1, (1 << 15) // len(us))  # chunks that stay in cache
@@ -123,8 +260,9 @@ def render_board(K: np.ndarray, image_size: tuple[int, int], camera_T_board: np.
         dirs = np.stack([x, y, np.ones_like(x)], axis=-1) @ R  # rows: R^T d
         with np.errstate(divide="ignore", invalid="ignore"):
             lam = -o[2] / dirs[:, 2]
-            mx = ox + (o[0] + lam * dirs[:, 0]) * ppu
-            my = oy + (o[1] + lam * dirs[:, 1]) * ppu
+            bx, by = o[0] + lam * dirs[:, 0], o[1] + lam * dirs[:, 1]
+            mx = A[0, 2] + bx * A[0, 0] + by * A[0, 1]
+            my = A[1, 2] + bx * A[1, 0] + by * A[1, 1]
         bad = ~(lam > 0) | ~np.isfinite(mx) | ~np.isfinite(my)
         mx[bad] = -1e6
         my[bad] = -1e6
