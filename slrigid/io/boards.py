@@ -38,6 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from .export import METRES_PER_UNIT
+from .readers import MAX_SETUP_BYTES, _parse_yaml, _read_text
 
 __all__ = [
     "KINDS",
@@ -220,14 +222,13 @@ def parse_board(text: str, where: str = "--board") -> Board:
 
 
 def _metres_per_unit(unit: str | None, where: str) -> float:
-    from .export import METRES_PER_UNIT
-
     if unit is None:
         return 1.0
     u = unit.strip().lower()
     if u not in METRES_PER_UNIT:
+        known = ", ".join(sorted(METRES_PER_UNIT))
         raise InputError(f"{where}: a Kalibr target is in metres, but the setup's unit "
-                         f"{unit!r} is not one slrigid knows in metres ({', '.join(sorted(METRES_PER_UNIT))}); "
+                         f"{unit!r} is not one slrigid knows in metres ({known}); "
                          "give the board as SPEC in the setup's unit instead")
     return METRES_PER_UNIT[u]
 
@@ -243,8 +244,6 @@ def kalibr_board_text(path: str | os.PathLike, where: str = "--board",
     ``acircles:...``. Kalibr's lengths are metres; ``unit`` is the setup's length unit
     (None: metres). InputError naming ``where`` and the file.
     """
-    from .readers import MAX_SETUP_BYTES, _parse_yaml, _read_text
-
     try:
         file, text = _read_text(path, MAX_SETUP_BYTES)
     except InputError as e:
@@ -550,3 +549,109 @@ def detect_circles(gray: np.ndarray, spec: CircleGrid, refine: bool = True) -> D
         uv = _refine_circles(gray, spec, uv)
         method += "+moments+perspective correction"
     return Detection(np.arange(spec.n_corners), uv, method)
+
+
+# -------------------------------------------------------------------------- AprilGrid
+def aprilgrid_detector(spec: AprilGrid):
+    """A ``cv2.aruco.ArucoDetector`` for Kalibr's tags: tag36h11, 2 black border bits,
+    corners unrefined (OpenCV's AprilTag refinement lost most tags of rendered grids;
+    :func:`detect_aprilgrid` refines them)."""
+    import cv2
+
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    p = cv2.aruco.DetectorParameters()
+    p.markerBorderBits = APRILGRID_BORDER_BITS
+    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+    return cv2.aruco.ArucoDetector(d, p)
+
+
+#: Half-window of the X-corner refinement as a fraction of the gap between tags in the image
+#: (the side of the corner squares): inside that radius, once the tag's data bits are painted
+#: black, a corner looks like a plain chessboard corner.
+APRILGRID_WINDOW_FRACTION = 0.6
+#: The part of a tag painted black before the refinement, in tag side units from its centre
+#: (the data bits start at 0.3 for 2 border bits; the rough corners from ``cv2.aruco`` were
+#: up to 4.4 px = 0.11 side off on rendered grids, so 0.4 stays inside the black border).
+APRILGRID_PAINT_HALF = 0.4
+
+
+def _paint_tags(gray: np.ndarray, quads: list[np.ndarray]) -> np.ndarray:
+    """A copy of ``gray`` with the data bits of every tag painted in the tag's black: the
+    square of half side :data:`APRILGRID_PAINT_HALF` about its centre, mapped through the
+    homography of its four corners."""
+    import cv2
+
+    out = gray.copy()
+    unit = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    for q in quads:
+        H = _homography(unit * 0.5, q)
+        ring = _apply(H, unit * 0.45)  # inside the black border, outside the data bits
+        r = np.rint(np.vstack([ring, 0.5 * (ring + np.roll(ring, -1, axis=0))])).astype(int)
+        ok = (r[:, 0] >= 0) & (r[:, 0] < gray.shape[1]) & (r[:, 1] >= 0) & \
+             (r[:, 1] < gray.shape[0])
+        if not np.any(ok):
+            continue
+        level = int(np.median(gray[r[ok, 1], r[ok, 0]]))
+        poly = _apply(H, unit * APRILGRID_PAINT_HALF)
+        cv2.fillConvexPoly(out, np.rint(poly * 16).astype(np.int32), level,
+                           lineType=cv2.LINE_AA, shift=4)
+    return out
+
+
+#: The tags are looked for in the image and in copies with the white grown by these many
+#: pixels (a grey-level dilation): Kalibr's corner squares touch each tag at its corners,
+#: which can join the tag and its four squares into one dark region that is no quad.
+APRILGRID_GROW_PX = (0,)
+
+
+def detect_aprilgrid(gray: np.ndarray, spec: AprilGrid, detector=None) -> Detection | None:
+    """Kalibr's AprilGrid: tag36h11 tags through ``cv2.aruco``, then ``cv2.cornerSubPix``.
+
+    Every tag corner touches one of the grid's small corner squares, diagonally: an
+    X-junction like a chessboard corner, which ``cv2.cornerSubPix`` refines (as Kalibr
+    does). Its half-window is :data:`APRILGRID_WINDOW_FRACTION` of the smaller of the gap
+    and the black border in the image, 2 to 7 px. Tags whose id is not on the grid are
+    dropped; partial views are kept when they hold :data:`MIN_APRILGRID_TAGS` tags.
+    Returned ids are sorted.
+    """
+    import cv2
+
+    if detector is None:
+        detector = aprilgrid_detector(spec)
+    found: dict[int, np.ndarray] = {}
+    twice: set[int] = set()
+    for grow in APRILGRID_GROW_PX:
+        image = gray if grow == 0 else cv2.dilate(gray, np.ones((2 * grow + 1,) * 2, np.uint8))
+        corners, ids, _ = detector.detectMarkers(image)
+        if ids is None:
+            continue
+        here: dict[int, np.ndarray] = {}
+        for t, q in zip(np.asarray(ids, dtype=int).ravel(), corners, strict=True):
+            if t in here:
+                twice.add(int(t))
+            here[int(t)] = np.asarray(q, dtype=float).reshape(4, 2)
+        for t, q in here.items():
+            found.setdefault(t, q)
+    ids = np.array([t for t in found if t not in twice], dtype=int)
+    if len(ids) == 0:
+        return None
+    quads = [found[t] for t in ids]
+    keep = [i for i, t in enumerate(ids) if 0 <= t < spec.n_tags]
+    if len(keep) < MIN_APRILGRID_TAGS:
+        return None
+    pid = np.concatenate([spec.corner_ids(ids[i]) for i in keep])
+    uv = np.concatenate([quads[i] for i in keep])
+    # the window: the gap in the image, from the shortest side of each tag
+    side = np.concatenate([np.repeat(np.min(np.hypot(*np.diff(
+        np.vstack([quads[i], quads[i][:1]]), axis=0).T)), 4) for i in keep])
+    half = np.clip(np.floor(APRILGRID_WINDOW_FRACTION * spec.spacing * side), 2, 7).astype(int)
+    painted = _paint_tags(gray, [quads[i] for i in keep])
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    out = np.empty_like(uv)
+    for w in np.unique(half):
+        sel = half == w
+        c = np.ascontiguousarray(uv[sel], dtype=np.float32).reshape(-1, 1, 2)
+        out[sel] = np.asarray(cv2.cornerSubPix(painted, c, (int(w), int(w)), (-1, -1), crit),
+                              float).reshape(-1, 2)
+    order = np.argsort(pid)
+    return Detection(pid[order], out[order], "aruco tag36h11+tags painted out+cornerSubPix")

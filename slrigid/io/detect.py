@@ -19,6 +19,9 @@ Boards (:func:`parse_board`):
   corner of the board). Partial views are kept with their corner ids (at least
   :data:`MIN_CHARUCO_CORNERS` corners, not all on one line).
 
+Circle grids, Kalibr's AprilGrid and Kalibr target files (``circles:``, ``acircles:``,
+``aprilgrid:``, ``kalibr:FILE``) are parsed and detected in :mod:`slrigid.io.boards`.
+
 Images map to (camera, configuration[, target]) through a pattern (:class:`ImagePattern`);
 the default is ``{camera}/{configuration}.*`` (one folder per camera).
 """
@@ -38,11 +41,14 @@ import numpy as np
 
 from ..errors import ConfigError, InputError
 from ..model.setup import Setup
+from . import boards as more_boards
 from . import readers
 from .atomic import check_outputs
+from .boards import Detection
 from .readers import observations_from_dict, write_observations
 
 __all__ = [
+    "AnyBoard",
     "DEFAULT_PATTERN",
     "IMAGE_EXTENSIONS",
     "MIN_CHARUCO_CORNERS",
@@ -63,9 +69,9 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".
 #: Fewest ChArUco corners kept from a partial view (a homography needs 4).
 MIN_CHARUCO_CORNERS = 6
 
-_BOARD_HELP = ("expected chessboard:COLSxROWS:SQUARE (inner corners, e.g. chessboard:9x6:0.025) "
-               "or charuco:COLSxROWS:SQUARE:MARKER:DICT (squares, e.g. "
-               "charuco:7x5:0.04:0.03:DICT_4X4_50)")
+_BOARD_HELP = ("expected chessboard:COLSxROWS:SQUARE (inner corners, e.g. chessboard:9x6:0.025), "
+               "charuco:COLSxROWS:SQUARE:MARKER:DICT (squares, e.g. "
+               "charuco:7x5:0.04:0.03:DICT_4X4_50), " + more_boards.HELP)
 
 
 # ----------------------------------------------------------------------------- boards
@@ -166,12 +172,27 @@ def _dictionary_names() -> list[str]:
     return sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and n.upper() == n)
 
 
-def parse_board(text: object, where: str = "--board") -> BoardSpec:
-    """Parse a board spec string (see the module docstring); InputError naming ``where``."""
+AnyBoard = BoardSpec | more_boards.CircleGrid | more_boards.AprilGrid
+
+
+def parse_board(text: object, where: str = "--board", *, unit: str | None = None,
+                base: str | os.PathLike | None = None) -> AnyBoard:
+    """Parse a board spec string (see the module docstring and :mod:`slrigid.io.boards`);
+    InputError naming ``where``.
+
+    ``kalibr:FILE`` reads a Kalibr target YAML (a relative FILE is relative to ``base``,
+    the setup's folder, when given), its lengths converted from metres to ``unit`` (the
+    setup's length unit; None: metres).
+    """
     if not isinstance(text, str):
         raise InputError(f"{where}: {_BOARD_HELP}, got {text!r}")
     parts = text.strip().split(":")
     kind = parts[0].lower()
+    if kind == "kalibr" and len(parts) >= 2:
+        path = more_boards.resolve_kalibr_path(text.strip().split(":", 1)[1], base)
+        return parse_board(more_boards.kalibr_board_text(path, where, unit), f"{where} ({path})")
+    if kind in more_boards.KINDS:
+        return more_boards.parse_board(text, where)
     want = {"chessboard": 3, "charuco": 5}
     if kind not in want or len(parts) != want[kind]:
         raise InputError(f"{where}: {_BOARD_HELP}, got {text!r}")
@@ -223,15 +244,6 @@ def parse_board(text: object, where: str = "--board") -> BoardSpec:
 
 
 # ------------------------------------------------------------------------- detection
-@dataclass
-class Detection:
-    """Corners found in one image: ``ids`` index ``BoardSpec.target_points()``."""
-
-    ids: np.ndarray  # (N,) int
-    image_points: np.ndarray  # (N, 2) [px]
-    method: str
-
-
 def _gray(image: np.ndarray) -> np.ndarray:
     import cv2
 
@@ -411,12 +423,16 @@ def _detect_charuco(gray: np.ndarray, spec: BoardSpec, detector) -> Detection | 
     return Detection(ids, uv, method)
 
 
-def detect_board(image: np.ndarray, spec: BoardSpec, detector=None) -> Detection | None:
+def detect_board(image: np.ndarray, spec: AnyBoard,
+                 detector=None) -> Detection | None:
     """Find the board's corners in an image (gray or BGR); ``None`` if it is not found.
 
-    ``detector`` is an optional reusable ``cv2.aruco.CharucoDetector`` for ``spec``.
+    ``detector`` is an optional reusable ``cv2.aruco`` detector for ``spec`` (a
+    ``CharucoDetector``, or for an AprilGrid ``boards.aprilgrid_detector(spec)``).
     """
     gray = _gray(image)
+    if not isinstance(spec, BoardSpec):
+        return more_boards.detect(gray, spec, detector)
     if spec.kind == "chessboard":
         return _detect_chessboard(gray, spec)
     if detector is None:
@@ -502,7 +518,7 @@ class ImageJob:
     targets: tuple[str, ...]
 
 
-def map_images(images_dir: Path, setup: Setup, boards: Mapping[str, BoardSpec],
+def map_images(images_dir: Path, setup: Setup, boards: Mapping[str, AnyBoard],
                pattern: str = DEFAULT_PATTERN) -> list[ImageJob]:
     """Assign every image below ``images_dir`` to a camera and configuration (InputError)."""
     pat = ImagePattern(pattern, [c.name for c in setup.cameras], [t.name for t in setup.targets])
@@ -539,29 +555,25 @@ def map_images(images_dir: Path, setup: Setup, boards: Mapping[str, BoardSpec],
 
 
 # ---------------------------------------------------------------------- setup boards
-def load_setup_with_boards(path: str | os.PathLike) -> tuple[Setup, dict[str, BoardSpec]]:
+def load_setup_with_boards(path: str | os.PathLike) -> tuple[Setup, dict[str, AnyBoard]]:
     """Read a setup file whose targets may carry ``board: SPEC`` (the board geometry).
 
-    The ``board`` keys are taken out before the strict setup reader sees the file.
+    The strict setup reader accepts the key (a string); it is parsed here, ``kalibr:FILE``
+    relative to the setup's folder and in the setup's unit.
     """
     file, text = readers._read_text(path, readers.MAX_SETUP_BYTES)
     data = readers._parse_yaml(text, file)
-    boards: dict[str, BoardSpec] = {}
-    if isinstance(data, dict) and isinstance(data.get("targets"), list):
-        targets = []
-        for i, t in enumerate(data["targets"]):
-            if isinstance(t, dict) and "board" in t:
-                t = dict(t)
-                spec = parse_board(t.pop("board"), f"{file}: targets[{i}].board")
-                if isinstance(t.get("name"), str):
-                    boards[t["name"]] = spec
-            targets.append(t)
-        data = dict(data, targets=targets)
-    return readers.setup_from_dict(data, file), boards
+    setup = readers.setup_from_dict(data, file)
+    boards: dict[str, AnyBoard] = {}
+    for i, t in enumerate(data["targets"]):
+        if "board" in t:
+            boards[t["name"]] = parse_board(t["board"], f"{file}: targets[{i}].board",
+                                            unit=setup.unit, base=Path(file).parent)
+    return setup, boards
 
 
-def resolve_boards(setup: Setup, from_setup: Mapping[str, BoardSpec],
-                   cli: Iterable[str]) -> dict[str, BoardSpec]:
+def resolve_boards(setup: Setup, from_setup: Mapping[str, AnyBoard],
+                   cli: Iterable[str]) -> dict[str, AnyBoard]:
     """Boards per target: ``--board [TARGET=]SPEC`` (repeatable) over the setup's ``board``."""
     boards = dict(from_setup)
     names = [t.name for t in setup.targets]
@@ -576,7 +588,7 @@ def resolve_boards(setup: Setup, from_setup: Mapping[str, BoardSpec],
         if target not in names:
             raise InputError(f"--board {text!r}: target {target!r} is not in {setup.source} "
                              f"(targets: {', '.join(names)})")
-        boards[target] = parse_board(spec, f"--board {text!r}")
+        boards[target] = parse_board(spec, f"--board {text!r}", unit=setup.unit)
     if not boards:
         raise InputError("no board geometry: give --board SPEC (" + _BOARD_HELP + ") or "
                          f"`board: SPEC` on the targets of {setup.source}")
@@ -604,10 +616,10 @@ def _read_image(path: Path):
     return img
 
 
-_DETECTORS: dict[BoardSpec, Any] = {}  # per process: CharucoDetector of each spec
+_DETECTORS: dict[AnyBoard, Any] = {}  # per process: the aruco detector of each spec
 
 
-def _run_job(images_dir: Path, boards: dict[str, BoardSpec], sizes: dict[str, tuple],
+def _run_job(images_dir: Path, boards: dict[str, AnyBoard], sizes: dict[str, tuple],
              source: str, reader: Callable[[Path], np.ndarray],
              job: ImageJob) -> list[tuple[str, Detection | None]]:
     """Read one image, check its size, detect each of its targets' boards."""
@@ -622,12 +634,14 @@ def _run_job(images_dir: Path, boards: dict[str, BoardSpec], sizes: dict[str, tu
     for t in job.targets:
         spec = boards[t]
         if spec.kind == "charuco" and spec not in _DETECTORS:
-            _DETECTORS[spec] = _charuco_detector(spec)
+            _DETECTORS[spec] = _charuco_detector(spec)  # type: ignore[arg-type]
+        elif isinstance(spec, more_boards.AprilGrid) and spec not in _DETECTORS:
+            _DETECTORS[spec] = more_boards.aprilgrid_detector(spec)
         out.append((t, detect_board(gray, spec, _DETECTORS.get(spec))))
     return out
 
 
-def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[str, BoardSpec],
+def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[str, AnyBoard],
                   pattern: str = DEFAULT_PATTERN,
                   measured: Mapping[str, Mapping[str, Any]] | None = None,
                   progress: bool | None = None,
@@ -726,7 +740,8 @@ def load_measured(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
 def add_parser(sub) -> None:
     """The ``slrigid detect`` subcommand (called by slrigid.cli.build_parser)."""
     d = sub.add_parser("detect", help="detect board corners in images; write observations.json",
-                       description="Detect chessboard/ChArUco corners in the images below "
+                       description="Detect board corners (chessboard, ChArUco, circle grids, "
+                       "AprilGrid) in the images below "
                        "IMAGES_DIR and write observations.json (see docs/detect.md).")
     d.add_argument("setup", metavar="SETUP", help="setup.yaml (format slrigid-setup/1); targets may carry "
                    "`board: SPEC`")
@@ -734,8 +749,10 @@ def add_parser(sub) -> None:
     d.add_argument("-o", "--output", required=True, metavar="OBS",
                    help="observations.json to write")
     d.add_argument("--board", action="append", default=[], metavar="[TARGET=]SPEC",
-                   help="board geometry: chessboard:COLSxROWS:SQUARE (inner corners) or "
-                   "charuco:COLSxROWS:SQUARE:MARKER:DICT (squares); repeat per target")
+                   help="board geometry: chessboard:COLSxROWS:SQUARE (inner corners), "
+                   "charuco:COLSxROWS:SQUARE:MARKER:DICT (squares), circles:COLSxROWS:SPACING, "
+                   "acircles:COLSxROWS:SPACING, aprilgrid:COLSxROWS:TAG_SIZE:SPACING_RATIO or "
+                   "kalibr:FILE (docs/detect.md); repeat per target")
     d.add_argument("--pattern", default=DEFAULT_PATTERN,
                    help="image path below IMAGES_DIR, with {camera}, {configuration} and "
                    f"optional {{target}}; * matches any text (default {DEFAULT_PATTERN!r})")

@@ -682,8 +682,13 @@ def setup_from_dict(data: Any, file: str = "setup.yaml") -> Setup:
     first: dict[str, int] = {}
     for i, item in enumerate(c.seq(data["targets"], "targets", nonempty=True)):
         p = f"targets[{i}]"
-        c.mapping(item, p, required=("name", "frame"))
+        c.mapping(item, p, required=("name", "frame"), optional=("board",))
         tname = c.name(item["name"], f"{p}.name", "a target name")
+        if "board" in item:  # the board geometry, for detect/import (io.detect parses it)
+            board = c.text(item["board"], f"{p}.board")
+            if not board.strip():
+                c.fail(f"{p}.board", "expected a board spec such as chessboard:9x6:0.025, "
+                                     "got an empty text")
         if tname in first:
             c.fail(f"{p}.name", f"duplicate target name {tname!r} (already at targets"
                                 f"[{first[tname]}])")
