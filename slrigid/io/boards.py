@@ -552,17 +552,30 @@ def detect_circles(gray: np.ndarray, spec: CircleGrid, refine: bool = True) -> D
 
 
 # -------------------------------------------------------------------------- AprilGrid
-def aprilgrid_detector(spec: AprilGrid):
-    """A ``cv2.aruco.ArucoDetector`` for Kalibr's tags: tag36h11, 2 black border bits,
-    corners unrefined (OpenCV's AprilTag refinement lost most tags of rendered grids;
-    :func:`detect_aprilgrid` refines them)."""
+#: ``cv2.aruco``'s adaptive-threshold constants the tags are looked for with (grey levels;
+#: OpenCV's default is 7). Kalibr's corner squares touch each tag at its corners, which
+#: can join a tag and its squares into one dark region that is no quad; which threshold
+#: keeps them apart varies over the image. On 8 rendered views with a third of the tags
+#: hidden (192 tags fully in view) the default alone found 161, these together all 192
+#: (none wrong).
+APRILGRID_THRESHOLDS = (7, 10, 12, 30, 40)
+
+
+def aprilgrid_detector(spec: AprilGrid) -> list:
+    """``cv2.aruco.ArucoDetector`` s for Kalibr's tags (tag36h11, 2 black border bits), one
+    per :data:`APRILGRID_THRESHOLDS`; corners unrefined (OpenCV's AprilTag refinement lost
+    most tags of rendered grids; :func:`detect_aprilgrid` refines them)."""
     import cv2
 
     d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
-    p = cv2.aruco.DetectorParameters()
-    p.markerBorderBits = APRILGRID_BORDER_BITS
-    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
-    return cv2.aruco.ArucoDetector(d, p)
+    out = []
+    for c in APRILGRID_THRESHOLDS:
+        p = cv2.aruco.DetectorParameters()
+        p.markerBorderBits = APRILGRID_BORDER_BITS
+        p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+        p.adaptiveThreshConstant = float(c)
+        out.append(cv2.aruco.ArucoDetector(d, p))
+    return out
 
 
 #: Half-window of the X-corner refinement as a fraction of the gap between tags in the image
@@ -573,6 +586,24 @@ APRILGRID_WINDOW_FRACTION = 0.6
 #: (the data bits start at 0.3 for 2 border bits; the rough corners from ``cv2.aruco`` were
 #: up to 4.4 px = 0.11 side off on rendered grids, so 0.4 stays inside the black border).
 APRILGRID_PAINT_HALF = 0.4
+
+
+def _start_corners(spec: AprilGrid, tags: list[int], quads: list[np.ndarray]) -> np.ndarray:
+    """Start points of the refinement, (4 len(tags), 2): each tag's corners predicted by the
+    homography (board -> image) of its quad and its neighbours' (tags at most one row and
+    column away). ``cv2.aruco``'s quads of a Kalibr grid are grown or shrunk about each
+    tag's centre by up to 3 px on rendered images (the corner squares touch the tags);
+    such an error is no homography of the board, so the fit over neighbours mostly cancels it.
+    """
+    pts = spec.target_points()[:, :2]
+    rc = np.array([divmod(t, spec.cols) for t in tags])
+    out = []
+    for k, t in enumerate(tags):
+        near = np.flatnonzero(np.max(np.abs(rc - rc[k]), axis=1) <= 1)
+        src = np.concatenate([pts[spec.corner_ids(tags[i])] for i in near])
+        dst = np.concatenate([quads[i] for i in near])
+        out.append(_apply(_homography(src, dst), pts[spec.corner_ids(t)]))
+    return np.concatenate(out)
 
 
 def _paint_tags(gray: np.ndarray, quads: list[np.ndarray]) -> np.ndarray:
@@ -598,14 +629,10 @@ def _paint_tags(gray: np.ndarray, quads: list[np.ndarray]) -> np.ndarray:
     return out
 
 
-#: The tags are looked for in the image and in copies with the white grown by these many
-#: pixels (a grey-level dilation): Kalibr's corner squares touch each tag at its corners,
-#: which can join the tag and its four squares into one dark region that is no quad.
-APRILGRID_GROW_PX = (0,)
-
-
 def detect_aprilgrid(gray: np.ndarray, spec: AprilGrid, detector=None) -> Detection | None:
     """Kalibr's AprilGrid: tag36h11 tags through ``cv2.aruco``, then ``cv2.cornerSubPix``.
+
+    The tags are the union of the passes of ``detector`` (:func:`aprilgrid_detector`).
 
     Every tag corner touches one of the grid's small corner squares, diagonally: an
     X-junction like a chessboard corner, which ``cv2.cornerSubPix`` refines (as Kalibr
@@ -620,14 +647,13 @@ def detect_aprilgrid(gray: np.ndarray, spec: AprilGrid, detector=None) -> Detect
         detector = aprilgrid_detector(spec)
     found: dict[int, np.ndarray] = {}
     twice: set[int] = set()
-    for grow in APRILGRID_GROW_PX:
-        image = gray if grow == 0 else cv2.dilate(gray, np.ones((2 * grow + 1,) * 2, np.uint8))
-        corners, ids, _ = detector.detectMarkers(image)
+    for det in detector:
+        corners, ids, _ = det.detectMarkers(gray)
         if ids is None:
             continue
         here: dict[int, np.ndarray] = {}
         for t, q in zip(np.asarray(ids, dtype=int).ravel(), corners, strict=True):
-            if t in here:
+            if t in here:  # an id seen twice in one pass: neither is trusted
                 twice.add(int(t))
             here[int(t)] = np.asarray(q, dtype=float).reshape(4, 2)
         for t, q in here.items():
@@ -640,12 +666,12 @@ def detect_aprilgrid(gray: np.ndarray, spec: AprilGrid, detector=None) -> Detect
     if len(keep) < MIN_APRILGRID_TAGS:
         return None
     pid = np.concatenate([spec.corner_ids(ids[i]) for i in keep])
-    uv = np.concatenate([quads[i] for i in keep])
+    uv = _start_corners(spec, [int(ids[i]) for i in keep], [quads[i] for i in keep])
     # the window: the gap in the image, from the shortest side of each tag
     side = np.concatenate([np.repeat(np.min(np.hypot(*np.diff(
         np.vstack([quads[i], quads[i][:1]]), axis=0).T)), 4) for i in keep])
     half = np.clip(np.floor(APRILGRID_WINDOW_FRACTION * spec.spacing * side), 2, 7).astype(int)
-    painted = _paint_tags(gray, [quads[i] for i in keep])
+    painted = _paint_tags(gray, list(uv.reshape(-1, 4, 2)))
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
     out = np.empty_like(uv)
     for w in np.unique(half):
