@@ -200,8 +200,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .io.detect import add_parser as add_detect_parser
     from .io.export import add_parser as add_export_parser
+    from .io.importers import add_parser as add_import_parser
 
     add_detect_parser(sub)
+    add_import_parser(sub)
     add_export_parser(sub)
 
     for name in ("loocv", "compare"):

@@ -318,7 +318,7 @@ def _blob_detector(gray: np.ndarray):
     seen at up to about 70 degrees (circularity and inertia filters loosened)."""
     import cv2
 
-    p = cv2.SimpleBlobDetector_Params()
+    p = cv2.SimpleBlobDetector_Params()  # type: ignore[attr-defined]
     p.filterByColor = True
     p.blobColor = 0
     p.filterByArea = True
@@ -331,7 +331,7 @@ def _blob_detector(gray: np.ndarray):
     p.filterByConvexity = True
     p.minConvexity = 0.8
     p.minDistBetweenBlobs = 2.0
-    return cv2.SimpleBlobDetector_create(p)
+    return cv2.SimpleBlobDetector_create(p)  # type: ignore[attr-defined]
 
 
 def _relabellings(cols: int, rows: int) -> list[np.ndarray]:

@@ -59,6 +59,8 @@ __all__ = [
     "detect_board",
     "detect_images",
     "load_setup_with_boards",
+    "match_image",
+    "observations_dict",
     "parse_board",
 ]
 
@@ -528,30 +530,41 @@ def map_images(images_dir: Path, setup: Setup, boards: Mapping[str, AnyBoard],
     jobs: list[ImageJob] = []
     seen: dict[tuple, str] = {}
     for rel in files:
-        key = pat.match(rel)
-        if key is None:
-            raise InputError(
-                f"{images_dir / rel}: the image matches no camera/configuration of --pattern "
-                f"{pattern!r} (cameras: {', '.join(c.name for c in setup.cameras)}"
-                + (f"; targets: {', '.join(t.name for t in setup.targets)}" if pat.has_target
-                   else "") + ")")
-        if pat.has_target:
-            if key["target"] not in boards:
-                raise InputError(f"{images_dir / rel}: target {key['target']!r} has no board "
-                                 "geometry (give --board TARGET=SPEC or targets[].board)")
-            targets: tuple[str, ...] = (key["target"],)
-        else:
-            targets = tuple(boards)
-        for t in targets:
-            k = (key["camera"], key["configuration"], t)
-            if k in seen:
-                raise InputError(
-                    f"{images_dir / rel}: configuration {key['configuration']!r} is seen twice "
-                    f"by camera {key['camera']!r} (target {t!r}); the other image is "
-                    f"{images_dir / seen[k]}")
-            seen[k] = rel
-        jobs.append(ImageJob(rel, key["camera"], key["configuration"], targets))
+        jobs.append(match_image(pat, rel, str(images_dir / rel), setup, boards, seen,
+                                str(images_dir) + "/"))
     return jobs
+
+
+def match_image(pat: ImagePattern, rel: str, where: str, setup: Setup,
+                boards: Mapping[str, Any], seen: dict[tuple, str],
+                other_prefix: str = "") -> ImageJob:
+    """The camera, configuration and targets of image ``rel`` under ``pat`` (InputError
+    naming ``where``). ``seen`` maps (camera, configuration, target) to the image that had it,
+    across calls: a second image of one camera, configuration and target is refused, the
+    message naming ``other_prefix`` + the other image."""
+    key = pat.match(rel)
+    if key is None:
+        raise InputError(
+            f"{where}: the image {rel!r} matches no camera/configuration of --pattern "
+            f"{pat.pattern!r} (cameras: {', '.join(c.name for c in setup.cameras)}"
+            + (f"; targets: {', '.join(t.name for t in setup.targets)}" if pat.has_target
+               else "") + ")")
+    if pat.has_target:
+        if key["target"] not in boards:
+            raise InputError(f"{where}: target {key['target']!r} has no board "
+                             "geometry (give --board TARGET=SPEC or targets[].board)")
+        targets: tuple[str, ...] = (key["target"],)
+    else:
+        targets = tuple(boards)
+    for t in targets:
+        k = (key["camera"], key["configuration"], t)
+        if k in seen:
+            raise InputError(
+                f"{where}: configuration {key['configuration']!r} is seen twice "
+                f"by camera {key['camera']!r} (target {t!r}); the other image is "
+                f"{other_prefix}{seen[k]}")
+        seen[k] = rel
+    return ImageJob(rel, key["camera"], key["configuration"], targets)
 
 
 # ---------------------------------------------------------------------- setup boards
@@ -704,6 +717,15 @@ def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[s
                 "image_points": det.image_points.tolist(),
                 "target_points": points[t][det.ids].tolist(),
             })
+    report.observations = observations_dict(setup, per_config, measured)
+    return report
+
+
+def observations_dict(setup: Setup, per_config: Mapping[str, list[dict]],
+                      measured: Mapping[str, Mapping[str, Any]] | None = None) -> dict:
+    """The observations.json layout (no hints) of the observations per configuration id:
+    configurations in natural order of their ids, those without observations dropped, the
+    ``measured`` values of each (``--measured``) added."""
     configs = []
     measured = dict(measured or {})
     for cid in sorted(per_config, key=_natural_key):
@@ -714,12 +736,11 @@ def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[s
             cfg["measured"] = dict(measured[cid])
         cfg["observations"] = per_config[cid]
         configs.append(cfg)
-    report.observations = {
+    return {
         "format": "slrigid-observations/1",
         "cameras": {c.name: {"image_size": list(c.image_size)} for c in setup.cameras},
         "configurations": configs,
     }
-    return report
 
 
 def load_measured(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
