@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..geometry import skew
+from ..geometry import inv_T, skew, so3_log
 from .atomic import Output, check_outputs, json_output, text_output, write_outputs
 from .calibration_file import read_calibration
 from .names import inside, safe_stem
@@ -57,8 +57,11 @@ __all__ = [
     "write_export",
 ]
 
-#: format name -> default output file
-FORMATS = {"opencv": "opencv.yaml", "kalibr": "camchain.yaml", "json": "cameras.json"}
+#: format name -> default output file (mrcal, ros: a folder of files)
+FORMATS = {"opencv": "opencv.yaml", "kalibr": "camchain.yaml", "json": "cameras.json",
+           "mrcal": "mrcal", "ros": "ros", "colmap": "cameras.txt"}
+#: formats written as a folder of files
+FOLDER_FORMATS = ("mrcal", "ros")
 #: metres per unit, for Kalibr (lower-case unit names)
 METRES_PER_UNIT = {"m": 1.0, "meter": 1.0, "metre": 1.0, "meters": 1.0, "metres": 1.0,
                    "cm": 0.01, "mm": 0.001, "inch": 0.0254, "inches": 0.0254, "in": 0.0254,
@@ -390,6 +393,197 @@ def export_json(ex: Export) -> dict:
                            "pixel"}
 
 
+# ----------------------------------------------------------------------------- mrcal
+def _no_skew(name: str, p: dict[str, float], tool: str) -> None:
+    s = p.get("s", 0.0)
+    if s != 0.0:
+        raise InputError(f"camera {name!r}: skew s = {s:g} px, but {tool}'s camera models have "
+                         "no skew; calibrate with s fixed (the default) or use --format json")
+
+
+def mrcal_lens(name: str, model: str, p: dict[str, float]) -> tuple[str, list[float]]:
+    """``(lensmodel, intrinsics)`` of mrcal's model that is the slrigid model exactly.
+
+    Cal3DS2 (s = 0) is ``LENSMODEL_OPENCV4`` ``[fx, fy, cx, cy, k1, k2, p1, p2]``; radial6
+    with k4 = k5 = k6 = 0 is ``LENSMODEL_OPENCV5`` (``k3`` = radial6's k3, p1 = p2 = 0).
+    Refused: skew, radial6's r^8..r^12 terms (OPENCV8's k4..k6 divide, they do not add),
+    Cal3Fisheye (mrcal has no Kannala-Brandt model), Cal3Unified (no Mei model).
+    """
+    _no_skew(name, p, "mrcal")
+    pin = [p["fx"], p["fy"], p["cx"], p["cy"]]
+    if model == "Cal3DS2":
+        return "LENSMODEL_OPENCV4", pin + [p["k1"], p["k2"], p["p1"], p["p2"]]
+    if model == "radial6":
+        high = {k: p[k] for k in ("k4", "k5", "k6") if p[k] != 0.0}
+        if high:
+            terms = ", ".join(f"{k} = {v:g}" for k, v in high.items())
+            raise InputError(f"camera {name!r}: radial6 with {terms}: mrcal's OPENCV models "
+                             "stop at r^6 in the numerator (OPENCV8's k4..k6 are a "
+                             "denominator); use --format json")
+        return "LENSMODEL_OPENCV5", pin + [p["k1"], p["k2"], 0.0, 0.0, p["k3"]]
+    why = {"Cal3Fisheye": "mrcal has no Kannala-Brandt (equidistant) model",
+           "Cal3Unified": "mrcal has no unified (Mei) model"}.get(model, "no mrcal model")
+    raise InputError(f"camera {name!r}: model {model} has no exact mrcal lens model ({why}); "
+                     "use --format json or kalibr")
+
+
+def mrcal_rt(T: np.ndarray) -> list[float]:
+    """mrcal's ``rt`` of a pose ``a_T_b``: ``[r (Rodrigues), t]`` with x_a = R(r) x_b + t."""
+    return [float(v) for v in so3_log(T[:3, :3])] + [float(v) for v in T[:3, 3]]
+
+
+def mrcal_model_text(name: str, lensmodel: str, intrinsics: list[float], rt: list[float],
+                     size: tuple[int, int], comment: str) -> str:
+    """A ``.cameramodel`` (mrcal's Python-literal text), numbers written with ``repr``."""
+    def nums(v: list[float]) -> str:
+        return "[ " + ", ".join(repr(float(x)) for x in v) + " ]"
+
+    lines = [f"# {line}" for line in comment.splitlines()]
+    return "\n".join(lines + [
+        "{",
+        f"    'lensmodel': {lensmodel!r},",
+        "    # intrinsics: fx, fy, cx, cy, then the distortion (pixel (0, 0) = centre of the",
+        "    # top-left pixel, as in slrigid)",
+        f"    'intrinsics': {nums(intrinsics)},",
+        "    # extrinsics: rt_cam_ref, x_cam = R(r) x_ref + t (r a Rodrigues vector)",
+        f"    'extrinsics': {nums(rt)},",
+        f"    'imagersize': [ {int(size[0])}, {int(size[1])} ],",
+        "}",
+    ]) + "\n"
+
+
+def parse_mrcal_model(text: str) -> dict:
+    """Read back a ``.cameramodel`` written by :func:`mrcal_model_text` (``#`` comments,
+    then a Python literal)."""
+    import ast
+
+    body = "\n".join(line.split("#", 1)[0] for line in text.splitlines())
+    d = ast.literal_eval(body)
+    if not isinstance(d, dict) or not {"lensmodel", "intrinsics", "extrinsics",
+                                       "imagersize"} <= set(d):
+        raise ValueError("not a camera model")
+    return d
+
+
+def mrcal_outputs(ex: Export, folder: Path) -> list[Output]:
+    """One ``<camera>.cameramodel`` per camera; the reference of the extrinsics is the first
+    camera of its rigidly linked set (whose extrinsics are zeros)."""
+    cal = ex.cal
+    outs = []
+    for g in ex.groups.values():
+        ref = g[0]
+        for n in g:
+            model, p, size = _cam_params(cal, n)
+            lens, intr = mrcal_lens(n, model, p)
+            cam_T_ref = inv_T(ex.root_T[n]) @ ex.root_T[ref]
+            others = [c for c in ex.cameras if c not in g]
+            comment = (f"slrigid export --format mrcal: camera {n!r} of rig "
+                       f"{cal.get('setup')!r} (variant {cal.get('variant', 'base')!r}), "
+                       f"model {model}\nextrinsics: reference = camera {ref!r}"
+                       + (f"; cameras {', '.join(others)} are not rigidly linked to it"
+                          if others else "") + f"; lengths in {cal.get('unit', '?')}")
+            text = mrcal_model_text(n, lens, intr, mrcal_rt(cam_T_ref), size, comment)
+            outs.append(text_output(inside(folder, f"{safe_stem(n)}.cameramodel"), text))
+    return outs
+
+
+# ------------------------------------------------------------------------------- ROS
+def ros_distortion(name: str, model: str, p: dict[str, float]) -> tuple[str, list[float]]:
+    """ROS ``distortion_model`` and ``D``: ``plumb_bob`` ``[k1, k2, p1, p2, k3]`` (Cal3DS2,
+    radial6 up to k3), ``equidistant`` ``[k1..k4]`` (Cal3Fisheye, as cv2.fisheye). No slrigid
+    model needs ``rational_polynomial`` (its k4..k6 divide; radial6's add): radial6 with
+    k4..k6 != 0 is refused like Cal3Unified."""
+    _no_skew(name, p, "ROS")
+    if model == "Cal3Fisheye":
+        return "equidistant", [p["k1"], p["k2"], p["k3"], p["k4"]]
+    dm, d = opencv_distortion(name, model, p)
+    return dm, [float(x) for x in d]
+
+
+def _matrix(rows: int, cols: int, m: np.ndarray) -> dict:
+    return {"rows": rows, "cols": cols, "data": [float(x) for x in np.asarray(m).ravel()]}
+
+
+def ros_camera_info(name: str, size: tuple[int, int], K: np.ndarray, dm: str, D: list[float],
+                    R: np.ndarray, P: np.ndarray) -> dict:
+    """camera_calibration_parsers' YAML layout of a ``sensor_msgs/CameraInfo``."""
+    return {"image_width": int(size[0]), "image_height": int(size[1]), "camera_name": name,
+            "camera_matrix": _matrix(3, 3, K), "distortion_model": dm,
+            "distortion_coefficients": _matrix(1, len(D), np.array(D)),
+            "rectification_matrix": _matrix(3, 3, R), "projection_matrix": _matrix(3, 4, P)}
+
+
+def _yaml_output(path: Path, data: dict) -> Output:
+    import yaml
+
+    return text_output(path, yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+
+
+def ros_outputs(ex: Export, folder: Path) -> tuple[list[Output], list[str]]:
+    """``<camera>.yaml`` per camera (R = I, P = [K | 0]) and per rigidly linked pair
+    ``<a>-<b>/left.yaml, right.yaml`` rectified by ``cv2.stereoRectify``
+    (``CALIB_ZERO_DISPARITY``, alpha -1): R1, R2 as R and P1, P2 as P (``P2[0, 3] = -fx' B``,
+    ROS's convention). Notes for pairs that cannot be rectified."""
+    import cv2
+
+    cal = ex.cal
+    models = {n: _cam_params(cal, n) for n in ex.cameras}
+    dist = {n: ros_distortion(n, m, p) for n, (m, p, _) in models.items()}
+    outs, notes = [], []
+    for n in ex.cameras:
+        _, p, size = models[n]
+        K = camera_matrix(p)
+        outs.append(_yaml_output(inside(folder, f"{safe_stem(n)}.yaml"), ros_camera_info(
+            n, size, K, *dist[n], np.eye(3), np.hstack([K, np.zeros((3, 1))]))))
+    for a, b in ex.pairs():
+        (_, pa, sa), (_, pb, sb) = models[a], models[b]
+        if sa != sb or "equidistant" in (dist[a][0], dist[b][0]):
+            why = "image sizes differ" if sa != sb else "fisheye (cv2.stereoRectify is pinhole)"
+            notes.append(f"ros: pair {a}, {b} not rectified ({why}); mono files only")
+            continue
+        Ka, Kb = camera_matrix(pa), camera_matrix(pb)
+        T = ex.c2_T_c1(a, b)
+        R1, R2, P1, P2, _, _, _ = cv2.stereoRectify(
+            Ka, np.array(dist[a][1]), Kb, np.array(dist[b][1]), tuple(sa), T[:3, :3],
+            T[:3, 3].reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=-1)
+        sub = inside(folder, f"{safe_stem(a)}-{safe_stem(b)}")
+        outs.append(_yaml_output(sub / "left.yaml", ros_camera_info(a, sa, Ka, *dist[a], R1, P1)))
+        outs.append(_yaml_output(sub / "right.yaml", ros_camera_info(b, sb, Kb, *dist[b], R2, P2)))
+    return outs, notes
+
+
+# ---------------------------------------------------------------------------- COLMAP
+def colmap_camera(name: str, model: str, p: dict[str, float]) -> tuple[str, list[float]]:
+    """COLMAP's model and parameters. COLMAP puts (0, 0) at the top-left *corner* of the
+    image (the centre of the top-left pixel is (0.5, 0.5)), so ``cx, cy`` get + 0.5.
+    Cal3DS2: ``OPENCV`` ``fx fy cx cy k1 k2 p1 p2``; radial6 up to k3: ``FULL_OPENCV`` (k3,
+    then the rational k4..k6 = 0); Cal3Fisheye: ``OPENCV_FISHEYE`` ``fx fy cx cy k1..k4``."""
+    _no_skew(name, p, "COLMAP")
+    pin = [p["fx"], p["fy"], p["cx"] + 0.5, p["cy"] + 0.5]
+    if model == "Cal3DS2":
+        return "OPENCV", pin + [p["k1"], p["k2"], p["p1"], p["p2"]]
+    if model == "Cal3Fisheye":
+        return "OPENCV_FISHEYE", pin + [p["k1"], p["k2"], p["k3"], p["k4"]]
+    _, d = opencv_distortion(name, model, p)  # radial6 up to k3, or the refusal
+    return "FULL_OPENCV", pin + [float(x) for x in d] + [0.0, 0.0, 0.0]
+
+
+def colmap_text(ex: Export) -> str:
+    """``cameras.txt``: ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]``, ids 1.. in setup order."""
+    lines = ["# Camera list with one line of data per camera:",
+             "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
+             f"# Number of cameras: {len(ex.cameras)}",
+             f"# slrigid export --format colmap of rig {ex.cal.get('setup')!r}; cx, cy are "
+             "slrigid's + 0.5 (COLMAP's origin is the top-left image corner)"]
+    rows = []
+    for i, n in enumerate(ex.cameras, start=1):
+        model, p, (w, h) = _cam_params(ex.cal, n)
+        cm, params = colmap_camera(n, model, p)
+        lines.append(f"# camera {i}: {n}")
+        rows.append(f"{i} {cm} {w} {h} " + " ".join(repr(float(x)) for x in params))
+    return "\n".join(lines + rows) + "\n"
+
+
 def _recorded_setup(cal: dict):
     """The setup that ``slrigid calibrate`` recorded in ``inputs`` if it is unchanged, else
     None (the reason is kept in ``cal["_setup_note"]`` for the error message)."""
@@ -439,10 +633,20 @@ def write_export(outdir: str | os.PathLike, fmt: str, *, output: str | None = No
     ex = build_export(cal, setup)
     target = Path(output) if output else outdir / FORMATS[fmt]
     inputs = (outdir / "calibration.json", setup_path)
+    if fmt in FOLDER_FORMATS and target.exists() and not target.is_dir():
+        raise InputError(f"-o {target}: exists and is not a folder (--format {fmt} writes a "
+                         "folder of files)")
     if fmt == "opencv":
         outputs = [opencv_output(ex, target)]
     elif fmt == "json":
         outputs = [json_output(target, export_json(ex))]
+    elif fmt == "mrcal":
+        outputs = mrcal_outputs(ex, target)
+    elif fmt == "ros":
+        outputs, notes = ros_outputs(ex, target)
+        ex.notes.extend(notes)
+    elif fmt == "colmap":
+        outputs = [text_output(target, colmap_text(ex))]
     else:
         import yaml
 
@@ -460,14 +664,17 @@ def write_export(outdir: str | os.PathLike, fmt: str, *, output: str | None = No
 # ------------------------------------------------------------------------------- CLI
 def add_parser(sub) -> None:
     """The ``slrigid export`` subcommand (called by slrigid.cli.build_parser)."""
-    e = sub.add_parser("export", help="export OUTDIR/calibration.json to OpenCV, Kalibr or JSON",
+    e = sub.add_parser("export", help="export OUTDIR/calibration.json to OpenCV, Kalibr, JSON, "
+                       "mrcal, ROS camera_info or COLMAP",
                        description="Export the calibration of `slrigid calibrate -o OUTDIR` "
                        "(see docs/export.md).")
     e.add_argument("outdir", metavar="OUTDIR", help="folder holding calibration.json")
     e.add_argument("--format", required=True, choices=tuple(FORMATS),
-                   help="opencv (FileStorage YAML), kalibr (camchain.yaml) or json")
+                   help="opencv (FileStorage YAML), kalibr (camchain.yaml), json, mrcal "
+                   "(.cameramodel per camera), ros (camera_info YAML per camera and stereo "
+                   "pair) or colmap (cameras.txt)")
     e.add_argument("-o", "--output", default=None, metavar="FILE",
-                   help="file to write (default OUTDIR/" + ", ".join(
+                   help="file (mrcal, ros: folder) to write (default OUTDIR/" + ", ".join(
                        f"{v} for {k}" for k, v in FORMATS.items()) + ")")
     e.add_argument("--setup", default=None, metavar="SETUP",
                    help="the setup.yaml, for fixed joints between cameras (calibration.json "
