@@ -323,3 +323,21 @@ def test_setup_without_board_is_unchanged(rig_with_board, tmp_path):
     text = (tmp_path / "a.yaml").read_text().replace(", board: 'circles:7x6:1.5'", "")
     (tmp_path / "b.yaml").write_text(text)
     assert load_setup(tmp_path / "a.yaml").targets == load_setup(tmp_path / "b.yaml").targets
+
+
+def test_aprilgrid_texture_half_pixel_convention_and_y_up():
+    """Fronto-parallel, no distortion, 10 px per unit: tag 0's lower-left corner (the board
+    origin) projects to (99.5, 79.5), a pixel corner; y up the page is up the image. The
+    pixels beside the tag's edges are pure black (tag border) or white (gap)."""
+    spec = parse_board("aprilgrid:2x2:1:0.5")
+    K = np.array([400.0, 400.0, 0.0, 99.5, 79.5, 0.0, 0.0, 0.0, 0.0])
+    T = np.diag([1.0, -1.0, -1.0, 1.0])
+    T[2, 3] = 40.0
+    img = render_board(K, (200, 160), T, spec, blur_px=0, noise_gray=0, supersample=4)
+    assert img[78, 100] == 0 and img[70, 100] == 0  # tag 0's border, above the origin
+    assert img[78, 99] == 255 and img[75, 97] == 255  # the gap left of tag 0
+    assert img[82, 97] == 0 and img[80, 99] == 0  # the corner square below-left
+    assert img[80, 100] == 255  # below tag 0, right of the square: white
+    assert img[88, 100] == 255  # below the grid's lowest corner squares
+    # tag 1 is to the right (x), tag 2 above (y up): their borders
+    assert img[78, 115] == 0 and img[63, 100] == 0
