@@ -24,6 +24,11 @@ Boards (target points in the board frame, ``z = 0``, in the length unit of the s
 - ``kalibr:FILE``: a Kalibr target YAML (``target_type`` aprilgrid, checkerboard or
   circlegrid), turned into one of the specs above (:func:`kalibr_board_text`).
 
+Detection (:func:`detect`): circle grids by ``cv2.findCirclesGrid``, put in the board's
+order and refined (moment centroids corrected for perspective); AprilGrid tags by
+``cv2.aruco`` over several thresholds, their corners refined by ``cv2.cornerSubPix`` as
+X-junctions (docs/detect.md says why and how well).
+
 Pixel coordinates are OpenCV's: (0, 0) is the centre of the top-left pixel.
 """
 

@@ -14,6 +14,12 @@ pixel ``i`` are ``i - 0.5 + (k + 0.5) / S`` for ``k = 0 .. S-1``. ``cv2.remap`` 
 centre convention for the texture: texel ``(a, b)`` has its centre at map value ``(a, b)``.
 :func:`true_corners` gives the exact projections of the board's corners in that convention,
 the reference against which detected corners are compared.
+
+Boards: chessboard and ChArUco (``io.detect.BoardSpec.texture``), and the circle grids and
+Kalibr's AprilGrid of ``io.boards`` (:func:`board_texture`: exact area coverage of each
+texel by the circles, 4 x 4 samples per texel at their rims, and by the tags' and corner
+squares' rectangles; an AprilGrid's y is up the page, as Kalibr prints it, and its tags can
+be left blank to test partial views).
 """
 
 from __future__ import annotations
