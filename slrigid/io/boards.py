@@ -583,14 +583,15 @@ def aprilgrid_detector(spec: AprilGrid) -> list:
     return out
 
 
-#: Half-window of the X-corner refinement as a fraction of the gap between tags in the image
-#: (the side of the corner squares): inside that radius, once the tag's data bits are painted
-#: black, a corner looks like a plain chessboard corner.
-APRILGRID_WINDOW_FRACTION = 0.6
-#: The part of a tag painted black before the refinement, in tag side units from its centre
-#: (the data bits start at 0.3 for 2 border bits; the rough corners from ``cv2.aruco`` were
-#: up to 4.4 px = 0.11 side off on rendered grids, so 0.4 stays inside the black border).
-APRILGRID_PAINT_HALF = 0.4
+#: The tag edges are sampled between this fraction of a side and 1 minus it from the corners
+#: (clear of the corner squares, which touch the tag at its corners).
+APRILGRID_EDGE_MARGIN = 0.12
+#: Samples per tag edge, and their profiles' half-length as a fraction of the smaller of the
+#: black border and the gap in the image (the profile must cross the one edge only).
+APRILGRID_EDGE_SAMPLES = 24
+APRILGRID_PROFILE_FRACTION = 0.6
+#: Refinement passes (each starts from the corners of the one before).
+APRILGRID_EDGE_PASSES = 2
 
 
 def _start_corners(spec: AprilGrid, tags: list[int], quads: list[np.ndarray]) -> np.ndarray:
@@ -611,43 +612,70 @@ def _start_corners(spec: AprilGrid, tags: list[int], quads: list[np.ndarray]) ->
     return np.concatenate(out)
 
 
-def _paint_tags(gray: np.ndarray, quads: list[np.ndarray]) -> np.ndarray:
-    """A copy of ``gray`` with the data bits of every tag painted in the tag's black: the
-    square of half side :data:`APRILGRID_PAINT_HALF` about its centre, mapped through the
-    homography of its four corners."""
-    import cv2
+def _edge_corners(gray: np.ndarray, spec: AprilGrid, q: np.ndarray) -> np.ndarray | None:
+    """A tag's corners as the intersections of its four outer edges, each a straight line
+    fitted to sub-pixel edge points; ``q`` (4, 2): the corners to start from, in order
+    around the tag. None when an edge cannot be placed.
 
-    out = gray.copy()
-    unit = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
-    for q in quads:
-        H = _homography(unit * 0.5, q)
-        ring = _apply(H, unit * 0.45)  # inside the black border, outside the data bits
-        r = np.rint(np.vstack([ring, 0.5 * (ring + np.roll(ring, -1, axis=0))])).astype(int)
-        ok = (r[:, 0] >= 0) & (r[:, 0] < gray.shape[1]) & (r[:, 1] >= 0) & \
-             (r[:, 1] < gray.shape[0])
-        if not np.any(ok):
-            continue
-        level = int(np.median(gray[r[ok, 1], r[ok, 0]]))
-        poly = _apply(H, unit * APRILGRID_PAINT_HALF)
-        cv2.fillConvexPoly(out, np.rint(poly * 16).astype(np.int32), level,
-                           lineType=cv2.LINE_AA, shift=4)
-    return out
-
-
-def detect_aprilgrid(gray: np.ndarray, spec: AprilGrid, detector=None) -> Detection | None:
-    """Kalibr's AprilGrid: tag36h11 tags through ``cv2.aruco``, then ``cv2.cornerSubPix``.
-
-    The tags are the union of the passes of ``detector`` (:func:`aprilgrid_detector`).
-
-    Every tag corner touches one of the grid's small corner squares, diagonally: an
-    X-junction like a chessboard corner, which ``cv2.cornerSubPix`` refines (as Kalibr
-    does). Its half-window is :data:`APRILGRID_WINDOW_FRACTION` of the smaller of the gap
-    and the black border in the image, 2 to 7 px. Tags whose id is not on the grid are
-    dropped; partial views are kept when they hold :data:`MIN_APRILGRID_TAGS` tags.
-    Returned ids are sorted.
+    Along each edge, :data:`APRILGRID_EDGE_SAMPLES` points between
+    :data:`APRILGRID_EDGE_MARGIN` of the side and 1 minus it; at each, a profile across the
+    edge (bilinear, 0.25 px steps, half-length :data:`APRILGRID_PROFILE_FRACTION` of the
+    smaller of the black border and the gap, so it crosses only this edge: black border
+    inside, white gap outside); the edge is the centroid of the profile's dark-to-light
+    gradient (unbiased for a symmetric blur); the line is the weighted least-squares fit of
+    the edge's offset from the chord.
     """
     import cv2
 
+    g = gray.astype(np.float32)
+    centre = q.mean(axis=0)
+    side = float(np.mean(np.hypot(*np.diff(np.vstack([q, q[:1]]), axis=0).T)))
+    border = side * APRILGRID_BORDER_BITS / (6 + 2 * APRILGRID_BORDER_BITS)
+    half = max(1.5, APRILGRID_PROFILE_FRACTION * min(border, spec.spacing * side))
+    offs = np.arange(-half, half + 1e-9, 0.25)
+    mid = 0.5 * (offs[1:] + offs[:-1])
+    s = np.linspace(APRILGRID_EDGE_MARGIN, 1.0 - APRILGRID_EDGE_MARGIN, APRILGRID_EDGE_SAMPLES)
+    lines = []  # (point, direction) of each edge k, from corner k to corner k + 1
+    for k in range(4):
+        a, d = q[k], q[(k + 1) % 4] - q[k]
+        n = np.array([d[1], -d[0]]) / max(float(np.hypot(*d)), 1e-12)
+        if np.dot(n, a + 0.5 * d - centre) < 0:
+            n = -n  # outwards
+        p = a + s[:, None] * d
+        X = (p[:, None, 0] + offs[None, :] * n[0]).astype(np.float32)
+        Y = (p[:, None, 1] + offs[None, :] * n[1]).astype(np.float32)
+        prof = cv2.remap(g, X, Y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        grad = np.clip(np.diff(prof, axis=1), 0.0, None)
+        w = grad.sum(axis=1)
+        if np.count_nonzero(w > 0) < 3:
+            return None
+        off = (grad * mid).sum(axis=1) / np.maximum(w, 1e-12)
+        b, c = np.polyfit(s, off, 1, w=np.sqrt(w))  # offset(s) = c + b s
+        lines.append((a + n * c, d + n * b))
+    out = np.empty((4, 2))
+    for k in range(4):  # corner k: the end of edge k - 1 and the start of edge k
+        (p1, t1), (p2, t2) = lines[k - 1], lines[k]
+        M = np.column_stack([t1, -t2])
+        if abs(np.linalg.det(M)) < 1e-9 * float(np.hypot(*t1) * np.hypot(*t2)):
+            return None
+        ab = np.linalg.solve(M, p2 - p1)
+        out[k] = p1 + ab[0] * t1
+    return out if np.all(np.isfinite(out)) else None
+
+
+def detect_aprilgrid(gray: np.ndarray, spec: AprilGrid, detector=None) -> Detection | None:
+    """Kalibr's AprilGrid: tag36h11 tags through ``cv2.aruco``, corners from the tags' edges.
+
+    The tags are the union of the passes of ``detector`` (:func:`aprilgrid_detector`); ids
+    not on the grid, and ids seen twice in one pass, are dropped. Each tag's corners start
+    at the homography of its and its neighbours' quads (:func:`_start_corners`) and are
+    refined as the intersections of its outer edges (:func:`_edge_corners`,
+    :data:`APRILGRID_EDGE_PASSES` times). The corner squares' X-junctions are not used: the
+    squares' four corners are X-junctions of four tags one gap apart, which limits
+    ``cv2.cornerSubPix``'s window to about half a gap (median 0.041 px RMS per 3 rendered
+    views against 0.026 px from the edges, docs/detect.md). Partial views are kept when they
+    hold :data:`MIN_APRILGRID_TAGS` tags. Returned ids are sorted.
+    """
     if detector is None:
         detector = aprilgrid_detector(spec)
     found: dict[int, np.ndarray] = {}
@@ -670,19 +698,19 @@ def detect_aprilgrid(gray: np.ndarray, spec: AprilGrid, detector=None) -> Detect
     keep = [i for i, t in enumerate(ids) if 0 <= t < spec.n_tags]
     if len(keep) < MIN_APRILGRID_TAGS:
         return None
-    pid = np.concatenate([spec.corner_ids(ids[i]) for i in keep])
-    uv = _start_corners(spec, [int(ids[i]) for i in keep], [quads[i] for i in keep])
-    # the window: the gap in the image, from the shortest side of each tag
-    side = np.concatenate([np.repeat(np.min(np.hypot(*np.diff(
-        np.vstack([quads[i], quads[i][:1]]), axis=0).T)), 4) for i in keep])
-    half = np.clip(np.floor(APRILGRID_WINDOW_FRACTION * spec.spacing * side), 2, 7).astype(int)
-    painted = _paint_tags(gray, list(uv.reshape(-1, 4, 2)))
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
-    out = np.empty_like(uv)
-    for w in np.unique(half):
-        sel = half == w
-        c = np.ascontiguousarray(uv[sel], dtype=np.float32).reshape(-1, 1, 2)
-        out[sel] = np.asarray(cv2.cornerSubPix(painted, c, (int(w), int(w)), (-1, -1), crit),
-                              float).reshape(-1, 2)
-    order = np.argsort(pid)
-    return Detection(pid[order], out[order], "aruco tag36h11+tags painted out+cornerSubPix")
+    tags = [int(ids[i]) for i in keep]
+    start = _start_corners(spec, tags, [quads[i] for i in keep]).reshape(-1, 4, 2)
+    pid, uv = [], []
+    for t, q in zip(tags, start, strict=True):
+        for _ in range(APRILGRID_EDGE_PASSES):
+            q = _edge_corners(gray, spec, q)
+            if q is None:
+                break
+        if q is not None:
+            pid.append(spec.corner_ids(t))
+            uv.append(q)
+    if len(pid) < MIN_APRILGRID_TAGS:
+        return None
+    pid_a, out = np.concatenate(pid), np.concatenate(uv)
+    order = np.argsort(pid_a)
+    return Detection(pid_a[order], out[order], "aruco tag36h11+edge lines")
