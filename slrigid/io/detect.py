@@ -19,6 +19,9 @@ Boards (:func:`parse_board`):
   corner of the board). Partial views are kept with their corner ids (at least
   :data:`MIN_CHARUCO_CORNERS` corners, not all on one line).
 
+Circle grids, Kalibr's AprilGrid and Kalibr target files (``circles:``, ``acircles:``,
+``aprilgrid:``, ``kalibr:FILE``) are parsed and detected in :mod:`slrigid.io.boards`.
+
 Images map to (camera, configuration[, target]) through a pattern (:class:`ImagePattern`);
 the default is ``{camera}/{configuration}.*`` (one folder per camera).
 """
@@ -39,11 +42,14 @@ import numpy as np
 from ..errors import ConfigError, InputError
 from ..model.limits import check_bytes
 from ..model.setup import Setup
+from . import boards as more_boards
 from . import readers
 from .atomic import check_outputs
+from .boards import Detection
 from .readers import observations_from_dict, write_observations
 
 __all__ = [
+    "AnyBoard",
     "DEFAULT_PATTERN",
     "IMAGE_EXTENSIONS",
     "MAX_BOARD_CORNERS",
@@ -56,6 +62,8 @@ __all__ = [
     "detect_images",
     "image_header_size",
     "load_setup_with_boards",
+    "match_image",
+    "observations_dict",
     "parse_board",
 ]
 
@@ -72,9 +80,9 @@ MAX_BOARD_CORNERS = 100_000
 #: guard (``model.limits``) is asked before decoding.
 DECODE_BYTES_PER_PIXEL = 8
 
-_BOARD_HELP = ("expected chessboard:COLSxROWS:SQUARE (inner corners, e.g. chessboard:9x6:0.025) "
-               "or charuco:COLSxROWS:SQUARE:MARKER:DICT (squares, e.g. "
-               "charuco:7x5:0.04:0.03:DICT_4X4_50)")
+_BOARD_HELP = ("expected chessboard:COLSxROWS:SQUARE (inner corners, e.g. chessboard:9x6:0.025), "
+               "charuco:COLSxROWS:SQUARE:MARKER:DICT (squares, e.g. "
+               "charuco:7x5:0.04:0.03:DICT_4X4_50), " + more_boards.HELP)
 
 
 # ----------------------------------------------------------------------------- boards
@@ -175,12 +183,27 @@ def _dictionary_names() -> list[str]:
     return sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and n.upper() == n)
 
 
-def parse_board(text: object, where: str = "--board") -> BoardSpec:
-    """Parse a board spec string (see the module docstring); InputError naming ``where``."""
+AnyBoard = BoardSpec | more_boards.CircleGrid | more_boards.AprilGrid
+
+
+def parse_board(text: object, where: str = "--board", *, unit: str | None = None,
+                base: str | os.PathLike | None = None) -> AnyBoard:
+    """Parse a board spec string (see the module docstring and :mod:`slrigid.io.boards`);
+    InputError naming ``where``.
+
+    ``kalibr:FILE`` reads a Kalibr target YAML (a relative FILE is relative to ``base``,
+    the setup's folder, when given), its lengths converted from metres to ``unit`` (the
+    setup's length unit; None: metres).
+    """
     if not isinstance(text, str):
         raise InputError(f"{where}: {_BOARD_HELP}, got {text!r}")
     parts = text.strip().split(":")
     kind = parts[0].lower()
+    if kind == "kalibr" and len(parts) >= 2:
+        path = more_boards.resolve_kalibr_path(text.strip().split(":", 1)[1], base)
+        return parse_board(more_boards.kalibr_board_text(path, where, unit), f"{where} ({path})")
+    if kind in more_boards.KINDS:
+        return more_boards.parse_board(text, where)
     want = {"chessboard": 3, "charuco": 5}
     if kind not in want or len(parts) != want[kind]:
         raise InputError(f"{where}: {_BOARD_HELP}, got {text!r}")
@@ -235,15 +258,6 @@ def parse_board(text: object, where: str = "--board") -> BoardSpec:
 
 
 # ------------------------------------------------------------------------- detection
-@dataclass
-class Detection:
-    """Corners found in one image: ``ids`` index ``BoardSpec.target_points()``."""
-
-    ids: np.ndarray  # (N,) int
-    image_points: np.ndarray  # (N, 2) [px]
-    method: str
-
-
 def _gray(image: np.ndarray) -> np.ndarray:
     import cv2
 
@@ -423,12 +437,16 @@ def _detect_charuco(gray: np.ndarray, spec: BoardSpec, detector) -> Detection | 
     return Detection(ids, uv, method)
 
 
-def detect_board(image: np.ndarray, spec: BoardSpec, detector=None) -> Detection | None:
+def detect_board(image: np.ndarray, spec: AnyBoard,
+                 detector=None) -> Detection | None:
     """Find the board's corners in an image (gray or BGR); ``None`` if it is not found.
 
-    ``detector`` is an optional reusable ``cv2.aruco.CharucoDetector`` for ``spec``.
+    ``detector`` is an optional reusable ``cv2.aruco`` detector for ``spec`` (a
+    ``CharucoDetector``, or for an AprilGrid ``boards.aprilgrid_detector(spec)``).
     """
     gray = _gray(image)
+    if not isinstance(spec, BoardSpec):
+        return more_boards.detect(gray, spec, detector)
     if spec.kind == "chessboard":
         return _detect_chessboard(gray, spec)
     if detector is None:
@@ -536,7 +554,7 @@ class ImageJob:
     targets: tuple[str, ...]
 
 
-def map_images(images_dir: Path, setup: Setup, boards: Mapping[str, BoardSpec],
+def map_images(images_dir: Path, setup: Setup, boards: Mapping[str, AnyBoard],
                pattern: str = DEFAULT_PATTERN) -> list[ImageJob]:
     """Assign every image below ``images_dir`` to a camera and configuration (InputError)."""
     pat = ImagePattern(pattern, [c.name for c in setup.cameras], [t.name for t in setup.targets])
@@ -546,56 +564,63 @@ def map_images(images_dir: Path, setup: Setup, boards: Mapping[str, BoardSpec],
     jobs: list[ImageJob] = []
     seen: dict[tuple, str] = {}
     for rel in files:
-        key = pat.match(rel)
-        if key is None:
-            raise InputError(
-                f"{images_dir / rel}: the image matches no camera/configuration of --pattern "
-                f"{pattern!r} (cameras: {', '.join(c.name for c in setup.cameras)}"
-                + (f"; targets: {', '.join(t.name for t in setup.targets)}" if pat.has_target
-                   else "") + ")")
-        if pat.has_target:
-            if key["target"] not in boards:
-                raise InputError(f"{images_dir / rel}: target {key['target']!r} has no board "
-                                 "geometry (give --board TARGET=SPEC or targets[].board)")
-            targets: tuple[str, ...] = (key["target"],)
-        else:
-            targets = tuple(boards)
-        for t in targets:
-            k = (key["camera"], key["configuration"], t)
-            if k in seen:
-                raise InputError(
-                    f"{images_dir / rel}: configuration {key['configuration']!r} is seen twice "
-                    f"by camera {key['camera']!r} (target {t!r}); the other image is "
-                    f"{images_dir / seen[k]}")
-            seen[k] = rel
-        jobs.append(ImageJob(rel, key["camera"], key["configuration"], targets))
+        jobs.append(match_image(pat, rel, str(images_dir / rel), setup, boards, seen,
+                                str(images_dir) + "/"))
     return jobs
 
 
+def match_image(pat: ImagePattern, rel: str, where: str, setup: Setup,
+                boards: Mapping[str, Any], seen: dict[tuple, str],
+                other_prefix: str = "") -> ImageJob:
+    """The camera, configuration and targets of image ``rel`` under ``pat`` (InputError
+    naming ``where``). ``seen`` maps (camera, configuration, target) to the image that had it,
+    across calls: a second image of one camera, configuration and target is refused, the
+    message naming ``other_prefix`` + the other image."""
+    key = pat.match(rel)
+    if key is None:
+        raise InputError(
+            f"{where}: the image {rel!r} matches no camera/configuration of --pattern "
+            f"{pat.pattern!r} (cameras: {', '.join(c.name for c in setup.cameras)}"
+            + (f"; targets: {', '.join(t.name for t in setup.targets)}" if pat.has_target
+               else "") + ")")
+    if pat.has_target:
+        if key["target"] not in boards:
+            raise InputError(f"{where}: target {key['target']!r} has no board "
+                             "geometry (give --board TARGET=SPEC or targets[].board)")
+        targets: tuple[str, ...] = (key["target"],)
+    else:
+        targets = tuple(boards)
+    for t in targets:
+        k = (key["camera"], key["configuration"], t)
+        if k in seen:
+            raise InputError(
+                f"{where}: configuration {key['configuration']!r} is seen twice "
+                f"by camera {key['camera']!r} (target {t!r}); the other image is "
+                f"{other_prefix}{seen[k]}")
+        seen[k] = rel
+    return ImageJob(rel, key["camera"], key["configuration"], targets)
+
+
 # ---------------------------------------------------------------------- setup boards
-def load_setup_with_boards(path: str | os.PathLike) -> tuple[Setup, dict[str, BoardSpec]]:
+def load_setup_with_boards(path: str | os.PathLike) -> tuple[Setup, dict[str, AnyBoard]]:
     """Read a setup file whose targets may carry ``board: SPEC`` (the board geometry).
 
-    The ``board`` keys are taken out before the strict setup reader sees the file.
+    The strict setup reader accepts the key (a string); it is parsed here, ``kalibr:FILE``
+    relative to the setup's folder and in the setup's unit.
     """
     file, text = readers._read_text(path, readers.MAX_SETUP_BYTES)
     data = readers._parse_yaml(text, file)
-    boards: dict[str, BoardSpec] = {}
-    if isinstance(data, dict) and isinstance(data.get("targets"), list):
-        targets = []
-        for i, t in enumerate(data["targets"]):
-            if isinstance(t, dict) and "board" in t:
-                t = dict(t)
-                spec = parse_board(t.pop("board"), f"{file}: targets[{i}].board")
-                if isinstance(t.get("name"), str):
-                    boards[t["name"]] = spec
-            targets.append(t)
-        data = dict(data, targets=targets)
-    return readers.setup_from_dict(data, file), boards
+    setup = readers.setup_from_dict(data, file)
+    boards: dict[str, AnyBoard] = {}
+    for i, t in enumerate(data["targets"]):
+        if "board" in t:
+            boards[t["name"]] = parse_board(t["board"], f"{file}: targets[{i}].board",
+                                            unit=setup.unit, base=Path(file).parent)
+    return setup, boards
 
 
-def resolve_boards(setup: Setup, from_setup: Mapping[str, BoardSpec],
-                   cli: Iterable[str]) -> dict[str, BoardSpec]:
+def resolve_boards(setup: Setup, from_setup: Mapping[str, AnyBoard],
+                   cli: Iterable[str]) -> dict[str, AnyBoard]:
     """Boards per target: ``--board [TARGET=]SPEC`` (repeatable) over the setup's ``board``."""
     boards = dict(from_setup)
     names = [t.name for t in setup.targets]
@@ -610,7 +635,7 @@ def resolve_boards(setup: Setup, from_setup: Mapping[str, BoardSpec],
         if target not in names:
             raise InputError(f"--board {text!r}: target {target!r} is not in {setup.source} "
                              f"(targets: {', '.join(names)})")
-        boards[target] = parse_board(spec, f"--board {text!r}")
+        boards[target] = parse_board(spec, f"--board {text!r}", unit=setup.unit)
     if not boards:
         raise InputError("no board geometry: give --board SPEC (" + _BOARD_HELP + ") or "
                          f"`board: SPEC` on the targets of {setup.source}")
@@ -782,10 +807,10 @@ def _read_image(path: Path):
     return img
 
 
-_DETECTORS: dict[BoardSpec, Any] = {}  # per process: CharucoDetector of each spec
+_DETECTORS: dict[AnyBoard, Any] = {}  # per process: the aruco detector of each spec
 
 
-def _run_job(images_dir: Path, boards: dict[str, BoardSpec], sizes: dict[str, tuple],
+def _run_job(images_dir: Path, boards: dict[str, AnyBoard], sizes: dict[str, tuple],
              source: str, reader: Callable[[Path], np.ndarray],
              job: ImageJob) -> list[tuple[str, Detection | None]]:
     """Read one image, check its size, detect each of its targets' boards."""
@@ -801,12 +826,14 @@ def _run_job(images_dir: Path, boards: dict[str, BoardSpec], sizes: dict[str, tu
     for t in job.targets:
         spec = boards[t]
         if spec.kind == "charuco" and spec not in _DETECTORS:
-            _DETECTORS[spec] = _charuco_detector(spec)
+            _DETECTORS[spec] = _charuco_detector(spec)  # type: ignore[arg-type]
+        elif isinstance(spec, more_boards.AprilGrid) and spec not in _DETECTORS:
+            _DETECTORS[spec] = more_boards.aprilgrid_detector(spec)
         out.append((t, detect_board(gray, spec, _DETECTORS.get(spec))))
     return out
 
 
-def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[str, BoardSpec],
+def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[str, AnyBoard],
                   pattern: str = DEFAULT_PATTERN,
                   measured: Mapping[str, Mapping[str, Any]] | None = None,
                   progress: bool | None = None,
@@ -869,6 +896,15 @@ def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[s
                 "image_points": det.image_points.tolist(),
                 "target_points": points[t][det.ids].tolist(),
             })
+    report.observations = observations_dict(setup, per_config, measured)
+    return report
+
+
+def observations_dict(setup: Setup, per_config: Mapping[str, list[dict]],
+                      measured: Mapping[str, Mapping[str, Any]] | None = None) -> dict:
+    """The observations.json layout (no hints) of the observations per configuration id:
+    configurations in natural order of their ids, those without observations dropped, the
+    ``measured`` values of each (``--measured``) added."""
     configs = []
     measured = dict(measured or {})
     for cid in sorted(per_config, key=_natural_key):
@@ -879,12 +915,11 @@ def detect_images(setup: Setup, images_dir: str | os.PathLike, boards: Mapping[s
             cfg["measured"] = dict(measured[cid])
         cfg["observations"] = per_config[cid]
         configs.append(cfg)
-    report.observations = {
+    return {
         "format": "slrigid-observations/1",
         "cameras": {c.name: {"image_size": list(c.image_size)} for c in setup.cameras},
         "configurations": configs,
     }
-    return report
 
 
 def load_measured(path: str | os.PathLike, setup: Setup | None = None) -> dict[str, dict[str, Any]]:
@@ -910,7 +945,8 @@ def load_measured(path: str | os.PathLike, setup: Setup | None = None) -> dict[s
 def add_parser(sub) -> None:
     """The ``slrigid detect`` subcommand (called by slrigid.cli.build_parser)."""
     d = sub.add_parser("detect", help="detect board corners in images; write observations.json",
-                       description="Detect chessboard/ChArUco corners in the images below "
+                       description="Detect board corners (chessboard, ChArUco, circle grids, "
+                       "AprilGrid) in the images below "
                        "IMAGES_DIR and write observations.json (see docs/detect.md).")
     d.add_argument("setup", metavar="SETUP", help="setup.yaml (format slrigid-setup/1); targets may carry "
                    "`board: SPEC`")
@@ -918,8 +954,10 @@ def add_parser(sub) -> None:
     d.add_argument("-o", "--output", required=True, metavar="OBS",
                    help="observations.json to write")
     d.add_argument("--board", action="append", default=[], metavar="[TARGET=]SPEC",
-                   help="board geometry: chessboard:COLSxROWS:SQUARE (inner corners) or "
-                   "charuco:COLSxROWS:SQUARE:MARKER:DICT (squares); repeat per target")
+                   help="board geometry: chessboard:COLSxROWS:SQUARE (inner corners), "
+                   "charuco:COLSxROWS:SQUARE:MARKER:DICT (squares), circles:COLSxROWS:SPACING, "
+                   "acircles:COLSxROWS:SPACING, aprilgrid:COLSxROWS:TAG_SIZE:SPACING_RATIO or "
+                   "kalibr:FILE (docs/detect.md); repeat per target")
     d.add_argument("--pattern", default=DEFAULT_PATTERN,
                    help="image path below IMAGES_DIR, with {camera}, {configuration} and "
                    f"optional {{target}}; * matches any text (default {DEFAULT_PATTERN!r})")
