@@ -91,3 +91,49 @@ def test_convergence_all_rigs_perturbed():
         futures = {name: pool.submit(run_rig, name, seeds) for name in RIGS}
         results = {name: f.result() for name, f in futures.items()}
     _check(results, 0.99)
+
+
+def _heavy_tailed(shared_dir, seed: int, frac: float = 0.05):
+    """The shared stereo pair with ``frac`` of its corners moved by 1-3 px in random
+    directions (a heavy tail, no local minimum): setup, observations."""
+    import json
+
+    from slrigid.io.readers import load_setup
+
+    d = shared_dir / "stereo_pair"
+    s = load_setup(d / "setup.yaml")
+    raw = json.loads((d / "observations.json").read_text())
+    rng = np.random.default_rng(seed)
+    for c in raw["configurations"]:
+        for ob in c["observations"]:
+            px = np.array(ob["image_points"], dtype=float)
+            m = rng.random(len(px)) < frac
+            ang, r = rng.uniform(0, 2 * np.pi, m.sum()), rng.uniform(1, 3, m.sum())
+            px[m] += np.c_[r * np.cos(ang), r * np.sin(ang)]
+            ob["image_points"] = px.tolist()
+    return s, observations_from_dict(raw, s)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_heavy_tail_is_solved_in_one_attempt(shared_dir, seed, monkeypatch):
+    """A heavy tail trips the residual excess but shows no local-minimum pattern (every view
+    fits its corners alone no better than the rig does): one LM attempt, the same optimum
+    as a solve without restarts, and a warning that says heavy tail, not local minimum."""
+    import dataclasses
+
+    import slrigid.driver as driver
+    from slrigid.solve import verdicts
+    from slrigid.solve.options import SolveOptions
+
+    s, o = _heavy_tailed(shared_dir, seed)
+    calls = []
+    real_judge = driver.judge
+    monkeypatch.setattr(driver, "judge", lambda *a, **k: calls.append(1) or real_judge(*a, **k))
+    r = calibrate(s, o)
+    assert len(calls) == 1, r.notes
+    assert verdicts.residual_test(r) is not None  # the excess is there ...
+    assert r.suspect is None  # ... but no suspicion
+    assert any("heavy tail or outliers, not a local minimum" in w for w in r.warnings)
+    one = calibrate(s, o, options=dataclasses.replace(SolveOptions(), restart=False))
+    assert abs(r.solver["final_error"] - one.solver["final_error"]) <= 1e-12 * one.solver[
+        "final_error"]

@@ -4,7 +4,9 @@ problem, one function that ``calibrate`` and ``slrigid check`` both call.
 
 The null space of the scaled Gauss-Newton Hessian is split per variable and said in words
 ("rotation of `camera2` about [0, 0, 1] in `world` coordinates", "intrinsics of
-`camera1`: fx, fy"). Above ``model.limits.MAX_DENSE`` parameters the dense check is skipped.
+`camera1`: fx, fy"). The Hessian is sparse; its directions are found by a dense
+eigendecomposition up to ``model.limits.MAX_DENSE`` parameters, by sparse shift-invert
+Lanczos above.
 """
 
 from __future__ import annotations
@@ -18,7 +20,6 @@ from ..errors import UndeterminedError
 from ..factors.values import read_value
 from ..model.limits import MAX_DENSE
 from ..model.problem import Problem
-from .build import ordering
 
 REL_TOL = 1e-10  # eigenvalue threshold, relative to max(largest eigenvalue, 1), scaled Hessian
 EMPTY_COL = 1e-20  # a scaled Hessian diagonal this far below the largest carries no information
@@ -45,42 +46,103 @@ def _scales(problem: Problem, vals, L: float) -> np.ndarray:
     return np.array(scale, dtype=float)
 
 
+def hessian_sparse(problem: Problem, graph, vals):
+    """The Gauss-Newton Hessian ``J^T J`` at ``vals``, sparse (n, n) in ``problem.variables``
+    order, from GTSAM's sparse Jacobian (triplets over the keys in sorted order, 1-based,
+    the right-hand side as the last column): no dense n x n matrix."""
+    import scipy.sparse as sp
+
+    T = graph.linearize(vals).sparseJacobian_()
+    rows, cols, x = T[0].astype(np.int64) - 1, T[1].astype(np.int64) - 1, T[2]
+    dims = {v.key: v.dim for v in problem.variables}
+    sorted_keys = sorted(dims)
+    start, a = {}, 0
+    for k in sorted_keys:
+        start[k], a = a, a + dims[k]
+    n = a
+    # column of the sorted layout -> column of problem.variables order
+    to_ours = np.empty(n, dtype=np.int64)
+    b = 0
+    for v in problem.variables:
+        to_ours[start[v.key]: start[v.key] + v.dim] = np.arange(b, b + v.dim)
+        b += v.dim
+    keep = cols < n  # the last column is the right-hand side
+    m = int(rows.max()) + 1 if len(rows) else 0
+    J = sp.csr_matrix((x[keep], (rows[keep], to_ours[cols[keep]])), shape=(m, n))
+    return (J.T @ J).tocsc()
+
+
 def null_space(problem: Problem, graph, vals, L: float, max_dense: int = MAX_DENSE):
-    """Basis (n, k) of the undetermined directions in scaled, normalised coordinates, or None
-    when the problem is too large for the dense check."""
+    """Basis (n, k) of the undetermined directions in scaled, normalised coordinates; None
+    when the check is off (``max_dense`` <= 0) or the sparse eigen-search fails.
+
+    The Hessian is sparse throughout: the common case, every direction determined, is
+    decided by one sparse factorisation (:func:`_clearly_determined`). Otherwise the
+    directions come from a dense eigendecomposition up to ``max_dense`` parameters and from
+    a shift-invert Lanczos search of the smallest eigenvalues above it
+    (:func:`_small_eigenvectors`)."""
+    import scipy.sparse as sp
+
     n = sum(v.dim for v in problem.variables)
-    if n > max_dense:
+    if max_dense <= 0:
         return None
-    H, _ = graph.linearize(vals).hessian(ordering(problem))
+    if n == 0:
+        return np.zeros((0, 0))
+    H = hessian_sparse(problem, graph, vals)
     s = _scales(problem, vals, L)
-    Hs = H * s[:, None] * s[None, :]
+    Hs = sp.diags(s) @ H @ sp.diags(s)
     # normalise by the diagonal, floored at EMPTY_COL of the largest: a column carrying no
     # information must stay near zero, not be blown up into noise of unit size
-    dg = np.diag(Hs)
+    dg = Hs.diagonal()
     d = np.sqrt(np.maximum(dg, EMPTY_COL * max(float(dg.max(initial=0.0)), 1e-300)))
-    Hn = Hs / d[:, None] / d[None, :]
+    Hn = (sp.diags(1.0 / d) @ Hs @ sp.diags(1.0 / d)).tocsc()
     if _clearly_determined(Hn, REL_TOL):
         return np.zeros((n, 0))
-    w, V = np.linalg.eigh(Hn)
-    return V[:, w < REL_TOL * max(w.max(), 1.0)]
+    if n <= max_dense:
+        w, V = np.linalg.eigh(Hn.toarray())
+        return V[:, w < REL_TOL * max(w.max(), 1.0)]
+    return _small_eigenvectors(Hn, REL_TOL)
 
 
-def _clearly_determined(Hn: np.ndarray, rel: float) -> bool:
-    """True when every eigenvalue of ``Hn`` exceeds ``rel * max(g, 1)``, ``g`` the Gershgorin
-    bound (>= lambda_max), without an eigendecomposition: for a symmetric matrix,
-    elimination without pivoting (``diag_pivot_thresh=0``) under a symmetric fill-reducing
-    ordering succeeds with positive pivots iff it is positive definite (Sylvester). SuperLU
-    keeps this near linear in the parameters on block-sparse rigs (a dense Cholesky is
-    O(n^3): bench/micro.py check). False leaves the decision, and the naming of the
-    directions, to the dense eigendecomposition."""
+def _small_eigenvectors(Hn, rel: float, k0: int = 8):
+    """Eigenvectors of the sparse PSD ``Hn`` whose eigenvalues are below ``rel * max(lambda_max,
+    1)``, by shift-invert Lanczos (``eigsh``, shift just below 0) over a growing number k of
+    the smallest eigenvalues, until one of them is above the threshold; None if it fails."""
+    import scipy.sparse.linalg as sla
+
+    n = Hn.shape[0]
+    try:
+        lam_max = float(sla.eigsh(Hn, k=1, which="LA", return_eigenvectors=False,
+                                  tol=1e-3)[0])
+        tol = rel * max(lam_max, 1.0)
+        k = min(k0, n - 1)
+        while True:
+            w, V = sla.eigsh(Hn, k=k, sigma=-1e-6, which="LM")
+            if w.max() >= tol or k >= n - 1:
+                return V[:, w < tol]
+            k = min(2 * k, n - 1)
+            if k > 512:  # hundreds of free directions: name them from the dense path's view
+                return None
+    except (sla.ArpackNoConvergence, RuntimeError, ValueError):
+        return None
+
+
+def _clearly_determined(Hn, rel: float) -> bool:
+    """True when every eigenvalue of the sparse symmetric ``Hn`` exceeds ``rel * max(g, 1)``,
+    ``g`` the Gershgorin bound (>= lambda_max), without an eigendecomposition: for a
+    symmetric matrix, elimination without pivoting (``diag_pivot_thresh=0``) under a
+    symmetric fill-reducing ordering succeeds with positive pivots iff it is positive
+    definite (Sylvester). SuperLU keeps this near linear in the parameters on block-sparse
+    rigs (a dense Cholesky is O(n^3): bench/micro.py check). False leaves the decision, and
+    the naming of the directions, to the eigendecomposition."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as sla
 
-    n = len(Hn)
+    n = Hn.shape[0]
     if n == 0:
         return True
-    g = float(np.max(np.sum(np.abs(Hn), axis=1)))
-    M = sp.csc_matrix(Hn - rel * max(g, 1.0) * np.eye(n))
+    g = float(np.max(np.asarray(abs(Hn).sum(axis=1)).ravel()))
+    M = sp.csc_matrix(Hn - rel * max(g, 1.0) * sp.identity(n, format="csc"))
     try:
         lu = sla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                       options={"SymmetricMode": True})

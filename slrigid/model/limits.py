@@ -10,8 +10,10 @@ observations, variables), without building anything:
   eliminated first, so the fill-in is about ``g^2 + sum_c l_c (l_c + g)`` entries, ``g``
   the dimension of the global variables (rigid links, intrinsics, gains) and ``l_c`` that
   of configuration c's variables; LM keeps about 3 such factorizations: ``3 x 8 x fill``;
-- the dense rank check (``slrigid.graph.rank``, skipped above :data:`MAX_DENSE` parameters):
-  the Hessian and the eigendecomposition, ``4 x 8 x n^2`` bytes;
+- the rank check (``slrigid.graph.rank``): a sparse Hessian and one sparse factorisation
+  when every direction is determined; where one is not, a dense eigendecomposition up to
+  :data:`MAX_DENSE` parameters, ``4 x 8 x n^2`` bytes (counted: the worst case), sparse
+  Lanczos above;
 - the observations themselves: ``8 x 5 N`` bytes, and a fixed ~300 MB for Python, numpy,
   GTSAM.
 
@@ -46,7 +48,9 @@ BASE_BYTES = 300 * 2**20  #: Python, numpy, GTSAM and the rest of the process
 _SUFFIX = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
 
 
-MAX_DENSE = 4000  #: parameters; above this the rank check is skipped (dense eigendecomposition)
+#: parameters; up to this the undetermined directions come from a dense eigendecomposition,
+#: above it from sparse shift-invert Lanczos (``graph.rank.null_space``)
+MAX_DENSE = 4000
 
 
 class MemoryLimitError(InputError):
@@ -60,7 +64,7 @@ def estimate_bytes(*, n_points: int, jacobian_entries: int, n_parameters: int,
 
     ``jacobian_entries`` is ``sum over factors of 2 N_f (d_f + 1)``; ``local_dims`` the
     dimension of each configuration's own variables; ``dense_limit`` the parameter count
-    above which the dense rank check is skipped (:data:`MAX_DENSE`)."""
+    above which the rank check's eigendecomposition is sparse (:data:`MAX_DENSE`)."""
     g = int(global_dim)
     fill = g * g + sum(int(lc) * (int(lc) + g) for lc in local_dims)
     n = int(n_parameters)

@@ -93,7 +93,8 @@ def determinacy(problem: Problem, *, mode: str = "auto", distortion: bool = True
     vals = to_gtsam_values(problem, det.values)
     N = null_space(problem, graph, vals, L, max_dense)
     if N is None:
-        det.skipped = f"more than {max_dense} parameters"
+        det.skipped = ("rank check off" if max_dense <= 0 else
+                       "the sparse search for undetermined directions did not converge")
     elif N.shape[1]:
         det.undetermined, det.directions = describe_null_space(problem, N, vals)
         offs = np.cumsum([0] + [v.dim for v in problem.variables])

@@ -40,7 +40,20 @@ over all coordinates: the overall RMS above :data:`RMS_RATIO` sigma, or some vie
 above :data:`VIEW_RATIO` sigma (sigma at least :data:`SIGMA_FLOOR_PX`). At the global
 optimum with Gaussian corner noise both ratios are 1.0 +- a few % (1.0-1.16 on the seven
 synthetic rigs); on the five real Caliber datasets they are at most 1.27 and 2.32; local
-minima of the synthetic rigs give 2.4-3.7 and 5.5-17.
+minima of the synthetic rigs give 1.9-3.7 and 4.5-17.
+
+A heavy tail trips those ratios too (the shared stereo pair with 5 % of its corners moved
+by 1-3 px: 3.2-3.6 and 4.5-5.9), so the excess alone is not the suspicion: a local minimum
+is a pattern across views, some view held by the rig far from the pose that fits its own
+corners. :func:`local_pattern` asks for a view whose RMS in the rig is above
+:data:`EXCESS_RATIO` times its RMS fitted alone (``BoardView.rms_alone``, with the same
+intrinsics). Measured (the perturbed starts of ``tests/test_convergence.py``,
+seeds 1000-1014, and the heavy-tailed stereo pair, seeds 0-2): every suspect local minimum
+of the seven synthetic rigs has such a view, its largest ratio 2.3-5.9; the heavy tail's
+largest is 1.07-1.17 (its outliers spoil the view's own fit as much). Without the
+pattern the excess is a warning (heavy tail or outliers), not a restart; where some view
+has no fit of its own (a lens OpenCV does not model, a target that is not planar, < 4
+corners) the excess stays a suspicion as before.
 
 The verdict is a typed :class:`Verdict` (``failed`` / ``suspect`` reasons); what follows
 from it (accept, restart, refuse) is the driver's (``slrigid.driver``).
@@ -72,6 +85,10 @@ STILL_REL = 1e-3  #: a prismatic joint moving less than this x the scene size
 RMS_RATIO = 2.0  #: overall RMS / robust sigma above this: local minimum suspected
 VIEW_RATIO = 4.0  #: one view's RMS / robust sigma above this: local minimum suspected
 SIGMA_FLOOR_PX = 0.01  #: the robust sigma is taken at least this [px] (noiseless data)
+#: a view whose RMS in the rig is above this x its RMS fitted alone is held off its own
+#: pose: with the residual excess, a local minimum (module text; measured 2.3-5.9 at the
+#: synthetic rigs' local minima, <= 1.17 with a heavy tail)
+EXCESS_RATIO = 1.5
 RUNAWAY = 100.0  #: a camera-target distance above this x the initial scene size: diverged
 AGREE_REL = 1e-6  #: two final errors this close (relative) are the same optimum
 #: two suspect optima from independent starts whose errors are this close (relative) are
@@ -314,18 +331,26 @@ def _angle(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
-def board_consistency(result, forced: bool = False) -> list[str]:
+def final_board_views(result) -> list[BoardView]:
+    """:func:`board_views` at the end point, or [] when they cannot be computed there."""
+    try:
+        return board_views(result.problem, result.values)
+    except (ValueError, KeyError, FloatingPointError, np.linalg.LinAlgError):
+        return []
+
+
+def board_consistency(result, forced: bool = False,
+                      final: list[BoardView] | None = None) -> list[str]:
     """Warnings naming the views whose board disagrees with the rig (module text,
     docs/robustness.md "Wrong answers"): run when the residuals are far above their noise
     floor (:data:`FLOOR_RATIO` x the RMS of the views fitted alone, or a failed / suspect
     verdict); the tests run at the initial values (a start that depends on no solve; a
-    wrong view pulls the final optimum towards itself, which hides it there)."""
+    wrong view pulls the final optimum towards itself, which hides it there). ``final``:
+    :func:`final_board_views`, when already computed."""
     problem = result.problem
     rms = result.residuals["all"]["rms_px_per_coordinate"]
-    try:
-        final = board_views(problem, result.values)
-    except (ValueError, KeyError, FloatingPointError, np.linalg.LinAlgError):
-        final = []
+    if final is None:
+        final = final_board_views(result)
     floor = float(np.median([v.rms_alone for v in final])) if final else float("nan")
     far = bool(np.isfinite(floor) and rms > FLOOR_RATIO * max(floor, SIGMA_FLOOR_PX))
     return board_findings(problem, result.initial, rms, floor, far, forced)
@@ -406,6 +431,26 @@ def residual_test(result) -> str | None:
     return txt
 
 
+def _view_rms(result) -> np.ndarray:
+    """RMS per coordinate of every view (``problem.refs`` order) at ``result.values``."""
+    problem, values = result.problem, result.values
+    out = []
+    for spec in problem.specs():
+        e, _ = reprojection_residual(spec, {k: values[k] for k in spec.keys}, want_jac=False)
+        out.append(float(np.sqrt(np.mean(e**2))) if len(e) else 0.0)
+    return np.array(out)
+
+
+def local_pattern(result, views: list[BoardView]) -> bool:
+    """Whether the residual excess looks like a local minimum (module text): some view's
+    RMS in the rig above :data:`EXCESS_RATIO` x its RMS fitted alone; True too when some
+    view has no fit of its own (``views``: :func:`board_views` at the end point)."""
+    if len(views) < len(result.problem.refs):
+        return True
+    rig = _view_rms(result)
+    return any(rig[v.index] > EXCESS_RATIO * max(v.rms_alone, SIGMA_FLOOR_PX) for v in views)
+
+
 def hard_failure(result, termination: str, L0: float) -> str | None:
     """Non-convergence, corners behind a camera, runaway distances: None or the reason."""
     s = result.solver
@@ -474,8 +519,16 @@ def judge(attempt: Attempt, *, initial_given: bool) -> Verdict:
                                                     if geometry else ""))
     result.warnings += geometry
     failed = hard_failure(result, attempt.termination, attempt.scene_size)
-    suspect = None if failed else residual_test(result)
-    result.warnings += board_consistency(result, forced=bool(failed or suspect))
+    excess = None if failed else residual_test(result)
+    final = final_board_views(result)
+    suspect = excess if excess is not None and local_pattern(result, final) else None
+    if excess is not None and suspect is None:
+        result.warnings.append(
+            f"{excess}; every view fits its own corners no better than the rig does (within "
+            f"{EXCESS_RATIO:g}x), so this is a heavy tail or outliers, not a local minimum"
+            + ("" if result.solver.get("loss", "none") != "none" else
+               ": a robust loss (--loss huber:1.5 --reject) down-weights them"))
+    result.warnings += board_consistency(result, forced=bool(failed or suspect), final=final)
     result.suspect = suspect
     return Verdict(failed=failed, suspect=suspect)
 
