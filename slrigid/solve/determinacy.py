@@ -19,6 +19,7 @@ the gauge analysis pins the freedom it adds (``conventions``); both commands say
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -91,7 +92,10 @@ def determinacy(problem: Problem, *, mode: str = "auto", distortion: bool = True
     det.gauge = analyse_gauge(problem, det.values, L)
     graph, _ = build_graph(problem, det.values, det.gauge)
     vals = to_gtsam_values(problem, det.values)
+    t = time.perf_counter()
     N = null_space(problem, graph, vals, L, max_dense)
+    if timings is not None:
+        timings["rank"] = timings.get("rank", 0.0) + time.perf_counter() - t
     if N is None:
         det.skipped = ("rank check off" if max_dense <= 0 else
                        "the sparse search for undetermined directions did not converge")
