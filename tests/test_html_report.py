@@ -101,3 +101,27 @@ def test_renders_in_headless_chromium(reported, tmp_path):
     assert img is not None and img.shape[:2] == (1600, 1200)
     # the page drew something: text and tables, not a blank white window
     assert (img < 200).any(axis=2).mean() > 0.01
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed (apt-get install chromium)")
+def test_every_image_loads_in_headless_chromium(reported, tmp_path):
+    """A copy of the page with a probe script (after the load event: every image complete
+    with a decoded width) dumped by Chromium after it ran: every <img> of the report loaded."""
+    page = (reported / "report.html").read_text()
+    n_img = len(re.findall(r"<img\b", page))
+    assert n_img >= 3
+    probe = ("<script>window.addEventListener('load', () => { const i = [...document.images];"
+             " const ok = i.filter(x => x.complete && x.naturalWidth > 0).length;"
+             " const d = document.createElement('div'); d.id = 'probe';"
+             " d.textContent = `images ${i.length} loaded ${ok}`; document.body.append(d); });"
+             "</script>")
+    copy = tmp_path / "probed.html"
+    copy.write_text(page.replace("</body>", probe + "</body>"))
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+           f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000",
+           "--dump-dom", copy.as_uri()]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False).stdout
+    m = re.search(r'<div id="probe">images (\d+) loaded (\d+)</div>', out)
+    assert m, out[-500:]
+    assert int(m.group(1)) == n_img and int(m.group(2)) == n_img
