@@ -163,3 +163,11 @@ def put_images(folder: Path, images: dict[str, bytes], camera: str = "camera") -
     for name, data in images.items():
         (folder / camera / name).write_bytes(data)
     return folder
+
+
+@pytest.fixture(scope="session")
+def ctx(solved, board_images):
+    """The session caches a writer's ``prepare`` needs (writers.Ctx)."""
+    from writers import Ctx
+
+    return Ctx(solved, board_images)

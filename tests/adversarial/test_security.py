@@ -31,9 +31,9 @@ from harness import (
     rename,
     rename_calibration,
     run_cli,
+    run_sub,
     sha256,
     write_inputs,
-    write_obs,
     write_setup,
 )
 
@@ -317,7 +317,7 @@ def test_hostile_observations_document(attack, command, sb, capfd, rigs):
 
 
 @pytest.mark.parametrize("attack", ["deep-nesting", "huge-int", "lone-surrogate-camera"])
-def test_hostile_calibration_document(attack, sb, capfd, solved):
+def test_hostile_calibration_document(attack, sb, solved):
     text = (solved("stereo").out / "calibration.json").read_text(encoding="utf-8")
     if attack == "deep-nesting":
         text = text.replace('"notes": []', '"notes": ' + "[" * 100000 + "]" * 100000, 1)
@@ -328,8 +328,8 @@ def test_hostile_calibration_document(attack, sb, capfd, solved):
     assert text != (solved("stereo").out / "calibration.json").read_text(encoding="utf-8")
     sb.out.mkdir()
     (sb.out / "calibration.json").write_text(text, encoding="utf-8")
-    for fmt in ("opencv", "json"):
-        run = run_cli(["export", sb.out, "--format", fmt, "--force"], sb, capfd, timeout=30)
+    for fmt in ("opencv", "json"):  # a process of its own: cv2 may crash on such text
+        run = run_sub(["export", sb.out, "--format", fmt, "--force"], sb, timeout=60)
         assert_clean(run, (0, 2) if attack == "lone-surrogate-camera" else 2, sb, what=f"{fmt}: ")
 
 
