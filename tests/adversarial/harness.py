@@ -303,8 +303,13 @@ def run_sub(argv: list[str], sb: Sandbox, *, timeout: float = 120.0, env: dict |
 
 
 # --------------------------------------------------------------------------- assertions
+#: diagnostics third-party C libraries print on their own (OpenCV's libpng on a broken PNG);
+#: not slrigid's message, so not counted as a line of it
+LIBRARY_NOISE = re.compile(r"^libpng (warning|error): ")
+
+
 def message_lines(text: str) -> list[str]:
-    return [ln for ln in text.splitlines() if ln.strip()]
+    return [ln for ln in text.splitlines() if ln.strip() and not LIBRARY_NOISE.match(ln)]
 
 
 def assert_clean(run: Run, codes, sb: Sandbox | None = None, *, what: str = "") -> None:
