@@ -341,7 +341,7 @@ def _truncating_savefig(monkeypatch, fail_from: int = 1):
     monkeypatch.setattr(Figure, "savefig", savefig)
 
 
-COMPARE = ["compare.json", "compare.md", "compare.png"]
+COMPARE = ["compare.json", "compare.md", "compare.png", "compare_clouds.png"]
 
 
 def _compare(out, *extra):
@@ -477,6 +477,7 @@ def test_two_real_calibrate_runs_into_one_new_outdir(tmp_path):
     assert sum("wrote" in r[1] for r in results) == 1
     loser = next(r for r in results if r[0] == 2)
     assert "Traceback" not in loser[2] and "calibration.json" in loser[2]
+    assert "--force" in loser[2]  # "appeared while this command was running" or "already holds"
     assert json.loads((out / "calibration.json").read_text())["format"] == "slrigid-calibration/1"
     assert leftovers(out) == []
 
@@ -497,7 +498,7 @@ def test_outputs_follow_the_umask(tmp_path, capsys, mask, mode):
         os.umask(old)
     files = [*out.iterdir(), tmp_path / "check.json", *(tmp_path / "rig").iterdir(),
              *(tmp_path / "cmp").iterdir()]
-    assert len(files) == 1 + 3 + 1 + 3 + 3
+    assert len(files) == 1 + 3 + 1 + 3 + 4
     got = {p.name: oct(stat.S_IMODE(p.stat().st_mode)) for p in files}
     assert set(got.values()) == {oct(mode)}, got
 
@@ -622,3 +623,344 @@ def test_write_outputs_refuses_two_outputs_on_one_file(tmp_path):
     with pytest.raises(InputError, match="share this file"):
         write_outputs([text_output(tmp_path / "a", "1"), text_output(tmp_path / "x/../a", "2")])
     assert os.listdir(tmp_path) == []
+
+
+# ============================================================ every writer, one by one
+MONO_SETUP = """format: slrigid-setup/1
+name: mono
+unit: m
+frames:
+  - {name: camera, parent: world, joint: fixed}
+  - {name: board, parent: world, joint: casual}
+cameras:
+  - {name: camera, frame: camera, image_size: [640, 480], fix: [s]}
+targets:
+  - {name: board, frame: board, board: 'chessboard:9x6:0.025'}
+"""
+
+
+@pytest.fixture(scope="module")
+def _rendered():
+    """Two rendered chessboard views (bytes) for `slrigid detect`."""
+    import cv2
+    import numpy as np
+
+    try:
+        from slrigid.io.detect import parse_board
+        from slrigid.sim.render import render_board
+    except ImportError:  # the flat layout before the layers (to run this file on old code)
+        from slrigid.detect import parse_board  # type: ignore[no-redef]
+        from slrigid.render import render_board  # type: ignore[no-redef]
+
+    spec = parse_board("chessboard:9x6:0.025")
+    K = np.array([620.0, 615.0, 0.0, 322.4, 238.1, -0.27, 0.09, 0.0011, -0.0014])
+    centre = spec.target_points().mean(axis=0)
+    rng = np.random.default_rng(4)
+    out = {}
+    for i, (ax, ay) in enumerate([(0.3, -0.2), (-0.25, 0.3)]):
+        c, s = np.cos(ax), np.sin(ax)
+        Rx = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+        c, s = np.cos(ay), np.sin(ay)
+        Ry = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+        T = np.eye(4)
+        T[:3, :3] = Rx @ Ry
+        T[:3, 3] = np.array([0.0, 0.0, 0.42]) - T[:3, :3] @ centre
+        img = render_board(K, (640, 480), T, spec, supersample=2, rng=rng)
+        ok, png = cv2.imencode(".png", img)
+        assert ok
+        out[f"c{i:02d}.png"] = png.tobytes()
+    return out
+
+
+def _detect_inputs(root: Path, rendered: dict[str, bytes]) -> tuple[Path, Path]:
+    (root / "setup.yaml").write_text(MONO_SETUP)
+    cam = root / "images" / "camera"
+    cam.mkdir(parents=True)
+    for name, data in rendered.items():
+        (cam / name).write_bytes(data)
+    return root / "setup.yaml", root / "images"
+
+
+# each writer: (argv builder, the one output location it may touch: folder or file)
+def _writers(tmp: Path, sp: Path, ob: Path, cal: Path, det: tuple[Path, Path]) -> dict:
+    out = tmp / "work" / "out"
+    return {
+        "calibrate": (["calibrate", sp, ob, "-o", out], out),
+        "check-json": (["check", sp, ob, "--json", out / "check.json"], out),
+        "loocv": (["loocv", sp, ob, "-o", out, "--method", "fast", "--quiet"], out),
+        "compare": (["compare", sp, ob, "-o", out, "--method", "fast", "--quiet"], out),
+        "synth": (["synth", "stereo_pair", "-o", out], out),
+        "report": (["report", cal], cal),
+        "export-opencv": (["export", cal, "--format", "opencv"], cal),
+        "export-kalibr": (["export", cal, "--format", "kalibr"], cal),
+        "export-json": (["export", cal, "--format", "json", "-o", out / "c.json"], out),
+        "detect": (["detect", det[0], det[1], "-o", out / "obs.json", "--quiet"], out),
+    }
+
+
+WRITERS = ["calibrate", "check-json", "loocv", "compare", "synth", "report", "export-opencv",
+           "export-kalibr", "export-json", "detect"]
+
+
+@pytest.fixture
+def writer_env(tmp_path, capsys, _rendered, monkeypatch):
+    """A rig whose cameras are named ``../escaped`` and ``<tmp>/abs/NAME`` (an existing
+    folder), calibrated into ``tmp/work/cal``; the working directory is ``tmp/work``."""
+    (tmp_path / "abs").mkdir()
+    sp, ob = renamed_rig(tmp_path, {"camera1": "../escaped",
+                                    "camera2": str(tmp_path / "abs" / "NAME")})
+    cal = tmp_path / "work" / "cal"
+    code, _, err = run(["calibrate", sp, ob, "-o", cal], capsys)
+    assert code == 0, err
+    det = tmp_path / "det"
+    det.mkdir()
+    monkeypatch.chdir(tmp_path / "work")
+    return _writers(tmp_path, sp, ob, cal, _detect_inputs(det, _rendered))
+
+
+@pytest.mark.parametrize("writer", WRITERS)
+def test_every_writer_stays_in_its_output_folder(tmp_path, capsys, writer_env, writer):
+    """The filesystem around the run is listed before and after: every writer (with camera
+    names that are paths) changes files only in its output folder, removes nothing, leaves
+    no temporary file and no sub-folder."""
+    argv, where = writer_env[writer]
+    before = tree(tmp_path)
+    code, stdout, err = run(argv, capsys)
+    assert code == 0, err
+    after = tree(tmp_path)
+    prefix = str(where.relative_to(tmp_path)) + "/"
+    changed = sorted(k for k in after if before.get(k) != after[k])
+    assert changed, stdout
+    assert all(k.startswith(prefix) and "/" not in k[len(prefix):] for k in changed), changed
+    assert all(k in after for k in before)
+    assert leftovers(where) == []
+    assert "wrote" in stdout
+
+
+@pytest.mark.parametrize("writer", ["report", "export-opencv", "export-kalibr", "calibrate"])
+def test_a_symlink_in_outdir_is_replaced_never_written_through(tmp_path, capsys, writer_env,
+                                                               writer):
+    """OUTDIR's output file is a symbolic link to a file outside: with --force the link is
+    replaced by the new file (or the run refused); the file outside is never written."""
+    argv, where = writer_env[writer]
+    name = {"report": "report.md", "export-opencv": "opencv.yaml",
+            "export-kalibr": "camchain.yaml", "calibrate": "calibration.json"}[writer]
+    victim = tmp_path / "victim.txt"
+    victim.write_text("outside OUTDIR\n")
+    where.mkdir(parents=True, exist_ok=True)
+    os.symlink(victim, where / name)
+    code, _, err = run([*argv, "--force"], capsys)
+    assert victim.read_text() == "outside OUTDIR\n"
+    assert code == 0, err
+    assert not (where / name).is_symlink() and (where / name).stat().st_size > 0
+    assert leftovers(where) == []
+
+
+@pytest.mark.parametrize("writer,name", [
+    ("calibrate", "calibration.json"), ("check-json", "check.json"), ("loocv", "loocv.json"),
+    ("synth", "observations.json"), ("export-json", "c.json"), ("detect", "obs.json"),
+])
+def test_every_text_writer_full_disk_keeps_the_old_files(tmp_path, capsys, writer_env,
+                                                         monkeypatch, writer, name):
+    """ENOSPC while the file is written, with --force over a complete earlier run: every
+    file of the earlier run is as it was, no temporary file is left, nothing says wrote."""
+    argv, where = writer_env[writer]
+    code, _, err = run(argv, capsys)
+    assert code == 0, err
+    good = tree(where)
+    assert name in good
+    with monkeypatch.context() as m:
+        _dying_fdopen(m, name)
+        code, stdout, err = run([*argv, "--force"], capsys)
+    assert code == 2 and name in err and "wrote" not in stdout, (stdout, err)
+    assert tree(where) == good
+    assert leftovers(where) == []
+
+
+@pytest.mark.parametrize("writer", ["check-json", "export-json", "detect"])
+def test_named_outputs_refuse_to_overwrite_without_force(tmp_path, capsys, writer_env, writer):
+    argv, where = writer_env[writer]
+    target = Path(argv[argv.index("--json" if writer == "check-json" else "-o") + 1])
+    where.mkdir(parents=True, exist_ok=True)
+    target.write_text("keep me")
+    code, stdout, err = run(argv, capsys)
+    assert code == 2 and "--force" in err and "wrote" not in stdout
+    assert target.read_text() == "keep me"
+    assert sorted(os.listdir(where)) == [target.name]
+
+
+@pytest.mark.parametrize("which", ["setup", "observations"])
+def test_check_json_over_an_input_without_force(tmp_path, capsys, which):
+    """Without --force too (the old code wrote the report over the input file)."""
+    sp, ob = tmp_path / "setup.yaml", tmp_path / "observations.json"
+    sp.write_bytes(SP.read_bytes())
+    ob.write_bytes(OB.read_bytes())
+    before = tree(tmp_path)
+    code, stdout, err = run(["check", sp, ob, "--json", sp if which == "setup" else ob], capsys)
+    assert code == 2 and "wrote" not in stdout, (stdout, err)
+    assert tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("mask,mode", [(0o022, 0o644), (0o002, 0o664)])
+def test_report_loocv_detect_follow_the_umask(tmp_path, capsys, writer_env, mask, mode):
+    old = os.umask(mask)
+    try:
+        for w in ("report", "loocv", "detect"):
+            code, _, err = run(writer_env[w][0], capsys)
+            assert code == 0, err
+    finally:
+        os.umask(old)
+    cal, out = writer_env["report"][1], writer_env["loocv"][1]
+    files = [p for p in cal.iterdir() if p.name != "calibration.json"] + [*out.iterdir()]
+    assert len(files) == 3 + 6 + 2  # report.md/json/html + 6 plots; loocv.json, obs.json
+    got = {p.name: oct(stat.S_IMODE(p.stat().st_mode)) for p in files}
+    assert set(got.values()) == {oct(mode)}, got
+    assert oct(stat.S_IMODE(out.stat().st_mode)) == oct(0o777 & ~mask)
+
+
+@pytest.mark.parametrize("case", ["check-missing-input", "synth-unknown-rig", "export-bad-setup",
+                                  "detect-bad-board", "loocv-missing-input"])
+def test_no_new_folder_left_on_refusal(tmp_path, capsys, case):
+    """A refused command leaves no new (empty) output folder, whatever the output."""
+    new = tmp_path / "a" / "new"
+    cal = tmp_path / "cal"
+    argv = {
+        "check-missing-input": ["check", SP, DATA / "missing.json", "--json", new / "c.json"],
+        "synth-unknown-rig": ["synth", "nosuch", "-o", new],
+        "export-bad-setup": ["export", cal, "--format", "opencv", "-o", new / "cv.yaml",
+                             "--setup", tmp_path / "missing.yaml"],
+        "detect-bad-board": ["detect", SP, tmp_path, "-o", new / "obs.json", "--board",
+                             "chessboard:1x1:0.1"],
+        "loocv-missing-input": ["loocv", SP, DATA / "missing.json", "-o", new],
+    }[case]
+    if case == "export-bad-setup":
+        cal.mkdir()
+        (cal / "calibration.json").write_text("{}")
+    code, _, err = run(argv, capsys)
+    assert code == 2, err
+    assert not (tmp_path / "a").exists()
+
+
+def test_export_opencv_library_error_is_a_clean_exit_2(calibrated, tmp_path, capsys, monkeypatch):
+    """cv2.FileStorage raising its own error (cv2.error, not an OSError) while writing: exit 2
+    naming the file, no traceback, the old file byte-identical, no temporary file."""
+    import cv2
+
+    out = copy_cal(calibrated, tmp_path / "out")
+    assert run(["export", out, "--format", "opencv"], capsys)[0] == 0
+    good = (out / "opencv.yaml").read_bytes()
+    real = cv2.FileStorage
+
+    class Failing:
+        def __init__(self, path, flags, *a):
+            self.fs = real(path, flags, *a)
+
+        def write(self, *a):
+            raise cv2.error("OpenCV(4) persistence.cpp: Failed to write (no space left?)")
+
+        def __getattr__(self, name):
+            return getattr(self.fs, name)
+
+    monkeypatch.setattr(cv2, "FileStorage", lambda p, f, *a: Failing(p, f, *a)
+                        if f & cv2.FILE_STORAGE_WRITE else real(p, f, *a))
+    code, stdout, err = run(["export", out, "--format", "opencv", "--force"], capsys)
+    assert code == 2 and "opencv.yaml" in err and "cannot write" in err, err
+    assert "wrote" not in stdout
+    assert (out / "opencv.yaml").read_bytes() == good
+    assert leftovers(out) == []
+
+
+def test_write_outputs_produce_errors(tmp_path):
+    """A library error from produce is a WriteError; an InputError passes through as it is;
+    both leave nothing behind."""
+    from slrigid.errors import InputError
+    from slrigid.io.atomic import WriteError, write_atomic
+
+    def lib_error(tmp):
+        Path(tmp).write_bytes(b"half")
+        raise RuntimeError("backend failed")
+
+    def input_error(tmp):
+        raise InputError("camera 'x': no such model")
+
+    with pytest.raises(WriteError, match=r"f\.bin: cannot write: RuntimeError: backend failed"):
+        write_atomic(tmp_path / "sub" / "f.bin", lib_error)
+    with pytest.raises(InputError, match="no such model") as info:
+        write_atomic(tmp_path / "sub" / "f.bin", input_error)
+    assert not isinstance(info.value, WriteError)
+    assert os.listdir(tmp_path) == []
+
+
+def _run_capped(argv, cwd: Path, cap: int = 256):
+    """The real CLI in a child process whose files cannot grow past ``cap`` bytes
+    (RLIMIT_FSIZE, SIGXFSZ ignored: a write past it fails with EFBIG, as on a full disk;
+    cv2.FileStorage and savefig then fail the way they do there, not as a test double)."""
+    import resource
+    import signal
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (cap, cap))
+
+    env = dict(os.environ, PYTHONPATH=str(SRC) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               OPENBLAS_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
+    cmd = [sys.executable, "-c", "import sys; from slrigid.cli import main; sys.exit(main())",
+           *map(str, argv)]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=cwd,
+                       preexec_fn=limit, timeout=600)
+    return p.returncode, p.stdout, p.stderr
+
+
+@pytest.mark.parametrize("fmt,name", [("opencv", "opencv.yaml"), ("kalibr", "camchain.yaml"),
+                                      ("json", "cameras.json")])
+def test_export_force_on_a_real_full_disk_keeps_the_good_file(calibrated, tmp_path, capsys,
+                                                              fmt, name):
+    """The issue's case, with a real write failure (file size limit) instead of a mock:
+    `export --force` must not replace a good file with a short one and say "wrote"."""
+    out = copy_cal(calibrated, tmp_path / "out")
+    assert run(["export", out, "--format", fmt], capsys)[0] == 0
+    good = (out / name).read_bytes()
+    assert len(good) > 256
+    code, stdout, err = _run_capped(["export", out, "--format", fmt, "--force"], tmp_path)
+    assert code == 2 and name in err and "Traceback" not in err, (code, stdout, err)
+    assert "wrote" not in stdout
+    assert (out / name).read_bytes() == good
+    assert leftovers(out) == []
+
+
+def test_compare_and_report_on_a_real_full_disk(calibrated, tmp_path, capsys):
+    """compare into a new OUTDIR and report --force over an old report, files capped at
+    256 bytes: compare leaves no folder (a rerun works), report keeps the old set whole."""
+    code, stdout, err = _run_capped(_compare(tmp_path / "cmp"), tmp_path)
+    assert code == 2 and "compare." in err and "Traceback" not in err, (code, stdout, err)
+    assert not (tmp_path / "cmp").exists()
+    out = copy_cal(calibrated, tmp_path / "out")
+    assert run(["report", out], capsys)[0] == 0
+    old = tree(out)
+    code, stdout, err = _run_capped(["report", out, "--force"], tmp_path)
+    assert code == 2 and "report" in err and "Traceback" not in err, (code, stdout, err)
+    assert tree(out) == old
+    assert leftovers(out) == []
+
+
+@pytest.mark.parametrize("writer", ["calibrate", "check-json", "loocv", "synth", "detect"])
+def test_other_writers_force_on_a_real_full_disk_keep_the_old_files(tmp_path, capsys,
+                                                                     writer_env, writer):
+    argv, where = writer_env[writer]
+    code, _, err = run(argv, capsys)
+    assert code == 0, err
+    old = tree(where)
+    code, stdout, err = _run_capped([*argv, "--force"], tmp_path / "work")
+    assert code == 2 and "Traceback" not in err and "wrote" not in stdout, (code, stdout, err)
+    assert str(where) in err
+    assert tree(where) == old
+    assert leftovers(where) == []
+
+
+def test_a_long_output_name_still_fits_its_temporary_name(tmp_path, capsys):
+    """A 250-byte file name (NAME_MAX is 255): the temporary name beside it must fit too."""
+    target = tmp_path / ("c" * 245 + ".json")
+    code, _, err = run(["check", SP, OB, "--json", target], capsys)
+    assert code == 0, err
+    assert json.loads(target.read_text())["ok"] is True
+    assert os.listdir(tmp_path) == [target.name]

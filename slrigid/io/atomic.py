@@ -5,7 +5,9 @@ Every file slrigid writes goes through :func:`write_outputs` (one file: :func:`w
 
 1. a temporary file ``.NAME.PID.HEX.tmp`` is created exclusively in the file's folder, with
    mode ``0666 & ~umask`` (as every Unix tool does);
-2. the writer's ``produce(tmp)`` fills it (text, ``cv2.FileStorage``, ``savefig``, ...);
+2. the writer's ``produce(tmp)`` fills it (text, ``cv2.FileStorage``, ``savefig``, ...); an
+   error it raises (an ``OSError`` or a library's own, such as ``cv2.error``) becomes a
+   :class:`WriteError` naming the file; an :class:`InputError` passes through as it is;
 3. it is checked: not empty and ``verify(tmp)`` (the bytes read back for text, ``json.loads``
    for JSON, the PNG signature and end chunk for plots, ``cv2.FileStorage`` for OpenCV YAML),
    because some writers fail silently on a full disk;
@@ -165,8 +167,14 @@ def check_outputs(paths: Iterable[str | os.PathLike], replace: bool,
 
 
 # ----------------------------------------------------------------------------- writing
+_TMP_NAME_MAX = 200  # bytes of the final name kept in a temporary name (NAME_MAX is 255)
+
+
 def _tmp_name(path: Path, kind: str) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.{kind}")
+    name = path.name
+    while len(os.fsencode(name)) > _TMP_NAME_MAX:  # the .PID.HEX.tmp must still fit
+        name = name[:-8]
+    return path.with_name(f".{name}.{os.getpid()}.{secrets.token_hex(4)}.{kind}")
 
 
 def _reserve(path: Path) -> Path:
@@ -268,9 +276,18 @@ def write_outputs(outputs: Sequence[Output], *, replace: bool = True,
             _make_dirs(out.path.parent, created_dirs)
         for out in outputs:
             current = out.path
-            tmp = _reserve(out.path)
+            try:
+                tmp = _reserve(out.path)
+            except FileNotFoundError:  # a concurrent run took back a folder it had made
+                _make_dirs(out.path.parent, created_dirs)
+                tmp = _reserve(out.path)
             staged.append((out, tmp))
-            out.produce(tmp)
+            try:
+                out.produce(tmp)
+            except (OSError, InputError):
+                raise
+            except Exception as e:  # noqa: BLE001 (a library's own error: cv2.error, ...)
+                raise _Unwritten(f"{type(e).__name__}: {e}".strip()) from None
             if os.stat(tmp).st_size == 0:
                 raise _Unverified("the written file is empty")
             if out.verify is not None:
@@ -315,6 +332,8 @@ def write_outputs(outputs: Sequence[Output], *, replace: bool = True,
         for d in reversed(created_dirs):
             with contextlib.suppress(OSError):
                 d.rmdir()  # only if empty: another run may have written there meanwhile
+        if isinstance(exc, _Unwritten):
+            raise WriteError(f"{current}: cannot write: {exc}; nothing was changed") from None
         if isinstance(exc, _Unverified):
             raise WriteError(f"{current}: the written file did not read back ({exc}; a full "
                              "disk?); nothing was changed") from None
@@ -331,6 +350,10 @@ def write_outputs(outputs: Sequence[Output], *, replace: bool = True,
 
 class _Unverified(Exception):
     """A produced file that is empty or did not pass its check."""
+
+
+class _Unwritten(Exception):
+    """``produce`` failed with an error of its library (not an OSError)."""
 
 
 def write_atomic(path: str | os.PathLike, produce: Produce, verify: Verify | None = None, *,
