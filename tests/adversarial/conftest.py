@@ -12,6 +12,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import harness  # noqa: E402
 from harness import Sandbox, deep, run_cli, write_inputs  # noqa: E402
 
 from slrigid.sim.synth import make_rig  # noqa: E402
@@ -39,6 +40,23 @@ def _third_party_caches(tmp_path_factory):
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
+
+
+@pytest.fixture(autouse=True)
+def _every_run_clean():
+    """Acceptance 2 and 4 for every case, whatever its own assertions: the case ran the CLI
+    (each run lists the sandbox before and after, ``harness.RUNS``), and no run of it wrote
+    outside OUTDIR / the named outputs, let an exception escape or printed a traceback."""
+    harness.RUNS.clear()
+    yield
+    runs = list(harness.RUNS)
+    harness.RUNS.clear()
+    assert runs, "the case ran no slrigid command through the harness (no filesystem listing)"
+    for run in runs:
+        d = run.describe()
+        assert not run.bad_writes, f"files changed outside OUTDIR / the named output{d}"
+        assert run.escaped is None, f"an exception escaped slrigid.cli.main{d}"
+        assert "Traceback" not in run.out + run.err, f"a traceback{d}"
 
 
 @pytest.fixture

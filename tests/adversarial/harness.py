@@ -4,6 +4,7 @@ Every case runs in a :class:`Sandbox`, a fresh folder tree::
 
     top/
       home/                 HOME during the run (must stay untouched)
+      tmp/                  TMPDIR during the run (must be left as it was: nothing left behind)
       work/
         in/                 the case's input files
         sibling/            a folder beside the output with a "victim" file (must stay untouched)
@@ -12,11 +13,16 @@ Every case runs in a :class:`Sandbox`, a fresh folder tree::
           named/            where a named output file (check --json, export -o, detect -o) goes
           out/              OUTDIR (created by the command itself)
 
-Before and after the run the whole of ``top`` is listed (names, types, modes, sizes, mtimes,
-inodes, without following symbolic links); only OUTDIR, the named outputs and the folders
-above them may change. Hostile names are written so that an escape lands inside ``top``: a
-relative climb out of OUTDIR (``../../../``), a climb to ``/`` and down into ``sibling``, an
-absolute path into ``sibling``, ``~`` (HOME is ``top/home``).
+Before and after every run (:func:`run_cli`, :func:`run_sub`, :func:`finish_sub`) the whole
+of ``top`` is listed (names, types, modes, sizes, mtimes, inodes, without following symbolic
+links); only OUTDIR, the named outputs and the folders above them may change. Every run is
+also recorded in :data:`RUNS`; after each case the suite (``conftest._every_run_clean``)
+asserts of every run of the case that nothing was written outside, that no exception escaped
+and that no traceback was printed, and that the case ran the CLI at all.
+
+Hostile names are written so that an escape lands inside ``top``: a relative climb out of
+OUTDIR (``../../../``), a climb to ``/`` and down into ``sibling``, an absolute path into
+``sibling``, ``~`` (HOME is ``top/home``); temporary files go to ``top/tmp`` (TMPDIR).
 
 Most cases run in-process (``slrigid.cli.main(argv)``, output captured at the file-descriptor
 level); an exception escaping ``main`` is recorded as a traceback and fails the case. Cases
@@ -37,6 +43,7 @@ import signal
 import stat
 import subprocess
 import sys
+import tempfile
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -67,6 +74,7 @@ class Sandbox:
     def __init__(self, root: Path):
         self.top = Path(root) / "sb"
         self.home = self.top / "home"
+        self.tmp = self.top / "tmp"
         self.work = self.top / "work"
         self.inputs = self.work / "in"
         self.sibling = self.work / "sibling"
@@ -74,7 +82,7 @@ class Sandbox:
         self.cwd = self.job / "cwd"
         self.named = self.job / "named"
         self.out = self.job / "out"
-        for d in (self.home, self.inputs, self.sibling, self.cwd, self.named):
+        for d in (self.home, self.tmp, self.inputs, self.sibling, self.cwd, self.named):
             d.mkdir(parents=True, exist_ok=True)
         (self.sibling / "victim.txt").write_text("precious\n")
         (self.home / ".profile").write_text("# untouched\n")
@@ -171,6 +179,10 @@ class Run:
                 + (f"--- written outside OUTDIR\n{self.bad_writes}\n" if self.bad_writes else ""))
 
 
+#: every run of the current case (cleared before each case by conftest._every_run_clean)
+RUNS: list[Run] = []
+
+
 class Hang(BaseException):  # BaseException: no `except Exception` in the code swallows it
     pass
 
@@ -191,10 +203,12 @@ def time_limit(seconds: float):
 
 @contextlib.contextmanager
 def environment(sb: Sandbox, extra: dict | None = None):
-    """cwd = sandbox cwd, HOME = sandbox home (restored afterwards)."""
+    """cwd = sandbox cwd, HOME = sandbox home, TMPDIR = sandbox tmp (restored afterwards)."""
     old_cwd = os.getcwd()
-    saved = {k: os.environ.get(k) for k in ["HOME", *(extra or {})]}
+    old_tempdir = tempfile.tempdir
+    saved = {k: os.environ.get(k) for k in ["HOME", "TMPDIR", *(extra or {})]}
     os.environ["HOME"] = str(sb.home)
+    os.environ["TMPDIR"] = tempfile.tempdir = str(sb.tmp)
     for k, v in (extra or {}).items():
         if v is None:
             os.environ.pop(k, None)
@@ -205,6 +219,7 @@ def environment(sb: Sandbox, extra: dict | None = None):
         yield
     finally:
         os.chdir(old_cwd)
+        tempfile.tempdir = old_tempdir
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
@@ -238,12 +253,13 @@ def run_cli(argv: list[str], sb: Sandbox, capfd, *, timeout: float = CASE_SECOND
     changed = changed_paths(before, after)
     run = Run(argv, code, cap.out, cap.err, escaped, changed, [], seconds)
     run.bad_writes = disallowed_changes(sb, changed)
+    RUNS.append(run)
     return run
 
 
 def sub_env(sb: Sandbox, extra: dict | None = None) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTEST", "COV_"))}
-    env.update({"HOME": str(sb.home), "PYTHONPATH": str(PKG_PARENT),
+    env.update({"HOME": str(sb.home), "TMPDIR": str(sb.tmp), "PYTHONPATH": str(PKG_PARENT),
                 "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
                 "PYTHONDONTWRITEBYTECODE": "1"})
     env.update(extra or {})
@@ -290,6 +306,7 @@ def finish_sub(proc: subprocess.Popen, argv, sb: Sandbox, before: dict, t0: floa
               (err or b"").decode("utf-8", "replace"), None, changed, [],
               time.perf_counter() - t0)
     run.bad_writes = disallowed_changes(sb, changed)
+    RUNS.append(run)
     return run
 
 
@@ -358,15 +375,17 @@ def key_sentences(check_doc: dict | None) -> list[str]:
 
 def assert_agree(check: Run, check_doc: dict | None, cal: Run) -> None:
     """Acceptance 3: whatever check calls undetermined (exit 2), calibrate refuses with exit 2
-    and the same words; an input error is the same message from both; and calibrate calls
-    nothing undetermined that check passed."""
+    and the same words (every sentence of check's ``undetermined`` / ``init_error``); an input
+    error is the same message from both; and calibrate calls nothing undetermined that check
+    passed."""
     d = "\n=== check" + check.describe() + "\n=== calibrate" + cal.describe()
     if check.code == 2:
         assert cal.code == 2, f"check exits 2 but calibrate exits {cal.code}{d}"
         sentences = key_sentences(check_doc)
         if check_doc is not None and not check_doc.get("ok", True):
-            assert any(s in norm(cal.err) for s in sentences), (
-                f"calibrate refuses without the words of check (none of {sentences!r}){d}")
+            missing = [s for s in sentences if s not in norm(cal.err)]
+            assert sentences and not missing, (
+                f"calibrate refuses without the words of check (missing {missing!r}){d}")
         else:
             assert norm(cal.err) == norm(check.err), f"different refusals{d}"
     elif check.code == 0:

@@ -230,8 +230,15 @@ def e_measured_missing(s, o):
 
 
 def e_measured_constant(s, o):
+    """The measured values say the arm never moves; the images say it does (lying data)."""
     for cfg in o["configurations"]:
         cfg["measured"]["arm_rotation"] = -35.0
+
+
+def e_joint_at_one_value(s, o):
+    """Only the configurations with the arm at -35 deg: consistent data, a joint that never
+    moves (its axis placement is fixed by convention; both commands say so)."""
+    o["configurations"] = [c for c in o["configurations"] if c["measured"]["arm_rotation"] == -35.0]
 
 
 def _joint(frame_index, **joint):
@@ -322,13 +329,21 @@ NUM = "NaN|nan|finite|inf|number"
 
 
 class Case:
-    """``codes``: the exit codes allowed; ``words``: a regex the message of a refusal must
-    match (with ``always``, the output of a success too: a warning that says it)."""
+    """``codes``: the exit codes ``calibrate`` may give; ``words``: a regex the message of a
+    refusal must match; ``always``: the commands ("calibrate", "check") whose output must
+    match ``words`` on a success too (a warning or note that says it).
 
-    def __init__(self, rig, edit, codes=(2,), words=None, variant=None, always=False):
+    ``check`` exits 2 whenever 0 is not in ``codes``, unless ``determined``: the data determine
+    every unknown (``check`` passes) but are inconsistent or degenerate in a way only the
+    solve can find, so ``calibrate`` fails (exit 1) or refuses; either way acceptance 3 holds
+    (:func:`harness.assert_agree`)."""
+
+    def __init__(self, rig, edit, codes=(2,), words=None, variant=None, always=(),
+                 determined=False):
         self.rig, self.edit = rig, edit
         self.codes = (codes,) if isinstance(codes, int) else tuple(codes)
-        self.words, self.variant, self.always = words, variant, always
+        self.words, self.variant, self.always = words, variant, tuple(always)
+        self.determined = determined
 
     def inputs(self, rigs):
         s, o = deep(rigs[self.rig][0]), deep(rigs[self.rig][1])
@@ -344,18 +359,27 @@ CASES: dict[str, Case] = {
     "identical-views": Case("mono", e_identical_views, 2, U),
     "camera-never-seen": Case("stereo", e_camera_never_seen, 2, "camera2"),
     "three-points": Case("stereo", e_three_points, 2, None),
-    "measured-constant": Case("gantry", e_measured_constant, 2, "arm_rotation"),
+    # measured values that contradict the images: check passes, the solve cannot fit them
+    "measured-constant": Case("gantry", e_measured_constant, (1, 2), "arm_rotation",
+                              determined=True),
+    "joint-at-one-value": Case("gantry", e_joint_at_one_value, 0, "arm_rotation",
+                               always=("calibrate", "check")),
     # hints that are not numbers a camera can have
     "fx-zero": Case("stereo", e_fx_zero, 2, None),
     "fx-negative": Case("stereo", e_fx_negative, (0, 2), "fx"),
     # geometry
     "collinear-all": Case("stereo", e_collinear_all, 2, "collinear"),
     # camera2 sees lines only, but at 4 board poses fixed by camera1: may be solvable
+    # (check reports what is undetermined only: its pass need not mention the lines)
     "collinear-one-camera": Case("stereo", e_collinear_one_camera, (0, 2), "collinear",
-                                 always=True),
-    "identical-image-points": Case("stereo", e_identical_image_points, 2, None),
+                                 always=("calibrate",)),
+    # every corner at one pixel: the file's hints start a solve whose focal length collapses
+    "identical-image-points": Case("stereo", e_identical_image_points, (1, 2),
+                                   "focal length|coincide", determined=True),
     "identical-target-points": Case("stereo", e_identical_target_points, 2, None),
-    "identical-target-points-one-obs": Case("stereo", e_many_identical_corners_one_obs, 2, None),
+    # one view's target points coincide; the other views determine everything, no fit
+    "identical-target-points-one-obs": Case("stereo", e_many_identical_corners_one_obs, (1, 2),
+                                            "coincide", determined=True),
     # empty
     "no-configurations": Case("stereo", e_no_configurations, 2, "configuration|observation"),
     "empty-configurations": Case("stereo", e_empty_configurations, 2, "observation|camera"),
@@ -452,7 +476,7 @@ def _calibrate(box, case, capfd):
 
 
 def _words(run, case: Case) -> None:
-    if case.words and (run.code != 0 or case.always):
+    if case.words and (run.code != 0 or run.argv[0] in case.always):
         assert re.search(case.words, run.err + run.out), (
             f"the message does not say what is wrong ({case.words!r}){run.describe()}")
 
@@ -480,7 +504,7 @@ def test_degenerate_check_agrees(key, degenerate, capfd):
     box.allow(target)
     run = run_cli(["check", box.setup, box.obs, "--json", target, *_variant(case)], box, capfd)
     assert_clean(run, (0, 2), box)
-    if 0 not in case.codes:
+    if 0 not in case.codes and not case.determined:
         assert run.code == 2, f"check passes what calibrate must refuse{run.describe()}"
     _words(run, case)
     doc = load_json(target) if target.exists() else None
@@ -569,11 +593,15 @@ def test_one_gross_outlier_robust(sb, capfd, rigs):
     assert cal["residuals"]["all"]["rms_px_per_coordinate"] < 0.5, run.describe()
 
 
-def test_clean_rig_has_no_warning(solved):
-    """The control: the same rigs untouched give exit 0 and no warning (the cases above can
-    fail for the right reason only)."""
-    for rig in ("stereo", "mono"):
-        assert load_json(solved(rig).out / "calibration.json")["warnings"] == []
+@pytest.mark.parametrize("rig", ["stereo", "stereo12", "mono", "gantry"])
+def test_clean_rig_has_no_warning(rig, sb, capfd, rigs):
+    """The control: the rigs untouched give exit 0 and no warning (the cases above can fail
+    for the right reason only)."""
+    write_inputs(sb, rigs[rig][0], rigs[rig][1])
+    run = run_cli(["calibrate", sb.setup, sb.obs, "-o", sb.out], sb, capfd)
+    assert_clean(run, 0, sb)
+    assert "WARNING" not in run.out + run.err, run.describe()
+    assert load_json(sb.out / "calibration.json")["warnings"] == [], run.describe()
 
 
 # --------------------------------------------------------------------------- calibration.json
@@ -693,8 +721,11 @@ def test_detect_no_board_anywhere(sb, capfd):
     run, target = _detect(sb, capfd, {f"c{i:02d}.png": _blank_png() for i in range(3)})
     assert_clean(run, 2, sb)
     assert not target.exists()
-    assert str(target) not in run.err and "observations.json" not in run.err, (
-        f"the message names the output file, not the images{run.describe()}")
+    # the subject of the message (the path it starts with) is the images, not the output file
+    # (which may be mentioned after, as what is not written)
+    subject = run.err.strip().removeprefix("slrigid: error: ")
+    assert subject.startswith(str(sb.inputs / "images")), (
+        f"the message is not about the images{run.describe()}")
     assert re.search(r"image|board", run.err), run.describe()
 
 

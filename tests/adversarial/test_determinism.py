@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 from harness import assert_clean, copy_tree, run_cli, run_sub, strip_timing
-from writers import FAST, relocate
+from writers import COMPARE_FILES, FAST, relocate
 
 
 def _json(path: Path):
@@ -187,8 +187,7 @@ def test_analysis_twice(command, extra, sb, capfd, ctx):
     sb.allow(out2)
     for o in (sb.out, out2):
         assert_clean(run_cli([command, sb.setup, sb.obs, "-o", o, *extra], sb, capfd), 0, sb)
-    names = ["loocv.json"] if command == "loocv" else ["compare.json", "compare.md",
-                                                       "compare.png"]
+    names = ["loocv.json"] if command == "loocv" else list(COMPARE_FILES)
     _same_files(sb.out, out2, names)
 
 

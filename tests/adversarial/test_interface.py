@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import load_json
 from harness import (
     DATA,
     assert_clean,
@@ -30,6 +31,7 @@ from harness import (
     run_sub,
     snapshot,
     start_sub,
+    strip_timing,
     write_inputs,
 )
 from writers import WRITERS, relocate
@@ -102,7 +104,6 @@ BAD_ARGS = {
     "loss-nan": (cal("--loss", "huber:nan"), r"loss|huber"),
     "loss-inf": (cal("--loss", "cauchy:inf"), r"loss|cauchy"),
     "loss-bad-suffix": (cal("--loss", "huber:1.5:pixel"), r"loss|pixel"),
-    "loss-empty": (cal("--loss", ""), r"loss"),
     "reject-negative": (cal("--reject", "-1"), r"reject"),
     "reject-zero": (cal("--reject", "0"), r"reject"),
     "reject-nan": (cal("--reject", "nan"), r"reject"),
@@ -170,6 +171,23 @@ def test_bad_arguments(key, sb, capfd, ctx):
     if not had_out:
         assert not sb.out.exists(), f"a refused command created OUTDIR{run.describe()}"
     assert not (sb.named / "obs.json").exists()
+
+
+@pytest.mark.parametrize("spec", ["", "none", "L2"])
+def test_loss_spelled_as_none(spec, sb, capfd, ctx):
+    """``--loss ''`` (an unset shell variable), ``none`` or ``l2``: plain least squares, by
+    design (factors.robust.parse_loss), not an error: the same calibration as no --loss."""
+    _stereo(sb, ctx)
+    out2 = sb.job / "out2"
+    sb.allow(out2)
+    a = run_cli(["calibrate", sb.setup, sb.obs, "-o", sb.out], sb, capfd)
+    b = run_cli(["calibrate", sb.setup, sb.obs, "-o", out2, "--loss", spec], sb, capfd)
+    assert_clean(a, 0, sb)
+    assert_clean(b, 0, sb)
+    ja, jb = (strip_timing(load_json(d / "calibration.json")) for d in (sb.out, out2))
+    for j in (ja, jb):
+        j["inputs"]["options"].pop("loss", None)
+    assert ja == jb, b.describe()
 
 
 @pytest.mark.parametrize("command", ["", "calibrate", "check", "synth", "report", "detect",

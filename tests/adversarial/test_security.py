@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import pytest
 from conftest import detect_setup, load_json, put_images
@@ -36,6 +37,7 @@ from harness import (
     write_inputs,
     write_setup,
 )
+from writers import COMPARE_FILES
 
 from slrigid.sim.synth import RIGS
 
@@ -139,6 +141,18 @@ REPORT_CASES = [("camera", k) for k in NAME_IDS] + [
     (kind, k) for kind in ("target", "frame", "configuration") for k in ("climb", "absolute")]
 
 
+#: the report's figures whose names do not come from a camera (report.py FIGURE_FILES and the
+#: reprojection figure of each configuration)
+FIGURE_NAME = re.compile(r"^(residual_clouds|frames3d|reprojections_\d{3}_.+)\.png$")
+
+
+def _report_pngs(out) -> tuple[list[str], list[str]]:
+    """(the per-camera plots, the figures) a report wrote into ``out``, sorted by name."""
+    pngs = sorted(p.name for p in out.iterdir() if p.suffix == ".png")
+    figures = [n for n in pngs if FIGURE_NAME.match(n)]
+    return [n for n in pngs if n not in figures], figures
+
+
 @pytest.mark.parametrize("kind, key", REPORT_CASES)
 def test_hostile_name_report(kind, key, sb, capfd, rigs, solved):
     """report writes plots per camera: names must map to files inside OUTDIR (or be refused)."""
@@ -156,8 +170,12 @@ def test_hostile_name_report(kind, key, sb, capfd, rigs, solved):
     run = run_cli(["report", sb.out], sb, capfd)
     assert_clean(run, (0, 2), sb)
     if run.code == 0:
-        pngs = [p for p in sb.out.iterdir() if p.suffix == ".png"]
-        assert len(pngs) == 3, f"expected 3 plots of one camera in OUTDIR, got {pngs}{run.describe()}"
+        plots, figures = _report_pngs(sb.out)
+        assert len(plots) == 3, f"expected 3 plots of one camera in OUTDIR, got {plots}{run.describe()}"
+        n_configs = len(load_json(sb.obs)["configurations"]) if pre.code == 0 else 4
+        assert len(figures) == 2 + n_configs, (
+            f"expected the 2 figures and {n_configs} reprojection figures, got {figures}"
+            f"{run.describe()}")
 
 
 def test_two_camera_names_one_file_name(sb, capfd, rigs):
@@ -175,8 +193,12 @@ def test_two_camera_names_one_file_name(sb, capfd, rigs):
         return
     run = run_cli(["report", sb.out], sb, capfd)
     assert_clean(run, 0, sb)
-    pngs = [p for p in sb.out.iterdir() if p.suffix == ".png"]
-    assert len(pngs) == 6, f"two cameras need 6 distinct plot files, got {sorted(pngs)}{run.describe()}"
+    plots, _ = _report_pngs(sb.out)
+    assert len(plots) == 6, f"two cameras need 6 distinct plot files, got {plots}{run.describe()}"
+    mapped = load_json(sb.out / "report.json")["plots"]
+    assert set(mapped) == {"a/b", "a_b"}, mapped
+    files = [f for cam in mapped.values() for f in (cam.values() if isinstance(cam, dict) else cam)]
+    assert sorted(files) == plots, (mapped, plots)
 
 
 # --------------------------------------------------------------------------- loocv, compare
@@ -203,7 +225,7 @@ def test_hostile_variant_compare(key, sb, capfd, rigs):
                    f"--variants=base,{name}"], sb, capfd)
     assert_clean(run, (0, 2), sb)
     if run.code == 0:
-        assert {p.name for p in sb.out.iterdir()} == {"compare.json", "compare.md", "compare.png"}
+        assert {p.name for p in sb.out.iterdir()} == set(COMPARE_FILES), run.describe()
 
 
 # --------------------------------------------------------------------------- detect, synth
@@ -363,11 +385,15 @@ LINK_CASES = {
                                              "--method", "fast", "--quiet"]),
     "compare-png": ("compare.png", lambda sb: ["compare", sb.setup, sb.obs, "-o", sb.out,
                                                "--method", "fast", "--quiet"]),
+    "compare-clouds": ("compare_clouds.png", lambda sb: ["compare", sb.setup, sb.obs, "-o",
+                                                         sb.out, "--method", "fast", "--quiet"]),
     "export-opencv": ("opencv.yaml", lambda sb: ["export", sb.out, "--format", "opencv"]),
     "export-kalibr": ("camchain.yaml", lambda sb: ["export", sb.out, "--format", "kalibr"]),
     "export-json": ("cameras.json", lambda sb: ["export", sb.out, "--format", "json"]),
     "report-md": ("report.md", lambda sb: ["report", sb.out]),
     "report-plot": ("camera1_residuals.png", lambda sb: ["report", sb.out]),
+    "report-figure": ("residual_clouds.png", lambda sb: ["report", sb.out]),
+    "report-reprojection": ("reprojections_000_c00.png", lambda sb: ["report", sb.out]),
     "synth": ("truth.json", lambda sb: ["synth", "stereo_pair", "-o", sb.out]),
 }
 

@@ -74,8 +74,12 @@ def _files(base: str, *names: str):
     return outs
 
 
-REPORT_FILES = ("report.md", "report.json", "report.html", "camera1_residuals.png",
-                "camera1_histogram.png", "camera1_uncertainty.png")
+#: the mono rig's report: the three documents, the paper's figures (one reprojection figure
+#: per configuration, c00..c03) and camera1's three plots
+REPORT_FILES = ("report.md", "report.json", "report.html", "residual_clouds.png", "frames3d.png",
+                *(f"reprojections_{i:03d}_c{i:02d}.png" for i in range(4)),
+                "camera1_residuals.png", "camera1_histogram.png", "camera1_uncertainty.png")
+COMPARE_FILES = ("compare.json", "compare.md", "compare.png", "compare_clouds.png")
 
 WRITERS: dict[str, Writer] = {w.name: w for w in [
     Writer("calibrate", _inputs("stereo"),
@@ -100,7 +104,7 @@ WRITERS: dict[str, Writer] = {w.name: w for w in [
            _files("out", "loocv.json")),
     Writer("compare", _inputs("stereo"),
            lambda sb: ["compare", sb.setup, sb.obs, "-o", sb.out, *FAST],
-           _files("out", "compare.json", "compare.md", "compare.png")),
+           _files("out", *COMPARE_FILES)),
     Writer("detect", _detect_prep,
            lambda sb: ["detect", sb.setup, sb.inputs / "images", "-o",
                        sb.named / "observations.json", "--quiet"],
