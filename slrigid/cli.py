@@ -200,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("calibrate", help="solve a rig and write OUTDIR/calibration.json")
     c.add_argument("setup", help="setup.yaml (format slrigid-setup/1)")
     c.add_argument("observations", help="observations.json (format slrigid-observations/1)")
-    c.add_argument("-o", "--output", required=True, help="output folder")
+    c.add_argument("-o", "--output", required=True, type=_folder, help="output folder")
     c.add_argument("--variant", default=None, help="a rigidity variant named in the setup")
     c.add_argument("--force", action="store_true", help="overwrite an existing calibration.json")
     c.add_argument("--max-iterations", type=_positive_int, default=100,
@@ -233,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("synth", help="write a synthetic version of one of the paper's rigs")
     s.add_argument("rig", help="stereo_pair, spherical_gantry, stereo_tablet, two_arm_gantry, "
                    "facing_devices, adhoc_cluster or ladybug")
-    s.add_argument("-o", "--output", required=True, help="output folder")
+    s.add_argument("-o", "--output", required=True, type=_folder, help="output folder")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--noise", type=_noise, default=0.1, help="corner noise sigma [px]")
     s.add_argument("--force", action="store_true", help="overwrite existing files")
@@ -269,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
         x = sub.add_parser(name, help=h)
         x.add_argument("setup", help="setup.yaml (format slrigid-setup/1)")
         x.add_argument("observations", help="observations.json (format slrigid-observations/1)")
-        x.add_argument("-o", "--output", required=True, help="output folder")
+        x.add_argument("-o", "--output", required=True, type=_folder, help="output folder")
         if name == "loocv":
             x.add_argument("--variant", default=None, help="a rigidity variant named in the setup")
         else:
@@ -293,6 +293,14 @@ def build_parser() -> argparse.ArgumentParser:
         x.add_argument("--force", action="store_true", help="overwrite existing output files")
         x.set_defaults(func=cmd_loocv if name == "loocv" else cmd_compare)
     return p
+
+
+def _folder(text: str) -> str:
+    """An output folder name: not empty (``-o ''`` would mean the current folder)."""
+    if not text:
+        raise argparse.ArgumentTypeError("expected a folder name, got '' (use -o . for the "
+                                         "current folder)")
+    return text
 
 
 def _positive_int(text: str) -> int:
@@ -333,6 +341,16 @@ def _say(text: str) -> None:
         pass
 
 
+def _escape_unencodable() -> None:
+    """Names a terminal's encoding cannot show (PYTHONIOENCODING=ascii) are printed as
+    backslash escapes, not a UnicodeEncodeError."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.reconfigure(errors="backslashreplace")  # type: ignore[union-attr]
+        except (AttributeError, ValueError, OSError):  # not a TextIOWrapper, or closed
+            pass
+
+
 def _stdout_to_devnull() -> None:
     """After a broken pipe: point stdout at /dev/null, so that the flush of what is still
     buffered (at exit) does not fail again."""
@@ -352,6 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if program:  # a KeyboardInterrupt, caught below, while the command runs
             signal.signal(signal.SIGINT, _on_interrupt)
+            _escape_unencodable()
         code = _main(argv)
         sys.stdout.flush()  # a broken pipe shows here when stdout is a pipe (buffered)
         return code
@@ -395,6 +414,10 @@ def _main(argv: list[str] | None) -> int:
     except MemoryError:
         _say(f"slrigid: error: out of memory ({describe_limit()}); the problem is too large for "
              "the memory this process may use (a smaller problem, or a higher limit)")
+        return 2
+    except ImportError as e:  # a library loaded on first use that cannot be mapped (ulimit -v)
+        _say(f"slrigid: error: cannot load {e.name or 'a library'}: {e} (out of memory? "
+             f"{describe_limit()}; or a broken installation)")
         return 2
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..model.setup import JOINT_TYPES, MODEL_PARAMS
+from .readers import _check_unicode
 
 FORMAT = "slrigid-calibration/1"
 ROTATION_TOL = 1e-6  # |R^T R - I| and |det R - 1|: what a written rotation keeps
@@ -108,6 +109,7 @@ def read_calibration(path: str | os.PathLike) -> dict:
         raise InputError(f"{file}: is a folder, not a calibration.json") from None
     except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
         raise InputError(f"{file}: cannot read calibration JSON: {e}") from None
+    _check_unicode(data, file)  # a lone surrogate in a name crashes cv2.FileStorage
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         got = data.get("format") if isinstance(data, dict) else type(data).__name__
         raise InputError(f"{file}: expected format {FORMAT!r}, got {got!r}")

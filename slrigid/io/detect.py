@@ -940,6 +940,9 @@ def cmd_detect(args) -> int:
     if out.is_dir():
         raise InputError(f"-o {out}: is a folder (expected the observations.json to write)")
     check_outputs([out], True, (args.setup, args.measured))  # never over an input file
+    if out.exists() and Path(args.images).is_dir():  # nor over one of the images it reads
+        images = Path(args.images)
+        check_outputs([out], True, [images / rel for rel in list_images(images)])
     if args.jobs < 1:
         raise InputError(f"--jobs {args.jobs}: expected a positive number of processes")
     setup, from_setup = load_setup_with_boards(args.setup)

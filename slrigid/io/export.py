@@ -441,7 +441,10 @@ def write_export(outdir: str | os.PathLike, fmt: str, *, output: str | None = No
         setup = _recorded_setup(cal)
     ex = build_export(cal, setup)
     target = Path(output) if output else outdir / FORMATS[fmt]
-    inputs = (outdir / "calibration.json", setup_path)
+    recorded = cal["inputs"].get("setup") if isinstance(cal.get("inputs"), dict) else None
+    # the setup read (--setup, else the one calibrate recorded) is an input too
+    inputs = (outdir / "calibration.json", setup_path,
+              recorded if isinstance(recorded, str) else None)
     if fmt == "opencv":
         outputs = [opencv_output(ex, target)]
     elif fmt == "json":

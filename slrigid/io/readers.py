@@ -28,6 +28,7 @@ so reading (and writing) them needs the setup; see :func:`load_observations`.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
@@ -431,7 +432,7 @@ def _read_text(path: str | os.PathLike, cap: int) -> tuple[str, str]:
     if "\0" in file:
         raise ConfigError(file, "", "cannot read the file: the path contains a NUL character")
     try:
-        with open(path, "rb", buffering=0) as fh:
+        with _open_nonblocking(path) as fh:
             size = os.fstat(fh.fileno()).st_size
             if size > cap:
                 raise ConfigError(file, "", f"file is {size} bytes, larger than the limit of "
@@ -452,6 +453,20 @@ def _read_text(path: str | os.PathLike, cap: int) -> tuple[str, str]:
         raise ConfigError(file, "", f"expected UTF-8 text, got an invalid byte at offset "
                                     f"{e.start} ({e.reason})") from None
     return file, text.removeprefix("\ufeff")
+
+
+def _open_nonblocking(path: str | os.PathLike):
+    """``path`` open for unbuffered binary reading, without waiting for a writer: a named
+    pipe nobody writes reads as empty instead of blocking in ``open`` (a pipe with a writer,
+    such as ``<(...)``, reads as usual: the reads block again once it is open)."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        flags = fcntl.fcntl(fd, fcntl.F_GETFL)
+        fcntl.fcntl(fd, fcntl.F_SETFL, flags & ~os.O_NONBLOCK)
+        return open(fd, "rb", buffering=0)
+    except BaseException:
+        os.close(fd)
+        raise
 
 
 #: Reads of a file of unknown size (a pipe, /dev/stdin) go in chunks of this many bytes.

@@ -73,6 +73,7 @@ RMS_RATIO = 2.0  #: overall RMS / robust sigma above this: local minimum suspect
 VIEW_RATIO = 4.0  #: one view's RMS / robust sigma above this: local minimum suspected
 SIGMA_FLOOR_PX = 0.01  #: the robust sigma is taken at least this [px] (noiseless data)
 RUNAWAY = 100.0  #: a camera-target distance above this x the initial scene size: diverged
+MIN_FOCAL_PX = 1.0  #: a focal length (fx, fy) below this at the end point: diverged (no camera)
 AGREE_REL = 1e-6  #: two final errors this close (relative) are the same optimum
 #: two suspect optima from independent starts whose errors are this close (relative) are
 #: minima of a model that does not fit, not a bad start (a bad start's local minimum is
@@ -407,7 +408,8 @@ def residual_test(result) -> str | None:
 
 
 def hard_failure(result, termination: str, L0: float) -> str | None:
-    """Non-convergence, corners behind a camera, runaway distances: None or the reason."""
+    """Non-convergence, corners behind a camera, runaway distances, a collapsed focal length:
+    None or the reason."""
     s = result.solver
     if termination != "converged":
         return (f"LM did not converge ({termination} after {s['iterations']} iterations, error "
@@ -425,6 +427,13 @@ def hard_failure(result, termination: str, L0: float) -> str | None:
     if L0 > 0 and far > RUNAWAY * L0:
         return (f"diverged: a camera-target distance ran away to {far:.4g} (the initial scene "
                 f"size is {L0:.4g})")
+    for cam in problem.setup.cameras:
+        k = result.intrinsics(cam.name)
+        bad = {p: k[p] for p in ("fx", "fy") if p in k and not k[p] >= MIN_FOCAL_PX}
+        if bad:
+            got = ", ".join(f"{p} = {v:.3g}" for p, v in bad.items())
+            return (f"diverged: the focal length of camera {cam.name!r} collapsed to {got} px "
+                    f"(below {MIN_FOCAL_PX:g} px: no camera; are its corners all at one pixel?)")
     return None
 
 
