@@ -368,6 +368,7 @@ def key_sentences(check_doc: dict | None) -> list[str]:
     if not check_doc:
         return []
     out = [u for u in check_doc.get("undetermined") or []]
+    out += [g for g in check_doc.get("degenerate") or []]  # the data that explain it
     if check_doc.get("init_error"):
         out.append(check_doc["init_error"])
     return [norm(s) for s in out if s]
@@ -391,6 +392,12 @@ def assert_agree(check: Run, check_doc: dict | None, cal: Run) -> None:
     elif check.code == 0:
         assert not (cal.code == 2 and "undetermined" in cal.err), (
             f"calibrate calls undetermined what check passed{d}")
+        # a joint check says is fixed by convention: calibrate warns about it by name
+        joints = [m.group(1) for c in (check_doc or {}).get("conventions") or []
+                  for m in [re.match(r"joint `([^`]+)`", c)] if m]
+        if cal.code == 0 and joints:
+            missing = [j for j in joints if f"joint {j!r}" not in cal.out]
+            assert not missing, f"calibrate does not warn about the joints {missing}{d}"
 
 
 # --------------------------------------------------------------------------- documents
