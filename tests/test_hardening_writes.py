@@ -812,7 +812,12 @@ def test_report_loocv_detect_follow_the_umask(tmp_path, capsys, writer_env, mask
         os.umask(old)
     cal, out = writer_env["report"][1], writer_env["loocv"][1]
     files = [p for p in cal.iterdir() if p.name != "calibration.json"] + [*out.iterdir()]
-    assert len(files) == 3 + 6 + 2  # report.md/json/html + 6 plots; loocv.json, obs.json
+    # report.md/json/html and every figure report.json lists; loocv.json, observations.json
+    listed = {f["file"] for f in json.loads((cal / "report.json").read_text())["figures"]}
+    assert len(listed) >= 9  # the 6 per-camera plots and the paper's figures
+    assert {p.name for p in cal.iterdir()} == {"calibration.json", "report.md", "report.json",
+                                               "report.html", *listed}
+    assert len(files) == 3 + len(listed) + 2
     got = {p.name: oct(stat.S_IMODE(p.stat().st_mode)) for p in files}
     assert set(got.values()) == {oct(mode)}, got
     assert oct(stat.S_IMODE(out.stat().st_mode)) == oct(0o777 & ~mask)
