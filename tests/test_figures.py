@@ -13,7 +13,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import REAL_DATASETS, SHARED
 
 from slrigid.analysis import figdata as D
 from slrigid.analysis import figures as F
@@ -25,6 +24,7 @@ from slrigid.io.detect import parse_board
 from slrigid.io.readers import load_observations, load_setup
 from slrigid.sim.render import render_board
 from slrigid.sim.synth import write_rig
+from tests.conftest import REAL_DATASETS, SHARED
 
 MAX_PNG = 300_000
 

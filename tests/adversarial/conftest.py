@@ -3,7 +3,6 @@ cached clean calibrations, one sandbox per case. The harness itself is in ``harn
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from pathlib import Path
@@ -13,7 +12,14 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import harness  # noqa: E402
-from harness import Sandbox, deep, run_cli, write_inputs  # noqa: E402
+from harness import (  # noqa: E402
+    CHESS,
+    DETECT_K,
+    Sandbox,
+    deep,
+    run_cli,
+    write_inputs,
+)
 
 from slrigid.sim.synth import make_rig  # noqa: E402
 
@@ -124,14 +130,6 @@ def solved(tmp_path_factory, rigs):
     return get
 
 
-def load_json(path) -> dict:
-    return json.loads(Path(path).read_text(encoding="utf-8"))
-
-
-CHESS = "chessboard:9x6:0.025"
-DETECT_K = [620.0, 615.0, 0.0, 322.4, 238.1, -0.27, 0.09, 0.0011, -0.0014]
-
-
 @pytest.fixture(scope="session")
 def board_images() -> dict[str, bytes]:
     """Three rendered 640x480 views of a 9x6 chessboard (PNG bytes by file name)."""
@@ -157,30 +155,6 @@ def board_images() -> dict[str, bytes]:
         assert ok
         out[f"c{i:02d}.png"] = png.tobytes()
     return out
-
-
-def detect_setup(camera: str = "camera", target: str = "board", extra_camera: str | None = None,
-                 board: str | None = CHESS) -> dict:
-    """A one-camera setup for `slrigid detect` (the board geometry in the target)."""
-    frames = [{"name": "camera", "parent": "world", "joint": "fixed"},
-              {"name": "board", "parent": "world", "joint": "casual"}]
-    cameras = [{"name": camera, "frame": "camera", "image_size": [640, 480], "fix": ["s"]}]
-    if extra_camera is not None:
-        frames.insert(1, {"name": "cam2", "parent": "world", "joint": "rigid"})
-        cameras.append({"name": extra_camera, "frame": "cam2", "image_size": [640, 480],
-                        "fix": ["s"]})
-    target = {"name": target, "frame": "board"}
-    if board:
-        target["board"] = board
-    return {"format": "slrigid-setup/1", "name": "mono", "unit": "m", "frames": frames,
-            "cameras": cameras, "targets": [target]}
-
-
-def put_images(folder: Path, images: dict[str, bytes], camera: str = "camera") -> Path:
-    (folder / camera).mkdir(parents=True, exist_ok=True)
-    for name, data in images.items():
-        (folder / camera / name).write_bytes(data)
-    return folder
 
 
 @pytest.fixture(scope="session")

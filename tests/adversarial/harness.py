@@ -542,3 +542,36 @@ def sha256(path) -> str:
     import hashlib
 
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+# ------------------------------------------------------------ shared helpers of the families
+def load_json(path) -> dict:
+    return json.loads(Path(path).read_text(encoding="utf-8"))
+
+
+CHESS = "chessboard:9x6:0.025"
+DETECT_K = [620.0, 615.0, 0.0, 322.4, 238.1, -0.27, 0.09, 0.0011, -0.0014]
+
+
+def detect_setup(camera: str = "camera", target: str = "board", extra_camera: str | None = None,
+                 board: str | None = CHESS) -> dict:
+    """A one-camera setup for `slrigid detect` (the board geometry in the target)."""
+    frames = [{"name": "camera", "parent": "world", "joint": "fixed"},
+              {"name": "board", "parent": "world", "joint": "casual"}]
+    cameras = [{"name": camera, "frame": "camera", "image_size": [640, 480], "fix": ["s"]}]
+    if extra_camera is not None:
+        frames.insert(1, {"name": "cam2", "parent": "world", "joint": "rigid"})
+        cameras.append({"name": extra_camera, "frame": "cam2", "image_size": [640, 480],
+                        "fix": ["s"]})
+    target = {"name": target, "frame": "board"}
+    if board:
+        target["board"] = board
+    return {"format": "slrigid-setup/1", "name": "mono", "unit": "m", "frames": frames,
+            "cameras": cameras, "targets": [target]}
+
+
+def put_images(folder: Path, images: dict[str, bytes], camera: str = "camera") -> Path:
+    (folder / camera).mkdir(parents=True, exist_ok=True)
+    for name, data in images.items():
+        (folder / camera / name).write_bytes(data)
+    return folder

@@ -27,13 +27,15 @@ import zlib
 import numpy as np
 import pytest
 import yaml
-from conftest import detect_setup, load_json, put_images
 from harness import (
     Sandbox,
     assert_agree,
     assert_clean,
     deep,
+    detect_setup,
     limits,
+    load_json,
+    put_images,
     run_cli,
     run_sub,
     write_inputs,

@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import load_json
 from harness import (
     DATA,
     assert_clean,
@@ -26,6 +25,7 @@ from harness import (
     deep,
     finish_sub,
     limits,
+    load_json,
     rename,
     run_cli,
     run_sub,

@@ -23,12 +23,14 @@ import os
 import re
 
 import pytest
-from conftest import detect_setup, load_json, put_images
 from harness import (
     NAME_KINDS,
     assert_agree,
     assert_clean,
     copy_tree,
+    detect_setup,
+    load_json,
+    put_images,
     rename,
     rename_calibration,
     run_cli,

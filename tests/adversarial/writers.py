@@ -14,8 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from conftest import detect_setup, put_images
-from harness import Sandbox, copy_tree, write_setup
+from harness import Sandbox, copy_tree, detect_setup, put_images, write_setup
 
 FAST = ["--method", "fast", "--quiet"]
 
