@@ -20,6 +20,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 import pytest
 
+from bench.guard import heavy_tailed
 from slrigid.driver import calibrate
 from slrigid.errors import SlrigidError, SolveError
 from slrigid.io.readers import observations_from_dict, setup_from_dict
@@ -93,27 +94,6 @@ def test_convergence_all_rigs_perturbed():
     _check(results, 0.99)
 
 
-def _heavy_tailed(shared_dir, seed: int, frac: float = 0.05):
-    """The shared stereo pair with ``frac`` of its corners moved by 1-3 px in random
-    directions (a heavy tail, no local minimum): setup, observations."""
-    import json
-
-    from slrigid.io.readers import load_setup
-
-    d = shared_dir / "stereo_pair"
-    s = load_setup(d / "setup.yaml")
-    raw = json.loads((d / "observations.json").read_text())
-    rng = np.random.default_rng(seed)
-    for c in raw["configurations"]:
-        for ob in c["observations"]:
-            px = np.array(ob["image_points"], dtype=float)
-            m = rng.random(len(px)) < frac
-            ang, r = rng.uniform(0, 2 * np.pi, m.sum()), rng.uniform(1, 3, m.sum())
-            px[m] += np.c_[r * np.cos(ang), r * np.sin(ang)]
-            ob["image_points"] = px.tolist()
-    return s, observations_from_dict(raw, s)
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_heavy_tail_is_solved_in_one_attempt(shared_dir, seed, monkeypatch):
     """A heavy tail trips the residual excess but shows no local-minimum pattern (every view
@@ -125,7 +105,7 @@ def test_heavy_tail_is_solved_in_one_attempt(shared_dir, seed, monkeypatch):
     from slrigid.solve import verdicts
     from slrigid.solve.options import SolveOptions
 
-    s, o = _heavy_tailed(shared_dir, seed)
+    s, o = heavy_tailed(seed, root=shared_dir)
     calls = []
     real_judge = driver.judge
     monkeypatch.setattr(driver, "judge", lambda *a, **k: calls.append(1) or real_judge(*a, **k))

@@ -189,7 +189,9 @@ def _size(text: str, part: str, where: str, least: int, what: str) -> tuple[int,
     return cols, rows
 
 
-def _positive(text: str, s: str, name: str, where: str) -> float:
+def positive_number(text: str, s: str, name: str, where: str) -> float:
+    """``s`` as a finite positive number, or an ``InputError`` naming ``where``, the spec
+    ``text`` and the quantity ``name``."""
     try:
         v = float(s)
     except ValueError:
@@ -214,15 +216,15 @@ def parse_board(text: str, where: str = "--board") -> Board:
         if cols * rows > MAX_GRID_POINTS:
             raise InputError(f"{where}: {text!r}: {cols * rows} circles, more than the "
                              f"{MAX_GRID_POINTS} slrigid accepts")
-        return CircleGrid(kind, cols, rows, _positive(text, parts[2], "the spacing", where))
+        return CircleGrid(kind, cols, rows, positive_number(text, parts[2], "the spacing", where))
     cols, rows = _size(text, parts[1], where, 1, "tags")
     if cols * rows > TAG36H11_CODES:
         raise InputError(f"{where}: {text!r}: {cols * rows} tags, but tag36h11 has "
                          f"{TAG36H11_CODES} ids")
     if cols * rows < MIN_APRILGRID_TAGS:
         raise InputError(f"{where}: {text!r}: expected at least {MIN_APRILGRID_TAGS} tags")
-    size = _positive(text, parts[2], "the tag size", where)
-    ratio = _positive(text, parts[3], "the spacing ratio", where)
+    size = positive_number(text, parts[2], "the tag size", where)
+    ratio = positive_number(text, parts[3], "the spacing ratio", where)
     return AprilGrid(cols, rows, size, ratio)
 
 

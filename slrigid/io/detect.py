@@ -28,7 +28,6 @@ the default is ``{camera}/{configuration}.*`` (one folder per camera).
 
 from __future__ import annotations
 
-import math
 import os
 import re
 from collections.abc import Callable, Iterable, Mapping
@@ -221,13 +220,7 @@ def parse_board(text: object, where: str = "--board", *, unit: str | None = None
                          f"{MAX_BOARD_CORNERS} a board may have; refusing before allocating it")
 
     def length(s: str, name: str) -> float:
-        try:
-            v = float(s)
-        except ValueError:
-            v = math.nan
-        if not (math.isfinite(v) and v > 0):
-            raise InputError(f"{where}: {text!r}: {name} must be a positive number, got {s!r}")
-        return v
+        return more_boards.positive_number(text, s, name, where)
 
     square = length(parts[2], "the square size")
     if kind == "chessboard":
