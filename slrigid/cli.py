@@ -73,8 +73,10 @@ def cmd_check(args) -> int:
 def cmd_synth(args) -> int:
     from .sim.synth import write_rig
 
+    robot = {k: v for k, v in (("robot_noise_deg", args.robot_noise_deg),
+                               ("robot_noise", args.robot_noise)) if v is not None}
     path = write_rig(
-        args.rig, args.output, seed=args.seed, noise_px=args.noise, overwrite=args.force
+        args.rig, args.output, seed=args.seed, noise_px=args.noise, overwrite=args.force, **robot
     )
     print(f"wrote synthetic rig {args.rig!r} (seed {args.seed}, noise {args.noise} px) to {path}")
     return 0
@@ -167,11 +169,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("synth", help="write a synthetic version of one of the paper's rigs")
     s.add_argument("rig", help="stereo_pair, spherical_gantry, stereo_tablet, two_arm_gantry, "
-                   "facing_devices, adhoc_cluster or ladybug")
+                   "facing_devices, adhoc_cluster, ladybug, handeye_static or handeye_wrist")
     s.add_argument("-o", "--output", required=True, help="output folder")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--noise", type=float, default=0.1, help="corner noise sigma [px]")
     s.add_argument("--force", action="store_true", help="overwrite existing files")
+    s.add_argument("--robot-noise-deg", type=float, default=None,
+                   help="hand-eye rigs: robot rotation noise per component [deg] (default 0.05)")
+    s.add_argument("--robot-noise", type=float, default=None,
+                   help="hand-eye rigs: robot translation noise per component [mm] (default 0.3)")
     s.set_defaults(func=cmd_synth)
 
     r = sub.add_parser("report", help="uncertainty report of OUTDIR (written by calibrate): "

@@ -37,6 +37,7 @@ import yaml
 from ..errors import InputError
 from ..geometry import inv_T, make_T, rot_axis_angle
 from ..io.atomic import write_text_atomic
+from .handeye import HANDEYE_RIGS, make_handeye
 
 RIGS: tuple[str, ...] = (
     "stereo_pair",
@@ -629,7 +630,7 @@ def _setup_dict(rig: _Rig) -> dict:
 
 def _check_args(name: str, seed, noise_px, options: dict) -> Callable[..., _Rig]:
     if name not in _BUILDERS:
-        raise InputError(f"synth: unknown rig {name!r} (known: {', '.join(RIGS)})")
+        raise InputError(f"synth: unknown rig {name!r} (known: {', '.join(RIGS + HANDEYE_RIGS)})")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError(f"synth: seed must be a non-negative integer, got {seed!r}")
     if isinstance(noise_px, bool) or not isinstance(noise_px, (int, float)) or not (
@@ -656,7 +657,7 @@ def make_rig(name: str, *, seed: int = 0, noise_px: float = 0.0, **options: Any)
     Parameters
     ----------
     name : str
-        One of :data:`RIGS`.
+        One of :data:`RIGS`, or of ``HANDEYE_RIGS`` (sim/handeye.py: robot pose noise options).
     seed : int
         Seed of ``numpy.random.default_rng``; the whole rig is a function of it.
     noise_px : float
@@ -669,6 +670,8 @@ def make_rig(name: str, *, seed: int = 0, noise_px: float = 0.0, **options: Any)
     InputError
         For an unknown rig or option, or a bad seed or noise.
     """
+    if name in HANDEYE_RIGS:  # measured robot poses: sim/handeye.py
+        return make_handeye(name, seed=seed, noise_px=noise_px, **options)
     builder = _check_args(name, seed, noise_px, options)
     rng = np.random.default_rng(seed)
     rig = builder(rng, **options)
