@@ -85,3 +85,130 @@ def test_cli_synth_writes_a_hand_eye_rig(tmp_path):
     assert "sigma_rotation_deg: 0.1" in text and "sigma_translation: 0.5" in text
     assert {p.name for p in (tmp_path / "w").iterdir()} == {"setup.yaml", "observations.json",
                                                             "truth.json"}
+
+
+# ----------------------------------------------------------------- noise on measured poses
+import json  # noqa: E402
+
+import yaml  # noqa: E402
+
+from slrigid.driver import calibrate  # noqa: E402
+from slrigid.errors import ConfigError  # noqa: E402
+from slrigid.io.readers import load_observations, load_setup, setup_to_dict  # noqa: E402
+from slrigid.model.problem import Problem  # noqa: E402
+from slrigid.sim.truth import values_from_truth  # noqa: E402
+
+
+def _write(tmp_path, rig: dict, wrist=None, frames=None) -> tuple:
+    setup = json.loads(json.dumps(rig["setup"]))
+    if wrist is not None:
+        setup["frames"][1]["joint"] = wrist
+    if frames is not None:
+        setup["frames"] = frames
+    (tmp_path / "setup.yaml").write_text(yaml.safe_dump(setup))
+    (tmp_path / "observations.json").write_text(json.dumps(rig["observations"]))
+    return str(tmp_path / "setup.yaml"), str(tmp_path / "observations.json")
+
+
+def test_reader_noise_keys_round_trip(tmp_path):
+    r = make_handeye("handeye_static", seed=0, n_poses=6)
+    s, _ = _write(tmp_path, r, {"type": "measured", "sigma_rotation_deg": 0.05,
+                                "sigma_translation": "estimate"})
+    j = load_setup(s).frame("wrist").joint
+    assert j.noisy_pose and j.sigma_rotation == pytest.approx(math.radians(0.05))
+    assert j.sigma_translation is None and j.estimate == ("sigma_translation",)
+    d = setup_to_dict(load_setup(s))
+    assert d["frames"][1]["joint"] == {"type": "measured", "sigma_rotation_deg": 0.05,
+                                       "sigma_translation": "estimate"}
+    v = load_setup(str(tmp_path / "setup.yaml")).variants["estimate"]["wrist"]
+    assert v.estimate == ("sigma_rotation", "sigma_translation")
+    plain = load_setup(_write(tmp_path, r)[0]).frame("wrist").joint
+    assert not plain.noisy_pose and plain.estimate == ()
+
+
+@pytest.mark.parametrize("joint, key, words", [
+    ({"type": "measured", "sigma_rotation_deg": 0.0, "sigma_translation": 0.3},
+     "sigma_rotation_deg", "positive"),
+    ({"type": "measured", "sigma_rotation_deg": 0.05, "sigma_translation": -1},
+     "sigma_translation", "positive"),
+    ({"type": "measured", "sigma_rotation_deg": 0.05, "sigma_translation": "guess"},
+     "sigma_translation", "estimate"),
+    ({"type": "measured", "sigma_rotation_deg": 0.05}, "sigma_rotation_deg", "both"),
+    ({"type": "rigid", "sigma_rotation_deg": 0.05}, "sigma_rotation_deg", "measured"),
+    ({"type": "casual", "sigma_deg": 0.05}, "sigma_deg", "measured"),
+])
+def test_bad_noise_keys_exit_2_naming_file_and_key(tmp_path, capsys, joint, key, words):
+    from slrigid.cli import main
+
+    r = make_handeye("handeye_static", seed=0, n_poses=6)
+    s, o = _write(tmp_path, r, joint)
+    with pytest.raises(ConfigError) as e:
+        load_setup(s)
+    assert e.value.key.endswith(key) and e.value.file == s
+    assert main(["calibrate", s, o, "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert s in err and key in err and words in err
+
+
+def test_sigma_on_an_unmeasured_joint_value_exits_2(tmp_path, capsys):
+    from slrigid.cli import main
+
+    r = make_handeye("handeye_static", seed=0, n_poses=6)
+    frames = json.loads(json.dumps(r["setup"]["frames"]))
+    frames.append({"name": "pan", "parent": "camera",
+                   "joint": {"type": "revolute", "axis": [0, 0, 1], "angle": "unknown",
+                             "sigma_deg": "estimate"}})
+    s, o = _write(tmp_path, r, frames=frames)
+    assert main(["check", s, o]) == 2
+    err = capsys.readouterr().err
+    assert "sigma_deg" in err and "angle: measured" in err and s in err
+
+
+@pytest.mark.parametrize("name", HANDEYE_RIGS)
+def test_noisy_measured_pose_is_a_variable_with_a_prior(tmp_path, name):
+    """Noise-free images and robot poses: the solve lands on the truth, and every measured
+    pose is a Pose3 variable per configuration at its measured (= true) value."""
+    r = make_handeye(name, seed=5, n_poses=8, robot_noise_deg=0.0, robot_noise=0.0)
+    s, o = _write(tmp_path, r, {"type": "measured", "sigma_rotation_deg": 0.05,
+                                "sigma_translation": 0.3})
+    setup = load_setup(s)
+    obs = load_observations(o, setup)
+    p = Problem.build(setup, obs)
+    meas = [v for v in p.variables if v.role == "measured"]
+    assert [v.config for v in meas] == list(range(8)) and all(v.kind == "pose" for v in meas)
+    truth = values_from_truth(p, r["truth"])
+    res = calibrate(setup, obs, gauge_at=truth)
+    for v in p.variables:
+        if v.kind == "pose":
+            np.testing.assert_allclose(res.values[v.key], truth[v.key], atol=1e-6)
+    # one single-key factor (the prior) per measured pose, of dimension 6, zero at the truth
+    graph, keys = res.graph, {v.key for v in meas}
+    priors = [graph.at(i) for i in range(graph.size())
+              if len(graph.at(i).keys()) == 1 and graph.at(i).keys()[0] in keys]
+    assert len(priors) == 8 and all(f.dim() == 6 for f in priors)
+    assert max(f.error(res.gtsam_values) for f in priors) < 1e-12
+
+
+def test_prior_rows_in_the_uncertainty_match_the_graph(tmp_path):
+    """The uncertainty's information (corners / sigma^2 + prior rows) equals GTSAM's
+    Marginals on the solve's graph with the same sigma: the robot priors are counted alike."""
+    from slrigid.analysis.uncertainty import Uncertainty
+
+    r = make_handeye("handeye_static", seed=2, n_poses=8, noise_px=0.3)
+    s, o = _write(tmp_path, r, {"type": "measured", "sigma_rotation_deg": 0.05,
+                                "sigma_translation": 0.3})
+    setup = load_setup(s)
+    obs = load_observations(o, setup)
+    res = calibrate(setup, obs)
+    u = Uncertainty(res, sigma=0.3)
+    assert u.n_encoder_rows == 6 * 8
+    key = res.problem.key("rigid", "camera")
+    C_marg = u.cov([key])
+    C_np = u._cov_numpy([key], np.array([0, 6]))
+    np.testing.assert_allclose(C_marg, C_np, rtol=1e-6, atol=1e-14)
+    # the dof are those of the exact rig: 6 prior rows per 6 pose unknowns
+    exact = calibrate(load_setup(_write(tmp_path, r)[0]), obs)
+    assert Uncertainty(exact, sigma=0.3).dof == u.dof
+    # the robot noise widens the hand-eye's error bars
+    ue = Uncertainty(exact, sigma=0.3)
+    assert np.all(np.diag(C_marg) > np.diag(ue.cov([exact.problem.key("rigid", "camera")])))

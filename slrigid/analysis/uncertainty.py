@@ -55,9 +55,10 @@ import numpy as np
 from ..errors import InputError
 from ..factors.chain import Term, chain_keys, evaluate_chain, simplify
 from ..factors.lens import get_model
+from ..factors.priors import pose_pin_residual
 from ..factors.reprojection import reprojection_residual
 from ..geometry import skew_stack
-from ..graph.build import build_graph
+from ..graph.build import build_graph, pose_prior_sigmas
 from ..model.setup import WORLD
 from ..solve.result import CalibrationResult, camera_T_target
 from .schur import SchurCovariance
@@ -271,7 +272,9 @@ class Uncertainty:
         return cache[key]
 
     def _jacobian(self):
-        """Sparse data Jacobian (free columns only) and the stacked residuals."""
+        """Sparse data Jacobian (free columns only) and the stacked residuals; below the
+        reprojection rows the prior rows (``Je``, whitened): encoder values, then robot poses."""
+        import gtsam
         import scipy.sparse as sp
 
         p = self.problem
@@ -308,6 +311,19 @@ class Uncertainty:
                 vals.append(np.array([1.0 / j.sigma]))
                 r0 += 1
                 self.n_encoder_rows += 1
+        # robot noise: a noisy measured pose's Pose3 prior rows, like the encoder rows (whitened)
+        for v in p.variables:
+            if v.role != "measured":
+                continue
+            M = p.obs.configurations[v.config_index].measured[v.name]
+            _, H = pose_pin_residual(np.asarray(M, float), np.arange(6), self.values[v.key], gtsam)
+            Hw = H / np.asarray(pose_prior_sigmas(p, v))[:, None]
+            ri, ci = np.nonzero(Hw)
+            rows.append(ri + r0)
+            cols.append(self._cols(v.key)[ci])
+            vals.append(Hw[ri, ci])
+            r0 += 6
+            self.n_encoder_rows += 6
         cat = (lambda a: np.concatenate(a)) if rows else (lambda a: np.zeros(0))
         self.J = sp.csc_matrix((cat(vals), (cat(rows).astype(int), cat(cols).astype(int))),
                                shape=(r0, self.n_cols))
@@ -563,7 +579,7 @@ class Uncertainty:
             n += 1
         for f in a[n:] + b[n:]:
             j = s.frame(f).joint
-            estimated = j.type in ("rigid", "casual") or (j.is_scalar_joint and (
+            estimated = j.type in ("rigid", "casual") or j.noisy_pose or (j.is_scalar_joint and (
                 j.value == "unknown" or j.scale == "unknown" or j.sigma is not None))
             if not estimated:
                 continue
@@ -749,7 +765,7 @@ class Uncertainty:
                 continue
             entry: dict = {"parent": f.parent}
             for v in vs:
-                if v.role in ("rigid", "casual"):
+                if v.role in ("rigid", "casual", "measured"):
                     pu = self.variable_pose(v)
                     d = {"sigma_rotation_deg": pu.sigma_rotation_deg.tolist(),
                          "sigma_translation": pu.sigma_translation.tolist(),

@@ -25,7 +25,8 @@ def batches(specs: list, size: int) -> list[list]:
 
 def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_at: dict | None = None,
                 loss: Loss | None = None, pixel_sigma: float = 1.0):
-    """The factor graph: reprojection factors, fixed-intrinsics holds, encoder priors, pins.
+    """The factor graph: reprojection factors, fixed-intrinsics holds, encoder priors, robot
+    pose priors, pins.
 
     ``pixel_sigma`` [px] scales the noise of every factor but the encoder priors (whose sigmas
     are the encoders' own): the reprojection factors, the holds and the gauge pins. The solve
@@ -60,9 +61,28 @@ def build_graph(problem: Problem, init: dict, gauge: GaugeReport | None, pin_at:
         if j.value == "measured" and j.sigma is not None:
             q = float(problem.obs.configurations[v.config_index].measured[v.name])
             graph.add(make_pin_factor(v.key, "scalar", q, [0], j.sigma))
+    # robot noise: noisy measured poses are variables with a Pose3 prior at the measured value
+    for v in problem.variables:
+        if v.role == "measured":
+            graph.add(pose_prior(problem, v))
     if gauge is not None:
         add_pins(graph, gauge, init if pin_at is None else pin_at, scale=pixel_sigma)
     return graph, specs
+
+
+def pose_prior_sigmas(problem: Problem, v) -> list[float]:
+    """The sigmas of a noisy measured pose's prior, in GTSAM's Pose3 tangent order:
+    rotation [rad] x 3, then translation [length] x 3."""
+    j = problem.setup.frame(v.name).joint
+    assert j.sigma_rotation is not None and j.sigma_translation is not None  # Problem.build
+    return [j.sigma_rotation] * 3 + [j.sigma_translation] * 3
+
+
+def pose_prior(problem: Problem, v):
+    """The prior of a noisy measured pose (variable role ``measured``) at the measured value
+    ``Log(M^-1 X)`` with :func:`pose_prior_sigmas`."""
+    M = problem.obs.configurations[v.config_index].measured[v.name]
+    return make_pin_factor(v.key, "pose", M, list(range(6)), pose_prior_sigmas(problem, v))
 
 
 def to_gtsam_values(problem: Problem, init: dict):

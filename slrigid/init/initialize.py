@@ -210,6 +210,9 @@ def initial_values(problem: Problem, L: float | None = None, mode: str = "auto",
             init[v.key] = prop.est[(v.name, None)]
         elif v.role == "casual":
             init[v.key] = prop.est[(v.name, v.config)]
+        elif v.role == "measured":  # a noisy measured pose starts at its measurement
+            init[v.key] = np.asarray(problem.obs.configurations[v.config_index].measured[v.name],
+                                     dtype=float)
         elif v.role == "value":
             j = problem.setup.frame(v.name).joint
             cfg = problem.obs.configurations[v.config_index]

@@ -97,7 +97,7 @@ _JOINT_KEYS = {
     "fixed": ((), ("pose",)),
     "rigid": ((), ()),
     "casual": ((), ()),
-    "measured": ((), ()),
+    "measured": ((), ("sigma_rotation_deg", "sigma_translation")),
     "revolute": (("axis", "angle"), ("offset", "scale", "sigma_deg")),
     "prismatic": (("axis", "position"), ("offset", "scale", "sigma")),
 }
@@ -112,6 +112,10 @@ _JOINT_HINTS = {
     },
     "fixed": {"R": "write the pose as pose: {R, t}", "t": "write the pose as pose: {R, t}"},
 }
+_NOISE_KEYS = ("sigma", "sigma_deg", "sigma_rotation_deg", "sigma_translation")
+_NOISE_HINT = ("noise keys belong to measured quantities only: sigma_rotation_deg and "
+               "sigma_translation on a measured joint, sigma_deg / sigma on a revolute / "
+               "prismatic joint with a measured value")
 _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_\-]*\Z")
 
 
@@ -768,11 +772,26 @@ def _read_joint(c: _Checker, v: object, path: str) -> Joint:
         c.fail(_key(path, "type"), f"unknown joint type {_describe(jt)} (expected one of "
                                    f"{', '.join(JOINT_TYPES)})")
     required, optional = _JOINT_KEYS[jt]
-    hints = _JOINT_HINTS.get(jt, {"axis": "only revolute and prismatic joints have an axis"})
+    hints = {**dict.fromkeys(_NOISE_KEYS, _NOISE_HINT),
+             **_JOINT_HINTS.get(jt, {"axis": "only revolute and prismatic joints have an axis"})}
     c.mapping(v, path, required=("type",) + required, optional=optional, hints=hints)
     if jt == "fixed":
         return Joint("fixed", pose=c.pose(v["pose"], _key(path, "pose")) if "pose" in v
                      else np.eye(4))
+    if jt == "measured":
+        sr = _read_sigma(c, v, path, "sigma_rotation_deg")
+        st = _read_sigma(c, v, path, "sigma_translation")
+        if (sr is None) != (st is None):
+            have, miss = (("sigma_rotation_deg", "sigma_translation") if st is None
+                          else ("sigma_translation", "sigma_rotation_deg"))
+            c.fail(_key(path, have), f"a noisy measured pose needs both sigma_rotation_deg and "
+                                     f"sigma_translation (a number or 'estimate'); {miss} is "
+                                     "missing")
+        est = tuple(n for n, x in (("sigma_rotation", sr), ("sigma_translation", st))
+                    if x == "estimate")
+        return Joint("measured",
+                     sigma_rotation=math.radians(sr) if isinstance(sr, float) else None,
+                     sigma_translation=st if isinstance(st, float) else None, estimate=est)
     if jt not in ("revolute", "prismatic"):
         return Joint(jt)
     revolute = jt == "revolute"
@@ -786,14 +805,27 @@ def _read_joint(c: _Checker, v: object, path: str) -> Joint:
     offset = c.number(v["offset"], _key(path, "offset")) if "offset" in v else 0.0
     scale = c.choice(v.get("scale", "known"), _key(path, "scale"), ("known", "unknown"))
     sigma = None
-    if skey in v:
-        if value != "measured":
-            c.fail(_key(path, skey), f"{skey} is only allowed with {qkey}: measured, "
-                                     f"got {qkey}: {value}")
-        sigma = c.positive(v[skey], _key(path, skey))
-        sigma = math.radians(sigma) if revolute else sigma
+    if skey in v and value != "measured":
+        c.fail(_key(path, skey), f"{skey} is only allowed with {qkey}: measured, "
+                                 f"got {qkey}: {value}")
+    sg = _read_sigma(c, v, path, skey)
+    if isinstance(sg, float):
+        sigma = math.radians(sg) if revolute else sg
     return Joint(jt, axis=axis / norm, value=value,
-                 offset=math.radians(offset) if revolute else offset, scale=scale, sigma=sigma)
+                 offset=math.radians(offset) if revolute else offset, scale=scale, sigma=sigma,
+                 estimate=("sigma",) if sg == "estimate" else ())
+
+
+def _read_sigma(c: _Checker, v: dict, path: str, key: str) -> float | str | None:
+    """A noise key: a positive number, the word ``estimate``, or None when absent."""
+    if key not in v:
+        return None
+    if v[key] == "estimate":
+        return "estimate"
+    if isinstance(v[key], str):
+        c.fail(_key(path, key), f"expected a positive number or the word 'estimate', got "
+                                f"{_describe(v[key])}")
+    return c.positive(v[key], _key(path, key))
 
 
 def _read_fix(c: _Checker, v: object, path: str, model: str) -> tuple[str, ...]:
@@ -1154,6 +1186,13 @@ def _joint_to_file(j: Joint) -> str | dict:
         if j.pose is None or np.array_equal(j.pose, np.eye(4)):
             return "fixed"
         return {"type": "fixed", "pose": _pose_to_file(j.pose)}
+    if j.noisy_pose:
+        sr, st = j.sigma_rotation, j.sigma_translation
+        return {"type": "measured",
+                "sigma_rotation_deg": ("estimate" if "sigma_rotation" in j.estimate or sr is None
+                                       else _deg(sr)),
+                "sigma_translation": ("estimate" if "sigma_translation" in j.estimate or st is None
+                                      else float(st))}
     if not j.is_scalar_joint:
         return j.type
     revolute = j.type == "revolute"
@@ -1167,6 +1206,8 @@ def _joint_to_file(j: Joint) -> str | dict:
     if j.sigma is not None:
         out["sigma_deg" if revolute else "sigma"] = (
             _deg(j.sigma) if revolute else float(j.sigma))
+    elif "sigma" in j.estimate:
+        out["sigma_deg" if revolute else "sigma"] = "estimate"
     return out
 
 

@@ -12,6 +12,8 @@ Variables
 - a scalar per (revolute/prismatic frame, configuration) whose value is ``unknown``, or
   ``measured`` with encoder noise ``sigma`` (then with a prior at the measured value);
 - a scalar gain per revolute/prismatic frame with ``scale: unknown``;
+- ``Pose3`` per (noisy ``measured`` frame, configuration): the measured pose with noise
+  ``sigma_rotation`` / ``sigma_translation`` (then with a prior at the measured value);
 - one intrinsics variable per intrinsics group (``Cal3DS2``, or a vector for other models).
 """
 
@@ -21,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import InputError
 from ..factors.chain import Term, simplify
 from ..factors.lens import get_model
 from ..factors.reprojection import ReprojectionSpec
@@ -39,7 +42,8 @@ MIN_CORNERS = 4  #: corners a view needs to fix a planar board's pose (fewer: wa
 class Variable:
     """One GTSAM variable.
 
-    ``role`` is ``rigid`` | ``casual`` | ``value`` (joint value) | ``scale`` | ``intrinsics``.
+    ``role`` is ``rigid`` | ``casual`` | ``measured`` (a noisy measured pose) | ``value``
+    (joint value) | ``scale`` | ``intrinsics``.
     ``config`` is the configuration index for per-configuration variables, else ``None``.
     """
 
@@ -100,7 +104,8 @@ class Problem:
         return gtsam.symbol(ch, i)
 
     def add_variable(self, kind, role, name, config=None, dim=6) -> Variable:
-        ch = {"rigid": "x", "casual": "c", "value": "q", "scale": "g", "intrinsics": "k"}[role]
+        ch = {"rigid": "x", "casual": "c", "measured": "m", "value": "q", "scale": "g",
+              "intrinsics": "k"}[role]
         v = Variable(self._new_key(ch), kind, role, name, config, dim)
         self._chains.clear()  # chains name variables' keys
         self._edges.clear()
@@ -158,11 +163,20 @@ class Problem:
             if f.name not in used:
                 continue
             j = f.joint
+            unresolved = [n for n in j.estimate if getattr(j, n) is None]
+            if unresolved:
+                raise InputError(
+                    f"{setup.source}: frames: {f.name}: {', '.join(unresolved)} is 'estimate': "
+                    "the noise level must be estimated first (slrigid calibrate does it: "
+                    "slrigid.analysis.vce), or given as a number")
             if j.type == "rigid":
                 p.add_variable(POSE, "rigid", f.name)
             elif j.type == "casual":
                 for ci in used[f.name]:
                     p.add_variable(POSE, "casual", f.name, ci)
+            elif j.noisy_pose:
+                for ci in used[f.name]:
+                    p.add_variable(POSE, "measured", f.name, ci)
             elif j.is_scalar_joint:
                 if j.value == "unknown" or j.sigma is not None:
                     for ci in used[f.name]:
@@ -198,6 +212,8 @@ class Problem:
     def _edge_term(self, frame: str, ci: int, inverse: bool) -> Term:
         j = self.setup.frame(frame).joint
         cfg = self.obs.configurations[ci]
+        if j.noisy_pose:
+            return Term("pose", inverse=inverse, key=self.key("measured", frame, ci))
         if j.type in ("fixed", "measured"):
             T = j.pose if j.type == "fixed" else cfg.measured[frame]
             T = np.eye(4) if T is None else np.asarray(T, dtype=float)

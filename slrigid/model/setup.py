@@ -44,6 +44,13 @@ class Joint:
         ``"known"`` (gain 1) or ``"unknown"`` (one estimated gain for the joint).
     sigma : float or None
         Encoder noise of a measured value (radians or length unit). ``None``: exact.
+    sigma_rotation, sigma_translation : float or None
+        ``measured`` only: the 1-sigma of each component of the measured pose's rotation
+        (radians) and translation (length unit). ``None``: exact.
+    estimate : tuple of str
+        Noise levels to estimate from the data (``"sigma"``, ``"sigma_rotation"``,
+        ``"sigma_translation"``): their fields are ``None`` until an estimator
+        (``analysis.vce``) sets them.
     """
 
     type: str
@@ -53,6 +60,16 @@ class Joint:
     offset: float = 0.0
     scale: str = "known"
     sigma: float | None = None
+    sigma_rotation: float | None = None
+    sigma_translation: float | None = None
+    estimate: tuple[str, ...] = ()
+
+    @property
+    def noisy_pose(self) -> bool:
+        """A ``measured`` pose with noise: a pose variable per configuration with a prior."""
+        return self.type == "measured" and (
+            self.sigma_rotation is not None or self.sigma_translation is not None
+            or bool(self.estimate))
 
     @property
     def is_pose_variable(self) -> bool:

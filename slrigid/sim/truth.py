@@ -26,6 +26,11 @@ def values_from_truth(problem: Problem, truth: dict) -> dict:
             cam = problem.setup.groups()[v.name][0]
             intr = truth["intrinsics"].get(v.name) or truth["intrinsics"][cam.name]
             out[v.key] = np.array([float(intr.get(n, 0.0)) for n in cam.param_names])
+        elif v.role == "measured":  # the exact pose if the truth has it, else the measured one
+            poses = truth["frames"].get(v.name, {}).get("poses")
+            cid = cfgs[v.config_index].id
+            out[v.key] = (_pose(poses[cid]) if poses is not None
+                          else np.asarray(cfgs[v.config_index].measured[v.name], float))
         elif v.role == "value":
             assert v.config is not None  # a per-configuration variable
             fr = truth["frames"].get(v.name, {})

@@ -67,6 +67,8 @@ class CalibrationResult:
         cfg = p.obs.configurations[config]
         if j.type == "fixed":
             return np.eye(4) if j.pose is None else np.asarray(j.pose)
+        if j.noisy_pose:
+            return self.values[p.key("measured", frame, config)]
         if j.type == "measured":
             return np.asarray(cfg.measured[frame])
         qv, sv = p.var("value", frame, config), p.var("scale", frame)
@@ -94,11 +96,12 @@ class CalibrationResult:
                 continue
             if j.type == "rigid":
                 entry["pose"] = pose_dict(self.values[p.key("rigid", f.name)])
-            elif j.type == "casual":
+            elif j.type == "casual" or j.noisy_pose:
+                role = "casual" if j.type == "casual" else "measured"
                 entry["poses"] = {
                     cfgs[v.config_index].id: pose_dict(self.values[v.key])
                     for v in p.variables
-                    if v.role == "casual" and v.name == f.name
+                    if v.role == role and v.name == f.name
                 }
             elif j.is_scalar_joint:
                 unit = "deg" if j.type == "revolute" else "length"
