@@ -50,10 +50,14 @@ def load_observations(path, setup=None):
 def calibrate(setup, observations, variant=None, **options):
     """Solve a rig (``slrigid.driver.calibrate``); returns a
     :class:`slrigid.analysis.uncertainty.Calibration`: the result with ``uncertainty()`` and
-    a ``to_dict()`` that is calibration.json."""
+    a ``to_dict()`` that is calibration.json. With noisy measured poses or an ``estimate``
+    noise level, the noise levels are estimated with it (``slrigid.analysis.vce``)."""
     from .analysis.uncertainty import Calibration
+    from .analysis.vce import fit_noise, needs_noise_fit
     from .driver import calibrate as _f
 
+    if needs_noise_fit(setup.with_variant(variant)):  # noisy measured poses, 'estimate'
+        return Calibration.of(fit_noise(setup, observations, variant, **options).result)
     return Calibration.of(_f(setup, observations, variant=variant, **options))
 
 

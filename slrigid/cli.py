@@ -32,6 +32,7 @@ def prepare_outdir(outdir: str, files: list[str], force: bool) -> Path:
 def cmd_calibrate(args) -> int:
     from .analysis.report import check_sigma, input_record
     from .analysis.uncertainty import calibration_dict
+    from .analysis.vce import fit_noise, needs_noise_fit
     from .driver import calibrate
     from .io.readers import load_observations, load_setup
 
@@ -43,7 +44,11 @@ def cmd_calibrate(args) -> int:
 
     opts = SolveOptions(loss=args.loss, reject=args.reject,
                         max_iterations=args.max_iterations, init=args.init)
-    result = calibrate(setup, obs, variant=args.variant, options=opts)
+    if needs_noise_fit(setup.with_variant(args.variant)):  # noisy measured poses, 'estimate'
+        fit = fit_noise(setup, obs, args.variant, options=opts, sigma_px=args.sigma)
+        result = fit.result
+    else:
+        result = calibrate(setup, obs, variant=args.variant, options=opts)
     cal = calibration_dict(result, sigma=args.sigma)
     cal["inputs"] = input_record(args)  # what `slrigid report` re-solves
     write_json_atomic(out / "calibration.json", cal)

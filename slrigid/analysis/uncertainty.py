@@ -859,6 +859,8 @@ class Uncertainty:
 def uncertainty_of(result: CalibrationResult, sigma: float | None = None) -> Uncertainty:
     """The :class:`Uncertainty` of a calibration result (``sigma`` [px] per coordinate, or
     estimated from the residuals when None), computed once per sigma and kept with it."""
+    if sigma is None and "noise" in result.cache:  # the levels of analysis.vce's fit
+        sigma = result.cache["noise"].sigma_px
     cache = result.cache.setdefault("uncertainty", {})
     if sigma not in cache:
         cache[sigma] = Uncertainty(result, sigma)
@@ -879,7 +881,10 @@ def uncertainty_block(result: CalibrationResult, sigma: float | None = None) -> 
 def calibration_dict(result: CalibrationResult, sigma: float | None = None) -> dict:
     """The content of calibration.json: the result's own dict and its uncertainty block
     (``sigma`` [px]: the given corner noise, else estimated)."""
-    return {**CalibrationResult.to_dict(result), "uncertainty": uncertainty_block(result, sigma)}
+    out = {**CalibrationResult.to_dict(result), "uncertainty": uncertainty_block(result, sigma)}
+    if "noise" in result.cache:  # noise levels of analysis.vce: the `noise` block
+        out["noise"] = result.cache["noise"].to_dict()
+    return out
 
 
 class Calibration(CalibrationResult):

@@ -1,0 +1,111 @@
+"""Variance-component estimation of the noise levels (analysis/vce.py, issue 17)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import yaml
+
+from slrigid.analysis.vce import fit_noise, needs_noise_fit
+from slrigid.io.readers import load_observations, load_setup
+from slrigid.sim.handeye import make_handeye
+
+SR, ST, PX = 0.05, 0.3, 0.3
+
+
+def _load(tmp_path, rig: dict, variant_joint=None):
+    setup = json.loads(json.dumps(rig["setup"]))
+    if variant_joint is not None:
+        setup["frames"][1]["joint"] = variant_joint
+    (tmp_path / "setup.yaml").write_text(yaml.safe_dump(setup))
+    (tmp_path / "observations.json").write_text(json.dumps(rig["observations"]))
+    s = load_setup(str(tmp_path / "setup.yaml"))
+    return s, load_observations(str(tmp_path / "observations.json"), s)
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    rig = make_handeye("handeye_static", seed=11, noise_px=PX, robot_noise_deg=SR,
+                       robot_noise=ST, n_poses=30)
+    s, o = _load(tmp_path_factory.mktemp("vce"), rig)
+    return fit_noise(s, o, "estimate"), s, o
+
+
+def test_estimates_near_the_truth_with_intervals(fitted):
+    fit, _, _ = fitted
+    assert fit.converged
+    c, rot, tr = fit.groups
+    assert c.sigma == pytest.approx(PX, rel=0.05)
+    lo, hi = rot.interval_95()
+    assert lo < math.radians(SR) < hi and 0.5 < rot.sigma / math.radians(SR) < 1.5
+    lo, hi = tr.interval_95()
+    assert lo < ST < hi and 0.5 < tr.sigma / ST < 1.5
+    d = fit.to_dict()
+    e = d["frames"]["wrist"]["sigma_rotation_deg"]
+    assert e["source"] == "estimated" and e["dof"] == pytest.approx(rot.redundancy)
+    assert e["interval_95"][0] < e["value"] < e["interval_95"][1]
+    assert e["value"] == pytest.approx(math.degrees(rot.sigma))
+    assert d["cameras"]["camera"]["sigma_px"]["source"] == "estimated"
+
+
+def test_redundancies_add_up_to_the_degrees_of_freedom(fitted):
+    """sum_g r_g = n - u: every residual row's share of the degrees of freedom."""
+    fit, _, _ = fitted
+    u = fit.uncertainty
+    assert sum(g.redundancy for g in fit.groups) == pytest.approx(u.dof, rel=1e-8)
+    assert all(0 < g.redundancy < g.n for g in fit.groups)
+
+
+def test_redundancy_traces_match_a_dense_inverse(fitted):
+    fit, _, _ = fitted
+    u = fit.uncertainty
+    H = u._hessian().toarray()
+    C = np.linalg.inv(H)
+    J = u.J.toarray()
+    nr = u.n_res
+    tr_c = np.einsum("ij,jk,ik->", J[:nr], C, J[:nr]) / u.sigma**2
+    assert fit.groups[0].redundancy == pytest.approx(nr - tr_c, rel=1e-9)
+    rows = np.arange(nr, J.shape[0]).reshape(-1, 6)
+    rot = sum(np.einsum("ij,jk,ik->", J[r[:3]], C, J[r[:3]]) for r in rows)
+    assert fit.groups[1].redundancy == pytest.approx(3 * len(rows) - rot, rel=1e-9)
+
+
+def test_given_levels_are_kept_and_the_corners_estimated(tmp_path):
+    rig = make_handeye("handeye_wrist", seed=3, noise_px=PX, n_poses=10)
+    s, o = _load(tmp_path, rig)
+    assert not needs_noise_fit(s) and needs_noise_fit(s.with_variant("given"))
+    fit = fit_noise(s, o, "given")
+    _, rot, tr = fit.groups
+    assert not rot.estimated and rot.sigma == pytest.approx(math.radians(SR))
+    assert tr.sigma == ST and fit.groups[0].estimated
+    d = fit.to_dict()["frames"]["wrist"]
+    assert d["sigma_translation"] == {"value": ST, "source": "given"}
+    # the uncertainty block uses the fitted corner noise
+    cal = fit.result.cache["uncertainty"][fit.sigma_px].to_dict()
+    assert cal["noise_sigma_px"] == fit.sigma_px and cal["noise_sigma_source"] == "estimated"
+
+
+def test_cli_writes_the_noise_block_and_refuses_no_redundancy(tmp_path, capsys):
+    from slrigid.cli import main
+
+    rig = make_handeye("handeye_static", seed=4, noise_px=PX, n_poses=8)
+    d = tmp_path / "rig"
+    d.mkdir()
+    (d / "setup.yaml").write_text(yaml.safe_dump(rig["setup"]))
+    (d / "observations.json").write_text(json.dumps(rig["observations"]))
+    s, o = str(d / "setup.yaml"), str(d / "observations.json")
+    assert main(["calibrate", s, o, "-o", str(tmp_path / "e"), "--variant", "estimate"]) == 0
+    cal = json.loads((tmp_path / "e" / "calibration.json").read_text())
+    assert set(cal["noise"]["frames"]["wrist"]) == {"sigma_rotation_deg", "sigma_translation"}
+    assert cal["uncertainty"]["noise_sigma_px"] == cal["noise"]["cameras"]["camera"]["sigma_px"]["value"]
+    assert main(["calibrate", s, o, "-o", str(tmp_path / "b")]) == 0  # no noise keys: no block
+    assert "noise" not in json.loads((tmp_path / "b" / "calibration.json").read_text())
+    one = {**rig["observations"], "configurations": rig["observations"]["configurations"][:1]}
+    (d / "observations.json").write_text(json.dumps(one))
+    capsys.readouterr()
+    assert main(["calibrate", s, o, "-o", str(tmp_path / "x"), "--variant", "estimate"]) == 2
+    err = capsys.readouterr().err
+    assert s in err and "frames[1].joint.sigma_rotation_deg" in err and "redundancy" in err
