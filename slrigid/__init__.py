@@ -61,6 +61,15 @@ def calibrate(setup, observations, variant=None, **options):
     return Calibration.of(_f(setup, observations, variant=variant, **options))
 
 
+def consistency(setup, observations, variant=None, **options):
+    """Calibrate two disjoint halves of the configurations and compare what they share
+    (``slrigid.analysis.consistency``): per quantity z, overall mean z^2, the chi^2 test and
+    a verdict; ``split="even-odd" | "random"``, ``seed``, ``options`` (SolveOptions)."""
+    from .analysis.consistency import consistency as _f
+
+    return _f(setup, observations, variant, **options)
+
+
 def calibration_dict(result, sigma=None):
     """The content of calibration.json for a result of :func:`calibrate`, uncertainty block
     included (``sigma`` [px]: the corner noise, estimated from the residuals when None)."""
@@ -77,6 +86,7 @@ __all__ = [
     "UndeterminedError",
     "calibrate",
     "calibration_dict",
+    "consistency",
     "load_observations",
     "load_setup",
 ]

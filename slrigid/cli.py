@@ -127,6 +127,22 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_consistency(args) -> int:
+    from .analysis.consistency import consistency
+    from .io.readers import load_observations, load_setup
+    from .solve.options import SolveOptions
+
+    out = prepare_outdir(args.output, ["consistency.json"], args.force)
+    setup = load_setup(args.setup)
+    obs = load_observations(args.observations, setup)
+    result = consistency(setup, obs, args.variant, split=args.split, seed=args.seed,
+                         options=SolveOptions(max_iterations=args.max_iterations))
+    write_json_atomic(out / "consistency.json", result.to_dict())
+    print(result.summary())
+    print(f"  wrote {out / 'consistency.json'}")
+    return 0
+
+
 def cmd_report(args) -> int:
     from .analysis.report import run_report
 
@@ -184,6 +200,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--robot-noise", type=float, default=None,
                    help="hand-eye rigs: robot translation noise per component [mm] (default 0.3)")
     s.set_defaults(func=cmd_synth)
+
+    y = sub.add_parser("consistency", help="calibrate two disjoint halves of the configurations "
+                       "and test the error bars; write OUTDIR/consistency.json")
+    y.add_argument("setup", help="setup.yaml (format slrigid-setup/1)")
+    y.add_argument("observations", help="observations.json (format slrigid-observations/1)")
+    y.add_argument("-o", "--output", required=True, help="output folder")
+    y.add_argument("--split", choices=("even-odd", "random"), default="even-odd",
+                   help="even and odd configurations (default), or a seeded random half")
+    y.add_argument("--seed", type=int, default=0, help="seed of --split random (default 0)")
+    y.add_argument("--variant", default=None, help="a rigidity variant named in the setup")
+    y.add_argument("--max-iterations", type=_positive_int, default=100,
+                   help="LM iteration cap of each solve (default 100)")
+    y.add_argument("--force", action="store_true", help="overwrite an existing consistency.json")
+    y.set_defaults(func=cmd_consistency)
 
     r = sub.add_parser("report", help="uncertainty report of OUTDIR (written by calibrate): "
                        "report.md, report.json and plots per camera")

@@ -44,6 +44,7 @@ class CheckReport:
     init_notes: list[str] = field(default_factory=list)
     init_error: str | None = None
     skipped: str | None = None
+    gauge_dof: int = 0
 
     @property
     def ok(self) -> bool:
@@ -105,6 +106,7 @@ def check(setup: Setup, observations: Observations, variant: str | None = None, 
     L = scene_size(problem, vals0)
     gauge = analyse_gauge(problem, vals0, L)
     rep.gauge = gauge.lines()
+    rep.gauge_dof = gauge.dof
     graph, _ = build_graph(problem, vals0, gauge)
     vals = to_gtsam_values(problem, vals0)
     N = null_space(problem, graph, vals, L)

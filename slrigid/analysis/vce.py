@@ -171,6 +171,14 @@ def _with_sigmas(s: Setup, groups: list[NoiseGroup], unit: float) -> Setup:
     return dataclasses.replace(s, frames=frames)
 
 
+def with_start_levels(setup: Setup, observations: Observations,
+                      variant: str | None = None) -> Setup:
+    """The setup (variant applied) with every ``estimate`` level at its start value: for
+    what does not depend on the levels (the determinacy check)."""
+    s = setup.with_variant(variant)
+    return _with_sigmas(s, [g for g in _groups(s, observations, 1.0) if g.estimated], 1.0)
+
+
 def _where(s: Setup, g: NoiseGroup) -> str:
     i = s.frame_names.index(g.frame)
     return f"{s.source}: frames[{i}].joint.{g.file_key if g.field != 'sigma' else 'sigma'}"
@@ -312,4 +320,4 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
     return fit
 
 
-__all__ = ["NoiseFit", "NoiseGroup", "fit_noise", "needs_noise_fit"]
+__all__ = ["NoiseFit", "NoiseGroup", "fit_noise", "needs_noise_fit", "with_start_levels"]
