@@ -212,3 +212,94 @@ def test_prior_rows_in_the_uncertainty_match_the_graph(tmp_path):
     # the robot noise widens the hand-eye's error bars
     ue = Uncertainty(exact, sigma=0.3)
     assert np.all(np.diag(C_marg) > np.diag(ue.cov([exact.problem.key("rigid", "camera")])))
+
+
+# ----------------------------------------------------------------- Monte Carlo (issue 17)
+def _truth_blocks(rig: dict, u) -> dict:
+    """name -> (error vector [rotation in parent, translation] or intrinsics, covariance)."""
+    p = u.problem
+    out = {}
+    for v in p.variables:
+        if v.role == "rigid":
+            T = _pose(rig["truth"]["frames"][v.name]["pose"])
+            X = u.values[v.key]
+            d = np.concatenate([so3_log(X[:3, :3] @ T[:3, :3].T), X[:3, 3] - T[:3, 3]])
+            out[f"frame {v.name}"] = (d, u.variable_pose(v).cov)
+        elif v.role == "intrinsics":
+            cam = p.setup.groups()[v.name][0]
+            free = [i for i, n in enumerate(cam.param_names) if n not in cam.fix]
+            true = np.array([rig["truth"]["intrinsics"]["camera"][n] for n in cam.param_names])
+            C = u.cov([v.key])[np.ix_(free, free)]
+            out["intrinsics"] = ((np.asarray(u.values[v.key]) - true)[free], C)
+    return out
+
+
+def monte_carlo(name: str, draws: int, *, first_seed: int = 1000, px: float = 0.3,
+                rot_deg: float = 0.05, trans: float = 0.3, n_poses: int = 16) -> dict:
+    """Coverage of the error bars with the robot noise estimated and ignored, over ``draws``
+    synthetic rigs: per block the NEES (chi^2(dim) under honest error bars), per scalar the
+    95 % coverage, and how often the true robot sigmas lie in their 95 % intervals."""
+    import tempfile
+    from pathlib import Path
+
+    from slrigid.analysis.uncertainty import uncertainty_of
+    from slrigid.analysis.vce import fit_noise
+
+    stats: dict = {"estimated": {}, "ignored": {}, "robot_in_interval": [0, 0], "draws": draws}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(draws):
+            rig = make_handeye(name, seed=first_seed + k, noise_px=px, robot_noise_deg=rot_deg,
+                               robot_noise=trans, n_poses=n_poses)
+            s, o = _write(Path(tmp), rig)
+            setup = load_setup(s)
+            obs = load_observations(o, setup)
+            fit = fit_noise(setup, obs, "estimate")
+            _, gr, gt = fit.groups
+            for g, true in ((gr, math.radians(rot_deg)), (gt, trans)):
+                lo, hi = g.interval_95()
+                stats["robot_in_interval"][0] += int(lo <= true <= hi)
+                stats["robot_in_interval"][1] += 1
+            for mode, u in (("estimated", fit.uncertainty),
+                            ("ignored", uncertainty_of(calibrate(setup, obs)))):
+                for block, (d, C) in _truth_blocks(rig, u).items():
+                    e = stats[mode].setdefault(block, {"nees": [], "inside": [], "n": 0})
+                    e["nees"].append(float(d @ np.linalg.solve(C, d)))
+                    e["inside"].append((np.abs(d) <= 1.96 * np.sqrt(np.diag(C))).tolist())
+    from scipy.stats import chi2
+
+    out: dict = {"rig": name, "draws": draws,
+                 "robot_sigma_in_95_interval": stats["robot_in_interval"][0]
+                 / stats["robot_in_interval"][1]}
+    for mode in ("estimated", "ignored"):
+        for block, e in stats[mode].items():
+            dim = len(e["inside"][0])
+            nees = np.mean(e["nees"])
+            lo, hi = chi2.ppf([0.025, 0.975], dim * draws) / draws  # band of the mean NEES
+            cover = np.mean(e["inside"], axis=0)
+            out[f"{mode} {block}"] = {"mean_nees": float(nees), "nees_band": [float(lo), float(hi)],
+                                      "dim": dim, "coverage_95_min": float(cover.min()),
+                                      "coverage_95_max": float(cover.max())}
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", HANDEYE_RIGS)
+def test_monte_carlo_coverage_estimated_vs_ignored(name):
+    """40 draws (the issue asks 200: `python tests/test_handeye.py mc NAME 200`): with the
+    robot noise estimated the mean NEES of every block lies in its chi^2 band; ignored, the
+    hand-eye blocks are far outside it (under-coverage)."""
+    r = monte_carlo(name, 40)
+    for block in ("frame camera", "frame board", "intrinsics"):
+        e = r[f"estimated {block}"]
+        assert e["nees_band"][0] <= e["mean_nees"] <= e["nees_band"][1], (block, e)
+        assert e["coverage_95_min"] >= 0.85
+    assert any(r[f"ignored frame {f}"]["mean_nees"] > 3 * r[f"ignored frame {f}"]["nees_band"][1]
+               for f in ("camera", "board"))
+    assert 0.85 <= r["robot_sigma_in_95_interval"] <= 1.0
+
+
+if __name__ == "__main__":  # python tests/test_handeye.py mc handeye_static 200
+    import sys
+
+    if sys.argv[1:2] == ["mc"]:
+        print(json.dumps(monte_carlo(sys.argv[2], int(sys.argv[3])), indent=1))
