@@ -181,7 +181,10 @@ def with_start_levels(setup: Setup, observations: Observations,
 
 def _where(s: Setup, g: NoiseGroup) -> str:
     i = s.frame_names.index(g.frame)
-    return f"{s.source}: frames[{i}].joint.{g.file_key if g.field != 'sigma' else 'sigma'}"
+    key = g.file_key
+    if g.field == "sigma" and s.frames[i].joint.type == "revolute":
+        key = "sigma_deg"
+    return f"{s.source}: frames[{i}].joint.{key}"
 
 
 def _residuals_and_traces(u: Uncertainty, groups: list[NoiseGroup]) -> None:
@@ -294,7 +297,7 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
             break
     assert res is not None and u is not None
     for g in groups:
-        if g.estimated and not g.redundancy >= MIN_REDUNDANCY:
+        if converged and g.estimated and not g.redundancy >= MIN_REDUNDANCY:
             raise InputError(
                 f"{_where(s, g) if g.frame else observations.source + ': corners'}: "
                 f"'estimate': the data leave this group no redundancy (r = "
@@ -313,6 +316,12 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
     res.notes.append(f"noise levels: {est or 'none'} estimated by Förstner's variance-component "
                      f"iteration ({n_solves} solves, warm-started; converged: {converged}); the "
                      "uncertainty block uses them")
+    if not converged:
+        res.warnings.append(
+            f"noise levels: the variance-component iteration did not converge in {n_solves} "
+            "solves (a level heading for 0: " + ", ".join(
+                f"{g.frame or 'corners'} {g.file_key} r = {g.redundancy:.3g}"
+                for g in groups if g.estimated) + "); the levels reached are used")
     u.sigma_given = not groups[0].estimated
     res.cache.setdefault("uncertainty", {})[groups[0].sigma] = u
     fit = NoiseFit(res, u, groups, n_solves, converged, history)
