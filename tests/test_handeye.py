@@ -164,6 +164,83 @@ def test_sigma_on_an_unmeasured_joint_value_exits_2(tmp_path, capsys):
     assert "sigma_deg" in err and "angle: measured" in err and s in err
 
 
+# ------------------------------------------------ bad input exits 2 (issue 17, acceptance 5)
+def _pan(joint: dict) -> dict:
+    """An extra frame under the camera with ``joint`` (nothing attached to it)."""
+    return {"name": "pan", "parent": "camera", "joint": joint}
+
+
+@pytest.mark.parametrize("extra, key, words", [
+    # a zero or negative sigma on an encoder
+    (_pan({"type": "revolute", "axis": [0, 0, 1], "angle": "measured", "sigma_deg": 0}),
+     "frames[3].joint.sigma_deg", "positive"),
+    (_pan({"type": "prismatic", "axis": [0, 0, 1], "position": "measured", "sigma": -0.5}),
+     "frames[3].joint.sigma", "positive"),
+    # a sigma key on a joint type without a measurement
+    (_pan({"type": "fixed", "sigma_rotation_deg": 0.05, "sigma_translation": 0.3}),
+     "frames[3].joint.sigma_rotation_deg", "measured"),
+    (_pan({"type": "rigid", "sigma_translation": 0.3}), "frames[3].joint.sigma_translation",
+     "measured"),
+    (_pan({"type": "casual", "sigma": "estimate"}), "frames[3].joint.sigma", "measured"),
+])
+def test_bad_encoder_and_joint_noise_keys_exit_2(tmp_path, capsys, extra, key, words):
+    from slrigid.cli import main
+
+    r = make_handeye("handeye_static", seed=0, n_poses=6)
+    s, o = _write(tmp_path, r, frames=[*json.loads(json.dumps(r["setup"]["frames"])), extra])
+    with pytest.raises(ConfigError) as e:
+        load_setup(s)
+    assert e.value.file == s and e.value.key == key
+    for cmd in (["calibrate", s, o, "-o", str(tmp_path / "out")], ["check", s, o],
+                ["consistency", s, o, "-o", str(tmp_path / "c")]):
+        assert main(cmd) == 2
+        err = capsys.readouterr().err
+        assert f"{s}: {key}" in err and words in err, (cmd, err)
+
+
+def test_sigma_zero_in_a_variant_names_the_variant_key(tmp_path, capsys):
+    from slrigid.cli import main
+
+    r = make_handeye("handeye_static", seed=0, n_poses=6)
+    r = json.loads(json.dumps(r))
+    r["setup"]["variants"]["given"]["wrist"]["sigma_translation"] = 0
+    s, o = _write(tmp_path, r)
+    assert main(["calibrate", s, o, "-o", str(tmp_path / "out"), "--variant", "given"]) == 2
+    err = capsys.readouterr().err
+    assert f"{s}: variants.given.wrist.sigma_translation" in err and "positive" in err
+
+
+@pytest.mark.parametrize("variant, key", [
+    (None, "frames[1].joint.sigma_rotation_deg"),
+    ("estimate", "variants.estimate.wrist.sigma_rotation_deg"),
+])
+def test_estimate_without_redundancy_exits_2(tmp_path, capsys, variant, key):
+    """'estimate' on a measured pose seen in one configuration only: no redundancy."""
+    from slrigid.analysis.vce import fit_noise
+    from slrigid.cli import main
+
+    r = json.loads(json.dumps(make_handeye("handeye_static", seed=0, n_poses=6)))
+    r["observations"]["configurations"] = r["observations"]["configurations"][:1]
+    wrist = ({"type": "measured", "sigma_rotation_deg": "estimate", "sigma_translation": "estimate"}
+             if variant is None else None)
+    s, o = _write(tmp_path, r, wrist)
+    setup = load_setup(s)
+    with pytest.raises(InputError, match="at least 2 configurations") as e:
+        fit_noise(setup, load_observations(o, setup), variant)
+    assert f"{s}: {key}" in str(e.value)
+    assert main(["calibrate", s, o, "-o", str(tmp_path / "out"),
+                 *(["--variant", variant] if variant else [])]) == 2
+    err = capsys.readouterr().err
+    assert f"{s}: {key}" in err and "redundancy" in err and "give a number" in err
+    # with numbers instead, the same file is accepted as far as the noise goes (the single
+    # configuration then leaves the hand-eye undetermined, said by the rank check, not here)
+    r["setup"]["variants"]["given"]["wrist"] = {"type": "measured", "sigma_rotation_deg": 0.05,
+                                                "sigma_translation": 0.3}
+    s, o = _write(tmp_path, r)
+    assert main(["calibrate", s, o, "-o", str(tmp_path / "out2"), "--variant", "given"]) == 2
+    assert "redundancy" not in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("name", HANDEYE_RIGS)
 def test_noisy_measured_pose_is_a_variable_with_a_prior(tmp_path, name):
     """Noise-free images and robot poses: the solve lands on the truth, and every measured
@@ -245,7 +322,8 @@ def monte_carlo(name: str, draws: int, *, first_seed: int = 1000, px: float = 0.
     from slrigid.analysis.uncertainty import uncertainty_of
     from slrigid.analysis.vce import fit_noise
 
-    stats: dict = {"estimated": {}, "ignored": {}, "robot_in_interval": [0, 0], "draws": draws}
+    stats: dict = {"estimated": {}, "ignored": {}, "draws": draws,
+                   "robot_in_interval": {"sigma_rotation_deg": [], "sigma_translation": []}}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(draws):
             rig = make_handeye(name, seed=first_seed + k, noise_px=px, robot_noise_deg=rot_deg,
@@ -257,8 +335,7 @@ def monte_carlo(name: str, draws: int, *, first_seed: int = 1000, px: float = 0.
             _, gr, gt = fit.groups
             for g, true in ((gr, math.radians(rot_deg)), (gt, trans)):
                 lo, hi = g.interval_95()
-                stats["robot_in_interval"][0] += int(lo <= true <= hi)
-                stats["robot_in_interval"][1] += 1
+                stats["robot_in_interval"][g.file_key].append(lo <= true <= hi)
             for mode, u in (("estimated", fit.uncertainty),
                             ("ignored", uncertainty_of(calibrate(setup, obs)))):
                 for block, (d, C) in _truth_blocks(rig, u).items():
@@ -268,8 +345,8 @@ def monte_carlo(name: str, draws: int, *, first_seed: int = 1000, px: float = 0.
     from scipy.stats import chi2
 
     out: dict = {"rig": name, "draws": draws,
-                 "robot_sigma_in_95_interval": stats["robot_in_interval"][0]
-                 / stats["robot_in_interval"][1]}
+                 "robot_sigma_in_95_interval": {k: float(np.mean(v)) for k, v
+                                                in stats["robot_in_interval"].items()}}
     for mode in ("estimated", "ignored"):
         for block, e in stats[mode].items():
             dim = len(e["inside"][0])
@@ -278,7 +355,8 @@ def monte_carlo(name: str, draws: int, *, first_seed: int = 1000, px: float = 0.
             cover = np.mean(e["inside"], axis=0)
             out[f"{mode} {block}"] = {"mean_nees": float(nees), "nees_band": [float(lo), float(hi)],
                                       "dim": dim, "coverage_95_min": float(cover.min()),
-                                      "coverage_95_max": float(cover.max())}
+                                      "coverage_95_max": float(cover.max()),
+                                      "coverage_95": [float(c) for c in cover]}
     return out
 
 
@@ -295,7 +373,7 @@ def test_monte_carlo_coverage_estimated_vs_ignored(name):
         assert e["coverage_95_min"] >= 0.85
     assert any(r[f"ignored frame {f}"]["mean_nees"] > 3 * r[f"ignored frame {f}"]["nees_band"][1]
                for f in ("camera", "board"))
-    assert 0.85 <= r["robot_sigma_in_95_interval"] <= 1.0
+    assert all(0.85 <= f <= 1.0 for f in r["robot_sigma_in_95_interval"].values())
 
 
 if __name__ == "__main__":  # python tests/test_handeye.py mc handeye_static 200

@@ -108,4 +108,4 @@ def test_cli_writes_the_noise_block_and_refuses_no_redundancy(tmp_path, capsys):
     capsys.readouterr()
     assert main(["calibrate", s, o, "-o", str(tmp_path / "x"), "--variant", "estimate"]) == 2
     err = capsys.readouterr().err
-    assert s in err and "frames[1].joint.sigma_rotation_deg" in err and "redundancy" in err
+    assert s in err and "variants.estimate.wrist.sigma_rotation_deg" in err and "redundancy" in err

@@ -179,11 +179,15 @@ def with_start_levels(setup: Setup, observations: Observations,
     return _with_sigmas(s, [g for g in _groups(s, observations, 1.0) if g.estimated], 1.0)
 
 
-def _where(s: Setup, g: NoiseGroup) -> str:
+def _where(s: Setup, g: NoiseGroup, variant: str | None = None) -> str:
+    """The file and key of a group's level: ``frames[i].joint.KEY``, or
+    ``variants.V.FRAME.KEY`` when the variant ``V`` sets that frame's joint."""
     i = s.frame_names.index(g.frame)
     key = g.file_key
     if g.field == "sigma" and s.frames[i].joint.type == "revolute":
         key = "sigma_deg"
+    if variant not in (None, "base") and g.frame in s.variants.get(variant, {}):
+        return f"{s.source}: variants.{variant}.{g.frame}.{key}"
     return f"{s.source}: frames[{i}].joint.{key}"
 
 
@@ -261,7 +265,7 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
         if g.estimated and g.frame:
             n_cfg = sum(1 for c in observations.configurations if g.frame in c.measured)
             if n_cfg < 2:
-                raise InputError(f"{_where(s, g)}: 'estimate' needs the measurement in at least "
+                raise InputError(f"{_where(s, g, variant)}: 'estimate' needs the measurement in at least "
                                  f"2 configurations to have redundancy, found {n_cfg}; give a "
                                  "number")
     values = None
@@ -299,7 +303,7 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
     for g in groups:
         if converged and g.estimated and not g.redundancy >= MIN_REDUNDANCY:
             raise InputError(
-                f"{_where(s, g) if g.frame else observations.source + ': corners'}: "
+                f"{_where(s, g, variant) if g.frame else observations.source + ': corners'}: "
                 f"'estimate': the data leave this group no redundancy (r = "
                 f"{g.redundancy:.3g} of {g.n} residuals): its noise cannot be estimated; "
                 "give a number")
