@@ -3,7 +3,9 @@
 NAME is ``caliber`` (the shared Caliber datasets), ``opencv`` (stereo rigs side by side with
 OpenCV), ``scaling`` (synthetic rigs, 2 -> 128 cameras, 12 -> 2000 configurations, a gantry
 chain; one subprocess per point), ``loocv-timing`` (``slrigid.loocv`` against one solve), or
-``all`` (the default). Each writes its own ``<!-- section:NAME -->`` of BENCHMARKS.md (the
+``handeye`` (synthetic hand-eye rigs against OpenCV's hand-eye solvers, over seeds; not in
+``all``), ``handeye-consistency`` (``slrigid consistency`` on those rigs over seeds; not in
+``all``), or ``all`` (the default). Each writes its own ``<!-- section:NAME -->`` of BENCHMARKS.md (the
 other sections are left as they are) and its plot under ``bench/img/``; ``--no-write``
 prints the Markdown instead. ``--quick`` runs a small subset (used by the tests).
 """
@@ -18,6 +20,7 @@ from pathlib import Path
 from . import common
 
 NAMES = ("caliber", "opencv", "scaling", "loocv-timing")
+EXTRA = ("handeye", "handeye-consistency")  #: run by name only
 
 
 def _header(m: dict) -> str:
@@ -46,9 +49,9 @@ def main(argv=None) -> int:
                     help="re-render sections and plots from figures saved with --json")
     a = ap.parse_args(argv)
     names = list(NAMES) if "all" in a.names else a.names
-    bad = [n for n in names if n not in NAMES]
+    bad = [n for n in names if n not in NAMES + EXTRA]
     if bad:
-        print(f"python -m bench: unknown benchmark {', '.join(bad)} (known: {', '.join(NAMES)}, "
+        print(f"python -m bench: unknown benchmark {', '.join(bad)} (known: {', '.join(NAMES + EXTRA)}, "
               "all)", file=sys.stderr)
         return 2
     if a.repeats is not None and a.repeats < 1:
@@ -64,6 +67,8 @@ def main(argv=None) -> int:
         names = [n for n in names if n in saved]
     m = saved["machine"] if saved else common.machine()
     sections = {"bench-machine": _header(m)}
+    if all(n in EXTRA for n in names):  # their sections carry their own machine line
+        del sections["bench-machine"]
     plots = not a.no_plots
     raw = {"machine": m}
     for name in names:
@@ -96,6 +101,16 @@ def main(argv=None) -> int:
             data = saved[name] if saved else b.run(a.repeats or 3, datasets=quick)
             raw[name] = data
             sections[name] = b.markdown(data)
+        elif name in EXTRA:
+            from . import handeye as b
+
+            if name == "handeye":
+                data = saved[name] if saved else b.run(a.repeats or 50, quick=a.quick)
+                sections[name] = b.markdown(data, m)
+            else:
+                data = saved[name] if saved else b.run_consistency(a.repeats or 50, quick=a.quick)
+                sections[name] = b.markdown_consistency(data, m)
+            raw[name] = data
     if a.json:
         a.json.write_text(json.dumps(raw, indent=1, default=float))
     for name, text in sections.items():

@@ -291,6 +291,28 @@ def test_prior_rows_in_the_uncertainty_match_the_graph(tmp_path):
     assert np.all(np.diag(C_marg) > np.diag(ue.cov([exact.problem.key("rigid", "camera")])))
 
 
+# ------------------------------------------------- bench/handeye.py: OpenCV's conventions
+@pytest.mark.parametrize("name", HANDEYE_RIGS)
+def test_bench_opencv_frames_recover_a_noise_free_rig(name):
+    """Without noise every OpenCV method and slrigid land on the true hand-eye and board
+    transforms: the bench's inversions and frame names are right (eye-to-hand and -in-hand)."""
+    from bench import handeye as bh
+
+    r = make_handeye(name, seed=7, noise_px=0.0, robot_noise_deg=0.0, robot_noise=0.0)
+    T0, B0 = bh.truth_poses(r)
+    got = bh.opencv_solve(r)
+    assert set(got) == {f"calibrateHandEye {m}" for m in bh.HAND_EYE} | {
+        f"calibrateRobotWorldHandEye {m}" for m in bh.ROBOT_WORLD}
+    for he, bd in [*got.values(), bh.slrigid_solve(r, noise=False)]:
+        for T, T_true in ((he, T0), (bd, B0)):
+            rot, t = bh.errors(T, T_true)
+            assert rot < 1e-3 and t < 1e-3
+    # with noise the errors are of the size of the noise, not of a wrong frame
+    noisy = bh.rig(name, 7)
+    for he, bd in bh.opencv_solve(noisy).values():
+        assert bh.errors(he, T0)[0] < 1.0 and bh.errors(bd, B0)[1] < 20.0
+
+
 # ----------------------------------------------------------------- Monte Carlo (issue 17)
 def _truth_blocks(rig: dict, u) -> dict:
     """name -> (error vector [rotation in parent, translation] or intrinsics, covariance)."""

@@ -45,7 +45,8 @@ def test_estimates_near_the_truth_with_intervals(fitted):
     assert lo < ST < hi and 0.5 < tr.sigma / ST < 1.5
     d = fit.to_dict()
     e = d["frames"]["wrist"]["sigma_rotation_deg"]
-    assert e["source"] == "estimated" and e["dof"] == pytest.approx(rot.redundancy)
+    assert e["source"] == "estimated" and e["dof"] == pytest.approx(rot.dof)
+    assert e["redundancy"] == pytest.approx(rot.redundancy) and 0 < rot.dof < rot.redundancy
     assert e["interval_95"][0] < e["value"] < e["interval_95"][1]
     assert e["value"] == pytest.approx(math.degrees(rot.sigma))
     assert d["cameras"]["camera"]["sigma_px"]["source"] == "estimated"
@@ -71,6 +72,37 @@ def test_redundancy_traces_match_a_dense_inverse(fitted):
     rows = np.arange(nr, J.shape[0]).reshape(-1, 6)
     rot = sum(np.einsum("ij,jk,ik->", J[r[:3]], C, J[r[:3]]) for r in rows)
     assert fit.groups[1].redundancy == pytest.approx(3 * len(rows) - rot, rel=1e-9)
+
+
+def test_effective_dof_is_the_helmert_matrix_of_the_residual_covariance(tmp_path):
+    """dof_g = 1 / (H^-1)_gg with H_gh = tr(R_gh R_hg), R = I - Jw C Jwᵀ formed densely
+    (all rows, whitened); one group alone (no robot noise): dof = n - u."""
+    from slrigid.analysis.vce import effective_dof
+
+    rig = make_handeye("handeye_wrist", seed=6, noise_px=PX, robot_noise_deg=SR,
+                       robot_noise=ST, n_poses=6)
+    s, o = _load(tmp_path, rig)
+    fit = fit_noise(s, o, "estimate")
+    u = fit.uncertainty
+    w = np.ones(u.J.shape[0])
+    w[:u.n_res] = 1.0 / u.sigma
+    Jw = u.J.toarray() * w[:, None]
+    R = np.eye(len(w)) - Jw @ np.linalg.inv(u._hessian().toarray()) @ Jw.T
+    rows = [g.rows for g in fit.groups]
+    H = np.array([[np.trace(R[np.ix_(a, b)] @ R[np.ix_(b, a)]) for b in rows] for a in rows])
+    dof = 1.0 / np.diag(np.linalg.inv(H))
+    np.testing.assert_allclose([g.dof for g in fit.groups], dof, rtol=1e-8)
+    np.testing.assert_allclose([g.redundancy for g in fit.groups],
+                               [np.trace(R[np.ix_(a, a)]) for a in rows], rtol=1e-8)
+    assert all(g.dof < g.redundancy for g in fit.groups)
+    # the corners alone: R is a projection, dof = redundancy = n - u
+    plain = fit_noise(s, o, None)
+    (c,) = plain.groups
+    assert c.dof == pytest.approx(c.redundancy, rel=1e-8)
+    assert c.redundancy == pytest.approx(plain.uncertainty.dof, rel=1e-8)
+    # too many unknowns for the dense matrix: the redundancy stands in
+    assert not effective_dof(u, fit.groups, max_unknowns=10)
+    assert all(g.dof == g.redundancy for g in fit.groups)
 
 
 def test_given_levels_are_kept_and_the_corners_estimated(tmp_path):

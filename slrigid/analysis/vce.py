@@ -14,8 +14,10 @@ with ``e_g`` the group's ``n_g`` residuals (pixels; the prior residual ``Log(M^-
 rotation or translation part; ``q - q_measured``), ``J_g`` their Jacobian and ``C`` the
 covariance of the estimate at the current levels; ``r_g`` is the group's *redundancy* (its
 share of the degrees of freedom: ``sum_g r_g = n - u``). Repeated to a fixed point. Each
-estimate is reported with ``dof = r_g`` and the 95 % interval of ``sigma_g`` from
-``r_g sigma_hat^2 / sigma^2 ~ chi^2(r_g)``.
+estimate is reported with its redundancy ``r_g``, its effective degrees of freedom ``dof``
+(from the Helmert matrix of the estimated groups, :func:`effective_dof`: the groups share
+their redundancy, so an estimate scatters more than ``chi^2(r_g)`` says) and the 95 %
+interval of ``sigma_g`` from ``dof sigma_hat^2 / sigma^2 ~ chi^2(dof)``.
 
 The solve only sees ratios: it runs in units of the corner noise (its reprojection factors
 have sigma 1 px, every prior ``sigma_g / sigma_px``), so the optimum is that of the absolute
@@ -46,6 +48,7 @@ from .uncertainty import Uncertainty
 MAX_ITERATIONS = 50
 TOLERANCE = 1e-4  #: relative change of every estimated sigma at the fixed point
 MIN_REDUNDANCY = 1.0  #: an estimated group with less redundancy than this is refused
+DENSE_MAX_UNKNOWNS = 1500  #: effective dof by the dense Helmert matrix up to this many unknowns
 
 _FILE_KEY = {"sigma_rotation": "sigma_rotation_deg", "sigma_translation": "sigma_translation"}
 
@@ -62,6 +65,8 @@ class NoiseGroup:
     n: int = 0
     ssr: float = 0.0
     redundancy: float = float("nan")
+    dof: float = float("nan")  #: effective dof of the estimate (Helmert matrix), else redundancy
+    rows: list[int] = dataclasses.field(default_factory=list, repr=False)  #: its rows of Uncertainty.J
 
     @property
     def file_key(self) -> str:
@@ -72,10 +77,11 @@ class NoiseGroup:
         return _FILE_KEY[self.field]
 
     def interval_95(self) -> list[float] | None:
-        """95 % interval of sigma (internal units) from chi^2 on ``redundancy`` dof."""
+        """95 % interval of sigma (internal units) from ``dof sigma_hat^2 / sigma^2 ~
+        chi^2(dof)`` (``dof``: the effective dof, or the redundancy where not computed)."""
         from scipy.stats import chi2
 
-        r = self.redundancy
+        r = self.dof if math.isfinite(self.dof) else self.redundancy
         if not self.estimated or not r > 0:
             return None
         return [self.sigma * math.sqrt(r / chi2.ppf(0.975, r)),
@@ -104,7 +110,8 @@ class NoiseFit:
             d: dict = {"value": conv(g.sigma), "source": "estimated" if g.estimated else "given"}
             if g.estimated:
                 iv = g.interval_95()
-                d["dof"] = float(g.redundancy)
+                d["dof"] = float(g.dof if math.isfinite(g.dof) else g.redundancy)
+                d["redundancy"] = float(g.redundancy)
                 d["interval_95"] = None if iv is None else [conv(x) for x in iv]
                 d["n_residuals"] = g.n
             return d
@@ -205,10 +212,11 @@ def _residuals_and_traces(u: Uncertainty, groups: list[NoiseGroup]) -> None:
         tr_c += _trace(schur, J[r0:r0 + len(e)]) / sig_c**2
         r0 += len(e)
     corners.n, corners.ssr = int(r0), float(u.e @ u.e)
+    corners.rows = list(range(r0))
     corners.redundancy = corners.n - tr_c
     # prior rows (whitened with the absolute levels): encoder values, then robot poses
     for g in groups[1:]:
-        g.n, g.ssr, g.redundancy = 0, 0.0, 0.0
+        g.n, g.ssr, g.redundancy, g.rows = 0, 0.0, 0.0, []
     for v in p.variables:
         j = p.setup.frame(v.name).joint
         cfg = p.obs.configurations[v.config_index] if v.config is not None else None
@@ -219,6 +227,7 @@ def _residuals_and_traces(u: Uncertainty, groups: list[NoiseGroup]) -> None:
             g.n += 1
             g.ssr += d * d
             g.redundancy += 1.0 - _trace(schur, J[r0:r0 + 1])
+            g.rows.append(r0)
             r0 += 1
     for v in p.variables:
         if v.role != "measured":
@@ -231,7 +240,43 @@ def _residuals_and_traces(u: Uncertainty, groups: list[NoiseGroup]) -> None:
             g.n += 3
             g.ssr += float(xi[rows] @ xi[rows])
             g.redundancy += 3.0 - _trace(schur, J[r0 + rows.start:r0 + rows.stop])
+            g.rows.extend(range(r0 + rows.start, r0 + rows.stop))
         r0 += 6
+
+
+def effective_dof(u: Uncertainty, groups: list[NoiseGroup],
+                  max_unknowns: int = DENSE_MAX_UNKNOWNS) -> bool:
+    """Set each estimated group's ``dof`` from the Helmert matrix of the estimated groups
+    (Förstner 1979; Koch 1999, section 3.6): with ``R = I - A`` the whitened residuals'
+    covariance (``A = Jw C Jwᵀ``), ``H_gh = tr(R_gh R_hg)``, i.e.
+    ``H_gg = n_g - 2 tr(C N_g) + tr((C N_g)^2)``, ``H_gh = tr(C N_g C N_h)`` with
+    ``N_g = Jw_gᵀ Jw_g``; the estimates' normalised covariance is ``2 H^-1``, so the
+    effective (Satterthwaite) dof is ``1 / (H^-1)_gg``: below the redundancy ``r_g`` when
+    the groups share their redundancy (robot poses and corners explain the same unknowns).
+    Dense in the unknowns: with more than ``max_unknowns`` free columns the redundancy is
+    kept as the dof (returns False)."""
+    est = [g for g in groups if g.estimated]
+    if not est or u.n_cols > max_unknowns:
+        for g in est:
+            g.dof = g.redundancy
+        return False
+    C = np.linalg.pinv(u._hessian().toarray(), hermitian=True)
+    J = u.J.tocsr()
+    CN = []
+    for g in est:
+        B = J[g.rows].toarray() / (u.sigma if g.field == "sigma_px" else 1.0)
+        CN.append(C @ (B.T @ B))
+    k = len(est)
+    H = np.empty((k, k))
+    for a in range(k):
+        for b in range(a, k):
+            t = float(np.sum(CN[a] * CN[b].T))  # tr(CN_a CN_b)
+            H[a, b] = H[b, a] = t
+        H[a, a] += est[a].n - 2.0 * float(np.trace(CN[a]))
+    Hi = np.linalg.inv(H)
+    for a, g in enumerate(est):
+        g.dof = float(1.0 / Hi[a, a]) if Hi[a, a] > 0 else g.redundancy
+    return True
 
 
 def _gtsam():
@@ -316,10 +361,13 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
                                   variant=variant, cache={})
         u = Uncertainty(res, sigma=groups[0].sigma)
         _residuals_and_traces(u, groups)
+    dense = effective_dof(u, groups)
     est = ", ".join(f"{g.frame or 'corners'} {g.file_key}" for g in groups if g.estimated)
     res.notes.append(f"noise levels: {est or 'none'} estimated by Förstner's variance-component "
                      f"iteration ({n_solves} solves, warm-started; converged: {converged}); the "
-                     "uncertainty block uses them")
+                     "uncertainty block uses them; dof: "
+                     + ("effective, from the Helmert matrix" if dense else
+                        "the redundancies (too many unknowns for the dense Helmert matrix)"))
     if not converged:
         res.warnings.append(
             f"noise levels: the variance-component iteration did not converge in {n_solves} "
