@@ -345,7 +345,9 @@ def monte_carlo(name: str, draws: int, *, first_seed: int = 1000, px: float = 0.
     from slrigid.analysis.vce import fit_noise
 
     stats: dict = {"estimated": {}, "ignored": {}, "draws": draws,
-                   "robot_in_interval": {"sigma_rotation_deg": [], "sigma_translation": []}}
+                   "robot_in_interval": {"sigma_rotation_deg": [], "sigma_translation": []},
+                   "robot_ratio": {"sigma_rotation_deg": [], "sigma_translation": []},
+                   "robot_dof": {"sigma_rotation_deg": [], "sigma_translation": []}}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(draws):
             rig = make_handeye(name, seed=first_seed + k, noise_px=px, robot_noise_deg=rot_deg,
@@ -358,6 +360,8 @@ def monte_carlo(name: str, draws: int, *, first_seed: int = 1000, px: float = 0.
             for g, true in ((gr, math.radians(rot_deg)), (gt, trans)):
                 lo, hi = g.interval_95()
                 stats["robot_in_interval"][g.file_key].append(lo <= true <= hi)
+                stats["robot_ratio"][g.file_key].append(g.sigma / true)
+                stats["robot_dof"][g.file_key].append(g.dof)
             for mode, u in (("estimated", fit.uncertainty),
                             ("ignored", uncertainty_of(calibrate(setup, obs)))):
                 for block, (d, C) in _truth_blocks(rig, u).items():
@@ -368,7 +372,14 @@ def monte_carlo(name: str, draws: int, *, first_seed: int = 1000, px: float = 0.
 
     out: dict = {"rig": name, "draws": draws,
                  "robot_sigma_in_95_interval": {k: float(np.mean(v)) for k, v
-                                                in stats["robot_in_interval"].items()}}
+                                                in stats["robot_in_interval"].items()},
+                 # the estimates' scatter against the chi^2(dof) the intervals assume
+                 "robot_sigma_hat_over_true": {
+                     k: {"mean": float(np.mean(v)), "var_of_square": float(np.var(np.square(v))),
+                         "chi2_var_of_square": float(np.mean(2.0 / np.asarray(
+                             stats["robot_dof"][k]))),
+                         "mean_dof": float(np.mean(stats["robot_dof"][k]))}
+                     for k, v in stats["robot_ratio"].items()}}
     for mode in ("estimated", "ignored"):
         for block, e in stats[mode].items():
             dim = len(e["inside"][0])
