@@ -47,6 +47,24 @@ def test_verdict_words_and_band():
     assert r.verdict == "error bars too large by about x3"
 
 
+def test_band_with_correlated_components_matches_a_simulation():
+    """The mean z^2 band with the correlations (eigenvalues of P) is the 2.5-97.5 %
+    quantiles of mean z^2 for z ~ N(0, P), simulated here independently; P = I: chi^2(k) / k."""
+    rng = np.random.default_rng(0)
+    k = 12
+    r = ConsistencyResult("rig", "base", "even-odd", None, ([], []), k=k,
+                          eigenvalues=np.ones(k))
+    assert r.band() == pytest.approx(r.band_independent())
+    B = np.kron(np.eye(2), np.full((6, 6), 0.6)) + 0.4 * np.eye(k)  # two blocks of 6, rho 0.6
+    r = ConsistencyResult("rig", "base", "even-odd", None, ([], []), k=k,
+                          eigenvalues=np.linalg.eigvalsh(B))
+    lo, hi = r.band()
+    z = rng.standard_normal((200000, k)) @ np.linalg.cholesky(B).T
+    q = np.quantile(np.mean(z**2, axis=1), [0.025, 0.975])
+    assert lo == pytest.approx(q[0], rel=0.03) and hi == pytest.approx(q[1], rel=0.03)
+    assert lo < r.band_independent()[0] and hi > r.band_independent()[1]
+
+
 @pytest.fixture(scope="module")
 def rig():
     return make_handeye("handeye_static", seed=21, noise_px=0.3, n_poses=16)

@@ -12,8 +12,13 @@ For a pose the difference is taken as the uncertainty reports poses (``POSE_COMP
 component's ``z = d / sqrt(sigma_A^2 + sigma_B^2)``: the halves are independent, so with
 honest error bars ``z ~ N(0, 1)``. Overall:
 
-- ``mean_z2``, the mean of the ``k`` z^2, with the 95 % band of ``chi^2(k) / k`` (the
-  band holds for independent components; correlated ones widen its spread);
+- ``mean_z2``, the mean of the ``k`` z^2, with its 95 % band under honest error bars. The
+  z of one pose are correlated, which widens the spread of their mean square: with ``P``
+  the correlation matrix of the differences, ``sum z^2`` is a sum of ``lambda_i chi^2(1)``
+  (``lambda`` the eigenvalues of ``P``; mean ``k``, variance ``2 tr(P^2)``); the band is
+  the 2.5 / 97.5 % quantiles of that sum over ``k``, from a seeded simulation (200 000
+  draws; ``chi^2(k) / k`` for independent components, also reported as
+  ``mean_z2_band_95_independent``);
 - the chi^2 test: ``d^T (C_A + C_B)^-1 d`` over all ``k`` components with their joint
   covariances, ``chi^2(k)`` under honest error bars, its two-sided p-value;
 - the verdict, from the test at 5 %: "error bars consistent", or "error bars too small by
@@ -40,6 +45,7 @@ from .vce import fit_noise, needs_noise_fit, with_start_levels
 
 SPLITS = ("even-odd", "random")
 ALPHA = 0.05  #: level of the chi^2 test
+BAND_DRAWS = 200_000  #: draws of the seeded simulation of the mean z^2 band
 
 
 @dataclass
@@ -75,6 +81,8 @@ class ConsistencyResult:
     k: int = 0
     noise: tuple[dict | None, dict | None] = (None, None)
     left_out: list[str] = field(default_factory=list)
+    #: eigenvalues of the differences' correlation matrix P (None: taken independent)
+    eigenvalues: np.ndarray | None = None
 
     @property
     def mean_z2(self) -> float:
@@ -82,6 +90,24 @@ class ConsistencyResult:
         return float(np.mean(z**2)) if len(z) else float("nan")
 
     def band(self) -> list[float]:
+        """95 % band of mean z^2 with the components' correlations (module docstring):
+        quantiles of ``sum lambda_i chi^2(1) / k`` by a seeded simulation; without the
+        eigenvalues the independent band."""
+        lam = self.eigenvalues
+        if lam is None or len(lam) == 0:
+            return self.band_independent()
+        lam = np.clip(np.asarray(lam, float), 0.0, None)
+        if np.allclose(lam, 1.0, rtol=0, atol=1e-9):
+            return self.band_independent()
+        if "_band" not in self.__dict__:
+            rng = np.random.default_rng(0)
+            draws = int(max(20000, min(BAND_DRAWS, 2e7 // len(lam))))
+            q = rng.chisquare(1.0, (draws, len(lam))) @ lam / len(lam)
+            self.__dict__["_band"] = [float(x) for x in np.quantile(q, [0.025, 0.975])]
+        return list(self.__dict__["_band"])
+
+    def band_independent(self) -> list[float]:
+        """95 % band of mean z^2 for independent components: ``chi^2(k) / k``."""
         from scipy.stats import chi2
 
         return [float(chi2.ppf(0.025, self.k) / self.k), float(chi2.ppf(0.975, self.k) / self.k)]
@@ -115,7 +141,9 @@ class ConsistencyResult:
             "quantities": {q.name: q.to_dict() for q in self.quantities},
             "left_out": self.left_out,
             "overall": {"n_components": self.k, "mean_z2": self.mean_z2,
-                        "mean_z2_band_95": self.band(), "chi2": self.chi2,
+                        "mean_z2_band_95": self.band(),
+                        "mean_z2_band_95_independent": self.band_independent(),
+                        "chi2": self.chi2,
                         "chi2_dof": self.k, "p_value": self.p_value,
                         "sigma_factor": self.factor, "verdict": self.verdict},
             "noise": {"a": self.noise[0], "b": self.noise[1]},
@@ -262,6 +290,10 @@ def consistency(setup: Setup, observations: Observations, variant: str | None = 
     dvec = np.concatenate([q.d for q in res.quantities])
     res.k = len(dvec)
     w = np.sqrt(np.maximum(np.diag(C), 1e-300))  # Jacobi scaling: rad, lengths and px
+    # correlation of the z: the components' sigma are those of `var` above (the same C)
+    sig = np.concatenate([q.sigma for q in res.quantities])
+    P = C / np.outer(sig, sig)
+    res.eigenvalues = np.linalg.eigvalsh((P + P.T) / 2)
     res.chi2 = float((dvec / w) @ np.linalg.lstsq(C / np.outer(w, w), dvec / w, rcond=1e-12)[0])
     return res
 
