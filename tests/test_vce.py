@@ -141,3 +141,22 @@ def test_cli_writes_the_noise_block_and_refuses_no_redundancy(tmp_path, capsys):
     assert main(["calibrate", s, o, "-o", str(tmp_path / "x"), "--variant", "estimate"]) == 2
     err = capsys.readouterr().err
     assert s in err and "variants.estimate.wrist.sigma_rotation_deg" in err and "redundancy" in err
+
+
+def test_a_level_heading_for_zero_stops_at_its_floor(tmp_path):
+    """The even half of handeye_wrist seed 45 (8 poses): the data explain the robot
+    translations by the corners, its level heads for 0 (a "negative variance component");
+    it stops at its floor, the fit says it did not converge, naming the group, and that level
+    gets no interval (it crashed on a zero sigma before the floor)."""
+    rig = json.loads(json.dumps(make_handeye("handeye_wrist", seed=45, noise_px=PX,
+                                             robot_noise_deg=SR, robot_noise=ST)))
+    rig["observations"]["configurations"] = rig["observations"]["configurations"][::2]
+    s, o = _load(tmp_path, rig)
+    fit = fit_noise(s, o, "estimate")
+    _, rot, tr = fit.groups
+    assert not fit.converged and tr.sigma == pytest.approx(tr.floor) and tr.floor > 0
+    assert any("floor" in w and "wrist sigma_translation" in w for w in fit.result.warnings)
+    d = fit.to_dict()["frames"]["wrist"]
+    assert d["sigma_translation"]["interval_95"] is None
+    assert d["sigma_rotation_deg"]["interval_95"] is not None and rot.sigma > rot.floor
+    assert fit.uncertainty.error is None

@@ -48,6 +48,7 @@ from .uncertainty import Uncertainty
 MAX_ITERATIONS = 50
 TOLERANCE = 1e-4  #: relative change of every estimated sigma at the fixed point
 MIN_REDUNDANCY = 1.0  #: an estimated group with less redundancy than this is refused
+FLOOR = 1e-3  #: an estimated level stops at FLOOR x its start level (a variance heading for 0)
 DENSE_MAX_UNKNOWNS = 1500  #: effective dof by the dense Helmert matrix up to this many unknowns
 
 _FILE_KEY = {"sigma_rotation": "sigma_rotation_deg", "sigma_translation": "sigma_translation"}
@@ -66,6 +67,7 @@ class NoiseGroup:
     ssr: float = 0.0
     redundancy: float = float("nan")
     dof: float = float("nan")  #: effective dof of the estimate (Helmert matrix), else redundancy
+    floor: float = 0.0  #: lowest level the iteration may reach (FLOOR x the start level)
     rows: list[int] = dataclasses.field(default_factory=list, repr=False)  #: its rows of Uncertainty.J
 
     @property
@@ -82,8 +84,8 @@ class NoiseGroup:
         from scipy.stats import chi2
 
         r = self.dof if math.isfinite(self.dof) else self.redundancy
-        if not self.estimated or not r > 0:
-            return None
+        if not self.estimated or not r >= MIN_REDUNDANCY or self.sigma <= self.floor:
+            return None  # not estimated by the data (a level at its floor): no interval
         return [self.sigma * math.sqrt(r / chi2.ppf(0.975, r)),
                 self.sigma * math.sqrt(r / chi2.ppf(0.025, r))]
 
@@ -142,7 +144,8 @@ def needs_noise_fit(setup: Setup) -> bool:
 
 
 def _groups(s: Setup, obs: Observations, sigma_px: float | None) -> list[NoiseGroup]:
-    out = [NoiseGroup("", "sigma_px", sigma_px is None, 1.0 if sigma_px is None else sigma_px)]
+    out = [NoiseGroup("", "sigma_px", sigma_px is None, 1.0 if sigma_px is None else sigma_px,
+                      floor=FLOOR * 1.0)]
     scale = _length_scale(s, obs)
     for f in s.frames:
         j = f.joint
@@ -153,7 +156,8 @@ def _groups(s: Setup, obs: Observations, sigma_px: float | None) -> list[NoiseGr
             est = name in j.estimate
             start = {"sigma_rotation": math.radians(0.01), "sigma_translation": 1e-4 * scale,
                      "sigma": math.radians(0.01) if j.type == "revolute" else 1e-4 * scale}[name]
-            out.append(NoiseGroup(f.name, name, est, start if est else float(getattr(j, name))))
+            out.append(NoiseGroup(f.name, name, est, start if est else float(getattr(j, name)),
+                                  floor=FLOOR * start))
     return out
 
 
@@ -255,10 +259,12 @@ def effective_dof(u: Uncertainty, groups: list[NoiseGroup],
     the groups share their redundancy (robot poses and corners explain the same unknowns).
     Dense in the unknowns: with more than ``max_unknowns`` free columns the redundancy is
     kept as the dof (returns False)."""
-    est = [g for g in groups if g.estimated]
-    if not est or u.n_cols > max_unknowns:
-        for g in est:
+    for g in groups:
+        if g.estimated:
             g.dof = g.redundancy
+    # a level at its floor is not estimated by the data: left out of the matrix
+    est = [g for g in groups if g.estimated and g.sigma > g.floor]
+    if not est or u.n_cols > max_unknowns:
         return False
     C = np.linalg.pinv(u._hessian().toarray(), hermitian=True)
     J = u.J.tocsr()
@@ -274,8 +280,11 @@ def effective_dof(u: Uncertainty, groups: list[NoiseGroup],
             H[a, b] = H[b, a] = t
         H[a, a] += est[a].n - 2.0 * float(np.trace(CN[a]))
     Hi = np.linalg.inv(H)
-    for a, g in enumerate(est):
-        g.dof = float(1.0 / Hi[a, a]) if Hi[a, a] > 0 else g.redundancy
+    dof = [float(1.0 / Hi[a, a]) if Hi[a, a] > 0 else float("nan") for a in range(k)]
+    if not all(0 < d <= g.redundancy * (1 + 1e-6) for d, g in zip(dof, est, strict=True)):
+        return False  # an ill-conditioned matrix: keep the redundancies
+    for d, g in zip(dof, est, strict=True):
+        g.dof = d
     return True
 
 
@@ -337,12 +346,15 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
                 continue
             # a start level far too small leaves a group little redundancy: the update
             # raises the level, and the redundancy with it (tested once converged)
-            new = math.sqrt(max(g.ssr / max(g.redundancy, 1e-9), 1e-300))
+            # a level heading for 0 (the data explain the group's residuals by the other
+            # groups: a "negative variance component") stops at its floor, and the fit
+            # then reports itself not converged, naming the group
+            new = max(math.sqrt(max(g.ssr / max(g.redundancy, 1e-9), 0.0)), g.floor)
             change = max(change, abs(new / g.sigma - 1.0))
             g.sigma = new
         history.append([g.sigma for g in groups])
         if change < tolerance:
-            converged = True
+            converged = not any(g.estimated and g.sigma <= g.floor for g in groups)
             break
     assert res is not None and u is not None
     for g in groups:
@@ -371,7 +383,8 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
     if not converged:
         res.warnings.append(
             f"noise levels: the variance-component iteration did not converge in {n_solves} "
-            "solves (a level heading for 0: " + ", ".join(
+            "solves (a level heading for 0 stops at its floor: the data leave it too little "
+            "redundancy; give a number for it; " + ", ".join(
                 f"{g.frame or 'corners'} {g.file_key} r = {g.redundancy:.3g}"
                 for g in groups if g.estimated) + "); the levels reached are used")
     u.sigma_given = not groups[0].estimated

@@ -198,14 +198,11 @@ def make_handeye(name: str, *, seed: int = 0, noise_px: float = 0.0, **options: 
     frames = [{"name": fixed, "parent": "world", "joint": "rigid"},
               {"name": "wrist", "parent": "world", "joint": "measured"},
               {"name": moving, "parent": "wrist", "joint": "rigid"}]
-    given: dict[str, Any] = {"type": "measured"}
-    if opt["robot_noise_deg"] > 0:
-        given["sigma_rotation_deg"] = float(opt["robot_noise_deg"])
-    if opt["robot_noise"] > 0:
-        given["sigma_translation"] = float(opt["robot_noise"])
     variants: dict = {"estimate": {"wrist": {"type": "measured", "sigma_rotation_deg": "estimate",
                                              "sigma_translation": "estimate"}}}
-    if len(given) > 1:
+    if opt["robot_noise_deg"] > 0 and opt["robot_noise"] > 0:  # a noisy pose needs both sigmas
+        given = {"type": "measured", "sigma_rotation_deg": float(opt["robot_noise_deg"]),
+                 "sigma_translation": float(opt["robot_noise"])}
         variants = {"given": {"wrist": given}, **variants}
     setup = {"format": "slrigid-setup/1", "name": name, "unit": "mm", "frames": frames,
              "cameras": [{"name": "camera", "frame": cam_frame, "image_size": list(_SIZE),
