@@ -101,7 +101,7 @@ def test_effective_dof_is_the_helmert_matrix_of_the_residual_covariance(tmp_path
     assert c.dof == pytest.approx(c.redundancy, rel=1e-8)
     assert c.redundancy == pytest.approx(plain.uncertainty.dof, rel=1e-8)
     # too many unknowns for the dense matrix: the redundancy stands in
-    assert not effective_dof(u, fit.groups, max_unknowns=10)
+    assert effective_dof(u, fit.groups, max_unknowns=10).startswith("the redundancies")
     assert all(g.dof == g.redundancy for g in fit.groups)
 
 

@@ -249,7 +249,7 @@ def _residuals_and_traces(u: Uncertainty, groups: list[NoiseGroup]) -> None:
 
 
 def effective_dof(u: Uncertainty, groups: list[NoiseGroup],
-                  max_unknowns: int = DENSE_MAX_UNKNOWNS) -> bool:
+                  max_unknowns: int = DENSE_MAX_UNKNOWNS) -> str:
     """Set each estimated group's ``dof`` from the Helmert matrix of the estimated groups
     (Förstner 1979; Koch 1999, section 3.6): with ``R = I - A`` the whitened residuals'
     covariance (``A = Jw C Jwᵀ``), ``H_gh = tr(R_gh R_hg)``, i.e.
@@ -258,14 +258,17 @@ def effective_dof(u: Uncertainty, groups: list[NoiseGroup],
     effective (Satterthwaite) dof is ``1 / (H^-1)_gg``: below the redundancy ``r_g`` when
     the groups share their redundancy (robot poses and corners explain the same unknowns).
     Dense in the unknowns: with more than ``max_unknowns`` free columns the redundancy is
-    kept as the dof (returns False)."""
+    kept as the dof. Returns how the dof were found, in words (for the notes)."""
     for g in groups:
         if g.estimated:
             g.dof = g.redundancy
     # a level at its floor is not estimated by the data: left out of the matrix
     est = [g for g in groups if g.estimated and g.sigma > g.floor]
-    if not est or u.n_cols > max_unknowns:
-        return False
+    if not est:
+        return "none estimated by the data"
+    if u.n_cols > max_unknowns:
+        return (f"the redundancies ({u.n_cols} unknowns: too many for the dense Helmert "
+                "matrix)")
     C = np.linalg.pinv(u._hessian().toarray(), hermitian=True)
     J = u.J.tocsr()
     CN = []
@@ -282,10 +285,10 @@ def effective_dof(u: Uncertainty, groups: list[NoiseGroup],
     Hi = np.linalg.inv(H)
     dof = [float(1.0 / Hi[a, a]) if Hi[a, a] > 0 else float("nan") for a in range(k)]
     if not all(0 < d <= g.redundancy * (1 + 1e-6) for d, g in zip(dof, est, strict=True)):
-        return False  # an ill-conditioned matrix: keep the redundancies
+        return "the redundancies (the Helmert matrix is ill-conditioned)"
     for d, g in zip(dof, est, strict=True):
         g.dof = d
-    return True
+    return "effective, from the Helmert matrix"
 
 
 def _gtsam():
@@ -373,13 +376,11 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
                                   variant=variant, cache={})
         u = Uncertainty(res, sigma=groups[0].sigma)
         _residuals_and_traces(u, groups)
-    dense = effective_dof(u, groups)
+    how = effective_dof(u, groups)
     est = ", ".join(f"{g.frame or 'corners'} {g.file_key}" for g in groups if g.estimated)
     res.notes.append(f"noise levels: {est or 'none'} estimated by Förstner's variance-component "
                      f"iteration ({n_solves} solves, warm-started; converged: {converged}); the "
-                     "uncertainty block uses them; dof: "
-                     + ("effective, from the Helmert matrix" if dense else
-                        "the redundancies (too many unknowns for the dense Helmert matrix)"))
+                     f"uncertainty block uses them; dof: {how}")
     if not converged:
         res.warnings.append(
             f"noise levels: the variance-component iteration did not converge in {n_solves} "
