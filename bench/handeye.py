@@ -254,12 +254,17 @@ def run_consistency(repeats: int = 50, quick: bool = False, first_seed: int = 0)
 
 
 def consistency_summary(data: dict) -> dict:
+    from scipy.stats import chi2
+
     out = {}
     for name, modes in data["rigs"].items():
         out[name] = {}
         for mode, rows in modes.items():
             n = len(rows)
+            k = rows[0]["k"]
+            lo, hi = chi2.ppf([0.025, 0.975], k) / k
             out[name][mode] = {
+                "in_band_independent": sum(lo <= r["mean_z2"] <= hi for r in rows) / n,
                 "in_band": sum(r["band"][0] <= r["mean_z2"] <= r["band"][1] for r in rows) / n,
                 "too_small": sum(r["verdict"].startswith("error bars too small")
                                  for r in rows) / n,
@@ -276,14 +281,21 @@ def markdown_consistency(data: dict, machine: dict | None = None) -> str:
            f"{data['first_seed']}-{data['first_seed'] + n - 1}). "
            + __doc__.split("\n\n")[3].replace("\n", " "), "",
            *(["Machine: " + machine_line(machine) + ".", ""] if machine else []),
-           "| rig | robot noise | components k | mean z^2 band (95 %) | median mean z^2 | "
-           "mean z^2 in band | verdict 'consistent' | verdict 'too small' |",
-           "|---|---|---|---|---|---|---|---|"]
+           "| rig | robot noise | components k | mean z^2 band (95 %, seed 0) | median mean z^2 | "
+           "mean z^2 in its band | in the chi^2(k)/k band | verdict 'consistent' | "
+           "verdict 'too small' |",
+           "|---|---|---|---|---|---|---|---|---|"]
     for name, modes in consistency_summary(data).items():
         for mode, s in modes.items():
             out.append(f"| {name} | {mode} | {s['k']} | {s['band'][0]:.2f}-{s['band'][1]:.2f} | "
                        f"{s['median_mean_z2']:.3g} | {100 * s['in_band']:.0f} % | "
+                       f"{100 * s['in_band_independent']:.0f} % | "
                        f"{100 * s['consistent']:.0f} % | {100 * s['too_small']:.0f} % |")
+    out += ["", "The band of mean z^2 takes the correlations of the compared components into "
+            "account (the eigenvalues of their correlation matrix, `slrigid.analysis."
+            "consistency`; it varies a little with the seed); the chi^2(k)/k column is the band "
+            "for independent components, too narrow for the correlated pose components. The "
+            "verdict is the chi^2 test with the joint covariances at 5 % (two-sided)."]
     return "\n".join(out)
 
 
