@@ -341,7 +341,7 @@ def monte_carlo(name: str, draws: int, *, first_seed: int = 1000, px: float = 0.
     from slrigid.analysis.uncertainty import uncertainty_of
     from slrigid.analysis.vce import fit_noise
 
-    stats: dict = {"estimated": {}, "ignored": {}, "draws": draws,
+    stats: dict = {"estimated": {}, "ignored": {}, "draws": draws, "no_interval": [],
                    "robot_in_interval": {"sigma_rotation_deg": [], "sigma_translation": []},
                    "robot_ratio": {"sigma_rotation_deg": [], "sigma_translation": []},
                    "robot_dof": {"sigma_rotation_deg": [], "sigma_translation": []}}
@@ -355,8 +355,11 @@ def monte_carlo(name: str, draws: int, *, first_seed: int = 1000, px: float = 0.
             fit = fit_noise(setup, obs, "estimate")
             _, gr, gt = fit.groups
             for g, true in ((gr, math.radians(rot_deg)), (gt, trans)):
-                lo, hi = g.interval_95()
-                stats["robot_in_interval"][g.file_key].append(lo <= true <= hi)
+                iv = g.interval_95()  # None: a level the data did not estimate (at its floor)
+                if iv is None:
+                    stats["no_interval"].append(f"seed {first_seed + k} {g.file_key}")
+                stats["robot_in_interval"][g.file_key].append(
+                    iv is not None and iv[0] <= true <= iv[1])
                 stats["robot_ratio"][g.file_key].append(g.sigma / true)
                 stats["robot_dof"][g.file_key].append(g.dof)
             for mode, u in (("estimated", fit.uncertainty),
@@ -367,7 +370,7 @@ def monte_carlo(name: str, draws: int, *, first_seed: int = 1000, px: float = 0.
                     e["inside"].append((np.abs(d) <= 1.96 * np.sqrt(np.diag(C))).tolist())
     from scipy.stats import chi2
 
-    out: dict = {"rig": name, "draws": draws,
+    out: dict = {"rig": name, "draws": draws, "no_interval": stats["no_interval"],
                  "robot_sigma_in_95_interval": {k: float(np.mean(v)) for k, v
                                                 in stats["robot_in_interval"].items()},
                  # the estimates' scatter against the chi^2(dof) the intervals assume
