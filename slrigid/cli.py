@@ -84,6 +84,7 @@ def prepare_outdir(outdir: str, files: list[str], force: bool, inputs=()) -> Pat
 def cmd_calibrate(args) -> int:
     from .analysis.report import check_sigma, input_record
     from .analysis.uncertainty import calibration_dict
+    from .analysis.vce import fit_noise, needs_noise_fit
     from .driver import calibrate
     from .io.readers import load_observations, load_setup
 
@@ -96,7 +97,11 @@ def cmd_calibrate(args) -> int:
 
     opts = SolveOptions(loss=args.loss, reject=args.reject,
                         max_iterations=args.max_iterations, init=args.init)
-    result = calibrate(setup, obs, variant=args.variant, options=opts)
+    if needs_noise_fit(setup.with_variant(args.variant)):  # noisy measured poses, 'estimate'
+        fit = fit_noise(setup, obs, args.variant, options=opts, sigma_px=args.sigma)
+        result = fit.result
+    else:
+        result = calibrate(setup, obs, variant=args.variant, options=opts)
     cal = calibration_dict(result, sigma=args.sigma)
     cal["inputs"] = input_record(args)  # what `slrigid report` re-solves
     write_outputs([json_output(out / "calibration.json", cal)], replace=args.force, inputs=inputs)
@@ -129,8 +134,10 @@ def cmd_check(args) -> int:
 def cmd_synth(args) -> int:
     from .sim.synth import write_rig
 
+    robot = {k: v for k, v in (("robot_noise_deg", args.robot_noise_deg),
+                               ("robot_noise", args.robot_noise)) if v is not None}
     path = write_rig(
-        args.rig, args.output, seed=args.seed, noise_px=args.noise, overwrite=args.force
+        args.rig, args.output, seed=args.seed, noise_px=args.noise, overwrite=args.force, **robot
     )
     print(f"wrote synthetic rig {args.rig!r} (seed {args.seed}, noise {args.noise} px) to {path}")
     return 0
@@ -184,6 +191,24 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_consistency(args) -> int:
+    from .analysis.consistency import consistency
+    from .io.readers import load_observations, load_setup
+    from .solve.options import SolveOptions
+
+    inputs = (args.setup, args.observations)
+    out = prepare_outdir(args.output, ["consistency.json"], args.force, inputs)
+    setup = load_setup(args.setup)
+    obs = load_observations(args.observations, setup)
+    result = consistency(setup, obs, args.variant, split=args.split, seed=args.seed,
+                         options=SolveOptions(max_iterations=args.max_iterations))
+    write_outputs([json_output(out / "consistency.json", result.to_dict())], replace=args.force,
+                  inputs=inputs)
+    print(result.summary())
+    print(f"  wrote {out / 'consistency.json'}")
+    return 0
+
+
 def cmd_report(args) -> int:
     from .analysis.report import run_report
 
@@ -232,12 +257,30 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("synth", help="write a synthetic version of one of the paper's rigs")
     s.add_argument("rig", help="stereo_pair, spherical_gantry, stereo_tablet, two_arm_gantry, "
-                   "facing_devices, adhoc_cluster or ladybug")
+                   "facing_devices, adhoc_cluster, ladybug, handeye_static or handeye_wrist")
     s.add_argument("-o", "--output", required=True, type=_folder, help="output folder")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--noise", type=_noise, default=0.1, help="corner noise sigma [px]")
     s.add_argument("--force", action="store_true", help="overwrite existing files")
+    s.add_argument("--robot-noise-deg", type=float, default=None,
+                   help="hand-eye rigs: robot rotation noise per component [deg] (default 0.05)")
+    s.add_argument("--robot-noise", type=float, default=None,
+                   help="hand-eye rigs: robot translation noise per component [mm] (default 0.3)")
     s.set_defaults(func=cmd_synth)
+
+    y = sub.add_parser("consistency", help="calibrate two disjoint halves of the configurations "
+                       "and test the error bars; write OUTDIR/consistency.json")
+    y.add_argument("setup", help="setup.yaml (format slrigid-setup/1)")
+    y.add_argument("observations", help="observations.json (format slrigid-observations/1)")
+    y.add_argument("-o", "--output", required=True, type=_folder, help="output folder")
+    y.add_argument("--split", choices=("even-odd", "random"), default="even-odd",
+                   help="even and odd configurations (default), or a seeded random half")
+    y.add_argument("--seed", type=int, default=0, help="seed of --split random (default 0)")
+    y.add_argument("--variant", default=None, help="a rigidity variant named in the setup")
+    y.add_argument("--max-iterations", type=_positive_int, default=100,
+                   help="LM iteration cap of each solve (default 100)")
+    y.add_argument("--force", action="store_true", help="overwrite an existing consistency.json")
+    y.set_defaults(func=cmd_consistency)
 
     r = sub.add_parser("report", help="uncertainty report of OUTDIR (written by calibrate): "
                        "report.md, report.json, the paper's figures and plots per camera")

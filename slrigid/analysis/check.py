@@ -43,6 +43,7 @@ class CheckReport:
     skipped: str | None = None
     degenerate: list[str] = field(default_factory=list)  # the data that explain the undetermined
     conventions: list[str] = field(default_factory=list)  # joints seen at one value only
+    gauge_dof: int = 0
 
     @property
     def ok(self) -> bool:
@@ -109,6 +110,7 @@ def check(setup: Setup, observations: Observations, variant: str | None = None, 
         return rep
     assert det.gauge is not None
     rep.gauge = det.gauge.lines()
+    rep.gauge_dof = det.gauge.dof
     rep.skipped = det.skipped
     rep.undetermined, rep.directions = list(det.undetermined), list(det.directions)
     rep.degenerate = list(det.degenerate)
