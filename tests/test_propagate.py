@@ -27,8 +27,9 @@ def _near(rng, T, deg, dist):
                       rng.normal(size=3) * dist)
 
 
-def robust_pick(groups, L, tol=0.15):
-    """The image-by-image reference of :func:`robust_picks` (one problem, loops)."""
+def robust_pick(groups, L, tol=0.15, candidates=None):
+    """The image-by-image reference of :func:`robust_picks` (one problem, loops);
+    ``candidates``: the images whose alternatives are candidates (default all)."""
     if all(len(g) == 1 for g in groups) or len(groups) == 1:
         return [0] * len(groups)
 
@@ -38,6 +39,8 @@ def robust_pick(groups, L, tol=0.15):
 
     best = None  # (-support, alternative, image) of the winning candidate
     for gi, g in enumerate(groups):
+        if candidates is not None and gi not in candidates:
+            continue
         for ai, C in enumerate(g):
             support = sum(min(dist(C, D) for D in h) < tol for hi, h in enumerate(groups) if hi != gi)
             key = (-support, ai, gi)
@@ -86,6 +89,40 @@ def test_robust_picks_equal_robust_pick_one_by_one():
     assert got == want
     # not a vacuous comparison: some problems pick a second alternative
     assert any(k == 1 for choice in want for k in choice)
+
+
+def test_robust_picks_of_many_images_vote_among_evenly_spaced_candidates():
+    """Above MAX_CANDIDATES the candidates are the alternatives of evenly spaced images (a
+    vote linear in the images): the same picks as the reference restricted to them, and
+    the consensus still found (70 % of 600 images agree, each with a wrong alternative)."""
+    from slrigid.init.pose_solvers import MAX_CANDIDATES, candidate_images
+
+    rng = np.random.default_rng(5)
+    T = _rand_pose(rng)
+    groups = []
+    for _ in range(600):
+        good = _near(rng, T, rng.uniform(0, 3), 0.01) if rng.uniform() < 0.7 else _rand_pose(rng)
+        alts = [good, _rand_pose(rng)]
+        if rng.uniform() < 0.5:
+            alts.reverse()
+        groups.append(alts)
+    G, A = len(groups), 2
+    assert G * A > MAX_CANDIDATES
+    imgs = candidate_images(G, A)
+    assert len(imgs) == MAX_CANDIDATES // A and imgs[0] == 0 and imgs[-1] == G - 1
+    got = robust_picks([groups], L=1.0)[0]
+    assert got == robust_pick(groups, 1.0, candidates=set(imgs.tolist()))
+    # the consensus: every image near T picks its alternative near T
+    for g, k in zip(groups, got, strict=True):
+        near = [_dist(a, T) < 0.15 for a in g]
+        if any(near):
+            assert near[k]
+    assert list(candidate_images(10, 2)) == list(range(10))  # small: every image
+
+
+def _dist(A, B):
+    cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1.0) / 2.0
+    return np.arccos(np.clip(cos, -1.0, 1.0)) + np.linalg.norm(A[:3, 3] - B[:3, 3])
 
 
 def test_average_pose_stacks_equal_average_poses():

@@ -48,28 +48,33 @@ def _scales(problem: Problem, vals, L: float) -> np.ndarray:
 
 def hessian_sparse(problem: Problem, graph, vals):
     """The Gauss-Newton Hessian ``J^T J`` at ``vals``, sparse (n, n) in ``problem.variables``
-    order, from GTSAM's sparse Jacobian (triplets over the keys in sorted order, 1-based,
-    the right-hand side as the last column): no dense n x n matrix."""
+    order: the sum of each linearised factor's dense information block (``A^T A`` over its
+    few keys), so memory grows with the factors' blocks, not with the Jacobian's rows (3200
+    stereo frames: 2.4 M entries, against 13 M Jacobian entries)."""
     import scipy.sparse as sp
 
-    T = graph.linearize(vals).sparseJacobian_()
-    rows, cols, x = T[0].astype(np.int64) - 1, T[1].astype(np.int64) - 1, T[2]
-    dims = {v.key: v.dim for v in problem.variables}
-    sorted_keys = sorted(dims)
-    start, a = {}, 0
-    for k in sorted_keys:
-        start[k], a = a, a + dims[k]
-    n = a
-    # column of the sorted layout -> column of problem.variables order
-    to_ours = np.empty(n, dtype=np.int64)
-    b = 0
+    start, dim = {}, {}
+    a = 0
     for v in problem.variables:
-        to_ours[start[v.key]: start[v.key] + v.dim] = np.arange(b, b + v.dim)
-        b += v.dim
-    keep = cols < n  # the last column is the right-hand side
-    m = int(rows.max()) + 1 if len(rows) else 0
-    J = sp.csr_matrix((x[keep], (rows[keep], to_ours[cols[keep]])), shape=(m, n))
-    return (J.T @ J).tocsc()
+        start[v.key], dim[v.key] = a, v.dim
+        a += v.dim
+    n = a
+    rows, cols, data = [], [], []
+    lin = graph.linearize(vals)
+    for i in range(lin.size()):
+        f = lin.at(i)
+        if f is None:
+            continue
+        idx = np.concatenate([np.arange(start[k], start[k] + dim[k]) for k in f.keys()])
+        m = len(idx)
+        rows.append(np.repeat(idx, m))
+        cols.append(np.tile(idx, m))
+        data.append(np.asarray(f.information()).ravel())
+    if not data:
+        return sp.csc_matrix((n, n))
+    # duplicates (blocks of several factors on one pair of variables) are summed
+    return sp.csc_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(n, n))
 
 
 def null_space(problem: Problem, graph, vals, L: float, max_dense: int = MAX_DENSE):

@@ -201,27 +201,55 @@ def robust_picks(problems: list[list[list[np.ndarray]]], L: float, tol: float = 
     return out
 
 
+#: at most this many candidates (image x alternative) have their support counted: above it,
+#: the alternatives of evenly spaced images (:func:`candidate_images`). The vote is then
+#: linear in the images, not quadratic (3200 stereo frames: the all-pairs distances took
+#: 1.5 GB); a consensus of at least half the images has many candidates among them.
+MAX_CANDIDATES = 512
+
+
+def candidate_images(G: int, A: int) -> np.ndarray:
+    """The images whose alternatives are candidates in :func:`robust_picks_padded`: all of
+    them when ``G * A <= MAX_CANDIDATES``, else ``MAX_CANDIDATES // A`` evenly spaced ones
+    (the first and the last included), in order."""
+    if G * A <= MAX_CANDIDATES:
+        return np.arange(G)
+    k = max(MAX_CANDIDATES // A, 2)
+    return np.unique(np.linspace(0, G - 1, k).round().astype(int))
+
+
+def _pose_distance_matrix(Ca: np.ndarray, Cb: np.ndarray, L: float) -> np.ndarray:
+    """(n, a, b) rotation angle [rad] + translation distance / L between each pose of
+    ``Ca`` (n, a, 4, 4) and each of ``Cb`` (n, b, 4, 4)."""
+    n, a, b = Ca.shape[0], Ca.shape[1], Cb.shape[1]
+    Ra, Rb = Ca[..., :3, :3].reshape(n, a, 9), Cb[..., :3, :3].reshape(n, b, 9)
+    ta, tb = np.ascontiguousarray(Ca[..., :3, 3]), np.ascontiguousarray(Cb[..., :3, 3])
+    cos = (Ra @ Rb.transpose(0, 2, 1) - 1.0) / 2.0  # trace(R_a^T R_b) = <R_a, R_b>
+    d2 = (np.einsum("nai,nai->na", ta, ta)[:, :, None] + np.einsum("nbi,nbi->nb", tb, tb)[:, None, :]
+          - 2.0 * (ta @ tb.transpose(0, 2, 1)))
+    return np.arccos(np.clip(cos, -1.0, 1.0)) + np.sqrt(np.maximum(d2, 0.0)) / L
+
+
 def robust_picks_padded(C: np.ndarray, valid: np.ndarray, L: float, tol: float = 0.15) -> np.ndarray:
     """:func:`robust_picks` of ``n`` problems of one shape: ``C`` (n, images, alternatives,
     4, 4) padded, ``valid`` (n, images, alternatives) True on the real alternatives (every
-    image has its first). Returns the choice per image (n, images)."""
+    image has its first). The candidates are the alternatives of :func:`candidate_images`
+    (all images up to :data:`MAX_CANDIDATES` candidates). Returns the choice per image (n,
+    images)."""
     n, G, A = valid.shape
     if G == 1 or A == 1:
         return np.zeros((n, G), int)
-    C, valid = C.reshape(n, G * A, 4, 4), valid.reshape(n, G * A)
-    R, t = C[..., :3, :3].reshape(n, G * A, 9), np.ascontiguousarray(C[..., :3, 3])
-    cos = (R @ R.transpose(0, 2, 1) - 1.0) / 2.0  # trace(R_a^T R_b) = <R_a, R_b>
-    tt = np.einsum("nai,nai->na", t, t)
-    d2 = tt[:, :, None] + tt[:, None, :] - 2.0 * (t @ t.transpose(0, 2, 1))
-    D = np.arccos(np.clip(cos, -1.0, 1.0)) + np.sqrt(np.maximum(d2, 0.0)) / L
-    D[~(valid[:, None, :] & valid[:, :, None])] = np.inf
-    D4 = D.reshape(n, G * A, G, A)
-    per_group = D4.min(axis=3)  # (problem, candidate, image): the image's closest alternative
+    imgs = candidate_images(G, A)
+    K = len(imgs)
+    cand_valid = valid[:, imgs].reshape(n, K * A)
+    D = _pose_distance_matrix(C[:, imgs].reshape(n, K * A, 4, 4), C.reshape(n, G * A, 4, 4), L)
+    D[~(cand_valid[:, :, None] & valid.reshape(n, 1, G * A))] = np.inf
+    per_group = D.reshape(n, K * A, G, A).min(axis=3)  # (problem, candidate, image)
     support = (per_group < tol).sum(axis=2) - 1  # minus the candidate's own group
     # most support, then the earlier alternative, then the earlier image: the first maximum
     # with the candidates in (alternative, image) order (candidate c = image * A + alternative)
-    by_alternative = np.where(valid, support, -1).reshape(n, G, A).transpose(0, 2, 1).reshape(n, A * G)
-    alt, image = np.divmod(np.argmax(by_alternative, axis=1), G)
+    by_alternative = np.where(cand_valid, support, -1).reshape(n, K, A).transpose(0, 2, 1).reshape(n, A * K)
+    alt, image = np.divmod(np.argmax(by_alternative, axis=1), K)
     best = image * A + alt
     return np.argmin(D[np.arange(n), best].reshape(n, G, A), axis=2)
 
