@@ -407,13 +407,19 @@ def board_findings(problem: Problem, initial: dict, rms: float, floor: float, fa
 
 
 # --------------------------------------------------------------------------- failures
-def residual_test(result) -> str | None:
-    """The local-minimum test (module text): None, or what is suspicious."""
+def view_residuals(result) -> list[np.ndarray]:
+    """The residual coordinates of every view (``problem.refs`` order) at ``result.values``."""
     problem, values = result.problem, result.values
-    es = []
-    for spec in problem.specs():
-        e, _ = reprojection_residual(spec, {k: values[k] for k in spec.keys}, want_jac=False)
-        es.append(e)
+    return [reprojection_residual(spec, {k: values[k] for k in spec.keys}, want_jac=False)[0]
+            for spec in problem.specs()]
+
+
+def residual_test(result, es: list[np.ndarray] | None = None) -> str | None:
+    """The local-minimum test (module text): None, or what is suspicious. ``es``:
+    :func:`view_residuals`, when already computed."""
+    problem = result.problem
+    if es is None:
+        es = view_residuals(result)
     if not es:
         return None
     allr = np.concatenate(es)
@@ -432,23 +438,14 @@ def residual_test(result) -> str | None:
     return txt
 
 
-def _view_rms(result) -> np.ndarray:
-    """RMS per coordinate of every view (``problem.refs`` order) at ``result.values``."""
-    problem, values = result.problem, result.values
-    out = []
-    for spec in problem.specs():
-        e, _ = reprojection_residual(spec, {k: values[k] for k in spec.keys}, want_jac=False)
-        out.append(float(np.sqrt(np.mean(e**2))) if len(e) else 0.0)
-    return np.array(out)
-
-
-def local_pattern(result, views: list[BoardView]) -> bool:
+def local_pattern(result, views: list[BoardView], es: list[np.ndarray]) -> bool:
     """Whether the residual excess looks like a local minimum (module text): some view's
     RMS in the rig above :data:`EXCESS_RATIO` x its RMS fitted alone; True too when some
-    view has no fit of its own (``views``: :func:`board_views` at the end point)."""
+    view has no fit of its own (``views``: :func:`board_views` at the end point; ``es``:
+    :func:`view_residuals`)."""
     if len(views) < len(result.problem.refs):
         return True
-    rig = _view_rms(result)
+    rig = [float(np.sqrt(np.mean(e**2))) if len(e) else 0.0 for e in es]
     return any(rig[v.index] > EXCESS_RATIO * max(v.rms_alone, SIGMA_FLOOR_PX) for v in views)
 
 
@@ -528,9 +525,11 @@ def judge(attempt: Attempt, *, initial_given: bool) -> Verdict:
                                                     if geometry else ""))
     result.warnings += geometry
     failed = hard_failure(result, attempt.termination, attempt.scene_size)
-    excess = None if failed else residual_test(result)
+    es = None if failed else view_residuals(result)
+    excess = None if es is None else residual_test(result, es)
     final = final_board_views(result)
-    suspect = excess if excess is not None and local_pattern(result, final) else None
+    suspect = (excess if excess is not None and es is not None and local_pattern(result, final, es)
+               else None)
     if excess is not None and suspect is None:
         result.warnings.append(
             f"{excess}; every view fits its own corners no better than the rig does (within "
