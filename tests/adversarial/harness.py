@@ -438,10 +438,14 @@ def deep(x):
 
 @contextlib.contextmanager
 def unprivileged():
-    """Drop to uid/gid 65534 for the block when running as root (so that file modes bind)."""
+    """Drop to uid/gid 65534 for the block when running as root (so that file modes bind).
+    The block starts in ``/``: the caller's folder may be closed to that user (a checkout in
+    a 0700 ``mktemp -d``, as CI makes), and a run restores the folder it started in."""
     if os.geteuid() != 0:
         yield
         return
+    cwd = os.getcwd()
+    os.chdir("/")
     os.setegid(65534)
     os.seteuid(65534)
     try:
@@ -449,6 +453,7 @@ def unprivileged():
     finally:
         os.seteuid(0)
         os.setegid(0)
+        os.chdir(cwd)
 
 
 # --------------------------------------------------------------------------- renaming
