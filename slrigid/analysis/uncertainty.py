@@ -271,36 +271,30 @@ class Uncertainty:
             cache[key] = out
         return cache[key]
 
-    def _jacobian(self):
-        """Sparse data Jacobian (free columns only) and the stacked residuals; below the
-        reprojection rows the prior rows (``Je``, whitened): encoder values, then robot poses."""
-        import gtsam
-        import scipy.sparse as sp
-
-        p = self.problem
-        specs = p.specs()
-        rows, cols, vals, es = [], [], [], []
-        r0 = 0
-        self.obs_residuals = []
-        for spec in specs:
+    def _reprojection_blocks(self):
+        """Per observation (``problem.specs()`` order): its residuals ``e`` (m,), the free
+        columns ``idx`` its Jacobian touches and that Jacobian's dense block (m, len(idx))."""
+        for spec in self.problem.specs():
             vv = {k: self.values[k] for k in spec.keys}
             e, jac = reprojection_residual(spec, vv, want_jac=True)
-            es.append(e)
-            self.obs_residuals.append(e)
-            m = len(e)
+            idx, blocks = [], []
             for k, J in jac.items():
                 c = self._cols(k)
                 keep = c >= 0
-                Jk = J[:, keep]
-                ri, ci = np.nonzero(Jk)
-                rows.append(ri + r0)
-                cols.append(c[keep][ci])
-                vals.append(Jk[ri, ci])
-            r0 += m
-        self.e = np.concatenate(es) if es else np.zeros(0)
-        n_res = r0
+                idx.append(c[keep])
+                blocks.append(J[:, keep])
+            yield e, np.concatenate(idx), np.hstack(blocks)
+
+    def _prior_rows(self):
+        """The prior rows below the reprojection rows (whitened), as ``(rows, cols, vals)``
+        counted from 0: encoder values, then robot poses (a noisy measured pose's Pose3
+        prior)."""
+        import gtsam
+
+        p = self.problem
+        rows, cols, vals = [], [], []
+        r0 = 0
         # encoder priors: measured joint values with sigma are variables with a prior
-        self.n_encoder_rows = 0
         for v in p.variables:
             if v.role != "value":
                 continue
@@ -310,7 +304,6 @@ class Uncertainty:
                 cols.append(np.array([self.col0[v.key]]))
                 vals.append(np.array([1.0 / j.sigma]))
                 r0 += 1
-                self.n_encoder_rows += 1
         # robot noise: a noisy measured pose's Pose3 prior rows, like the encoder rows (whitened)
         for v in p.variables:
             if v.role != "measured":
@@ -323,11 +316,56 @@ class Uncertainty:
             cols.append(self._cols(v.key)[ci])
             vals.append(Hw[ri, ci])
             r0 += 6
-            self.n_encoder_rows += 6
+        return rows, cols, vals, r0
+
+    def _jacobian(self):
+        """The stacked residuals, the data information of the reprojection rows ``H_r = Jrᵀ
+        Jr`` (sparse, free columns, summed from each observation's dense block: no Jacobian
+        of all rows is held) and the prior rows ``J_e`` (whitened, sparse)."""
+        import scipy.sparse as sp
+
+        rows, cols, vals, es = [], [], [], []
+        self.obs_residuals = []
+        for e, idx, Jb in self._reprojection_blocks():
+            es.append(e)
+            self.obs_residuals.append(e)
+            m = len(idx)
+            rows.append(np.repeat(idx, m))
+            cols.append(np.tile(idx, m))
+            vals.append((Jb.T @ Jb).ravel())
+        self.e = np.concatenate(es) if es else np.zeros(0)
+        self.n_res = len(self.e)
         cat = (lambda a: np.concatenate(a)) if rows else (lambda a: np.zeros(0))
-        self.J = sp.csc_matrix((cat(vals), (cat(rows).astype(int), cat(cols).astype(int))),
+        # duplicates (several observations on one pair of columns) are summed
+        self.H_r = sp.csc_matrix((cat(vals), (cat(rows).astype(int), cat(cols).astype(int))),
+                                 shape=(self.n_cols, self.n_cols))
+        pr, pc, pv, n_prior = self._prior_rows()
+        catp = (lambda a: np.concatenate(a)) if pr else (lambda a: np.zeros(0))
+        self.J_e = sp.csc_matrix((catp(pv), (catp(pr).astype(int), catp(pc).astype(int))),
+                                 shape=(n_prior, self.n_cols))
+        self.n_encoder_rows = n_prior
+
+    @property
+    def J(self):
+        """The whole sparse data Jacobian (free columns): the reprojection rows
+        (``problem.specs()`` order), then the prior rows ``J_e``. Built on demand (the
+        noise-level fit, ``analysis.vce``, reads its rows); the covariances use ``H_r``."""
+        import scipy.sparse as sp
+
+        if "_J" not in self.__dict__:
+            rows, cols, vals = [], [], []
+            r0 = 0
+            for e, idx, Jb in self._reprojection_blocks():
+                ri, ci = np.nonzero(Jb)
+                rows.append(ri + r0)
+                cols.append(idx[ci])
+                vals.append(Jb[ri, ci])
+                r0 += len(e)
+            cat = (lambda a: np.concatenate(a)) if rows else (lambda a: np.zeros(0))
+            Jr = sp.csc_matrix((cat(vals), (cat(rows).astype(int), cat(cols).astype(int))),
                                shape=(r0, self.n_cols))
-        self.n_res = n_res
+            self.__dict__["_J"] = sp.vstack([Jr, self.J_e]).tocsc()
+        return self.__dict__["_J"]
 
     def _graph_with_sigma(self):
         """The solve's graph with reprojection noise ``self.sigma`` (used with encoder priors,
@@ -361,8 +399,8 @@ class Uncertainty:
                 w[c[3:]] = 1.0 / self.L
             elif v.role == "value" and self.problem.setup.frame(v.name).joint.type == "prismatic":
                 w[c] = 1.0 / self.L
-        Js = self.J @ sp.diags(1.0 / w)
-        H = (Js.T @ Js).tocsc()
+        Wi = sp.diags(1.0 / w)
+        H = (Wi @ (self.H_r + self.J_e.T @ self.J_e) @ Wi).tocsc()  # (J W^-1)^T (J W^-1)
         Hbb = H[b][:, b].tocsc()
         Hba = H[b][:, a].toarray()
         try:
@@ -437,14 +475,12 @@ class Uncertainty:
         scaled alike (as in Marginals), ``Je`` the encoder-prior rows."""
         import scipy.sparse as sp
 
-        nr = self.n_res
-        Jr, Je = self.J[:nr], self.J[nr:]
         prec = np.zeros(self.n_cols)
         for pn in self.result.gauge.pins:
             c = self._cols(pn["key"])
             for r, sg in zip(pn["rows"], pn["sigma"], strict=True):
                 prec[c[r]] += 1.0 / sg**2
-        return ((Jr.T @ Jr + sp.diags(prec)) / self.sigma**2 + (Je.T @ Je)).tocsc()
+        return ((self.H_r + sp.diags(prec)) / self.sigma**2 + (self.J_e.T @ self.J_e)).tocsc()
 
     def schur(self) -> SchurCovariance:
         """The covariance by a Schur complement over the per-configuration blocks
