@@ -358,24 +358,24 @@ def _positive_int(text: str) -> int:
     return n
 
 
-def _noise(text: str) -> float:
+def _finite(text: str, ok, what: str) -> float:
+    """``text`` as a finite number for which ``ok`` holds, else an argparse error saying
+    ``expected {what}``."""
     try:
         x = float(text)
     except ValueError:
         x = math.nan
-    if not (math.isfinite(x) and x >= 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number of pixels >= 0, got {text!r}")
+    if not (math.isfinite(x) and ok(x)):
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
     return x
+
+
+def _noise(text: str) -> float:
+    return _finite(text, lambda x: x >= 0, "a finite number of pixels >= 0")
 
 
 def _seconds(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        x = math.nan
-    if not (math.isfinite(x) and x > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
-    return x
+    return _finite(text, lambda x: x > 0, "a positive number of seconds")
 
 
 def _say(text: str) -> None:

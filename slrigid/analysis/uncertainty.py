@@ -219,7 +219,7 @@ class Uncertainty:
         self.values = result.values
         self.L = _scene_size(result)
         self._index()
-        self._jacobian()
+        self._information()
         n_enc = self.n_encoder_rows
         self.n_points = p.obs.n_points
         self.n_eff = p.n_free_parameters() - result.gauge.dof
@@ -318,7 +318,7 @@ class Uncertainty:
             r0 += 6
         return rows, cols, vals, r0
 
-    def _jacobian(self):
+    def _information(self):
         """The stacked residuals, the data information of the reprojection rows ``H_r = Jrᵀ
         Jr`` (sparse, free columns, summed from each observation's dense block: no Jacobian
         of all rows is held) and the prior rows ``J_e`` (whitened, sparse)."""

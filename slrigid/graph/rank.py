@@ -126,7 +126,7 @@ def _small_eigenvectors(Hn, rel: float, k0: int = 8):
             if w.max() >= tol or k >= n - 1:
                 return V[:, w < tol]
             k = min(2 * k, n - 1)
-            if k > 512:  # hundreds of free directions: name them from the dense path's view
+            if k > 512:  # hundreds of free directions: give up (reported as not converged)
                 return None
     except (sla.ArpackNoConvergence, RuntimeError, ValueError):
         return None
