@@ -2,7 +2,7 @@
 
 :func:`solve_once` fixes the gauge, builds the factor graph, runs the rank check at the
 initial values (its failure is returned, deferred: the driver re-checks it at the end point),
-runs GTSAM's LM and evaluates the residuals. It never re-solves: restarts, warm starts and
+runs LM (``solve.lm``) and evaluates the residuals. It never re-solves: restarts, warm starts and
 outlier rejection are the driver's (``slrigid.driver``), and the verdict on the attempt is
 ``solve.verdicts.judge``'s.
 """
@@ -22,6 +22,7 @@ from ..graph.gauge import analyse_gauge
 from ..graph.rank import undetermined_error
 from ..init.initialize import scene_size
 from ..model.problem import Problem, where
+from .lm import levenberg_marquardt
 from .options import SolveOptions
 from .result import CalibrationResult, evaluate_residuals
 
@@ -76,7 +77,7 @@ def solve_once(problem: Problem, init: dict, init_notes: list[str], *, variant: 
         if not np.all(np.isfinite(x)):
             raise SolveError(f"non-finite value for {problem.var_by_key(k).label(problem)}")
     solver = {
-        "engine": "gtsam LevenbergMarquardt",
+        "engine": "Levenberg-Marquardt on GTSAM (slrigid.solve.lm)",
         "damping": "Marquardt (diagonal of J^T J)" if opts.diagonal_damping else "identity",
         "lambda_update": "fixed factor 10" if opts.fixed_lambda_factor else "Nielsen",
         "loss": str(loss) if loss is not None else "none",
@@ -137,22 +138,11 @@ def nonfinite_report(problem: Problem, specs, init: dict, iterations: int, initi
 
 
 def run_lm(graph, vals, opts: SolveOptions, diagonal_damping: bool):
-    """One GTSAM LM run: ``(values, iterations, final error, lambda, termination)``."""
-    import gtsam
-
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(opts.max_iterations)
-    params.setRelativeErrorTol(opts.relative_error_tol)
-    params.setAbsoluteErrorTol(opts.absolute_error_tol)
-    params.setDiagonalDamping(diagonal_damping)
-    params.setUseFixedLambdaFactor(opts.fixed_lambda_factor)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, vals, params)
-    result = optimizer.optimize()
-    iters, err, lam = optimizer.iterations(), optimizer.error(), optimizer.lambda_()
-    if iters >= opts.max_iterations:
-        termination = "max_iterations"
-    elif lam >= params.getlambdaUpperBound():
-        termination = "lambda_upper_bound"
-    else:
-        termination = "converged"
-    return result, iters, err, lam, termination
+    """One LM run (``solve.lm``: GTSAM's linearisation, elimination and rules, stepped from
+    Python): ``(values, iterations, final error, lambda, termination)``."""
+    run = levenberg_marquardt(graph, vals, max_iterations=opts.max_iterations,
+                              relative_error_tol=opts.relative_error_tol,
+                              absolute_error_tol=opts.absolute_error_tol,
+                              diagonal_damping=diagonal_damping,
+                              fixed_lambda_factor=opts.fixed_lambda_factor)
+    return run.values, run.iterations, run.error, run.lambda_, run.termination
