@@ -240,11 +240,14 @@ class Uncertainty:
                           f"{2 * self.n_points}, free parameters {self.n_eff}); give sigma")
             return
         try:
+            # linearised here, not inside Marginals: a Python-held Values reaches the
+            # Python factors by reference (solve.lm's docstring says why that matters)
+            vals = result.gtsam_values
             if n_enc == 0:
-                self.marginals = gtsam.Marginals(result.graph, result.gtsam_values)
+                self.marginals = gtsam.Marginals(result.graph.linearize(vals), vals)
                 self._scale = self.sigma**2
             else:
-                self.marginals = gtsam.Marginals(self._graph_with_sigma(), result.gtsam_values)
+                self.marginals = gtsam.Marginals(self._graph_with_sigma().linearize(vals), vals)
         except Exception as exc:  # noqa: BLE001 - reported, never raised
             self._fallback(exc)
         self._gauge_basis()
