@@ -2,8 +2,9 @@
 
 Exit codes: 0 success; 1 the solve failed (did not converge, diverged, non-finite);
 2 bad input (malformed file, inconsistent setup, undetermined problem, bad option, not
-enough memory); 130 interrupted (Ctrl-C, at any moment: one line, no traceback); 141 the
-reader of the output went away (``slrigid ... | head -1``: no message).
+enough memory); 130 interrupted (Ctrl-C while the program starts or a command runs: one
+line, no traceback; once the command has finished, a Ctrl-C is ignored and its own code
+stands); 141 the reader of the output went away (``slrigid ... | head -1``: no message).
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ import sys
 
 
 def _interrupted(signum, frame) -> None:  # pragma: no cover - runs in a subprocess
-    """SIGINT while the program starts or ends (modules loading, interpreter exit): there
-    is nothing to clean up yet, so one line and exit 130, without a traceback."""
+    """SIGINT while the program starts (modules loading): there is nothing to clean up
+    yet, so one line and exit 130, without a traceback."""
     try:
         os.write(2, b"slrigid: interrupted\n")
     finally:
@@ -429,7 +430,11 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     finally:
         if program:
-            _quiet_interrupts()  # a Ctrl-C during the interpreter's exit
+            # the work is done and its exit code decided: a Ctrl-C from here on is ignored.
+            # (A Python handler would not cover the exit: CPython puts SIGINT back to its
+            # default as it finalises, and a Ctrl-C then killed the process by the signal,
+            # exit -2, seen under load; an ignored signal stays ignored.)
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _main(argv: list[str] | None) -> int:

@@ -425,6 +425,31 @@ def test_ctrl_c_during_start_up_has_no_traceback(tmp_path, when):
         assert err.strip() == "slrigid: interrupted"
 
 
+_FINALISATION_INTERRUPT = """
+import os, signal, sys
+import slrigid.cli as cli
+
+class InterruptWhenCollected:  # collected as the interpreter clears its modules
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGINT)
+
+token = InterruptWhenCollected()
+sys.argv = ["slrigid", "check", "--help"]
+sys.exit(cli.main())
+"""
+
+
+@pytest.mark.skipif(not LINUX, reason="signals")
+def test_ctrl_c_during_interpreter_exit_keeps_the_exit_code(tmp_path):
+    """SIGINT after the command finished, while the interpreter clears its modules (after
+    CPython has put SIGINT back to its default for Python handlers): the exit code is the
+    command's, not death by the signal (-2), and nothing is printed about it."""
+    p = subprocess.run([sys.executable, "-c", _FINALISATION_INTERRUPT], cwd=tmp_path,
+                       env=_env(), capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, (p.returncode, p.stderr)
+    assert "Traceback" not in p.stderr and "interrupted" not in p.stderr, p.stderr
+
+
 def test_axis_1e_3_is_a_number_in_a_setup(tmp_path):
     """YAML 1.1 reads 1e-3 (no dot) as text; the setup reader reads the number meant."""
     gantry = ROOT / "data" / "spherical_gantry" / "setup.yaml"
