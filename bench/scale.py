@@ -54,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import ROOT, med, plt, savefig
+from .common import ROOT, loglog_slope, med, plt, savefig
 
 SIZES = (25, 100, 400, 1600, 3200, 6400)
 QUICK = (25, 100)
@@ -493,8 +493,7 @@ def slope(rows: list[dict], key: str, lo: int = 400, hi: int = 6400) -> tuple[fl
            and r["tools"]["api"][key] > 0]
     if len(pts) < 2:
         return math.nan, len(pts)
-    x, y = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
-    return float(np.polyfit(x, y, 1)[0]), len(pts)
+    return loglog_slope([p[0] for p in pts], [p[1] for p in pts]), len(pts)
 
 
 def plot(data: dict) -> str | None:

@@ -26,7 +26,7 @@ import sys
 
 import numpy as np
 
-from .common import ROOT, med, plt, savefig
+from .common import ROOT, loglog_slope, med, plt, savefig
 
 SERIES = {
     "cams": [("cams", n, 12) for n in (2, 4, 8, 16, 32, 64, 128)],
@@ -133,9 +133,7 @@ def slope(rows, key="solve_cpu_s"):
     ok = [r for r in rows if "error" not in r and r.get(key)]
     if len(ok) < 2:
         return float("nan")
-    x = np.log([r["corners"] for r in ok])
-    y = np.log([r[key] for r in ok])
-    return float(np.polyfit(x, y, 1)[0])
+    return loglog_slope([r["corners"] for r in ok], [r[key] for r in ok])
 
 
 def slope_upto(rows, limit, key="solve_cpu_s"):

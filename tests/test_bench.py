@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -165,3 +166,17 @@ def test_scale_measure_kills_past_the_cap_and_reports_failures(tmp_path):
     r = measure([sys.executable, "-c", "import sys; print('bad input'); sys.exit(2)"], tmp_path,
                 env, 60, tmp_path / "b.log")
     assert "killed" not in r and r["error"] == "exit 2: bad input" and r["maxrss_mb"] > 0
+
+
+def test_lm_loop_bench_runs_both_loops_to_the_same_optimum(tmp_path, capsys):
+    """bench.lm_loop at a small size: both LM loops run from calibrate's start on its
+    graph, and reach the same iterations and error (what the timing compares is like)."""
+    from bench import lm_loop
+
+    out = tmp_path / "lm.json"
+    lm_loop.main(["--sizes", "25", "--json", str(out)])
+    (row,) = json.loads(out.read_text())
+    assert row["slrigid_iterations"] == row["gtsam_iterations"] > 0
+    assert row["slrigid_error"] == pytest.approx(row["gtsam_error"], rel=1e-9)
+    assert row["slrigid_lm_s"] > 0 and row["gtsam_lm_s"] > 0
+    assert "| 25 |" in capsys.readouterr().out
