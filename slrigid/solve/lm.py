@@ -60,15 +60,18 @@ def hessian_diagonal(linear, dims: dict[int, int]) -> dict[int, np.ndarray]:
 
 def damped_system(linear, lam: float, sqrt_diagonal: dict[int, np.ndarray] | None,
                   dims: dict[int, int]):
-    """``linear`` with a prior sqrt(lam) * D delta = 0 on every key: D the square root of
-    the clamped Hessian diagonal (Marquardt) or the identity (``sqrt_diagonal`` None)."""
+    """``linear`` with a prior D delta = 0 of sigma 1/sqrt(lam) on every key (GTSAM's
+    form, so the same rounding): D the square root of the clamped Hessian diagonal
+    (Marquardt) or the identity (``sqrt_diagonal`` None)."""
     import gtsam
 
     damped = linear.clone()
+    models: dict[int, object] = {}  # one noise model per dimension, as GTSAM's cache
     for key, d in dims.items():
+        if d not in models:
+            models[d] = gtsam.noiseModel.Isotropic.Sigma(d, 1.0 / np.sqrt(lam))
         scale = sqrt_diagonal[key] if sqrt_diagonal is not None else np.ones(d)
-        damped.add(gtsam.JacobianFactor(key, np.diag(np.sqrt(lam) * scale), np.zeros(d),
-                                        gtsam.noiseModel.Unit.Create(d)))
+        damped.add(gtsam.JacobianFactor(key, np.diag(scale), np.zeros(d), models[d]))
     return damped
 
 
