@@ -66,7 +66,7 @@ def damped_system(linear, lam: float, sqrt_diagonal: dict[int, np.ndarray] | Non
     import gtsam
 
     damped = linear.clone()
-    models: dict[int, object] = {}  # one noise model per dimension, as GTSAM's cache
+    models: dict = {}  # one noise model per dimension, as GTSAM's cache
     for key, d in dims.items():
         if d not in models:
             models[d] = gtsam.noiseModel.Isotropic.Sigma(d, 1.0 / np.sqrt(lam))
