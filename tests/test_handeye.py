@@ -409,8 +409,9 @@ def test_monte_carlo_coverage_estimated_vs_ignored(name):
     assert all(0.85 <= f <= 1.0 for f in r["robot_sigma_in_95_interval"].values())
 
 
-if __name__ == "__main__":  # python tests/test_handeye.py mc handeye_static 200
+if __name__ == "__main__":  # python tests/test_handeye.py mc handeye_static 200 [FIRST_SEED]
     import sys
 
     if sys.argv[1:2] == ["mc"]:
-        print(json.dumps(monte_carlo(sys.argv[2], int(sys.argv[3])), indent=1))
+        first = int(sys.argv[4]) if len(sys.argv) > 4 else 1000
+        print(json.dumps(monte_carlo(sys.argv[2], int(sys.argv[3]), first_seed=first), indent=1))

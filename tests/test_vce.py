@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -55,14 +56,14 @@ def test_estimates_near_the_truth_with_intervals(fitted):
 def test_redundancies_add_up_to_the_degrees_of_freedom(fitted):
     """sum_g r_g = n - u: every residual row's share of the degrees of freedom."""
     fit, _, _ = fitted
-    u = fit.uncertainty
+    u = fit.estimation
     assert sum(g.redundancy for g in fit.groups) == pytest.approx(u.dof, rel=1e-8)
     assert all(0 < g.redundancy < g.n for g in fit.groups)
 
 
 def test_redundancy_traces_match_a_dense_inverse(fitted):
     fit, _, _ = fitted
-    u = fit.uncertainty
+    u = fit.estimation
     H = u._hessian().toarray()
     C = np.linalg.inv(H)
     J = u.J.toarray()
@@ -83,7 +84,7 @@ def test_effective_dof_is_the_helmert_matrix_of_the_residual_covariance(tmp_path
                        robot_noise=ST, n_poses=6)
     s, o = _load(tmp_path, rig)
     fit = fit_noise(s, o, "estimate")
-    u = fit.uncertainty
+    u = fit.estimation
     w = np.ones(u.J.shape[0])
     w[:u.n_res] = 1.0 / u.sigma
     Jw = u.J.toarray() * w[:, None]
@@ -101,7 +102,7 @@ def test_effective_dof_is_the_helmert_matrix_of_the_residual_covariance(tmp_path
     plain = fit_noise(s, o, None)
     (c,) = plain.groups
     assert c.dof == pytest.approx(c.redundancy, rel=1e-8)
-    assert c.redundancy == pytest.approx(plain.uncertainty.dof, rel=1e-8)
+    assert c.redundancy == pytest.approx(plain.estimation.dof, rel=1e-8)
     # too many unknowns for the dense matrix: the redundancy stands in
     assert effective_dof(u, fit.groups, max_unknowns=10).startswith("the redundancies")
     assert all(g.dof == g.redundancy for g in fit.groups)
@@ -117,9 +118,10 @@ def test_given_levels_are_kept_and_the_corners_estimated(tmp_path):
     assert tr.sigma == ST and fit.groups[0].estimated
     d = fit.to_dict()["frames"]["wrist"]
     assert d["sigma_translation"] == {"value": ST, "source": "given"}
-    # the uncertainty block uses the fitted corner noise
+    # the uncertainty block uses the fitted corner noise, at its predictive level
     cal = fit.result.cache["uncertainty"][fit.sigma_px].to_dict()
-    assert cal["noise_sigma_px"] == fit.sigma_px and cal["noise_sigma_source"] == "estimated"
+    assert cal["noise_sigma_px"] == pytest.approx(fit.groups[0].predictive_sigma())
+    assert cal["noise_sigma_source"] == "estimated"
 
 
 def test_cli_writes_the_noise_block_and_refuses_no_redundancy(tmp_path, capsys):
@@ -134,7 +136,8 @@ def test_cli_writes_the_noise_block_and_refuses_no_redundancy(tmp_path, capsys):
     assert main(["calibrate", s, o, "-o", str(tmp_path / "e"), "--variant", "estimate"]) == 0
     cal = json.loads((tmp_path / "e" / "calibration.json").read_text())
     assert set(cal["noise"]["frames"]["wrist"]) == {"sigma_rotation_deg", "sigma_translation"}
-    assert cal["uncertainty"]["noise_sigma_px"] == cal["noise"]["cameras"]["camera"]["sigma_px"]["value"]
+    corners = cal["noise"]["cameras"]["camera"]["sigma_px"]
+    assert cal["uncertainty"]["noise_sigma_px"] == corners["uncertainty_value"]
     assert main(["calibrate", s, o, "-o", str(tmp_path / "b")]) == 0  # no noise keys: no block
     assert "noise" not in json.loads((tmp_path / "b" / "calibration.json").read_text())
     one = {**rig["observations"], "configurations": rig["observations"]["configurations"][:1]}
@@ -162,3 +165,30 @@ def test_a_level_heading_for_zero_stops_at_its_floor(tmp_path):
     assert d["sigma_translation"]["interval_95"] is None
     assert d["sigma_rotation_deg"]["interval_95"] is not None and rot.sigma > rot.floor
     assert fit.uncertainty.error is None
+
+
+def test_error_bars_use_the_predictive_levels(fitted):
+    """The uncertainty block's levels are the estimates raised by sqrt(dof / (dof - 2));
+    the solution is the one at the estimated levels; a given level is used as it is."""
+    fit, _, _ = fitted
+    for g in fit.groups:
+        if g.estimated:
+            assert g.predictive_sigma() == pytest.approx(g.sigma * math.sqrt(g.dof / (g.dof - 2)))
+    assert fit.uncertainty.sigma == pytest.approx(fit.groups[0].predictive_sigma())
+    assert fit.estimation.sigma == pytest.approx(fit.groups[0].sigma)
+    # every sigma of the block at least the one at the estimated levels, at most by the
+    # largest factor of any group
+    top = max(g.predictive_sigma() / g.sigma for g in fit.groups)
+    a, b = fit.uncertainty.to_dict(), fit.estimation.to_dict()
+    for cam, block in b["cameras"].items():
+        for name, sd in block["sigma"].items():
+            got = a["cameras"][cam]["sigma"][name]
+            assert sd * (1 - 1e-9) <= got <= sd * top * (1 + 1e-9), name
+    entry = fit.to_dict()["frames"]
+    for levels in entry.values():
+        for e in levels.values():
+            if e["source"] == "estimated":
+                assert e["uncertainty_value"] == pytest.approx(
+                    e["value"] * math.sqrt(e["dof"] / (e["dof"] - 2)))
+    given = dataclasses.replace(fit.groups[1], estimated=False)
+    assert given.predictive_sigma() == given.sigma

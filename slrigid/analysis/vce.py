@@ -89,18 +89,34 @@ class NoiseGroup:
         return [self.sigma * math.sqrt(r / chi2.ppf(0.975, r)),
                 self.sigma * math.sqrt(r / chi2.ppf(0.025, r))]
 
+    def predictive_sigma(self) -> float:
+        """The level the uncertainty block uses. For a level estimated on ``dof`` = nu > 2:
+        ``sigma_hat sqrt(nu / (nu - 2))`` = sqrt(E[sigma^2 | sigma_hat]) when
+        ``nu sigma_hat^2 / sigma^2 ~ chi^2(nu)`` and the prior on log sigma is flat: the
+        estimate's own scatter carried into the error bars (an error divided by a sigma
+        estimated on nu dof is Student-t, of variance nu / (nu - 2)). Given levels, levels
+        at their floor and nu <= 2 (no finite predictive variance; fit_noise warns): the
+        level itself."""
+        nu = self.dof if math.isfinite(self.dof) else self.redundancy
+        if not self.estimated or self.sigma <= self.floor or not nu > 2:
+            return self.sigma
+        return self.sigma * math.sqrt(nu / (nu - 2.0))
+
 
 @dataclass
 class NoiseFit:
     """A calibration with its noise levels: the result (absolute prior sigmas), its
-    uncertainty at those levels, the groups and the iterations."""
+    uncertainty at the predictive levels (``NoiseGroup.predictive_sigma``) and at the
+    estimated ones, the groups and the iterations."""
 
     result: CalibrationResult
-    uncertainty: Uncertainty
+    uncertainty: Uncertainty  #: at the predictive levels: the uncertainty block's
     groups: list[NoiseGroup]
     iterations: int
     converged: bool
     history: list[list[float]] = field(default_factory=list)
+    #: at the estimated levels: the covariance the redundancies and dof were computed with
+    estimation: Uncertainty | None = None
 
     @property
     def sigma_px(self) -> float:
@@ -115,6 +131,7 @@ class NoiseFit:
                 d["dof"] = float(g.dof if math.isfinite(g.dof) else g.redundancy)
                 d["redundancy"] = float(g.redundancy)
                 d["interval_95"] = None if iv is None else [conv(x) for x in iv]
+                d["uncertainty_value"] = conv(g.predictive_sigma())
                 d["n_residuals"] = g.n
             return d
 
@@ -377,10 +394,28 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
         u = Uncertainty(res, sigma=groups[0].sigma)
         _residuals_and_traces(u, groups)
     how = effective_dof(u, groups)
+    at_estimate = u
+    # the error bars at the predictive levels (NoiseGroup.predictive_sigma): the solution
+    # stays the one at the estimated levels
+    predictive = [dataclasses.replace(g, sigma=g.predictive_sigma()) for g in groups]
+    if any(p.sigma != g.sigma for p, g in zip(predictive, groups, strict=True)):
+        at_levels = dataclasses.replace(res, problem=Problem.build(
+            _with_sigmas(s, predictive, 1.0), res.problem.obs), cache={})
+        u = Uncertainty(at_levels, sigma=predictive[0].sigma)
+        if u.error:
+            raise InputError(f"{observations.source}: noise estimation: {u.error}")
     est = ", ".join(f"{g.frame or 'corners'} {g.file_key}" for g in groups if g.estimated)
     res.notes.append(f"noise levels: {est or 'none'} estimated by Förstner's variance-component "
                      f"iteration ({n_solves} solves, warm-started; converged: {converged}); the "
-                     f"uncertainty block uses them; dof: {how}")
+                     "uncertainty block uses each estimated level raised by sqrt(dof / (dof - 2)) "
+                     f"for the scatter of its estimate (noise.*.uncertainty_value); dof: {how}")
+    for g in groups:
+        nu = g.dof if math.isfinite(g.dof) else g.redundancy
+        if g.estimated and g.sigma > g.floor and not nu > 2:
+            res.warnings.append(
+                f"noise levels: {g.frame or 'corners'} {g.file_key} is estimated on {nu:.3g} "
+                "degrees of freedom (<= 2): the error bars that rest on it are too small by an "
+                "unknown factor (more configurations, or give a number)")
     if not converged:
         res.warnings.append(
             f"noise levels: the variance-component iteration did not converge in {n_solves} "
@@ -390,7 +425,7 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
                 for g in groups if g.estimated) + "); the levels reached are used")
     u.sigma_given = not groups[0].estimated
     res.cache.setdefault("uncertainty", {})[groups[0].sigma] = u
-    fit = NoiseFit(res, u, groups, n_solves, converged, history)
+    fit = NoiseFit(res, u, groups, n_solves, converged, history, estimation=at_estimate)
     res.cache["noise"] = fit
     return fit
 
