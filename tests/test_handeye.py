@@ -398,11 +398,18 @@ def monte_carlo(name: str, draws: int, *, first_seed: int = 1000, px: float = 0.
 def test_monte_carlo_coverage_estimated_vs_ignored(name):
     """40 draws (the issue asks 200: `python tests/test_handeye.py mc NAME 200`): with the
     robot noise estimated the mean NEES of every block lies in its chi^2 band; ignored, the
-    hand-eye blocks are far outside it (under-coverage)."""
-    r = monte_carlo(name, 40)
+    hand-eye blocks are far outside it (under-coverage). The band is family-wise 95 % over
+    the six blocks of the two rigs this test checks (each at 1 - 0.05/6): six separate 95 %
+    bands would fail honest error bars one run in four."""
+    from scipy.stats import chi2
+
+    draws, checks = 40, 6
+    r = monte_carlo(name, draws)
     for block in ("frame camera", "frame board", "intrinsics"):
         e = r[f"estimated {block}"]
-        assert e["nees_band"][0] <= e["mean_nees"] <= e["nees_band"][1], (block, e)
+        a = 0.05 / checks
+        lo, hi = chi2.ppf([a / 2, 1 - a / 2], e["dim"] * draws) / draws
+        assert lo <= e["mean_nees"] <= hi, (block, lo, hi, e)
         assert e["coverage_95_min"] >= 0.85
     assert any(r[f"ignored frame {f}"]["mean_nees"] > 3 * r[f"ignored frame {f}"]["nees_band"][1]
                for f in ("camera", "board"))
