@@ -65,7 +65,8 @@ def damped_system(linear, lam: float, sqrt_diagonal: dict[int, np.ndarray] | Non
     (Marquardt) or the identity (``sqrt_diagonal`` None)."""
     import gtsam
 
-    damped = linear.clone()
+    damped = gtsam.GaussianFactorGraph()
+    damped.push_back(linear)  # the same factors, shared (clone() would deep-copy them)
     models: dict = {}  # one noise model per dimension, as GTSAM's cache
     for key, d in dims.items():
         if d not in models:
