@@ -324,6 +324,15 @@ def _trace(schur, rows) -> float:
     return float(cov[:, 0, 0].sum())
 
 
+def _uncertainty(res: CalibrationResult, sigma_px: float, observations: Observations) -> Uncertainty:
+    """The uncertainty of ``res`` at corner noise ``sigma_px``; InputError (exit 2) where it
+    cannot be computed (no degrees of freedom left)."""
+    u = Uncertainty(res, sigma=sigma_px)
+    if u.error:
+        raise InputError(f"{observations.source}: noise estimation: {u.error}")
+    return u
+
+
 def fit_noise(setup: Setup, observations: Observations, variant: str | None = None, *,
               options: SolveOptions | None = None, sigma_px: float | None = None,
               max_iterations: int = MAX_ITERATIONS, tolerance: float = TOLERANCE) -> NoiseFit:
@@ -356,9 +365,7 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
         absolute = _with_sigmas(s, groups, 1.0)
         res = dataclasses.replace(res, problem=Problem.build(absolute, res.problem.obs),
                                   variant=variant, cache={})
-        u = Uncertainty(res, sigma=corners.sigma)
-        if u.error:
-            raise InputError(f"{observations.source}: noise estimation: {u.error}")
+        u = _uncertainty(res, corners.sigma, observations)
         _residuals_and_traces(u, groups)
         change = 0.0
         for g in groups:
@@ -391,7 +398,7 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
         res = dataclasses.replace(res, problem=Problem.build(_with_sigmas(s, groups, 1.0),
                                                              res.problem.obs),
                                   variant=variant, cache={})
-        u = Uncertainty(res, sigma=groups[0].sigma)
+        u = _uncertainty(res, groups[0].sigma, observations)
         _residuals_and_traces(u, groups)
     how = effective_dof(u, groups)
     at_estimate = u
@@ -401,9 +408,7 @@ def fit_noise(setup: Setup, observations: Observations, variant: str | None = No
     if any(p.sigma != g.sigma for p, g in zip(predictive, groups, strict=True)):
         at_levels = dataclasses.replace(res, problem=Problem.build(
             _with_sigmas(s, predictive, 1.0), res.problem.obs), cache={})
-        u = Uncertainty(at_levels, sigma=predictive[0].sigma)
-        if u.error:
-            raise InputError(f"{observations.source}: noise estimation: {u.error}")
+        u = _uncertainty(at_levels, predictive[0].sigma, observations)
     est = ", ".join(f"{g.frame or 'corners'} {g.file_key}" for g in groups if g.estimated)
     res.notes.append(f"noise levels: {est or 'none'} estimated by Förstner's variance-component "
                      f"iteration ({n_solves} solves, warm-started; converged: {converged}); the "
