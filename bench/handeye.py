@@ -27,7 +27,6 @@ z^2 lies in its 95 % chi^2 band, and how often the verdict is "error bars too sm
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -35,7 +34,7 @@ import numpy as np
 from slrigid.analysis.consistency import consistency
 from slrigid.analysis.vce import fit_noise
 from slrigid.driver import calibrate
-from slrigid.geometry import inv_T, make_T
+from slrigid.geometry import inv_T, make_T, project_rotation, so3_log
 from slrigid.io.readers import observations_from_dict, setup_from_dict
 from slrigid.sim.handeye import HANDEYE_RIGS, make_handeye
 
@@ -57,20 +56,15 @@ def _pose(d) -> np.ndarray:
     return make_T(np.asarray(d["R"], float), np.asarray(d["t"], float))
 
 
-def _rot_err_deg(R: np.ndarray, R0: np.ndarray) -> float:
-    c = (np.trace(R @ R0.T) - 1.0) / 2.0
-    return float(np.degrees(math.acos(min(1.0, max(-1.0, c)))))
-
-
 def errors(T: np.ndarray, T0: np.ndarray) -> tuple[float, float]:
     """(rotation error deg, translation error length unit) of ``T`` against ``T0``."""
-    return _rot_err_deg(T[:3, :3], T0[:3, :3]), float(np.linalg.norm(T[:3, 3] - T0[:3, 3]))
+    angle = np.linalg.norm(so3_log(T[:3, :3] @ T0[:3, :3].T))
+    return float(np.degrees(angle)), float(np.linalg.norm(T[:3, 3] - T0[:3, 3]))
 
 
 def _mean_pose(Ts: list[np.ndarray]) -> np.ndarray:
     """Chordal mean: the rotations' sum projected on SO(3), the translations' mean."""
-    U, _, Vt = np.linalg.svd(sum(T[:3, :3] for T in Ts))
-    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    R = project_rotation(sum(T[:3, :3] for T in Ts))
     return make_T(R, np.mean([T[:3, 3] for T in Ts], axis=0))
 
 
