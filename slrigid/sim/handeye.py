@@ -31,6 +31,7 @@ import numpy as np
 from ..errors import InputError
 from ..factors.lens import get_model
 from ..geometry import inv_T, make_T, rot_axis_angle, so3_exp
+from .scene import look_rot, pose_dict, rand_rot, unit
 
 HANDEYE_RIGS: tuple[str, ...] = ("handeye_static", "handeye_wrist")
 TRUTH_FORMAT = "slrigid-truth/1"
@@ -40,26 +41,6 @@ _SIZE = (1280, 1024)
 _COLS, _ROWS, _SQUARE = 9, 7, 25.0
 _OPTIONS = {"robot_noise_deg": 0.05, "robot_noise": 0.3, "n_poses": 16}
 _FIX = ["s", "p1", "p2"]
-
-
-def _unit(v) -> np.ndarray:
-    v = np.asarray(v, dtype=float)
-    return v / np.linalg.norm(v)
-
-
-def _rand_rot(rng: np.random.Generator, deg: float) -> np.ndarray:
-    return rot_axis_angle(_unit(rng.standard_normal(3)), math.radians(deg))
-
-
-def _look_rot(forward, down) -> np.ndarray:
-    z = _unit(forward)
-    down = np.asarray(down, dtype=float)
-    y = _unit(down - (down @ z) * z)
-    return np.column_stack([np.cross(y, z), y, z])
-
-
-def _pose_dict(T: np.ndarray) -> dict:
-    return {"R": T[:3, :3].tolist(), "t": T[:3, 3].tolist()}
 
 
 def board_points() -> np.ndarray:
@@ -108,12 +89,12 @@ def _board_in_view(rng, intr) -> np.ndarray:
     camera, tilted 10-40 deg about a random axis and rolled by up to 40 deg."""
     w, h = _SIZE
     du, dv = rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3)
-    ray = _unit([du * w / 2 / intr["fx"], dv * h / 2 / intr["fy"], 1.0])
+    ray = unit([du * w / 2 / intr["fx"], dv * h / 2 / intr["fy"], 1.0])
     centre = rng.uniform(450.0, 750.0) * ray
-    n = _unit(-centre)  # front normal toward the camera
-    axis = _unit(np.cross(n, rng.standard_normal(3)))
+    n = unit(-centre)  # front normal toward the camera
+    axis = unit(np.cross(n, rng.standard_normal(3)))
     n = rot_axis_angle(axis, math.radians(rng.uniform(10.0, 40.0))) @ n
-    R = _look_rot(-n, [0.0, 1.0, 0.0]) @ rot_axis_angle([0.0, 0.0, 1.0],
+    R = look_rot(-n, [0.0, 1.0, 0.0]) @ rot_axis_angle([0.0, 0.0, 1.0],
                                                         math.radians(rng.uniform(-40, 40)))
     return make_T(R, centre - R @ _CENTRE)
 
@@ -140,8 +121,8 @@ def _check(name: str, seed, noise_px, options: dict) -> dict:
 
 def _mount(rng) -> np.ndarray:
     """A tool mount: turned 10-30 deg about a random axis, 60-120 mm off the flange."""
-    return make_T(_rand_rot(rng, rng.uniform(10.0, 30.0)),
-                  rng.uniform(60.0, 120.0) * _unit(rng.standard_normal(3)))
+    return make_T(rand_rot(rng, rng.uniform(10.0, 30.0)),
+                  rng.uniform(60.0, 120.0) * unit(rng.standard_normal(3)))
 
 
 def make_handeye(name: str, *, seed: int = 0, noise_px: float = 0.0, **options: Any) -> dict:
@@ -158,8 +139,8 @@ def make_handeye(name: str, *, seed: int = 0, noise_px: float = 0.0, **options: 
     # the camera looks at the robot's work space from 1.2 m: world_T_camera (static), or the
     # board lies on the table in front of the robot: world_T_board (wrist)
     eye = np.array([1200.0, -300.0, 700.0])
-    world_T_fixed = (make_T(_look_rot(-eye + [0.0, 0.0, 300.0], [0.0, 0.0, -1.0]), eye) if static_cam
-                     else make_T(_rand_rot(rng, 5.0), np.array([600.0, -100.0, 0.0])))
+    world_T_fixed = (make_T(look_rot(-eye + [0.0, 0.0, 300.0], [0.0, 0.0, -1.0]), eye) if static_cam
+                     else make_T(rand_rot(rng, 5.0), np.array([600.0, -100.0, 0.0])))
     tool = _mount(rng)  # wrist_T_board (static) or wrist_T_camera (wrist)
     cams, wrists, pixels = [], [], []
     for _ in range(opt["n_poses"]):
@@ -184,9 +165,9 @@ def make_handeye(name: str, *, seed: int = 0, noise_px: float = 0.0, **options: 
                "s": 0.0, "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0}
     hints = []
     for T in cams:  # turned by 1 deg, moved by 1 % of the distance
-        R = _rand_rot(rng, 1.0) @ T[:3, :3]
-        hints.append(_pose_dict(make_T(R, T[:3, 3] + 0.01 * np.linalg.norm(T[:3, 3])
-                                       * _unit(rng.standard_normal(3)))))
+        R = rand_rot(rng, 1.0) @ T[:3, :3]
+        hints.append(pose_dict(make_T(R, T[:3, 3] + 0.01 * np.linalg.norm(T[:3, 3])
+                                       * unit(rng.standard_normal(3)))))
     measured = []
     for W in wrists:  # robot noise, then corner noise: the geometry does not depend on them
         w = rng.normal(0.0, math.radians(opt["robot_noise_deg"]), 3)
@@ -209,7 +190,7 @@ def make_handeye(name: str, *, seed: int = 0, noise_px: float = 0.0, **options: 
                           "model": "Cal3DS2", "fix": list(_FIX)}],
              "targets": [{"name": "board", "frame": tgt_frame}], "variants": variants}
     pts = board_points().tolist()
-    configs = [{"id": i, "measured": {"wrist": _pose_dict(M)},
+    configs = [{"id": i, "measured": {"wrist": pose_dict(M)},
                 "observations": [{"camera": "camera", "target": "board", "image": f"camera_{i}.png",
                                   "image_points": uv.tolist(), "target_points": pts,
                                   "initial_pose": h}]}
@@ -221,9 +202,9 @@ def make_handeye(name: str, *, seed: int = 0, noise_px: float = 0.0, **options: 
              "unit": "mm", "options": dict(options),
              "robot_noise_deg": float(opt["robot_noise_deg"]), "robot_noise": float(opt["robot_noise"]),
              "intrinsics": {"camera": dict(intr)},
-             "frames": {fixed: {"type": "rigid", "pose": _pose_dict(world_T_fixed)},
-                        moving: {"type": "rigid", "pose": _pose_dict(tool)},
+             "frames": {fixed: {"type": "rigid", "pose": pose_dict(world_T_fixed)},
+                        moving: {"type": "rigid", "pose": pose_dict(tool)},
                         "wrist": {"type": "measured",
-                                  "poses": {i: _pose_dict(W) for i, W in zip(ids, wrists, strict=True)}}},
+                                  "poses": {i: pose_dict(W) for i, W in zip(ids, wrists, strict=True)}}},
              "scene_size": float(max(np.linalg.norm(T[:3, :3] @ _CENTRE + T[:3, 3]) for T in cams))}
     return {"setup": setup, "observations": observations, "truth": truth}

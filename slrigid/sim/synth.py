@@ -39,6 +39,7 @@ from ..geometry import inv_T, make_T, rot_axis_angle
 from ..io import readers
 from ..io.atomic import check_outputs, text_output, write_outputs
 from .handeye import HANDEYE_RIGS, make_handeye
+from .scene import look_rot, pose_dict, rand_rot, unit
 
 RIGS: tuple[str, ...] = (
     "stereo_pair",
@@ -61,49 +62,25 @@ Pose = np.ndarray  # 4x4 homogeneous matrix
 
 
 # ----------------------------------------------------------------------------- geometry
-def _unit(v) -> np.ndarray:
-    v = np.asarray(v, dtype=float)
-    return v / np.linalg.norm(v)
 
 
 def _rot(axis, deg: float) -> np.ndarray:
-    return rot_axis_angle(_unit(axis), math.radians(deg))
-
-
-def _rand_rot(rng: np.random.Generator, deg: float, perp_to=None) -> np.ndarray:
-    """Rotation by ``deg`` about a random axis (perpendicular to ``perp_to`` if given)."""
-    v = rng.standard_normal(3)
-    if perp_to is not None:
-        n = _unit(perp_to)
-        v = v - (v @ n) * n
-    return _rot(v, deg)
-
-
-def _look_rot(forward, down) -> np.ndarray:
-    """Rotation whose z axis is ``forward`` and whose y axis is as close as possible to ``down``."""
-    z = _unit(forward)
-    down = np.asarray(down, dtype=float)
-    y = _unit(down - (down @ z) * z)
-    return np.column_stack([np.cross(y, z), y, z])
+    return rot_axis_angle(unit(axis), math.radians(deg))
 
 
 def _look_at(eye, target, down=(0.0, 1.0, 0.0)) -> Pose:
     """``world_T_camera`` of a camera at ``eye`` looking at ``target``."""
     eye = np.asarray(eye, dtype=float)
-    return make_T(_look_rot(np.asarray(target, dtype=float) - eye, down), eye)
+    return make_T(look_rot(np.asarray(target, dtype=float) - eye, down), eye)
 
 
 def _jitter(rng: np.random.Generator, T: Pose, deg: float, dist: float) -> Pose:
     """``T`` with a random rotation of ``deg`` and a N(0, dist) translation per axis."""
-    return make_T(T[:3, :3] @ _rand_rot(rng, deg), T[:3, 3] + rng.normal(0.0, dist, 3))
+    return make_T(T[:3, :3] @ rand_rot(rng, deg), T[:3, 3] + rng.normal(0.0, dist, 3))
 
 
 def _rot_angle_deg(R: np.ndarray) -> float:
     return math.degrees(math.acos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
-
-
-def _pose_dict(T: Pose) -> dict:
-    return {"R": T[:3, :3].tolist(), "t": T[:3, 3].tolist()}
 
 
 @dataclass(frozen=True)
@@ -128,9 +105,9 @@ class _Board:
 def _facing_pose(board: _Board, centre, normal, down, rng, tilt=0.0, roll=0.0) -> Pose:
     """``parent_T_board``: grid centre at ``centre``, front normal ``normal`` tilted by ``tilt``
     deg about a random in-plane axis, board y near ``down`` then rolled by ``roll`` deg."""
-    n = _unit(normal)
-    n = _rand_rot(rng, tilt, perp_to=n) @ n
-    R = _look_rot(-n, down) @ _rot([0, 0, 1], roll)
+    n = unit(normal)
+    n = rand_rot(rng, tilt, perp_to=n) @ n
+    R = look_rot(-n, down) @ _rot([0, 0, 1], roll)
     return make_T(R, np.asarray(centre, dtype=float) - R @ board.centre)
 
 
@@ -141,7 +118,7 @@ def _board_in_view(rng, board, world_T_cam, intr, size, dist, spread, tilt, roll
     the point ``face`` (default: the camera), tilted from that by a random angle in ``tilt``
     [deg] about a random axis and rolled by up to ``roll`` deg."""
     du, dv = (rng.uniform(-s, s) for s in spread)
-    ray = _unit([du * size[0] / 2 / intr["fx"], dv * size[1] / 2 / intr["fy"], 1.0])
+    ray = unit([du * size[0] / 2 / intr["fx"], dv * size[1] / 2 / intr["fy"], 1.0])
     R, eye = world_T_cam[:3, :3], world_T_cam[:3, 3]
     centre = eye + rng.uniform(*dist) * (R @ ray)
     face = eye if face is None else np.asarray(face, dtype=float)
@@ -336,7 +313,7 @@ def _arm_truth(rng, tilt_deg: float, offset: float, exact: bool) -> Pose:
     about a random axis and offset by ``offset`` in a random direction."""
     if exact:
         return np.eye(4)
-    return make_T(_rand_rot(rng, tilt_deg), offset * _unit(rng.standard_normal(3)))
+    return make_T(rand_rot(rng, tilt_deg), offset * unit(rng.standard_normal(3)))
 
 
 def _gantry_camera(rng, dist: float) -> Pose:
@@ -535,7 +512,7 @@ def _adhoc_cluster(rng, *, rotation_deg: float = 12.5) -> _Rig:
         return out
 
     def config(rng, k, static):
-        R = _rot(axes[k], rotation_deg) @ _rand_rot(rng, rng.uniform(0.0, 1.0))
+        R = _rot(axes[k], rotation_deg) @ rand_rot(rng, rng.uniform(0.0, 1.0))
         room_T_cluster = make_T(R, rng.normal(0.0, 40.0, 3))
         world_T_camera1 = static["_board1_T_room"] @ room_T_cluster @ static["_cluster_T_camera1"]
         return {"camera1": world_T_camera1}, {}
@@ -574,7 +551,7 @@ def _ladybug(rng) -> _Rig:
 
     def config(rng, k, static):
         turn = 72.0 if k >= 7 else 0.0
-        R = _rot([0, 1, 0], turn + rng.uniform(-10, 10)) @ _rand_rot(rng, rng.uniform(0, 8))
+        R = _rot([0, 1, 0], turn + rng.uniform(-10, 10)) @ rand_rot(rng, rng.uniform(0, 8))
         moved = make_T(R, rng.normal(0.0, 50.0, 3))
         return {"board1": static["_camera1_T_ring"] @ moved @ static["_ring_T_board1"]}, {}
 
@@ -608,9 +585,9 @@ def _initial_intrinsics(rng, p: dict) -> dict[str, float]:
 
 def _initial_pose(rng, T: Pose) -> dict:
     """``T`` turned by 1 deg about a random axis and moved by 1 % of its distance."""
-    R = _rand_rot(rng, 1.0) @ T[:3, :3]
-    t = T[:3, 3] + 0.01 * np.linalg.norm(T[:3, 3]) * _unit(rng.standard_normal(3))
-    return _pose_dict(make_T(R, t))
+    R = rand_rot(rng, 1.0) @ T[:3, :3]
+    t = T[:3, 3] + 0.01 * np.linalg.norm(T[:3, 3]) * unit(rng.standard_normal(3))
+    return pose_dict(make_T(R, t))
 
 
 def _setup_dict(rig: _Rig) -> dict:
@@ -705,10 +682,10 @@ def make_rig(name: str, *, seed: int = 0, noise_px: float = 0.0, **options: Any)
     for f in rig.frames:
         kind = _joint_type(f)
         if kind == "casual":
-            frames[f["name"]] = {"type": kind, "poses": {i: _pose_dict(s[0][f["name"]])
+            frames[f["name"]] = {"type": kind, "poses": {i: pose_dict(s[0][f["name"]])
                                                          for i, s in zip(ids, states, strict=True)}}
         elif kind in ("fixed", "rigid"):
-            frames[f["name"]] = {"type": kind, "pose": _pose_dict(static[f["name"]])}
+            frames[f["name"]] = {"type": kind, "pose": pose_dict(static[f["name"]])}
     truth = {"format": TRUTH_FORMAT, "rig": name, "seed": int(seed), "noise_px": float(noise_px),
              "unit": rig.unit, "options": dict(options),
              "intrinsics": {g: dict(p) for g, p in rig.intrinsics.items()},
